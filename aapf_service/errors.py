@@ -1,0 +1,48 @@
+"""The project's exceptions: one base, specific subclasses that carry what was wrong."""
+
+from __future__ import annotations
+
+
+class AapfError(Exception):
+    """Base of every error raised on purpose by this project."""
+
+
+class ConfigError(AapfError):
+    """A parameter has an invalid value.
+
+    Attributes:
+        name: Dotted name of the parameter.
+        value: The value that was given.
+        valid: Description of what would have been accepted.
+    """
+
+    def __init__(self, name: str, value: object, valid: str) -> None:
+        super().__init__(f"invalid {name} = {value!r}: expected {valid}")
+        self.name = name
+        self.value = value
+        self.valid = valid
+
+
+class ModelError(AapfError):
+    """The robot model cannot be loaded or lacks a frame or joint the project needs.
+
+    Attributes:
+        what: The missing or invalid item (file path, frame or joint name).
+    """
+
+    def __init__(self, what: str, detail: str) -> None:
+        super().__init__(f"{what}: {detail}")
+        self.what = what
+        self.detail = detail
+
+
+class GoalError(AapfError):
+    """A goal cannot be accepted (malformed, unreachable).
+
+    Attributes:
+        reason: Why the goal was rejected, in words.
+    """
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason

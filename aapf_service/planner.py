@@ -1,0 +1,534 @@
+"""The field planner: fields on the control points, mapped to a joint motion (eq. 8 and 15).
+
+One call of :meth:`FieldPlanner.step` is one planner tick: forward kinematics and Jacobians once
+(:class:`~aapf_service.kinematics.Configuration`), the attractive, orientation and repulsive
+fields on every control point, then a joint motion by the documented step rule.
+
+Total artificial joint torque (eq. 15, with the defects of the paper's code removed)::
+
+    tau = J_v,grasp^T F_att + J_w,grasp^T F_w + sum_i J_v,i^T F_rep,i  = -dU/dq
+
+where ``U = U_att + U_w + sum U_rep`` is the total potential, so ``tau`` is exactly its negative
+gradient in joint space (checked by finite differences in the tests).
+
+Step rules (joint velocity ``v`` [rad/s] over one period ``dt`` [s]):
+
+- ``gradient``: ``v = k tau`` with the joint mobility ``k`` [rad/s per N m]; when some
+  ``|v_i|`` exceeds the joint speed cap, the whole vector is scaled down (the direction is kept);
+  ``q_next = clip(q + v dt)`` inside the joint limits shrunk by a margin. This is plain gradient
+  descent on ``U`` with a fixed step, as in the paper.
+- ``monotone``: the same direction (or, with ``attraction_mapping = "dls"``, the attractive and
+  orientation terms through damped least squares instead of the transpose), then backtracking:
+  the step is halved until the total potential decreases; if no fraction of it decreases ``U``,
+  the plain gradient direction is tried the same way; if that fails too, the arm does not move
+  (a stationary point of ``U``: the goal, or a local minimum). ``U`` never increases.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.errors import ConfigError
+from aapf_service.fields import (
+    adaptive_repulsion,
+    classic_repulsion,
+    pair_geometry,
+    parabolic_conic_force,
+    parabolic_conic_potential,
+)
+from aapf_service.kinematics import Configuration, RobotModel
+from aapf_service.obstacles import ObstacleArrays
+from aapf_service.orientation import orientation_error
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def _check_positive(name: str, value: float, unit: str, allow_zero: bool = False) -> None:
+    ok = math.isfinite(value) and (value >= 0.0 if allow_zero else value > 0.0)
+    if not ok:
+        raise ConfigError(name, value, f"a finite value {'>=' if allow_zero else '>'} 0 {unit}")
+
+
+@dataclass(frozen=True)
+class FieldParams:
+    """Gains and distances of the fields.
+
+    Attributes:
+        attractive_gain: ``zeta`` of the grasp point's attraction [N/m].
+        attractive_distance: ``d``, switch from the parabolic to the conic well [m].
+        orientation_gain: ``zeta_w`` of the orientation attraction [N m/rad].
+        orientation_distance: ``d_w``, parabolic/conic switch of the orientation error [rad].
+        repulsive_gain: ``eta`` for obstacles that carry none [N m^3].
+        adaptive_exponent: AAPF exponent ``n`` (> 0; > 1 makes the AAPF force vanish at the goal).
+        adaptive_length_scale: ``L`` [m]: AAPF uses ``rho_g / L``; the paper's equations are
+            ``L = 1 m``.
+        min_distance: Floor on surface distances in the repulsive fields [m].
+    """
+
+    attractive_gain: float = 500.0
+    attractive_distance: float = 0.01
+    orientation_gain: float = 20.0
+    orientation_distance: float = 0.05
+    repulsive_gain: float = 2e-4
+    adaptive_exponent: float = 2.0
+    adaptive_length_scale: float = 1.0
+    min_distance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _check_positive("fields.attractive_gain", self.attractive_gain, "N/m")
+        _check_positive("fields.attractive_distance", self.attractive_distance, "m")
+        _check_positive("fields.orientation_gain", self.orientation_gain, "N m/rad")
+        _check_positive("fields.orientation_distance", self.orientation_distance, "rad")
+        _check_positive("fields.repulsive_gain", self.repulsive_gain, "N m^3", allow_zero=True)
+        _check_positive("fields.adaptive_exponent", self.adaptive_exponent, "")
+        _check_positive("fields.adaptive_length_scale", self.adaptive_length_scale, "m")
+        _check_positive("fields.min_distance", self.min_distance, "m")
+
+
+@dataclass(frozen=True)
+class MethodParams:
+    """Which variant of the method runs.
+
+    Attributes:
+        adaptive: AAPF between adaptive obstacles and the control points with a goal; classic
+            APF for every other pair. False: classic APF everywhere.
+        adaptive_on_tool: AAPF also on the control points rigidly attached to the grasp frame
+            (flange and tool), whose goals follow from the goal pose; False: the grasp point only
+            (the paper).
+        attraction_mapping: ``"transpose"`` (the paper: ``J^T F``) or ``"dls"``: the attractive
+            and orientation forces as a task-space velocity through damped least squares.
+        step_rule: ``"gradient"`` or ``"monotone"`` (see the module's documentation).
+        pregrasp_distance: Distance of a pre-grasp pose behind the goal along the goal's tool
+            axis [m]; the grasp point is first attracted there, then to the goal. 0: no
+            pre-grasp. Needs a goal orientation.
+        pregrasp_position_tolerance: When the pre-grasp counts as reached [m].
+        pregrasp_orientation_tolerance: When the pre-grasp counts as reached [rad].
+    """
+
+    adaptive: bool = True
+    adaptive_on_tool: bool = False
+    attraction_mapping: Literal["transpose", "dls"] = "transpose"
+    step_rule: Literal["gradient", "monotone"] = "gradient"
+    pregrasp_distance: float = 0.0
+    pregrasp_position_tolerance: float = 0.02
+    pregrasp_orientation_tolerance: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.attraction_mapping not in ("transpose", "dls"):
+            raise ConfigError(
+                "method.attraction_mapping", self.attraction_mapping, '"transpose" or "dls"'
+            )
+        if self.step_rule not in ("gradient", "monotone"):
+            raise ConfigError("method.step_rule", self.step_rule, '"gradient" or "monotone"')
+        _check_positive("method.pregrasp_distance", self.pregrasp_distance, "m", allow_zero=True)
+        _check_positive("method.pregrasp_position_tolerance", self.pregrasp_position_tolerance, "m")
+        _check_positive(
+            "method.pregrasp_orientation_tolerance", self.pregrasp_orientation_tolerance, "rad"
+        )
+
+
+@dataclass(frozen=True)
+class StepParams:
+    """How the joint torque becomes a joint motion.
+
+    Attributes:
+        period: Planner period ``dt`` [s] (125 Hz: a CB3 controller's rate).
+        joint_mobility: ``k``: joint velocity per unit of artificial joint torque [rad/s per N m].
+        linear_velocity_gain: DLS mapping: grasp point velocity per newton of attraction [m/s/N].
+        angular_velocity_gain: DLS mapping: grasp frame angular velocity per N m of orientation
+            attraction [rad/s per N m].
+        dls_damping: ``lambda`` of the damped least-squares mapping
+            ``(J^T G J + lambda^2 I)^-1``; ``1/lambda^2`` is the joint velocity per unit
+            torque [rad/s per N m] where the grasp Jacobian is singular.
+        max_joint_velocity: Cap on every joint's speed [rad/s].
+        joint_limit_margin: Distance kept from the joint limits [rad].
+        max_backtracks: Monotone rule: how many times a step may be halved.
+    """
+
+    period: float = 0.008
+    joint_mobility: float = 0.15
+    linear_velocity_gain: float = 0.05
+    angular_velocity_gain: float = 0.5
+    dls_damping: float = 0.1
+    max_joint_velocity: float = 1.0
+    joint_limit_margin: float = 0.02
+    max_backtracks: int = 10
+
+    def __post_init__(self) -> None:
+        _check_positive("step.period", self.period, "s")
+        _check_positive("step.joint_mobility", self.joint_mobility, "rad/s per N m")
+        _check_positive("step.linear_velocity_gain", self.linear_velocity_gain, "m/s per N")
+        _check_positive("step.angular_velocity_gain", self.angular_velocity_gain, "rad/s per N m")
+        _check_positive("step.dls_damping", self.dls_damping, "", allow_zero=True)
+        _check_positive("step.max_joint_velocity", self.max_joint_velocity, "rad/s")
+        _check_positive("step.joint_limit_margin", self.joint_limit_margin, "rad", allow_zero=True)
+        if not (isinstance(self.max_backtracks, int) and 0 <= self.max_backtracks <= 60):
+            raise ConfigError("step.max_backtracks", self.max_backtracks, "an integer in [0, 60]")
+
+
+@dataclass(frozen=True, eq=False)
+class Goal:
+    """Where the grasp point should go.
+
+    Attributes:
+        position: Grasp point goal in the world frame [m].
+        rotation: Goal orientation of the grasp frame in the world frame, or ``None``.
+        orientation_control: Whether the orientation field acts (needs ``rotation``).
+        position_tolerance: Converged when the grasp point is this close [m].
+        orientation_tolerance: ... and the orientation error this small [rad].
+    """
+
+    position: FloatArray
+    rotation: FloatArray | None = None
+    orientation_control: bool = True
+    position_tolerance: float = 0.01
+    orientation_tolerance: float = 0.05
+
+    def __post_init__(self) -> None:
+        position = np.asarray(self.position, dtype=np.float64)
+        if position.shape != (3,) or not np.all(np.isfinite(position)):
+            raise ConfigError("goal.position", self.position, "3 finite coordinates [m]")
+        object.__setattr__(self, "position", position)
+        if self.rotation is not None:
+            rotation = np.asarray(self.rotation, dtype=np.float64)
+            if rotation.shape != (3, 3) or not np.allclose(
+                rotation @ rotation.T, np.eye(3), atol=1e-6
+            ):
+                raise ConfigError("goal.rotation", self.rotation, "a 3x3 rotation matrix")
+            object.__setattr__(self, "rotation", rotation)
+        elif self.orientation_control:
+            object.__setattr__(self, "orientation_control", False)
+        _check_positive("goal.position_tolerance", self.position_tolerance, "m")
+        _check_positive("goal.orientation_tolerance", self.orientation_tolerance, "rad")
+
+
+@dataclass(frozen=True, eq=False)
+class FieldEvaluation:
+    """The fields at one configuration.
+
+    Attributes:
+        potential: Total potential ``U`` [J].
+        attractive_potential, orientation_potential, repulsive_potential: Its parts [J].
+        attractive_force: On the grasp point, toward the active target [N].
+        orientation_force: Orientation attraction ``F_w`` [N m], world frame.
+        repulsive_forces: Total repulsive force on each control point, shape (N, 3) [N].
+        torque: ``tau = -dU/dq`` (eq. 15) [N m], or ``None`` without Jacobians.
+        attractive_torque, orientation_torque, repulsive_torque: Its parts [N m].
+        position_error: Grasp point to the final goal [m].
+        orientation_error: Angle to the goal orientation [rad] (nan without one).
+        min_clearance: Smallest surface distance between a control point and an obstacle [m]
+            (inf without obstacles).
+        closest: ``(control point, obstacle id)`` of that pair, or ``None``.
+    """
+
+    potential: float
+    attractive_potential: float
+    orientation_potential: float
+    repulsive_potential: float
+    attractive_force: FloatArray
+    orientation_force: FloatArray
+    repulsive_forces: FloatArray
+    torque: FloatArray | None
+    attractive_torque: FloatArray | None
+    orientation_torque: FloatArray | None
+    repulsive_torque: FloatArray | None
+    position_error: float
+    orientation_error: float
+    min_clearance: float
+    closest: tuple[str, str] | None
+
+    @property
+    def repulsive_force_norm(self) -> float:
+        """Root sum of squares of the per-point repulsive forces [N]."""
+        return float(np.linalg.norm(self.repulsive_forces))
+
+
+@dataclass(frozen=True, eq=False)
+class PlanStep:
+    """Result of one planner tick.
+
+    Attributes:
+        q_next: Joint target for the next tick [rad].
+        velocity: ``(q_next - q) / dt`` [rad/s].
+        evaluation: The fields at ``q``.
+        phase: ``"pregrasp"`` or ``"grasp"``: which target attracted the grasp point.
+        step_fraction: Fraction of the proposed step taken (monotone rule; 0: no fraction of
+            it decreased ``U``, the arm is at a stationary point), 1 for the gradient rule.
+        converged: Within the goal's tolerances at ``q``.
+    """
+
+    q_next: FloatArray
+    velocity: FloatArray
+    evaluation: FieldEvaluation
+    phase: str
+    step_fraction: float
+    converged: bool
+
+
+class FieldPlanner:
+    """Fields on the control points of one robot model and the step rule that follows them."""
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        fields: FieldParams | None = None,
+        method: MethodParams | None = None,
+        step: StepParams | None = None,
+    ) -> None:
+        self.robot = robot
+        self.fields = fields if fields is not None else FieldParams()
+        self.method = method if method is not None else MethodParams()
+        self.step_params = step if step is not None else StepParams()
+        self.obstacles = ObstacleArrays.pack((), self.fields.repulsive_gain)
+        self.goal: Goal | None = None
+        self.phase = "grasp"
+        self._grasp_index = robot.grasp_point_index
+        self._radii = robot.radii
+        self._names = tuple(p.name for p in robot.control_points)
+        self._offsets_in_grasp = np.array(
+            [
+                p.offset_in_grasp if p.offset_in_grasp is not None else (0.0, 0.0, 0.0)
+                for p in robot.control_points
+            ]
+        )
+        self._aapf_rows_tool = np.flatnonzero(
+            [p.offset_in_grasp is not None for p in robot.control_points]
+        )
+        self._aapf_rows_grasp = np.array([self._grasp_index], dtype=np.int64)
+
+    # -- inputs -------------------------------------------------------------------------------
+    def set_obstacles(self, obstacles: ObstacleArrays) -> None:
+        """Replace the obstacle set (packed once, used every tick)."""
+        self.obstacles = obstacles
+
+    def set_goal(self, goal: Goal | None) -> None:
+        """Replace the goal; a pre-grasp, when configured, is approached first."""
+        self.goal = goal
+        use_pregrasp = (
+            goal is not None and goal.rotation is not None and self.method.pregrasp_distance > 0.0
+        )
+        self.phase = "pregrasp" if use_pregrasp else "grasp"
+
+    def pregrasp_position(self) -> FloatArray | None:
+        """Pre-grasp point: the goal moved back along the goal's tool axis [m], or ``None``."""
+        goal = self.goal
+        if goal is None or goal.rotation is None or self.method.pregrasp_distance <= 0.0:
+            return None
+        return np.asarray(
+            goal.position - self.method.pregrasp_distance * goal.rotation[:, 2], dtype=np.float64
+        )
+
+    def target_position(self) -> FloatArray:
+        """Where the grasp point is attracted to now [m]."""
+        if self.goal is None:
+            raise ConfigError("goal", None, "a goal before evaluating the fields")
+        pregrasp = self.pregrasp_position()
+        if self.phase == "pregrasp" and pregrasp is not None:
+            return pregrasp
+        return self.goal.position
+
+    # -- fields -------------------------------------------------------------------------------
+    def evaluate(self, config: Configuration) -> FieldEvaluation:
+        """All fields at ``config``; torques only when ``config`` has Jacobians."""
+        goal = self.goal
+        if goal is None:
+            raise ConfigError("goal", None, "a goal before evaluating the fields")
+        f = self.fields
+        grasp_position = config.grasp_position
+        error = grasp_position - self.target_position()
+        attractive_potential = parabolic_conic_potential(
+            error, f.attractive_gain, f.attractive_distance
+        )
+        attractive_force = parabolic_conic_force(error, f.attractive_gain, f.attractive_distance)
+
+        orientation_force = np.zeros(3)
+        orientation_potential = 0.0
+        angle = math.nan
+        if goal.rotation is not None:
+            rotation_error = orientation_error(config.grasp_rotation, goal.rotation)
+            angle = float(np.linalg.norm(rotation_error))
+            if goal.orientation_control:
+                orientation_potential = parabolic_conic_potential(
+                    -rotation_error, f.orientation_gain, f.orientation_distance
+                )
+                orientation_force = parabolic_conic_force(
+                    -rotation_error, f.orientation_gain, f.orientation_distance
+                )
+
+        repulsive_forces, repulsive_potential, min_clearance, closest = self._repulsion(config)
+
+        torque = attractive_torque = orientation_torque = repulsive_torque = None
+        if config.grasp_jacobian is not None and config.point_jacobians is not None:
+            jacobian = config.grasp_jacobian
+            attractive_torque = jacobian[:3].T @ attractive_force
+            orientation_torque = jacobian[3:].T @ orientation_force
+            repulsive_torque = np.einsum("nij,ni->j", config.point_jacobians, repulsive_forces)
+            torque = attractive_torque + orientation_torque + repulsive_torque
+
+        return FieldEvaluation(
+            potential=attractive_potential + orientation_potential + repulsive_potential,
+            attractive_potential=attractive_potential,
+            orientation_potential=orientation_potential,
+            repulsive_potential=repulsive_potential,
+            attractive_force=attractive_force,
+            orientation_force=orientation_force,
+            repulsive_forces=repulsive_forces,
+            torque=torque,
+            attractive_torque=attractive_torque,
+            orientation_torque=orientation_torque,
+            repulsive_torque=repulsive_torque,
+            position_error=float(np.linalg.norm(grasp_position - goal.position)),
+            orientation_error=angle,
+            min_clearance=min_clearance,
+            closest=closest,
+        )
+
+    def _aapf_rows(self) -> npt.NDArray[np.int64]:
+        """Control points on which AAPF applies: those whose goal position is known."""
+        goal = self.goal
+        if self.method.adaptive_on_tool and goal is not None and goal.rotation is not None:
+            return self._aapf_rows_tool
+        return self._aapf_rows_grasp
+
+    def _point_goals(self) -> FloatArray:
+        """Goal position of every control point attached to the grasp frame [m]."""
+        goal = self.goal
+        assert goal is not None
+        if goal.rotation is None:
+            return np.broadcast_to(goal.position, self._offsets_in_grasp.shape)
+        return np.asarray(goal.position + self._offsets_in_grasp @ goal.rotation.T)
+
+    def _repulsion(
+        self, config: Configuration
+    ) -> tuple[FloatArray, float, float, tuple[str, str] | None]:
+        obstacles = self.obstacles
+        points = config.point_positions
+        if len(obstacles) == 0:
+            return np.zeros_like(points), 0.0, math.inf, None
+        f = self.fields
+        geometry = pair_geometry(points, self._radii, obstacles.centers, obstacles.radii)
+        potential, magnitude = classic_repulsion(
+            geometry.distance, obstacles.influences, obstacles.gains, f.min_distance
+        )
+        forces = np.einsum("nm,nmk->nk", magnitude, geometry.direction)
+        rows = self._aapf_rows()
+        if self.method.adaptive and rows.size and np.any(obstacles.adaptive):
+            # AAPF replaces classic APF on the pairs (control point with a goal, adaptive obstacle).
+            to_goal = self._point_goals()[rows] - points[rows]
+            goal_distance = np.sqrt(np.einsum("rk,rk->r", to_goal, to_goal))
+            toward_goal = to_goal / np.where(goal_distance > 1e-12, goal_distance, np.inf)[:, None]
+            a_potential, rep1, rep2 = adaptive_repulsion(
+                geometry.distance[rows],
+                obstacles.influences,
+                obstacles.gains,
+                goal_distance,
+                f.adaptive_exponent,
+                f.adaptive_length_scale,
+                f.min_distance,
+            )
+            pairs = np.broadcast_to(obstacles.adaptive, rep1.shape)
+            potential[rows] = np.where(pairs, a_potential, potential[rows])
+            rep1 = np.where(pairs, rep1, magnitude[rows])
+            rep2_total = np.where(pairs, rep2, 0.0).sum(axis=1)
+            forces[rows] = (
+                np.einsum("rm,rmk->rk", rep1, geometry.direction[rows])
+                + rep2_total[:, None] * toward_goal
+            )
+        flat = int(np.argmin(geometry.distance))
+        n, m = divmod(flat, len(obstacles))
+        closest = (self._names[n], obstacles.ids[m])
+        return forces, float(potential.sum()), float(geometry.distance[n, m]), closest
+
+    def potential(self, q: FloatArray) -> float:
+        """Total potential at ``q`` [J] (forward kinematics only, no Jacobians)."""
+        return self.evaluate(self.robot.configuration(q, jacobians=False)).potential
+
+    # -- motion -------------------------------------------------------------------------------
+    def _limit(self, velocity: FloatArray) -> FloatArray:
+        peak = float(np.max(np.abs(velocity)))
+        cap = self.step_params.max_joint_velocity
+        return velocity * (cap / peak) if peak > cap else velocity
+
+    def _direction(self, config: Configuration, torque: FloatArray) -> FloatArray:
+        """Joint velocity [rad/s] along which the arm descends ``U``, before the speed cap."""
+        s = self.step_params
+        if self.method.attraction_mapping == "transpose":
+            return s.joint_mobility * torque
+        # Levenberg-Marquardt preconditioning with the grasp frame's Jacobian:
+        #   v = (J^T G J + lambda^2 I)^-1 tau,   G = diag(I/c_v, I/c_w).
+        # For the attractive and orientation terms (tau = J^T F) this is exactly the damped
+        # least-squares task velocity J^T (G J J^T + lambda^2 I)^-1 F, i.e. the grasp frame moves
+        # at c_v F and rotates at c_w F_w (straight, not the wide arc of the transpose); applied
+        # to the whole torque, the matrix is symmetric positive definite, so v is a descent
+        # direction of U whatever the repulsive terms are.
+        jacobian = config.grasp_jacobian
+        assert jacobian is not None
+        goal = self.goal
+        assert goal is not None
+        if goal.orientation_control:
+            weights = np.repeat([1.0 / s.linear_velocity_gain, 1.0 / s.angular_velocity_gain], 3)
+        else:
+            jacobian = jacobian[:3]
+            weights = np.full(3, 1.0 / s.linear_velocity_gain)
+        metric = jacobian.T @ (weights[:, None] * jacobian) + s.dls_damping**2 * np.eye(6)
+        return np.asarray(np.linalg.solve(metric, torque), dtype=np.float64)
+
+    def _update_phase(self, evaluation: FieldEvaluation, config: Configuration) -> bool:
+        """Leave the pre-grasp phase once it is reached. True when the phase changed."""
+        if self.phase != "pregrasp":
+            return False
+        goal = self.goal
+        assert goal is not None and goal.rotation is not None
+        distance = float(np.linalg.norm(config.grasp_position - self.target_position()))
+        method = self.method
+        if (
+            distance <= method.pregrasp_position_tolerance
+            and evaluation.orientation_error <= method.pregrasp_orientation_tolerance
+        ):
+            self.phase = "grasp"
+            return True
+        return False
+
+    def step(self, q: npt.ArrayLike) -> PlanStep:
+        """One planner tick from the measured joint positions ``q`` [rad]."""
+        config = self.robot.configuration(q)
+        evaluation = self.evaluate(config)
+        if self._update_phase(evaluation, config):
+            evaluation = self.evaluate(config)
+        goal = self.goal
+        assert goal is not None
+        converged = evaluation.position_error <= goal.position_tolerance and (
+            goal.rotation is None or evaluation.orientation_error <= goal.orientation_tolerance
+        )
+        s = self.step_params
+        assert evaluation.torque is not None
+        velocity = self._limit(self._direction(config, evaluation.torque))
+        if self.method.step_rule == "gradient":
+            q_next = self.robot.clip_to_limits(config.q + velocity * s.period, s.joint_limit_margin)
+            return PlanStep(
+                q_next, (q_next - config.q) / s.period, evaluation, self.phase, 1.0, converged
+            )
+        start = evaluation.potential
+        fraction = 1.0
+        for _ in range(s.max_backtracks + 1):
+            q_try = self.robot.clip_to_limits(
+                config.q + fraction * velocity * s.period, s.joint_limit_margin
+            )
+            if self.potential(q_try) < start:
+                return PlanStep(
+                    q_try,
+                    (q_try - config.q) / s.period,
+                    evaluation,
+                    self.phase,
+                    fraction,
+                    converged,
+                )
+            fraction *= 0.5
+        return PlanStep(
+            config.q.copy(), np.zeros_like(config.q), evaluation, self.phase, 0.0, converged
+        )

@@ -1,0 +1,238 @@
+"""The planner: tau is minus the gradient of the total potential.
+
+And the step rules keep their promises.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from aapf_service.errors import ConfigError
+from aapf_service.inverse_kinematics import solve_grasp_pose
+from aapf_service.obstacles import Obstacle, ObstacleArrays
+from aapf_service.planner import FieldParams, FieldPlanner, Goal, MethodParams, StepParams
+from aapf_service.scene import paper_printer_scene
+
+SCENE = paper_printer_scene()
+PROJECT = MethodParams(
+    adaptive=True,
+    adaptive_on_tool=True,
+    attraction_mapping="dls",
+    step_rule="monotone",
+    pregrasp_distance=0.2,
+)
+
+
+def make_planner(robot, method=PROJECT, obstacles=SCENE.obstacles, fields=None, step=None):
+    fields = fields if fields is not None else FieldParams()
+    planner = FieldPlanner(robot, fields, method, step if step is not None else StepParams())
+    planner.set_obstacles(ObstacleArrays.pack(obstacles, fields.repulsive_gain))
+    rotation = robot.configuration(SCENE.start, jacobians=False).grasp_rotation
+    planner.set_goal(Goal(np.array(SCENE.goal_position), rotation))
+    return planner
+
+
+def goal_configuration(robot) -> np.ndarray:
+    """The start's IK branch at the paper's goal pose."""
+    rotation = robot.configuration(SCENE.start, jacobians=False).grasp_rotation
+    solution = solve_grasp_pose(robot, np.array(SCENE.goal_position), rotation, SCENE.start)
+    assert solution.reached(1e-10, 1e-10)
+    assert np.all(np.abs(solution.q) < np.pi)
+    return solution.q
+
+
+def near_obstacles(rng, robot, planner, count):
+    """Random configurations between the start and the goal pose, some inside influence zones."""
+    start, goal = np.array(SCENE.start), goal_configuration(robot)
+    found = []
+    while len(found) < count:
+        q = start + rng.uniform(0.3, 1) * (goal - start) + rng.normal(0, 0.05, 6)
+        found.append(q)
+    return found
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        PROJECT,
+        replace(PROJECT, adaptive=False),
+        replace(PROJECT, adaptive_on_tool=False),
+        replace(PROJECT, pregrasp_distance=0.0),
+    ],
+    ids=["aapf-tool", "classic", "aapf-grasp", "no-pregrasp"],
+)
+def test_torque_is_minus_gradient_of_total_potential(method, dense_robot, rng):
+    planner = make_planner(dense_robot, method)
+    h = 1e-6
+    checked_inside = 0
+    for q in near_obstacles(rng, dense_robot, planner, 12):
+        evaluation = planner.evaluate(dense_robot.configuration(q))
+        if evaluation.min_clearance < 0.005:
+            continue  # below the distance floor the force is clamped on purpose
+        checked_inside += evaluation.repulsive_potential > 0
+        gradient = np.zeros(6)
+        for i in range(6):
+            step = np.zeros(6)
+            step[i] = h
+            gradient[i] = (planner.potential(q + step) - planner.potential(q - step)) / (2 * h)
+        np.testing.assert_allclose(evaluation.torque, -gradient, rtol=1e-4, atol=1e-6)
+    assert checked_inside >= 3, "the sample must exercise the repulsive fields"
+
+
+def test_orientation_torque_is_minus_gradient_of_orientation_potential(dense_robot, rng):
+    planner = make_planner(dense_robot, replace(PROJECT, pregrasp_distance=0.0), obstacles=())
+    h = 1e-6
+    for q in [rng.uniform(-np.pi, np.pi, 6) for _ in range(10)]:
+        evaluation = planner.evaluate(dense_robot.configuration(q))
+        gradient = np.zeros(6)
+        for i in range(6):
+            step = np.zeros(6)
+            step[i] = h
+            plus = planner.evaluate(dense_robot.configuration(q + step, jacobians=False))
+            minus = planner.evaluate(dense_robot.configuration(q - step, jacobians=False))
+            gradient[i] = (plus.orientation_potential - minus.orientation_potential) / (2 * h)
+        np.testing.assert_allclose(evaluation.orientation_torque, -gradient, rtol=1e-5, atol=1e-7)
+
+
+def test_goal_inside_influence_is_an_equilibrium_only_for_aapf(paper_robot):
+    """GNRON: at the goal the AAPF repulsion on the grasp point vanishes, classic APF's does not."""
+    q_goal = goal_configuration(paper_robot)
+    tray_only = [o for o in SCENE.obstacles if o.id == "tray"]
+    adaptive = make_planner(paper_robot, MethodParams(adaptive=True), obstacles=tray_only)
+    classic = make_planner(paper_robot, MethodParams(adaptive=False), obstacles=tray_only)
+    grasp = paper_robot.grasp_point_index
+    a = adaptive.evaluate(paper_robot.configuration(q_goal))
+    c = classic.evaluate(paper_robot.configuration(q_goal))
+    assert a.position_error < 1e-9
+    assert np.linalg.norm(a.repulsive_forces[grasp]) < 1e-9
+    assert np.linalg.norm(a.torque) < 1e-6
+    assert np.linalg.norm(c.repulsive_forces[grasp]) > 0.1
+    assert np.linalg.norm(c.torque) > 1e-2
+
+
+def test_monotone_rule_never_increases_the_potential(dense_robot, rng):
+    planner = make_planner(
+        dense_robot, step=StepParams(linear_velocity_gain=2.0, max_joint_velocity=3.0)
+    )
+    for q in near_obstacles(rng, dense_robot, planner, 40):
+        result = planner.step(q)
+        assert planner.potential(result.q_next) <= result.evaluation.potential + 1e-12
+        if result.step_fraction == 0.0:
+            np.testing.assert_array_equal(result.q_next, q)
+
+
+@pytest.mark.parametrize("rule", ["gradient", "monotone"])
+@pytest.mark.parametrize("mapping", ["transpose", "dls"])
+def test_steps_respect_speed_cap_and_joint_limits(rule, mapping, dense_robot, rng):
+    step = StepParams(max_joint_velocity=0.5, joint_mobility=50.0, joint_limit_margin=0.05)
+    planner = make_planner(
+        dense_robot, replace(PROJECT, step_rule=rule, attraction_mapping=mapping), step=step
+    )
+    limit_high = dense_robot.upper_limits - 0.05
+    for q in near_obstacles(rng, dense_robot, planner, 10):
+        result = planner.step(q)
+        assert np.max(np.abs(result.velocity)) <= 0.5 + 1e-9
+        assert np.all(result.q_next <= limit_high + 1e-12)
+    # Pushed toward the elbow's limit, the target stays inside the margin.
+    q = np.array(SCENE.start)
+    q[2] = dense_robot.upper_limits[2] - 0.051
+    planner.set_goal(Goal(np.array([0.3, 0.3, 0.3]), None, False))
+    for _ in range(20):
+        q = planner.step(q).q_next
+        assert np.all(q <= limit_high + 1e-12) and np.all(
+            q >= dense_robot.lower_limits + 0.05 - 1e-12
+        )
+
+
+def test_dls_direction_descends_the_potential(dense_robot, rng):
+    planner = make_planner(dense_robot)
+    for q in near_obstacles(rng, dense_robot, planner, 20):
+        config = dense_robot.configuration(q)
+        evaluation = planner.evaluate(config)
+        direction = planner._direction(config, evaluation.torque)
+        # d U / d t = grad U . v = -tau . v < 0
+        assert float(evaluation.torque @ direction) > 0.0
+
+
+def test_dls_moves_grasp_point_straight_toward_target(dense_robot):
+    """Far from obstacles and singularities, the grasp point moves along its error."""
+    planner = make_planner(dense_robot, replace(PROJECT, pregrasp_distance=0.0), obstacles=())
+    q = np.array([0.3, -1.2, 1.4, -1.6, -1.5, 0.2])
+    config = dense_robot.configuration(q)
+    planner.set_goal(Goal(config.grasp_position + [0.05, -0.02, 0.03], config.grasp_rotation))
+    evaluation = planner.evaluate(config)
+    velocity = config.grasp_jacobian @ planner._direction(config, evaluation.torque)
+    error = planner.goal.position - config.grasp_position
+    cosine = velocity[:3] @ error / (np.linalg.norm(velocity[:3]) * np.linalg.norm(error))
+    assert cosine > 0.99
+    assert np.linalg.norm(velocity[3:]) < 0.05 * np.linalg.norm(velocity[:3])
+    # ... at the speed the gains ask for: c_v zeta d in the conic region.
+    expected = planner.step_params.linear_velocity_gain * 500.0 * 0.01
+    assert np.linalg.norm(velocity[:3]) == pytest.approx(expected, rel=0.05)
+
+
+def test_pregrasp_is_behind_the_goal_on_the_tool_axis_and_is_left_once_reached(dense_robot):
+    planner = make_planner(dense_robot)
+    rotation = planner.goal.rotation
+    np.testing.assert_allclose(
+        planner.pregrasp_position(), planner.goal.position - 0.2 * rotation[:, 2]
+    )
+    assert planner.phase == "pregrasp"
+    np.testing.assert_allclose(planner.target_position(), planner.pregrasp_position())
+    q = np.array(SCENE.start)
+    phases = []
+    for _ in range(1500):
+        result = planner.step(q)
+        phases.append(result.phase)
+        q = result.q_next
+    assert phases[0] == "pregrasp" and phases[-1] == "grasp"
+    switch = phases.index("grasp")
+    assert "pregrasp" not in phases[switch:]
+
+
+def test_converged_at_goal_in_free_space(dense_robot):
+    planner = make_planner(dense_robot, replace(PROJECT, pregrasp_distance=0.0), obstacles=())
+    q_goal = goal_configuration(dense_robot)
+    result = planner.step(q_goal)
+    assert result.converged
+    assert np.max(np.abs(result.velocity)) < 1e-6
+
+
+def test_no_obstacles_means_no_repulsion(dense_robot):
+    planner = make_planner(dense_robot, obstacles=())
+    evaluation = planner.evaluate(dense_robot.configuration(SCENE.start))
+    assert evaluation.repulsive_potential == 0.0 and math.isinf(evaluation.min_clearance)
+    assert evaluation.closest is None
+
+
+def test_clearance_reports_the_closest_pair(dense_robot):
+    obstacle = Obstacle("ball", (0.0, 0.136, 0.3), influence=0.1, radius=0.02)
+    planner = make_planner(dense_robot, obstacles=[obstacle])
+    evaluation = planner.evaluate(dense_robot.configuration(SCENE.start))
+    assert evaluation.closest[1] == "ball" and evaluation.closest[0].startswith("upper_arm")
+    assert evaluation.min_clearance == pytest.approx(-0.08, abs=0.03)  # inside the upper arm
+
+
+@pytest.mark.parametrize(
+    ("factory", "name"),
+    [
+        (lambda: FieldParams(attractive_gain=-1.0), "fields.attractive_gain"),
+        (lambda: FieldParams(adaptive_exponent=0.0), "fields.adaptive_exponent"),
+        (lambda: StepParams(period=0.0), "step.period"),
+        (lambda: StepParams(max_backtracks=-1), "step.max_backtracks"),
+        (lambda: MethodParams(step_rule="sometimes"), "method.step_rule"),
+        (lambda: Goal(np.array([0.0, np.nan, 0.0])), "goal.position"),
+        (lambda: Goal(np.zeros(3), np.ones((3, 3))), "goal.rotation"),
+        (lambda: Obstacle("x", (0.0, 0.0, 0.0), influence=-0.1), "obstacle x.influence"),
+        (lambda: Obstacle("x", (0.0, 0.0, 0.0), influence=0.1, radius=-1.0), "obstacle x.radius"),
+    ],
+)
+def test_invalid_parameters_name_what_was_wrong(factory, name):
+    with pytest.raises(ConfigError) as error:
+        factory()
+    assert error.value.name == name
+    assert name in str(error.value)

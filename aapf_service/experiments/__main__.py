@@ -16,6 +16,7 @@ from aapf_service.experiments.paper import (
     Trace,
     markdown_table,
     paper_methods,
+    project_ablations,
     run_method,
 )
 from aapf_service.scene import paper_printer_scene
@@ -72,6 +73,23 @@ def main(config: PaperExperimentConfig) -> list[Row]:
     return rows
 
 
+def ablation(out: Path, run: RunParams) -> list[Row]:
+    """Run the project's method with one improvement removed at a time; write ``ablation.md``."""
+    scene = paper_printer_scene()
+    probe = ArmProbe()
+    specs = project_ablations()
+    rows = []
+    for spec in specs:
+        print(f"running {spec.label} ...", file=sys.stderr, flush=True)
+        rows.append(run_method(spec, scene, run, probe)[0])
+    out.mkdir(parents=True, exist_ok=True)
+    table = markdown_table(rows, {s.key: s.label for s in specs})
+    (out / "ablation.md").write_text(table)
+    (out / "ablation.json").write_text(json.dumps([r.as_dict() for r in rows], indent=2) + "\n")
+    print(table)
+    return rows
+
+
 def cli(argv: list[str] | None = None) -> int:
     """Command line: ``paper [--out DIR] [--max-time S] [--method KEY ...]``."""
     parser = argparse.ArgumentParser(prog="python -m aapf_service.experiments")
@@ -83,7 +101,15 @@ def cli(argv: list[str] | None = None) -> int:
         "--method", action="append", default=[], help="run only this method key (repeatable)"
     )
     paper.add_argument("--no-gnron", action="store_true", help="skip the GNRON gain sweep")
+    ablate = commands.add_parser("ablation", help="the project's method minus one improvement")
+    ablate.add_argument("--out", type=Path, default=Path("results/paper"), help="output directory")
+    ablate.add_argument("--max-time", type=float, default=RunParams.max_time, help="[s] per run")
     args = parser.parse_args(argv)
+    if args.command == "ablation":
+        if args.max_time <= 0:
+            parser.error("--max-time must be > 0")
+        ablation(args.out, RunParams(max_time=args.max_time))
+        return 0
     if args.max_time <= 0:
         parser.error("--max-time must be > 0")
     known = {s.key for s in paper_methods()}

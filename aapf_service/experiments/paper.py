@@ -119,6 +119,44 @@ def project_method() -> MethodSpec:
     )
 
 
+def project_ablations() -> tuple[MethodSpec, ...]:
+    """The project's method with one improvement removed at a time (what each one buys)."""
+    base = project_method()
+    return (
+        base,
+        replace(
+            base,
+            key="no-pregrasp",
+            label="project without pre-grasp",
+            method=replace(base.method, pregrasp_distance=0.0),
+        ),
+        replace(
+            base,
+            key="transpose",
+            label="project with the transpose mapping",
+            method=replace(base.method, attraction_mapping="transpose"),
+        ),
+        replace(
+            base,
+            key="fixed-step",
+            label="project with the fixed-gain gradient step",
+            method=replace(base.method, step_rule="gradient"),
+        ),
+        replace(
+            base,
+            key="aapf-grasp-only",
+            label="project with AAPF on the grasp point only",
+            method=replace(base.method, adaptive_on_tool=False),
+        ),
+        replace(
+            base,
+            key="paper-points",
+            label="project on the paper's six point-sized control points",
+            model=ModelParams(layout="paper"),
+        ),
+    )
+
+
 @dataclass
 class Trace:
     """Everything recorded at each planner tick of one run (lists of per-tick values)."""

@@ -39,16 +39,29 @@ def write_figures(traces: Sequence[tuple[str, Trace]], out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for name, (attribute, title, ylabel) in FIGURES.items():
-        figure, axes = plt.subplots(figsize=(9, 4.5))
-        for label, trace in traces:
-            axes.plot(trace.time, getattr(trace, attribute), label=label, linewidth=1.2)
-        axes.set_title(title)
-        axes.set_xlabel("time [s]")
-        axes.set_ylabel(ylabel)
-        if attribute == "position_error":
-            axes.axhline(0.01, color="grey", linestyle=":", linewidth=1, label="tolerance 0.01 m")
-        axes.grid(True, alpha=0.3)
-        axes.legend(fontsize=8)
+        # Errors also on a log scale: the methods differ by millimetres near the goal.
+        scales = ("linear", "log") if attribute.endswith("error") else ("linear",)
+        figure, panels = plt.subplots(len(scales), 1, figsize=(9, 4.5 * len(scales)), squeeze=False)
+        for axes, scale in zip(panels[:, 0], scales, strict=True):
+            for label, trace in traces:
+                values = np.asarray(getattr(trace, attribute), dtype=np.float64)
+                if scale == "log":
+                    values = np.maximum(values, 1e-6)
+                axes.plot(trace.time, values, label=label, linewidth=1.2)
+            axes.set_yscale(scale)
+            axes.set_title(title + (" (log scale)" if scale == "log" else ""))
+            axes.set_xlabel("time [s]")
+            axes.set_ylabel(ylabel)
+            if attribute == "position_error":
+                axes.axhline(
+                    0.01, color="grey", linestyle=":", linewidth=1, label="tolerance 0.01 m"
+                )
+            if attribute == "orientation_error":
+                axes.axhline(
+                    0.05, color="grey", linestyle=":", linewidth=1, label="tolerance 0.05 rad"
+                )
+            axes.grid(True, alpha=0.3)
+            axes.legend(fontsize=8)
         figure.tight_layout()
         path = out / name
         figure.savefig(path, dpi=110)

@@ -14,9 +14,10 @@ gradient in joint space (checked by finite differences in the tests).
 Step rules (joint velocity ``v`` [rad/s] over one period ``dt`` [s]):
 
 - ``gradient``: ``v = k tau`` with the joint mobility ``k`` [rad/s per N m]; when some
-  ``|v_i|`` exceeds the joint speed cap, the whole vector is scaled down (the direction is kept);
-  ``q_next = clip(q + v dt)`` inside the joint limits shrunk by a margin. This is plain gradient
-  descent on ``U`` with a fixed step, as in the paper.
+  ``|v_i|`` exceeds the joint speed cap, or the grasp point moves faster than it could brake
+  to its target (``sqrt(2 a e)``, see :class:`StepParams`), the whole vector is scaled down
+  (the direction is kept); ``q_next = clip(q + v dt)`` inside the joint limits shrunk by a
+  margin. This is gradient descent on ``U`` with a fixed gain, as in the paper.
 - ``monotone``: the same direction (or, with ``attraction_mapping = "dls"``, the attractive and
   orientation terms through damped least squares instead of the transpose), then backtracking:
   the step is halved until the total potential decreases; if no fraction of it decreases ``U``,
@@ -148,6 +149,18 @@ class StepParams:
         max_joint_velocity: Cap on every joint's speed [rad/s].
         joint_limit_margin: Distance kept from the joint limits [rad].
         max_backtracks: Monotone rule: how many times a step may be halved.
+        approach_deceleration: ``a``: the grasp point's speed is capped at
+            ``min(sqrt(2 a e), k e) + approach_min_speed``, ``e`` its distance to the target, so
+            that the arm can brake to the goal within the motion limits and the closed loop
+            (delays, Ruckig) stays well damped near it [m/s^2]; 0 disables the cap.
+        approach_gain: ``k`` of that cap [1/s].
+        approach_min_speed: Floor of that cap [m/s].
+        approach_angular_deceleration: The same for the grasp frame's angular speed and the
+            orientation error [rad/s^2] (with orientation control); 0 disables it.
+        approach_angular_gain: ``k`` of the angular cap [1/s].
+        approach_min_angular_speed: Floor of the angular cap [rad/s].
+        approach_length_per_radian: ``L``: the linear cap uses ``e + L theta``, the angular cap
+            ``theta + e / L`` [m/rad].
     """
 
     period: float = 0.008
@@ -158,6 +171,13 @@ class StepParams:
     max_joint_velocity: float = 1.0
     joint_limit_margin: float = 0.02
     max_backtracks: int = 10
+    approach_deceleration: float = 0.5
+    approach_gain: float = 3.0
+    approach_min_speed: float = 0.002
+    approach_angular_deceleration: float = 1.0
+    approach_angular_gain: float = 3.0
+    approach_min_angular_speed: float = 0.005
+    approach_length_per_radian: float = 0.2
 
     def __post_init__(self) -> None:
         _check_positive("step.period", self.period, "s")
@@ -166,7 +186,17 @@ class StepParams:
         _check_positive("step.angular_velocity_gain", self.angular_velocity_gain, "rad/s per N m")
         _check_positive("step.dls_damping", self.dls_damping, "", allow_zero=True)
         _check_positive("step.max_joint_velocity", self.max_joint_velocity, "rad/s")
+        _check_positive("step.approach_length_per_radian", self.approach_length_per_radian, "m/rad")
         _check_positive("step.joint_limit_margin", self.joint_limit_margin, "rad", allow_zero=True)
+        for name, unit in (
+            ("approach_deceleration", "m/s^2"),
+            ("approach_gain", "1/s"),
+            ("approach_min_speed", "m/s"),
+            ("approach_angular_deceleration", "rad/s^2"),
+            ("approach_angular_gain", "1/s"),
+            ("approach_min_angular_speed", "rad/s"),
+        ):
+            _check_positive(f"step.{name}", getattr(self, name), unit, allow_zero=True)
         if not (isinstance(self.max_backtracks, int) and 0 <= self.max_backtracks <= 60):
             raise ConfigError("step.max_backtracks", self.max_backtracks, "an integer in [0, 60]")
 
@@ -220,6 +250,7 @@ class FieldEvaluation:
         torque: ``tau = -dU/dq`` (eq. 15) [N m], or ``None`` without Jacobians.
         attractive_torque, orientation_torque, repulsive_torque: Its parts [N m].
         position_error: Grasp point to the final goal [m].
+        target_distance: Grasp point to the active target (pre-grasp or goal) [m].
         orientation_error: Angle to the goal orientation [rad] (nan without one).
         min_clearance: Smallest surface distance between a control point and an obstacle [m]
             (inf without obstacles).
@@ -238,6 +269,7 @@ class FieldEvaluation:
     orientation_torque: FloatArray | None
     repulsive_torque: FloatArray | None
     position_error: float
+    target_distance: float
     orientation_error: float
     min_clearance: float
     closest: tuple[str, str] | None
@@ -268,6 +300,11 @@ class PlanStep:
     phase: str
     step_fraction: float
     converged: bool
+
+
+def _approach_cap(error: float, deceleration: float, gain: float, floor: float) -> float:
+    """Speed that closes ``error`` braking at ``deceleration``, at most ``gain * error``."""
+    return min(math.sqrt(2.0 * deceleration * error), gain * error) + floor
 
 
 class FieldPlanner:
@@ -383,6 +420,7 @@ class FieldPlanner:
             orientation_torque=orientation_torque,
             repulsive_torque=repulsive_torque,
             position_error=float(np.linalg.norm(grasp_position - goal.position)),
+            target_distance=float(np.linalg.norm(error)),
             orientation_error=angle,
             min_clearance=min_clearance,
             closest=closest,
@@ -449,10 +487,51 @@ class FieldPlanner:
         return self.evaluate(self.robot.configuration(q, jacobians=False)).potential
 
     # -- motion -------------------------------------------------------------------------------
-    def _limit(self, velocity: FloatArray) -> FloatArray:
+    def _limit(
+        self, velocity: FloatArray, config: Configuration, evaluation: FieldEvaluation
+    ) -> FloatArray:
+        """Scale ``velocity`` down (direction kept) to the joint speed cap and the approach caps."""
+        s = self.step_params
+        scale = 1.0
         peak = float(np.max(np.abs(velocity)))
-        cap = self.step_params.max_joint_velocity
-        return velocity * (cap / peak) if peak > cap else velocity
+        if peak > s.max_joint_velocity:
+            scale = s.max_joint_velocity / peak
+        jacobian = config.grasp_jacobian
+        goal = self.goal
+        if jacobian is not None and goal is not None:
+            twist = jacobian @ (scale * velocity)
+            # Position and orientation errors are combined with a length of L metres per radian,
+            # so that a grasp frame still turning at its target may still move, and vice versa.
+            angle = evaluation.orientation_error if goal.orientation_control else 0.0
+            distance = evaluation.target_distance
+            length = s.approach_length_per_radian
+            caps = []
+            if s.approach_deceleration > 0.0:
+                error = distance + length * angle
+                caps.append(
+                    (
+                        float(np.linalg.norm(twist[:3])),
+                        _approach_cap(
+                            error, s.approach_deceleration, s.approach_gain, s.approach_min_speed
+                        ),
+                    )
+                )
+            if s.approach_angular_deceleration > 0.0 and goal.orientation_control:
+                error = angle + distance / length
+                caps.append(
+                    (
+                        float(np.linalg.norm(twist[3:])),
+                        _approach_cap(
+                            error,
+                            s.approach_angular_deceleration,
+                            s.approach_angular_gain,
+                            s.approach_min_angular_speed,
+                        ),
+                    )
+                )
+            # Both speeds were measured after the joint cap; the tighter cap wins.
+            scale *= min([1.0] + [cap / speed for speed, cap in caps if speed > cap])
+        return velocity * scale
 
     def _direction(self, config: Configuration, torque: FloatArray) -> FloatArray:
         """Joint velocity [rad/s] along which the arm descends ``U``, before the speed cap."""
@@ -507,7 +586,7 @@ class FieldPlanner:
         )
         s = self.step_params
         assert evaluation.torque is not None
-        velocity = self._limit(self._direction(config, evaluation.torque))
+        velocity = self._limit(self._direction(config, evaluation.torque), config, evaluation)
         if self.method.step_rule == "gradient":
             q_next = self.robot.clip_to_limits(config.q + velocity * s.period, s.joint_limit_margin)
             return PlanStep(

@@ -1,0 +1,62 @@
+"""``python -m aapf_service`` (or ``aapf-service``): the planner service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from dataclasses import replace
+
+from aapf_service.config import ServiceConfig, load_config
+from aapf_service.errors import AapfError
+from aapf_service.service import PlannerService
+from aapf_service.session import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_options_from_args
+
+
+def main(config: ServiceConfig) -> int:
+    """Run the planner service until SIGINT or SIGTERM; the arm is stopped smoothly on exit."""
+    zenoh_options = config.zenoh.with_defaults(listen=[DEFAULT_ENDPOINT])
+    session = zenoh_options.open()
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        PlannerService(config, session).run(stop)
+    finally:
+        session.close()
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """Command line of the planner service."""
+    parser = argparse.ArgumentParser(
+        prog="aapf-service", description="AAPF planner service over Zenoh"
+    )
+    parser.add_argument("--config", metavar="PATH", help="TOML parameter file")
+    parser.add_argument(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        action="append",
+        default=[],
+        help="override one parameter (repeatable), e.g. --set loop.rate=500",
+    )
+    parser.add_argument("--rate", type=float, help="loop rate [Hz] (same as --set loop.rate=)")
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    overrides = list(args.set) + ([f"loop.rate={args.rate}"] if args.rate is not None else [])
+    try:
+        config = load_config(args.config, overrides)
+        config = replace(config, zenoh=zenoh_options_from_args(args, config.zenoh))
+    except AapfError as error:
+        parser.error(str(error))
+    return main(config)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,95 @@
+"""A small client of the planner service: send goals, cancel them, follow the status.
+
+Used by the command-line tools, the demo and the tests.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from aapf_service.protocol import (
+    GoalCancel,
+    GoalRequest,
+    Keys,
+    ProtocolError,
+    decode_map,
+    decode_status,
+    encode_cancel,
+    encode_goal,
+)
+
+
+class PlannerClient:
+    """Talks to the planner of one namespace over an open Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.session = session
+        self.keys = keys
+        self._status = session.declare_subscriber(keys.status, zenoh.handlers.RingChannel(1))
+        self._goal = session.declare_publisher(keys.goal)
+        self.last_status: dict[str, Any] | None = None
+
+    def send_goal(self, goal: GoalRequest) -> None:
+        self._goal.put(encode_goal(goal))
+
+    def cancel(self, goal_id: str) -> None:
+        self._goal.put(encode_cancel(GoalCancel(goal_id)))
+
+    def send_raw(self, payload: bytes) -> None:
+        """Publish any payload on the goal topic (for tests of malformed input)."""
+        self._goal.put(payload)
+
+    def poll_status(self) -> dict[str, Any] | None:
+        """The newest status since the last call, or ``None``."""
+        sample = self._status.try_recv()
+        if sample is None:
+            return None
+        try:
+            self.last_status = decode_status(str(sample.key_expr), sample.payload.to_bytes())
+        except ProtocolError:
+            return None
+        return self.last_status
+
+    def wait_for(
+        self,
+        predicate: Callable[[dict[str, Any]], bool],
+        timeout: float,
+        on_status: Callable[[dict[str, Any]], None] | None = None,
+    ) -> dict[str, Any] | None:
+        """Wait until a status satisfies ``predicate``; returns it, or ``None`` on timeout [s]."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            status = self.poll_status()
+            if status is not None:
+                if on_status is not None:
+                    on_status(status)
+                if predicate(status):
+                    return status
+            time.sleep(0.005)
+        return None
+
+    def config(self, timeout: float = 2.0) -> dict[str, Any] | None:
+        """The planner's active parameters, or ``None`` if it does not answer."""
+        for reply in self.session.get(self.keys.config, timeout=timeout):
+            if reply.ok is not None:
+                return decode_map(self.keys.config, reply.ok.payload.to_bytes())
+        return None
+
+
+def status_line(status: dict[str, Any]) -> str:
+    """One line for people: state, goal, errors, forces, clearance, timing."""
+    return (
+        f"{status['state']:<17} goal={status.get('goal_id') or '-':<10} "
+        f"pos={status.get('position_error', float('nan')):7.4f} m "
+        f"ori={status.get('orientation_error', float('nan')):6.3f} rad "
+        f"Fatt={status.get('attractive_force', 0.0):5.2f} N "
+        f"Frep={status.get('repulsive_force', 0.0):5.2f} N "
+        f"clear={status.get('min_clearance', float('inf')):6.3f} m "
+        f"p99={1000 * status.get('compute_p99', 0.0):5.2f} ms "
+        f"overruns={status.get('overruns', 0)} rejected={status.get('rejected', 0)}"
+        + (f"  {status['message']}" if status.get("message") else "")
+    )

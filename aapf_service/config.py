@@ -1,0 +1,220 @@
+"""The planner service's parameters: frozen dataclasses, defaults <- TOML file <- command line.
+
+A TOML file has one table per section (``[loop]``, ``[limits]``, ``[model]``, ``[fields]``,
+``[method]``, ``[step]``, ``[zenoh]``) whose keys are the fields of the matching dataclass;
+unknown sections or keys are errors. Command-line overrides use the same dotted names
+(``--set loop.rate=500``). ``step.period`` is always the loop's period.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from aapf_service.errors import ConfigError
+from aapf_service.kinematics import ModelParams
+from aapf_service.planner import FieldParams, MethodParams, StepParams
+from aapf_service.session import ZenohOptions
+from aapf_service.smoothing import MotionLimits
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    """The fixed-rate loop and its safety timeouts.
+
+    Attributes:
+        rate: Loop rate [Hz], 1 to 1000 (125: a CB3 controller's rate).
+        status_rate: Status messages per second besides those sent on every state change [Hz].
+        state_timeout: No joint state for this long: smooth stop, ``halted`` [s].
+        fault_timeout: No joint state for this long: ``fault``, the goal is dropped [s].
+        resync_threshold: Re-seed the smoother from the measured state when the commanded and
+            measured positions differ by more than this on any joint [rad].
+        stall_window: No progress over this long while not converged: ``stalled`` [s].
+        stall_position_progress: Progress means the grasp point got this much closer [m] ...
+        stall_orientation_progress: ... or its orientation error shrank this much [rad].
+        position_tolerance: Default goal tolerance [m].
+        orientation_tolerance: Default goal tolerance [rad].
+        required_sources: Perception sources that must be fresh for the arm to move.
+        goal_reach_margin: A goal farther than the arm's sampled reach times this is rejected.
+    """
+
+    rate: float = 125.0
+    status_rate: float = 25.0
+    state_timeout: float = 0.1
+    fault_timeout: float = 2.0
+    resync_threshold: float = 0.05
+    stall_window: float = 3.0
+    stall_position_progress: float = 0.005
+    stall_orientation_progress: float = 0.02
+    position_tolerance: float = 0.01
+    orientation_tolerance: float = 0.05
+    required_sources: tuple[str, ...] = ()
+    goal_reach_margin: float = 1.02
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
+            raise ConfigError("loop.rate", self.rate, "a rate in [1, 1000] Hz")
+        if not (math.isfinite(self.status_rate) and 20.0 <= self.status_rate <= self.rate):
+            raise ConfigError("loop.status_rate", self.status_rate, "a rate in [20, loop.rate] Hz")
+        for name in (
+            "state_timeout",
+            "fault_timeout",
+            "resync_threshold",
+            "stall_window",
+            "stall_position_progress",
+            "stall_orientation_progress",
+            "position_tolerance",
+            "orientation_tolerance",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"loop.{name}", value, "a finite value > 0")
+        if self.fault_timeout <= self.state_timeout:
+            raise ConfigError("loop.fault_timeout", self.fault_timeout, "> loop.state_timeout")
+        if not (1.0 <= self.goal_reach_margin <= 1.5):
+            raise ConfigError("loop.goal_reach_margin", self.goal_reach_margin, "[1, 1.5]")
+
+    @property
+    def period(self) -> float:
+        """Loop period [s]."""
+        return 1.0 / self.rate
+
+
+def _project_method() -> MethodParams:
+    return MethodParams(
+        adaptive=True,
+        adaptive_on_tool=True,
+        attraction_mapping="dls",
+        step_rule="monotone",
+        pregrasp_distance=0.2,
+    )
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything the planner service runs with."""
+
+    loop: LoopParams = field(default_factory=LoopParams)
+    limits: MotionLimits = field(default_factory=MotionLimits)
+    model: ModelParams = field(default_factory=ModelParams)
+    fields: FieldParams = field(default_factory=FieldParams)
+    method: MethodParams = field(default_factory=_project_method)
+    step: StepParams = field(default_factory=StepParams)
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+
+    def __post_init__(self) -> None:
+        if self.step.period != self.loop.period:
+            object.__setattr__(self, "step", replace(self.step, period=self.loop.period))
+
+    def as_dict(self) -> dict[str, Any]:
+        """All parameters as plain data (the ``{ns}/config`` reply)."""
+        return dataclasses.asdict(self)
+
+
+SECTIONS: tuple[str, ...] = tuple(f.name for f in fields(ServiceConfig))
+
+
+def _section_types() -> dict[str, type]:
+    hints = typing.get_type_hints(ServiceConfig)
+    return {name: hints[name] for name in SECTIONS}
+
+
+def _coerce(section: str, name: str, hint: Any, value: Any) -> Any:
+    """Convert a TOML or command-line value to the annotated type of a field."""
+    where = f"{section}.{name}"
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in args if a is not type(None)]
+        empty = value is None or (isinstance(value, str) and value.lower() in ("", "none"))
+        if empty and type(None) in args:
+            return None
+        return _coerce(section, name, options[0], value)
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(where, value, " or ".join(repr(a) for a in args))
+        return value
+    if origin is tuple:
+        items = value.split(",") if isinstance(value, str) else value
+        if not isinstance(items, list | tuple):
+            raise ConfigError(where, value, "a list")
+        item_type = args[0] if args else str
+        items = [i.strip() if isinstance(i, str) else i for i in items if i != ""]
+        return tuple(_coerce(section, name, item_type, i) for i in items)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise ConfigError(where, value, "true or false")
+    if hint is int:
+        try:
+            return int(value)
+        except (TypeError, ValueError):
+            raise ConfigError(where, value, "an integer") from None
+    if hint is float:
+        if isinstance(value, bool):
+            raise ConfigError(where, value, "a number")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(where, value, "a number") from None
+    if hint is str:
+        return str(value)
+    raise ConfigError(where, value, f"a value of type {hint}")
+
+
+def _build_section(section: str, cls: type, values: Mapping[str, Any], base: Any) -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{section}.{unknown[0]}", values[unknown[0]], f"one of {sorted(known)}")
+    converted = {k: _coerce(section, k, hints[k], v) for k, v in values.items()}
+    return replace(base, **converted)
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    base: ServiceConfig | None = None,
+) -> ServiceConfig:
+    """Defaults, then the TOML file at ``path``, then ``section.key=value`` overrides."""
+    config = base if base is not None else ServiceConfig()
+    layers: list[dict[str, dict[str, Any]]] = []
+    if path:
+        file = Path(path)
+        try:
+            data = tomllib.loads(file.read_text())
+        except FileNotFoundError:
+            raise ConfigError("--config", str(path), "an existing TOML file") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError("--config", str(path), f"valid TOML ({error})") from None
+        for section, table in data.items():
+            if section not in SECTIONS:
+                raise ConfigError(section, table, f"a section among {sorted(SECTIONS)}")
+            if not isinstance(table, dict):
+                raise ConfigError(section, table, "a table")
+        layers.append(data)
+    command_line: dict[str, dict[str, Any]] = {}
+    for item in overrides:
+        name, sep, value = item.partition("=")
+        section, dot, key = name.strip().partition(".")
+        if not sep or not dot or section not in SECTIONS:
+            raise ConfigError("--set", item, "section.key=value with a known section")
+        command_line.setdefault(section, {})[key.strip()] = value.strip()
+    layers.append(command_line)
+    types_by_section = _section_types()
+    for layer in layers:
+        for section, values in layer.items():
+            current = getattr(config, section)
+            updated = _build_section(section, types_by_section[section], values, current)
+            config = replace(config, **{section: updated})
+    return config

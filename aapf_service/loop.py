@@ -1,0 +1,322 @@
+"""The planner loop's logic, one tick at a time, with no network (the service wires Zenoh to it).
+
+Each tick reads the latest inputs, decides the state, runs the fields on the *measured* joint
+state, and turns the field's joint velocity into a smooth command with Ruckig (whose current
+state is the last command). States:
+
+- ``waiting_for_robot``: no joint state yet; nothing is commanded.
+- ``idle``: no goal; the arm holds (a smooth stop first if it was moving).
+- ``moving``: following the fields toward the goal.
+- ``converged``: within the goal's tolerances; the arm keeps following the field, which near the
+  goal is a well, and settles at its bottom. Beyond twice the tolerance it is ``moving`` again.
+- ``stalled``: no progress over ``loop.stall_window`` while not converged; the arm stops and
+  holds; the message says which forces balance. A change of the obstacles or a new goal retries.
+- ``halted``: no joint state for ``loop.state_timeout``, or a required perception source is
+  stale: the command stream brings the arm to a smooth stop. Fresh inputs resume the motion
+  from the measured state.
+- ``fault``: no joint state for ``loop.fault_timeout``: the goal is dropped; a new goal (or a
+  cancel) is needed once the robot is back.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.config import ServiceConfig
+from aapf_service.errors import AapfError, GoalError
+from aapf_service.goals import AcceptedGoal, GoalValidator
+from aapf_service.kinematics import RobotModel
+from aapf_service.perception import ObstacleStore
+from aapf_service.planner import FieldEvaluation, FieldPlanner
+from aapf_service.protocol import (
+    GoalCancel,
+    GoalRequest,
+    JointCommand,
+    JointState,
+    ObstacleSet,
+)
+from aapf_service.smoothing import MotionSmoother, SmoothedState
+
+FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger("aapf_service")
+
+REJECTION_DISPLAY_TIME = 2.0
+"""How long the last rejection stays in the status message when nothing else is wrong [s]."""
+
+
+@dataclass(frozen=True, eq=False)
+class TickOutput:
+    """What one tick produced.
+
+    Attributes:
+        command: The joint command to publish, or ``None`` (no robot state yet).
+        state: The planner state (see the module's documentation).
+        state_changed: The state differs from the previous tick's.
+        message: Why the state is what it is, when it is not plainly fine.
+        evaluation: The fields at the measured state, when they were evaluated.
+    """
+
+    command: JointCommand | None
+    state: str
+    state_changed: bool
+    message: str
+    evaluation: FieldEvaluation | None
+
+
+class PlannerLoop:
+    """The planner's state machine and motion pipeline (fields, then Ruckig)."""
+
+    def __init__(self, config: ServiceConfig, robot: RobotModel | None = None) -> None:
+        self.config = config
+        self.robot = robot if robot is not None else RobotModel(config.model)
+        loop = config.loop
+        self.smoother = MotionSmoother(
+            config.limits, loop.period, self.robot.lower_limits, self.robot.upper_limits
+        )
+        self.obstacles = ObstacleStore(config.fields.repulsive_gain, loop.required_sources)
+        self.validator = GoalValidator(
+            self.robot,
+            config.method,
+            loop.position_tolerance,
+            loop.orientation_tolerance,
+            loop.goal_reach_margin,
+        )
+        self.state = "waiting_for_robot"
+        self.message = "no joint state received yet"
+        self.goal: AcceptedGoal | None = None
+        self.last_goal_id = ""
+        self.planner: FieldPlanner | None = None
+        self.joint_state: JointState | None = None
+        self.joint_state_time = -math.inf
+        self.rejected = 0
+        self.last_rejection = ""
+        self.last_rejection_time = -math.inf
+        self.last_evaluation: FieldEvaluation | None = None
+        self._command_seq = 0
+        self._progress: deque[tuple[float, float, float]] = deque()
+        self._stalled_obstacles_version = -1
+        self._planner_obstacles_version = -1
+
+    # -- inputs -----------------------------------------------------------------------------------
+    def on_joint_state(self, message: JointState, now: float) -> None:
+        """A joint state arrived at ``now`` [s, loop clock]."""
+        self.joint_state = message
+        self.joint_state_time = now
+
+    def on_obstacles(self, source: str, message: ObstacleSet, now: float) -> None:
+        """An obstacle set of ``source`` arrived at ``now``."""
+        self.obstacles.update(source, message, now)
+
+    def on_goal(self, message: GoalRequest | GoalCancel, now: float) -> None:
+        """A goal or a cancel arrived; accepted or rejected, never ignored."""
+        if isinstance(message, GoalCancel):
+            if self.goal is None or message.id not in (self.goal.id, "*"):
+                current = self.goal.id if self.goal else "none"
+                self.reject(
+                    GoalError(f"cancel of goal {message.id}: current goal is {current}"), now
+                )
+                return
+            log.info("goal %s cancelled", message.id)
+            self._drop_goal()
+            self._set_state("idle", f"goal {message.id} cancelled")
+            return
+        try:
+            accepted = self.validator.accept(message)
+        except AapfError as error:
+            self.reject(error, now)
+            return
+        log.info("goal %s accepted (%s)", accepted.id, message.method)
+        self.goal = accepted
+        self.last_goal_id = accepted.id
+        self.planner = FieldPlanner(
+            self.robot, self.config.fields, accepted.method, self.config.step
+        )
+        self.planner.set_goal(accepted.goal)
+        self._planner_obstacles_version = -1
+        self._progress.clear()
+        note = f": {accepted.note}" if accepted.note else ""
+        if self.state in ("idle", "converged", "stalled", "fault", "moving"):
+            self._set_state("moving", f"goal {accepted.id} accepted{note}")
+
+    def reject(self, error: AapfError, now: float) -> None:
+        """Count and report a malformed or refused message; nothing else changes."""
+        self.rejected += 1
+        self.last_rejection = str(error)
+        self.last_rejection_time = now
+        log.warning("rejected: %s", error)
+
+    # -- the tick ---------------------------------------------------------------------------------
+    def tick(self, now: float) -> TickOutput:
+        """One planner tick at ``now`` [s, loop clock]."""
+        previous = self.state
+        self.obstacles.expire(now)
+        command_state, evaluation = self._decide(now)
+        command = self._command(command_state, now)
+        message = self.message
+        if not message and now - self.last_rejection_time < REJECTION_DISPLAY_TIME:
+            message = f"rejected: {self.last_rejection}"
+        self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
+        return TickOutput(command, self.state, self.state != previous, message, evaluation)
+
+    def _decide(self, now: float) -> tuple[SmoothedState | None, FieldEvaluation | None]:
+        loop = self.config.loop
+        if self.joint_state is None:
+            return None, None
+        age = now - self.joint_state_time
+        if age > loop.fault_timeout:
+            if self.state != "fault":
+                self._drop_goal()
+                self._set_state(
+                    "fault", f"no joint state for {age:.2f} s: goal dropped, send a new goal"
+                )
+            return self._stop(), None
+        if age > loop.state_timeout:
+            if self.state != "fault":
+                self._set_state("halted", f"no joint state for {age:.3f} s: stopping")
+            return self._stop(), None
+        missing = self.obstacles.missing_required()
+        if missing:
+            self._set_state("halted", f"required perception source stale: {', '.join(missing)}")
+            return self._stop(), None
+
+        measured = np.array(self.joint_state.position)
+        self._resync(measured, np.array(self.joint_state.velocity))
+        if self.state in ("waiting_for_robot", "halted"):
+            self._set_state("moving" if self.goal else "idle", "")
+        if self.state == "fault" and self.goal is None:
+            self.message = "robot is back after a fault: send a new goal"
+            return self._stop(), None
+        if self.goal is None or self.planner is None:
+            if self.state != "idle":
+                self._set_state("idle", self.message if self.state == "idle" else "")
+            return self._stop(), None
+
+        planner = self.planner
+        if self._planner_obstacles_version != self.obstacles.version:
+            planner.set_obstacles(self.obstacles.arrays)
+            self._planner_obstacles_version = self.obstacles.version
+        step = planner.step(measured)
+        evaluation = step.evaluation
+        goal = self.goal.goal
+        if self.state == "converged":
+            drifted = evaluation.position_error > 2 * goal.position_tolerance or (
+                goal.rotation is not None
+                and evaluation.orientation_error > 2 * goal.orientation_tolerance
+            )
+            if not drifted:
+                # Keep following the field: near the goal it is a well, so the arm settles at
+                # its bottom instead of freezing on the edge of the tolerance.
+                return self.smoother.track(step.velocity), evaluation
+            self._set_state("moving", "left the goal's tolerance: moving back")
+            self._progress.clear()
+        elif step.converged:
+            self._set_state("converged", "")
+            return self.smoother.track(step.velocity), evaluation
+        if self.state == "stalled":
+            if self.obstacles.version == self._stalled_obstacles_version:
+                return self._stop(), evaluation
+            self._set_state("moving", "obstacles changed: retrying")
+            self._progress.clear()
+        if self._is_stalled(now, evaluation):
+            self._stalled_obstacles_version = self.obstacles.version
+            self._set_state("stalled", self._stall_reason(evaluation))
+            return self._stop(), evaluation
+        if self.state != "moving":
+            self._set_state("moving", "")
+        return self.smoother.track(step.velocity), evaluation
+
+    def stop_tick(self, now: float) -> JointCommand | None:
+        """One tick of a smooth stop whatever the state (shutting down); ``None`` if unseeded."""
+        if not self.smoother.seeded:
+            return None
+        return self._command(self.smoother.stop(), now)
+
+    # -- helpers ----------------------------------------------------------------------------------
+    def _command(self, state: SmoothedState | None, now: float) -> JointCommand | None:
+        if state is None:
+            return None
+        self._command_seq += 1
+        return JointCommand(
+            stamp=now,
+            seq=self._command_seq,
+            state_seq=self.joint_state.seq if self.joint_state is not None else -1,
+            position=tuple(float(v) for v in state.position),
+            velocity=tuple(float(v) for v in state.velocity),
+            acceleration=tuple(float(v) for v in state.acceleration),
+        )
+
+    def _set_state(self, state: str, message: str) -> None:
+        if state != self.state or message != self.message:
+            if state != self.state:
+                log.info("state %s -> %s%s", self.state, state, f": {message}" if message else "")
+            self.state = state
+            self.message = message
+
+    def _drop_goal(self) -> None:
+        self.goal = None
+        self.planner = None
+        self._progress.clear()
+
+    def _stop(self) -> SmoothedState | None:
+        if not self.smoother.seeded:
+            if self.joint_state is None:
+                return None
+            self.smoother.reset(np.array(self.joint_state.position))
+        return self.smoother.stop()
+
+    def _resync(self, measured: FloatArray, velocity: FloatArray) -> None:
+        """Seed Ruckig from the measured state when motion (re)starts or when they diverge."""
+        resume = self.state in ("waiting_for_robot", "halted", "fault")
+        if not self.smoother.seeded or resume:
+            self.smoother.reset(measured, velocity)
+            return
+        commanded = self.smoother.state().position
+        if float(np.max(np.abs(commanded - measured))) > self.config.loop.resync_threshold:
+            log.warning("commanded and measured positions diverged: re-seeding from measured")
+            self.smoother.reset(measured, velocity)
+
+    def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
+        loop = self.config.loop
+        orientation = evaluation.orientation_error
+        orientation = 0.0 if math.isnan(orientation) else orientation
+        self._progress.append((now, evaluation.target_distance, orientation))
+        while self._progress and now - self._progress[0][0] > loop.stall_window:
+            self._progress.popleft()
+        oldest_time, oldest_distance, oldest_orientation = self._progress[0]
+        if now - oldest_time < loop.stall_window * 0.95:
+            return False
+        progressed = (
+            oldest_distance - evaluation.target_distance >= loop.stall_position_progress
+            or oldest_orientation - orientation >= loop.stall_orientation_progress
+        )
+        return not progressed
+
+    def _stall_reason(self, evaluation: FieldEvaluation) -> str:
+        closest = (
+            f"; closest: {evaluation.closest[0]} to {evaluation.closest[1]} at "
+            f"{evaluation.min_clearance:.3f} m"
+            if evaluation.closest
+            else ""
+        )
+        attraction = float(np.linalg.norm(evaluation.attractive_force))
+        repulsion = evaluation.repulsive_force_norm
+        reason = f"attraction {attraction:.2f} N balanced by repulsion {repulsion:.2f} N{closest}"
+        if self.joint_state is not None and repulsion < 0.1 * attraction:
+            jacobian = self.robot.configuration(self.joint_state.position).grasp_jacobian
+            assert jacobian is not None
+            smallest = float(np.linalg.svd(jacobian, compute_uv=False)[-1])
+            reason = (
+                f"attraction {attraction:.2f} N unbalanced by obstacles: the arm is at a "
+                f"kinematic limit (smallest singular value of the grasp Jacobian "
+                f"{smallest:.3f}); the goal pose may be out of reach"
+            )
+        return (
+            f"no progress for {self.config.loop.stall_window:.1f} s at "
+            f"{evaluation.position_error:.3f} m from the goal: {reason}"
+        )

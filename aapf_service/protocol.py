@@ -1,0 +1,590 @@
+"""The wire contract: key expressions, message layouts and their validation.
+
+Every process of the project (planner, sim robot, bridge, tools) imports this module; nothing
+else names a key or a field. ``docs/protocol.md`` describes the same contract for people.
+
+All payloads are msgpack maps with string keys and ``"v": 1``; arrays are lists of floats; SI
+units, radians; positions in the robot's world frame (the URDF's ``base_link``); joint order
+:data:`aapf_service.JOINT_NAMES`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import msgpack
+
+from aapf_service import JOINT_NAMES
+from aapf_service.errors import AapfError
+
+VERSION: Final = 1
+MAX_PAYLOAD_BYTES: Final = 64 * 1024
+"""Larger payloads are rejected before they are decoded."""
+MAX_SPHERES: Final = 512
+"""Most spheres one obstacle message may carry."""
+MAX_ID_LENGTH: Final = 128
+DEFAULT_NAMESPACE: Final = "ur5"
+
+STATES: Final = (
+    "waiting_for_robot",
+    "idle",
+    "moving",
+    "converged",
+    "stalled",
+    "halted",
+    "fault",
+)
+"""Planner states reported on the status topic."""
+METHODS: Final = ("aapf", "apf")
+
+
+class ProtocolError(AapfError):
+    """A message that does not follow the contract.
+
+    Attributes:
+        topic: Key expression it arrived on.
+        field: The offending field (``""`` for the whole payload).
+        reason: What was wrong and what would have been valid.
+    """
+
+    def __init__(self, topic: str, field: str, reason: str) -> None:
+        where = f"{topic}: {field}" if field else topic
+        super().__init__(f"{where}: {reason}")
+        self.topic = topic
+        self.field = field
+        self.reason = reason
+
+
+# -- key expressions ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one robot's namespace ``ns``."""
+
+    ns: str = DEFAULT_NAMESPACE
+
+    def __post_init__(self) -> None:
+        if not self.ns or any(c in self.ns for c in "*$?#") or self.ns.startswith("/"):
+            raise ProtocolError("namespace", "ns", f"invalid namespace {self.ns!r}")
+
+    @property
+    def joint_states(self) -> str:
+        return f"{self.ns}/joint_states"
+
+    @property
+    def joint_command(self) -> str:
+        return f"{self.ns}/joint_command"
+
+    @property
+    def obstacles_prefix(self) -> str:
+        return f"{self.ns}/obstacles/"
+
+    def obstacles(self, source: str) -> str:
+        return f"{self.ns}/obstacles/{source}"
+
+    @property
+    def obstacles_all(self) -> str:
+        return f"{self.ns}/obstacles/*"
+
+    @property
+    def goal(self) -> str:
+        return f"{self.ns}/goal"
+
+    @property
+    def status(self) -> str:
+        return f"{self.ns}/status"
+
+    @property
+    def config(self) -> str:
+        return f"{self.ns}/config"
+
+    @property
+    def alive_planner(self) -> str:
+        return f"{self.ns}/alive/planner"
+
+    @property
+    def alive_robot(self) -> str:
+        return f"{self.ns}/alive/robot"
+
+    def source_of(self, key: str) -> str:
+        """The ``{source}`` of an obstacle key expression."""
+        if not key.startswith(self.obstacles_prefix):
+            raise ProtocolError(key, "", "not an obstacle topic of this namespace")
+        source = key[len(self.obstacles_prefix) :]
+        if not source or "/" in source or len(source) > MAX_ID_LENGTH:
+            raise ProtocolError(key, "source", "must be one non-empty chunk of <= 128 characters")
+        return source
+
+
+# -- messages -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class JointState:
+    """``{ns}/joint_states`` (robot -> planner).
+
+    Attributes:
+        stamp: Robot clock when measured [s].
+        seq: Increasing sequence number.
+        position: Joint positions [rad], in :data:`JOINT_NAMES` order.
+        velocity: Joint velocities [rad/s].
+    """
+
+    stamp: float
+    seq: int
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class JointCommand:
+    """``{ns}/joint_command`` (planner -> robot), one per planner tick.
+
+    Attributes:
+        stamp: Planner clock when sent [s].
+        seq: Increasing sequence number.
+        state_seq: ``seq`` of the joint state it was computed from (-1: none).
+        position: Commanded joint positions [rad].
+        velocity: Commanded joint velocities [rad/s].
+        acceleration: Commanded joint accelerations [rad/s^2].
+    """
+
+    stamp: float
+    seq: int
+    state_seq: int
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+    acceleration: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """One obstacle sphere of an obstacle message.
+
+    Attributes:
+        id: Identifier within its source.
+        center: Centre in the world frame [m].
+        radius: Radius [m], >= 0.
+        influence: ``rho0`` beyond the surface [m], > 0.
+        gain: ``eta`` [N m^3], or ``None`` for the planner's default.
+        adaptive: AAPF on the grasp point (and tool) for this sphere.
+    """
+
+    id: str
+    center: tuple[float, float, float]
+    radius: float
+    influence: float
+    gain: float | None = None
+    adaptive: bool = False
+
+
+@dataclass(frozen=True)
+class ObstacleSet:
+    """``{ns}/obstacles/{source}`` (perception -> planner): replaces that source's spheres.
+
+    Attributes:
+        stamp: Perception clock [s].
+        ttl: The set expires this long after it is received unless refreshed [s].
+        spheres: The spheres; empty clears the source.
+    """
+
+    stamp: float
+    ttl: float
+    spheres: tuple[Sphere, ...]
+
+
+@dataclass(frozen=True)
+class GoalRequest:
+    """``{ns}/goal`` (client -> planner): where the grasp point should go.
+
+    Attributes:
+        id: Goal identifier, echoed on the status topic.
+        position: Grasp point goal [m].
+        quaternion: Goal orientation ``[x, y, z, w]`` (normalised by the planner), or ``None``.
+        rpy: Goal orientation as roll, pitch, yaw [rad], or ``None``.
+        orientation_control: Whether the orientation attracts the grasp frame.
+        method: ``"aapf"`` or ``"apf"``.
+        position_tolerance: [m], or ``None`` for the planner's default.
+        orientation_tolerance: [rad], or ``None`` for the planner's default.
+    """
+
+    id: str
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float] | None = None
+    rpy: tuple[float, float, float] | None = None
+    orientation_control: bool = True
+    method: str = "aapf"
+    position_tolerance: float | None = None
+    orientation_tolerance: float | None = None
+
+
+@dataclass(frozen=True)
+class GoalCancel:
+    """``{ns}/goal`` with ``"cancel": true``: stop smoothly and hold."""
+
+    id: str
+
+
+@dataclass(frozen=True)
+class Status:
+    """``{ns}/status`` (planner -> anyone), at least 20 Hz.
+
+    Attributes:
+        stamp: Planner clock [s].
+        state: One of :data:`STATES`.
+        goal_id: Current (or last) goal, ``""`` without one.
+        position_error: Grasp point to goal [m] (nan without a goal).
+        orientation_error: [rad] (nan without a goal orientation).
+        attractive_force: Magnitude on the grasp point [N].
+        repulsive_force: Root sum of squares over the control points [N].
+        min_clearance: Smallest control point-obstacle surface distance [m] (inf: none).
+        period: Nominal loop period [s].
+        compute_p50, compute_p99, compute_max: Tick compute time over the last second [s].
+        slack_min: Smallest time left before a deadline over the last second [s].
+        overruns: Ticks that missed their deadline since the start.
+        rejected: Malformed or refused messages since the start.
+        message: In words, whenever the state is not plainly fine.
+    """
+
+    stamp: float
+    state: str
+    goal_id: str
+    position_error: float
+    orientation_error: float
+    attractive_force: float
+    repulsive_force: float
+    min_clearance: float
+    period: float
+    compute_p50: float
+    compute_p99: float
+    compute_max: float
+    slack_min: float
+    overruns: int
+    rejected: int
+    message: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# -- encoding -------------------------------------------------------------------------------------
+def _pack(body: dict[str, Any]) -> bytes:
+    data: bytes = msgpack.packb({"v": VERSION, **body}, use_bin_type=True)
+    return data
+
+
+def encode_joint_state(message: JointState) -> bytes:
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "seq": message.seq,
+            "position": list(message.position),
+            "velocity": list(message.velocity),
+        }
+    )
+
+
+def encode_joint_command(message: JointCommand) -> bytes:
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "seq": message.seq,
+            "state_seq": message.state_seq,
+            "position": list(message.position),
+            "velocity": list(message.velocity),
+            "acceleration": list(message.acceleration),
+        }
+    )
+
+
+def encode_obstacles(message: ObstacleSet) -> bytes:
+    spheres = []
+    for s in message.spheres:
+        sphere: dict[str, Any] = {
+            "id": s.id,
+            "center": list(s.center),
+            "radius": s.radius,
+            "influence": s.influence,
+            "adaptive": s.adaptive,
+        }
+        if s.gain is not None:
+            sphere["gain"] = s.gain
+        spheres.append(sphere)
+    return _pack({"stamp": message.stamp, "ttl": message.ttl, "spheres": spheres})
+
+
+def encode_goal(message: GoalRequest) -> bytes:
+    body: dict[str, Any] = {
+        "id": message.id,
+        "position": list(message.position),
+        "orientation_control": message.orientation_control,
+        "method": message.method,
+    }
+    if message.quaternion is not None:
+        body["orientation"] = {"quaternion": list(message.quaternion)}
+    elif message.rpy is not None:
+        body["orientation"] = {"rpy": list(message.rpy)}
+    tolerance = {}
+    if message.position_tolerance is not None:
+        tolerance["position"] = message.position_tolerance
+    if message.orientation_tolerance is not None:
+        tolerance["orientation"] = message.orientation_tolerance
+    if tolerance:
+        body["tolerance"] = tolerance
+    return _pack(body)
+
+
+def encode_cancel(message: GoalCancel) -> bytes:
+    return _pack({"id": message.id, "cancel": True})
+
+
+def encode_status(message: Status) -> bytes:
+    body = {
+        "stamp": message.stamp,
+        "state": message.state,
+        "goal_id": message.goal_id,
+        "position_error": message.position_error,
+        "orientation_error": message.orientation_error,
+        "attractive_force": message.attractive_force,
+        "repulsive_force": message.repulsive_force,
+        "min_clearance": message.min_clearance,
+        "period": message.period,
+        "compute_p50": message.compute_p50,
+        "compute_p99": message.compute_p99,
+        "compute_max": message.compute_max,
+        "slack_min": message.slack_min,
+        "overruns": message.overruns,
+        "rejected": message.rejected,
+        "message": message.message,
+    }
+    body.update(message.extra)
+    return _pack(body)
+
+
+def encode_map(body: Mapping[str, Any]) -> bytes:
+    """Any map with the version field (the config reply)."""
+    return _pack(dict(body))
+
+
+# -- decoding and validation ----------------------------------------------------------------------
+class _Reader:
+    """Typed access to a decoded map, raising :class:`ProtocolError` naming the field."""
+
+    def __init__(self, topic: str, body: dict[str, Any]) -> None:
+        self.topic = topic
+        self.body = body
+
+    @classmethod
+    def decode(cls, topic: str, payload: bytes) -> _Reader:
+        """Check size, msgpack, map and version of a payload."""
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise ProtocolError(
+                topic, "", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}"
+            )
+        try:
+            body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        except Exception as error:  # msgpack raises several unrelated types
+            raise ProtocolError(topic, "", f"not msgpack ({type(error).__name__})") from None
+        if not isinstance(body, dict):
+            raise ProtocolError(topic, "", f"expected a map, got {type(body).__name__}")
+        version = body.get("v")
+        if version != VERSION:
+            raise ProtocolError(topic, "v", f"unknown version {version!r}, expected {VERSION}")
+        return cls(topic, body)
+
+    def error(self, name: str, reason: str) -> ProtocolError:
+        return ProtocolError(self.topic, name, reason)
+
+    def has(self, name: str) -> bool:
+        return name in self.body
+
+    def number(
+        self, name: str, default: float | None = None, body: dict[str, Any] | None = None
+    ) -> float:
+        source = self.body if body is None else body
+        if name not in source:
+            if default is None:
+                raise self.error(name, "missing")
+            return default
+        value = source[name]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.error(name, f"expected a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise self.error(name, f"must be finite, got {value}")
+        return float(value)
+
+    def integer(self, name: str) -> int:
+        value = self.body.get(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, "expected an integer" if name in self.body else "missing")
+        return value
+
+    def string(self, name: str, body: dict[str, Any] | None = None) -> str:
+        source = self.body if body is None else body
+        value = source.get(name)
+        if not isinstance(value, str):
+            raise self.error(name, "expected a string" if name in source else "missing")
+        if not value or len(value) > MAX_ID_LENGTH:
+            raise self.error(name, f"must have 1 to {MAX_ID_LENGTH} characters")
+        return value
+
+    def boolean(self, name: str, default: bool, body: dict[str, Any] | None = None) -> bool:
+        source = self.body if body is None else body
+        if name not in source:
+            return default
+        value = source[name]
+        if not isinstance(value, bool):
+            raise self.error(name, f"expected true or false, got {type(value).__name__}")
+        return value
+
+    def vector(
+        self, name: str, length: int, body: dict[str, Any] | None = None
+    ) -> tuple[float, ...]:
+        source = self.body if body is None else body
+        if name not in source:
+            raise self.error(name, "missing")
+        value = source[name]
+        if not isinstance(value, list | tuple):
+            raise self.error(name, f"expected a list of {length} numbers")
+        if len(value) != length:
+            raise self.error(name, f"expected {length} numbers, got {len(value)}")
+        out = []
+        for item in value:
+            if isinstance(item, bool) or not isinstance(item, int | float):
+                raise self.error(name, f"expected numbers, got {type(item).__name__}")
+            if not math.isfinite(item):
+                raise self.error(name, f"must be finite, got {item}")
+            out.append(float(item))
+        return tuple(out)
+
+
+def decode_joint_state(topic: str, payload: bytes) -> JointState:
+    r = _Reader.decode(topic, payload)
+    n = len(JOINT_NAMES)
+    return JointState(
+        stamp=r.number("stamp"),
+        seq=r.integer("seq"),
+        position=r.vector("position", n),
+        velocity=r.vector("velocity", n),
+    )
+
+
+def decode_joint_command(topic: str, payload: bytes) -> JointCommand:
+    r = _Reader.decode(topic, payload)
+    n = len(JOINT_NAMES)
+    return JointCommand(
+        stamp=r.number("stamp"),
+        seq=r.integer("seq"),
+        state_seq=r.integer("state_seq"),
+        position=r.vector("position", n),
+        velocity=r.vector("velocity", n),
+        acceleration=r.vector("acceleration", n),
+    )
+
+
+def decode_obstacles(topic: str, payload: bytes) -> ObstacleSet:
+    r = _Reader.decode(topic, payload)
+    ttl = r.number("ttl", default=1.0)
+    if ttl <= 0.0:
+        raise r.error("ttl", f"must be > 0 s, got {ttl}")
+    raw = r.body.get("spheres")
+    if not isinstance(raw, list):
+        raise r.error("spheres", "expected a list" if "spheres" in r.body else "missing")
+    if len(raw) > MAX_SPHERES:
+        raise r.error("spheres", f"{len(raw)} spheres exceed the limit of {MAX_SPHERES}")
+    spheres = []
+    seen: set[str] = set()
+    for index, item in enumerate(raw):
+        if not isinstance(item, dict):
+            raise r.error(f"spheres[{index}]", "expected a map")
+        sub = _Reader(topic, item)
+        try:
+            sphere_id = sub.string("id")
+            center = sub.vector("center", 3)
+            radius = sub.number("radius")
+            influence = sub.number("influence")
+            gain = sub.number("gain") if "gain" in item else None
+            adaptive = sub.boolean("adaptive", False)
+        except ProtocolError as error:
+            raise r.error(f"spheres[{index}].{error.field}", error.reason) from None
+        if radius < 0.0:
+            raise r.error(f"spheres[{index}].radius", f"must be >= 0 m, got {radius}")
+        if influence <= 0.0:
+            raise r.error(f"spheres[{index}].influence", f"must be > 0 m, got {influence}")
+        if gain is not None and gain < 0.0:
+            raise r.error(f"spheres[{index}].gain", f"must be >= 0, got {gain}")
+        if sphere_id in seen:
+            raise r.error(f"spheres[{index}].id", f"duplicate id {sphere_id!r}")
+        seen.add(sphere_id)
+        spheres.append(Sphere(sphere_id, center, radius, influence, gain, adaptive))  # type: ignore[arg-type]
+    return ObstacleSet(stamp=r.number("stamp"), ttl=ttl, spheres=tuple(spheres))
+
+
+def decode_goal(topic: str, payload: bytes) -> GoalRequest | GoalCancel:
+    r = _Reader.decode(topic, payload)
+    goal_id = r.string("id")
+    if r.boolean("cancel", False):
+        return GoalCancel(goal_id)
+    position = r.vector("position", 3)
+    quaternion = rpy = None
+    if "orientation" in r.body and r.body["orientation"] is not None:
+        orientation = r.body["orientation"]
+        if not isinstance(orientation, dict) or len(orientation) != 1:
+            raise r.error(
+                "orientation", 'expected {"quaternion": [x, y, z, w]} or {"rpy": [r, p, y]}'
+            )
+        if "quaternion" in orientation:
+            quaternion = r.vector("quaternion", 4, body=orientation)
+            if math.sqrt(sum(c * c for c in quaternion)) < 1e-6:
+                raise r.error("orientation.quaternion", "has zero norm")
+        elif "rpy" in orientation:
+            rpy = r.vector("rpy", 3, body=orientation)
+        else:
+            raise r.error("orientation", 'expected the key "quaternion" or "rpy"')
+    has_orientation = quaternion is not None or rpy is not None
+    orientation_control = r.boolean("orientation_control", has_orientation)
+    if orientation_control and not has_orientation:
+        raise r.error("orientation_control", "needs an orientation")
+    method = r.body.get("method", "aapf")
+    if method not in METHODS:
+        raise r.error("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
+    position_tolerance = orientation_tolerance = None
+    if "tolerance" in r.body:
+        tolerance = r.body["tolerance"]
+        if not isinstance(tolerance, dict):
+            raise r.error("tolerance", 'expected {"position": m, "orientation": rad}')
+        if "position" in tolerance:
+            position_tolerance = r.number("position", body=tolerance)
+            if position_tolerance <= 0.0:
+                raise r.error("tolerance.position", "must be > 0 m")
+        if "orientation" in tolerance:
+            orientation_tolerance = r.number("orientation", body=tolerance)
+            if orientation_tolerance <= 0.0:
+                raise r.error("tolerance.orientation", "must be > 0 rad")
+    return GoalRequest(
+        id=goal_id,
+        position=position,  # type: ignore[arg-type]
+        quaternion=quaternion,  # type: ignore[arg-type]
+        rpy=rpy,  # type: ignore[arg-type]
+        orientation_control=orientation_control,
+        method=method,
+        position_tolerance=position_tolerance,
+        orientation_tolerance=orientation_tolerance,
+    )
+
+
+def decode_status(topic: str, payload: bytes) -> dict[str, Any]:
+    """The status as a plain map (readers keep fields they do not know)."""
+    r = _Reader.decode(topic, payload)
+    state = r.body.get("state")
+    if state not in STATES:
+        raise r.error("state", f"expected one of {', '.join(STATES)}, got {state!r}")
+    return r.body
+
+
+def decode_map(topic: str, payload: bytes) -> dict[str, Any]:
+    """Any versioned map (the config reply)."""
+    return _Reader.decode(topic, payload).body
+
+
+def joint_map(values: Sequence[float]) -> dict[str, float]:
+    """Name the joints of a joint vector (for logs and people)."""
+    return dict(zip(JOINT_NAMES, (float(v) for v in values), strict=True))

@@ -1,0 +1,124 @@
+"""Zenoh options shared by every process of the project, and opening a session from them.
+
+Every entry point takes the same options (:func:`add_zenoh_arguments`): ``--zenoh-config PATH``
+(a Zenoh JSON5 file), ``--connect ENDPOINT`` and ``--listen ENDPOINT`` (repeatable), ``--mode
+peer|client|router`` and ``--ns NAMESPACE``.
+
+Without a configuration file the session is a peer with multicast scouting **off** and only the
+explicit endpoints; the planner listens on :data:`DEFAULT_ENDPOINT` and the other processes
+connect to it, so one machine needs no router. A configuration file is taken as it is, then
+``--mode``, ``--connect`` and ``--listen`` override it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+
+from aapf_service.errors import ConfigError
+from aapf_service.protocol import DEFAULT_NAMESPACE, Keys
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where the planner listens, and where the other processes connect, by default."""
+
+Mode = Literal["peer", "client", "router"]
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the Zenoh network.
+
+    Attributes:
+        config_path: Zenoh JSON5 configuration file, or ``""`` for the built-in loopback peer.
+        connect: Endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``.
+        listen: Endpoints to listen on.
+        mode: Zenoh mode; ``None`` keeps the file's (or ``peer``).
+        ns: Namespace of the robot's topics.
+    """
+
+    config_path: str = ""
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: Mode | None = None
+    ns: str = DEFAULT_NAMESPACE
+
+    def __post_init__(self) -> None:
+        Keys(self.ns)  # validates the namespace
+        for endpoint in (*self.connect, *self.listen):
+            if "/" not in endpoint:
+                raise ConfigError("zenoh endpoint", endpoint, "a locator like tcp/127.0.0.1:7447")
+        if self.mode not in (None, "peer", "client", "router"):
+            raise ConfigError("zenoh.mode", self.mode, "peer, client or router")
+
+    @property
+    def keys(self) -> Keys:
+        """The key expressions of :attr:`ns`."""
+        return Keys(self.ns)
+
+    def with_defaults(
+        self, connect: Sequence[str] = (), listen: Sequence[str] = ()
+    ) -> ZenohOptions:
+        """These options, with endpoints filled in where none were given and no file is used."""
+        if self.config_path or self.connect or self.listen:
+            return self
+        return replace(self, connect=tuple(connect), listen=tuple(listen))
+
+    def zenoh_config(self) -> zenoh.Config:
+        """The Zenoh configuration these options describe."""
+        if self.config_path:
+            path = Path(self.config_path)
+            if not path.is_file():
+                raise ConfigError("zenoh-config", self.config_path, "an existing JSON5 file")
+            config = zenoh.Config.from_file(str(path))
+        else:
+            config = zenoh.Config()
+            config.insert_json5("mode", json.dumps("peer"))
+            config.insert_json5("scouting/multicast/enabled", "false")
+            config.insert_json5("scouting/gossip/enabled", "false")
+            config.insert_json5("listen/endpoints", "[]")
+            config.insert_json5("connect/endpoints", "[]")
+        if self.mode is not None:
+            config.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        return config
+
+    def open(self) -> zenoh.Session:
+        """Open a Zenoh session."""
+        return zenoh.open(self.zenoh_config())
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the project's Zenoh options to a command line."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--zenoh-config", metavar="PATH", default="", help="Zenoh JSON5 file")
+    group.add_argument(
+        "--connect", metavar="ENDPOINT", action="append", default=[], help="repeatable"
+    )
+    group.add_argument(
+        "--listen", metavar="ENDPOINT", action="append", default=[], help="repeatable"
+    )
+    group.add_argument("--mode", choices=("peer", "client", "router"), default=None)
+    group.add_argument("--ns", metavar="NAMESPACE", default=None, help="topic namespace")
+
+
+def zenoh_options_from_args(
+    args: argparse.Namespace, base: ZenohOptions | None = None
+) -> ZenohOptions:
+    """Options from :func:`add_zenoh_arguments`' arguments over ``base`` (e.g. from a file)."""
+    base = base if base is not None else ZenohOptions()
+    return ZenohOptions(
+        config_path=args.zenoh_config or base.config_path,
+        connect=tuple(args.connect) or base.connect,
+        listen=tuple(args.listen) or base.listen,
+        mode=args.mode or base.mode,
+        ns=args.ns or base.ns,
+    )

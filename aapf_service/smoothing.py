@@ -1,0 +1,148 @@
+"""Ruckig between the fields and the robot: every command within velocity, acceleration, jerk.
+
+The field planner gives a joint velocity each tick; Ruckig's velocity interface follows it with
+a jerk-limited motion, one instance, ``pass_to_input`` every cycle. Its current state is the last
+commanded state; :meth:`MotionSmoother.reset` re-seeds it from a measured state. Joint position
+limits are kept by capping each joint's target velocity toward a limit to one it can still brake
+from within the remaining distance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from aapf_service import JOINT_NAMES
+from aapf_service.errors import ConfigError
+
+FloatArray = npt.NDArray[np.float64]
+N_JOINTS = len(JOINT_NAMES)
+
+
+def _six(name: str, values: tuple[float, ...], unit: str) -> None:
+    if len(values) != N_JOINTS or not all(math.isfinite(v) and v > 0.0 for v in values):
+        raise ConfigError(name, values, f"{N_JOINTS} finite values > 0 {unit}")
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Limits of every published command, per joint in :data:`JOINT_NAMES` order.
+
+    Defaults are conservative, well inside the UR5 (CB3) datasheet's 180 deg/s joint speed:
+    1.0 rad/s (57 deg/s), 2.0 rad/s^2 and 15 rad/s^3 on every joint.
+
+    Attributes:
+        max_velocity: [rad/s].
+        max_acceleration: [rad/s^2].
+        max_jerk: [rad/s^3].
+        position_margin: Distance kept from the URDF's joint limits [rad].
+    """
+
+    max_velocity: tuple[float, ...] = (1.0,) * N_JOINTS
+    max_acceleration: tuple[float, ...] = (2.0,) * N_JOINTS
+    max_jerk: tuple[float, ...] = (15.0,) * N_JOINTS
+    position_margin: float = 0.02
+
+    def __post_init__(self) -> None:
+        _six("limits.max_velocity", self.max_velocity, "rad/s")
+        _six("limits.max_acceleration", self.max_acceleration, "rad/s^2")
+        _six("limits.max_jerk", self.max_jerk, "rad/s^3")
+        if not (math.isfinite(self.position_margin) and self.position_margin >= 0.0):
+            raise ConfigError("limits.position_margin", self.position_margin, ">= 0 rad")
+
+
+@dataclass(frozen=True, eq=False)
+class SmoothedState:
+    """One commanded state: position [rad], velocity [rad/s], acceleration [rad/s^2]."""
+
+    position: FloatArray
+    velocity: FloatArray
+    acceleration: FloatArray
+
+
+class MotionSmoother:
+    """One Ruckig instance in its velocity interface, stepped once per planner tick."""
+
+    def __init__(
+        self, limits: MotionLimits, period: float, lower: FloatArray, upper: FloatArray
+    ) -> None:
+        if not (math.isfinite(period) and period > 0.0):
+            raise ConfigError("period", period, "a finite period > 0 s")
+        self.limits = limits
+        self.period = period
+        self.lower = np.asarray(lower, dtype=np.float64) + limits.position_margin
+        self.upper = np.asarray(upper, dtype=np.float64) - limits.position_margin
+        self._max_velocity = np.array(limits.max_velocity)
+        self._max_acceleration = np.array(limits.max_acceleration)
+        self._max_jerk = np.array(limits.max_jerk)
+        self._ruckig = Ruckig(N_JOINTS, period)
+        self._input = InputParameter(N_JOINTS)
+        self._output = OutputParameter(N_JOINTS)
+        self._input.control_interface = ControlInterface.Velocity
+        self._input.max_velocity = list(limits.max_velocity)
+        self._input.max_acceleration = list(limits.max_acceleration)
+        self._input.max_jerk = list(limits.max_jerk)
+        self._input.target_acceleration = [0.0] * N_JOINTS
+        self._seeded = False
+
+    @property
+    def seeded(self) -> bool:
+        """Whether the smoother has a current state."""
+        return self._seeded
+
+    def state(self) -> SmoothedState:
+        """The last commanded state."""
+        return SmoothedState(
+            np.array(self._input.current_position),
+            np.array(self._input.current_velocity),
+            np.array(self._input.current_acceleration),
+        )
+
+    def reset(self, position: FloatArray, velocity: FloatArray | None = None) -> None:
+        """Re-seed from a measured state (acceleration 0; velocity clipped into the limits)."""
+        velocity = np.zeros(N_JOINTS) if velocity is None else np.asarray(velocity)
+        velocity = np.clip(velocity, -self._max_velocity, self._max_velocity)
+        self._input.current_position = [float(v) for v in position]
+        self._input.current_velocity = [float(v) for v in velocity]
+        self._input.current_acceleration = [0.0] * N_JOINTS
+        self._seeded = True
+
+    def braking_velocity(self, distance: FloatArray) -> FloatArray:
+        """Largest speed [rad/s] from which each joint stops within ``distance`` [rad].
+
+        Conservative for a jerk-limited stop starting at zero acceleration: the stop takes at
+        most ``v^2 / (2 a) + v a / j``.
+        """
+        a, j = self._max_acceleration, self._max_jerk
+        d = np.maximum(distance, 0.0)
+        return np.asarray(a * (-a / j + np.sqrt((a / j) ** 2 + 2.0 * d / a)), dtype=np.float64)
+
+    def track(self, target_velocity: FloatArray) -> SmoothedState:
+        """One tick toward ``target_velocity`` [rad/s]; returns the new commanded state."""
+        if not self._seeded:
+            raise ConfigError("smoother", "unseeded", "reset() with a measured state first")
+        target = np.clip(np.asarray(target_velocity), -self._max_velocity, self._max_velocity)
+        position = np.array(self._input.current_position)
+        up = self.braking_velocity(self.upper - position)
+        down = self.braking_velocity(position - self.lower)
+        target = np.clip(target, -down, up)
+        self._input.target_velocity = [float(v) for v in target]
+        result = self._ruckig.update(self._input, self._output)
+        if result not in (Result.Working, Result.Finished):
+            # Invalid input (should not happen with clipped targets): hold the state rather than
+            # publish anything Ruckig did not compute.
+            raise ConfigError("ruckig", result, "a valid motion (Working or Finished)")
+        self._output.pass_to_input(self._input)
+        return SmoothedState(
+            np.array(self._output.new_position),
+            np.array(self._output.new_velocity),
+            np.array(self._output.new_acceleration),
+        )
+
+    def stop(self) -> SmoothedState:
+        """One tick of a smooth stop (target velocity zero); holds once stopped."""
+        return self.track(np.zeros(N_JOINTS))

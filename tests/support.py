@@ -1,0 +1,119 @@
+"""Test helpers: free ports, loopback Zenoh sessions, an echo robot, processes that are stopped."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from aapf_service.protocol import (
+    JointCommand,
+    JointState,
+    Keys,
+    decode_joint_command,
+    encode_joint_state,
+)
+from aapf_service.session import ZenohOptions
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def open_session(port: int, ns: str = "ur5") -> zenoh.Session:
+    """A loopback peer (multicast scouting off) connected to ``port``."""
+    return ZenohOptions(connect=(endpoint(port),), ns=ns).open()
+
+
+@contextlib.contextmanager
+def running(args: list[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """Start ``python -m args...``; always stop it (SIGINT, then SIGKILL) on leaving."""
+    log = log_path.open("wb")
+    process = subprocess.Popen(
+        [sys.executable, *args],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGINT)
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait(timeout=10)
+        log.close()
+
+
+@dataclass
+class EchoRobot:
+    """A minimal robot: commanded positions become the joint state, at ``rate`` Hz."""
+
+    session: zenoh.Session
+    keys: Keys
+    position: list[float]
+    rate: float = 125.0
+    commands: list[tuple[float, JointCommand]] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
+
+    def start(self) -> EchoRobot:
+        self._stop.clear()
+        self._token = self.session.liveliness().declare_token(self.keys.alive_robot)
+        self._subscriber = self.session.declare_subscriber(
+            self.keys.joint_command, zenoh.handlers.FifoChannel(4096)
+        )
+        self._publisher = self.session.declare_publisher(self.keys.joint_states)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self._subscriber.undeclare()
+        self._publisher.undeclare()
+        self._token.undeclare()
+
+    def _run(self) -> None:
+        seq = 0
+        velocity = [0.0] * 6
+        period = 1.0 / self.rate
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            while True:
+                sample = self._subscriber.try_recv()
+                if sample is None:
+                    break
+                command = decode_joint_command(str(sample.key_expr), sample.payload.to_bytes())
+                self.commands.append((time.monotonic(), command))
+                self.position = list(command.position)
+                velocity = list(command.velocity)
+            seq += 1
+            state = JointState(time.monotonic(), seq, tuple(self.position), tuple(velocity))
+            self._publisher.put(encode_joint_state(state))
+            deadline += period
+            time.sleep(max(0.0, deadline - time.monotonic()))

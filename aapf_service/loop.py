@@ -102,6 +102,7 @@ class PlannerLoop:
         self._progress: deque[tuple[float, float, float]] = deque()
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
+        self._checked_seq = -1
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_joint_state(self, message: JointState, now: float) -> None:
@@ -276,6 +277,12 @@ class PlannerLoop:
         if not self.smoother.seeded or resume:
             self.smoother.reset(measured, velocity)
             return
+        # Only a new measurement says anything about divergence: a robot that stopped
+        # reporting leaves a frozen state behind, which the state timeout deals with.
+        seq = self.joint_state.seq if self.joint_state is not None else -1
+        if seq == self._checked_seq:
+            return
+        self._checked_seq = seq
         commanded = self.smoother.state().position
         if float(np.max(np.abs(commanded - measured))) > self.config.loop.resync_threshold:
             log.warning("commanded and measured positions diverged: re-seeding from measured")

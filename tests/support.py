@@ -91,9 +91,12 @@ class EchoRobot:
         return self
 
     def stop(self) -> None:
+        """Stop publishing and leave (idempotent)."""
+        if self._thread is None:
+            return
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+        self._thread.join(timeout=5)
+        self._thread = None
         self._subscriber.undeclare()
         self._publisher.undeclare()
         self._token.undeclare()

@@ -1,0 +1,220 @@
+"""The planner loop's state machine and motion, in simulated time against an echo robot."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_rate_and_smoothing import check_limits
+
+from aapf_service.config import LoopParams, ServiceConfig
+from aapf_service.loop import PlannerLoop
+from aapf_service.protocol import GoalCancel, GoalRequest, JointState, ObstacleSet, Sphere
+from aapf_service.smoothing import SmoothedState
+
+START = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
+TOOL_DOWN = (np.pi, 0.0, 0.0)
+FREE_GOAL = GoalRequest("free", (0.4, 0.2, 0.3), rpy=TOOL_DOWN)
+
+
+class Bench:
+    """Ticks a PlannerLoop in simulated time; the robot applies each command one tick later."""
+
+    def __init__(self, robot, config: ServiceConfig | None = None) -> None:
+        self.config = config if config is not None else ServiceConfig()
+        self.loop = PlannerLoop(self.config, robot)
+        self.period = self.config.loop.period
+        self.t = 0.0
+        self.q = np.array(START)
+        self.v = np.zeros(6)
+        self.seq = 0
+        self.robot_alive = True
+        self.outputs = []
+
+    def disconnect(self) -> None:
+        """The robot stops talking; its own controller brings it to rest."""
+        self.robot_alive = False
+        self.v = np.zeros(6)
+
+    def run(self, seconds: float, until=None):
+        for _ in range(round(seconds / self.period)):
+            if self.robot_alive:
+                self.seq += 1
+                state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
+                self.loop.on_joint_state(state, self.t)
+            output = self.loop.tick(self.t)
+            self.outputs.append((self.t, output))
+            if output.command is not None and self.robot_alive:
+                self.q = np.array(output.command.position)
+                self.v = np.array(output.command.velocity)
+            self.t += self.period
+            if until is not None and until(output):
+                return output
+        return self.outputs[-1][1]
+
+    def commands(self, since: float = -1.0):
+        return [
+            SmoothedState(
+                np.array(o.command.position),
+                np.array(o.command.velocity),
+                np.array(o.command.acceleration),
+            )
+            for t, o in self.outputs
+            if o.command is not None and t >= since
+        ]
+
+    def states(self):
+        return [o.state for _, o in self.outputs]
+
+
+@pytest.fixture()
+def bench(dense_robot):
+    return Bench(dense_robot)
+
+
+def test_nothing_is_commanded_before_the_first_joint_state(dense_robot):
+    bench = Bench(dense_robot)
+    bench.robot_alive = False
+    output = bench.run(0.05)
+    assert output.command is None and output.state == "waiting_for_robot"
+    bench.robot_alive = True
+    output = bench.run(0.05)
+    assert output.state == "idle"
+    np.testing.assert_allclose(output.command.position, START)
+    assert np.allclose(output.command.velocity, 0.0)
+
+
+def test_free_space_goal_converges_within_limits(bench):
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged", output.message
+    bench.run(2.0)  # settles at the bottom of the well, stays converged
+    final = bench.loop.last_evaluation
+    assert bench.states()[-1] == "converged"
+    assert final.position_error < 0.005 and final.orientation_error < 0.02
+    assert "moving" in bench.states()
+    check_limits(bench.commands(), bench.period)
+    assert np.max(np.abs(bench.commands()[-1].velocity)) < 0.01
+
+
+def test_stale_joint_states_halt_smoothly_and_resume(bench):
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(1.5)
+    assert bench.states()[-1] == "moving"
+    moving_speed = np.max(np.abs(bench.commands()[-1].velocity))
+    assert moving_speed > 0.1
+    lost = bench.t
+    bench.disconnect()
+    bench.run(1.0)
+    halted_at = next(t for t, o in bench.outputs if t >= lost and o.state == "halted")
+    assert halted_at - lost <= bench.config.loop.state_timeout + 2 * bench.period
+    message = next(o.message for t, o in bench.outputs if t == halted_at)
+    assert "no joint state" in message
+    stopping = bench.commands(since=lost)
+    check_limits(stopping, bench.period)
+    assert np.allclose(stopping[-1].velocity, 0.0) and np.allclose(stopping[-1].acceleration, 0.0)
+    bench.robot_alive = True
+    resumed, measured = bench.t, bench.q.copy()
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged"
+    after = bench.commands(since=resumed)
+    # Motion resumes from where the robot is, not from where the stop commands went.
+    assert np.max(np.abs(after[0].position - measured)) <= 1.0 * bench.period
+    check_limits(after, bench.period)
+
+
+def test_fault_drops_the_goal_and_needs_a_new_one(bench):
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(1.0)
+    bench.disconnect()
+    bench.run(2.2)
+    assert bench.states()[-1] == "fault"
+    assert bench.loop.goal is None
+    bench.robot_alive = True
+    output = bench.run(0.5)
+    assert output.state == "fault" and "new goal" in output.message
+    assert np.allclose(output.command.velocity, 0.0)
+    bench.loop.on_goal(replace(FREE_GOAL, id="again"), bench.t)
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged"
+
+
+def test_required_source_gates_motion(dense_robot):
+    config = ServiceConfig(loop=LoopParams(required_sources=("camera",)))
+    bench = Bench(dense_robot, config)
+    bench.loop.on_goal(FREE_GOAL, 0.0)
+    output = bench.run(0.3)
+    assert output.state == "halted" and "camera" in output.message
+    assert np.allclose(bench.q, START)
+    empty = ObstacleSet(0.0, 0.5, ())
+    bench.loop.on_obstacles("camera", empty, bench.t)
+    output = bench.run(0.3)
+    assert output.state == "moving"
+    output = bench.run(0.5)  # the set expires after its ttl: halted again
+    assert output.state == "halted"
+
+
+def test_obstacle_sets_replace_merge_and_expire(bench):
+    loop = bench.loop
+    ball = Sphere("ball", (0.5, 0.0, 0.5), 0.05, 0.1)
+    loop.on_obstacles("camera", ObstacleSet(0.0, 1.0, (ball,)), 0.0)
+    loop.on_obstacles("lidar", ObstacleSet(0.0, 0.2, (ball, replace(ball, id="b2"))), 0.0)
+    assert sorted(loop.obstacles.arrays.ids) == ["camera/ball", "lidar/b2", "lidar/ball"]
+    loop.on_obstacles("lidar", ObstacleSet(0.1, 0.2, ()), 0.1)
+    assert loop.obstacles.arrays.ids == ("camera/ball",)
+    loop.on_obstacles("lidar", ObstacleSet(0.2, 0.2, (ball,)), 0.2)
+    assert loop.obstacles.expire(0.5) == ["lidar"]
+    assert loop.obstacles.arrays.ids == ("camera/ball",)
+
+
+def test_cancel_stops_smoothly_and_unknown_cancel_is_rejected(bench):
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(1.5)
+    bench.loop.on_goal(GoalCancel("someone-else"), bench.t)
+    assert bench.loop.rejected == 1 and bench.states()[-1] == "moving"
+    cancelled = bench.t
+    bench.loop.on_goal(GoalCancel("free"), bench.t)
+    output = bench.run(1.5)
+    assert output.state == "idle" and "cancelled" in output.message
+    stopping = bench.commands(since=cancelled)
+    check_limits(stopping, bench.period)
+    assert np.allclose(stopping[-1].velocity, 0.0)
+
+
+def test_unreachable_goal_is_rejected_and_nothing_changes(bench):
+    bench.run(0.1)
+    bench.loop.on_goal(GoalRequest("far", (2.0, 0.0, 0.5)), bench.t)
+    output = bench.run(0.1)
+    assert bench.loop.rejected == 1
+    assert output.state == "idle" and bench.loop.goal is None
+    assert "out of reach" in output.message and "far" in output.message
+
+
+def test_stalled_reports_the_balance_and_retries_when_obstacles_change(dense_robot):
+    config = ServiceConfig(loop=LoopParams(stall_window=1.5))
+    bench = Bench(dense_robot, config)
+    bench.run(0.1)
+    # A big sphere sitting on the pre-grasp point: attraction and repulsion balance near it.
+    block = Sphere("block", (0.4, 0.2, 0.5), 0.08, 0.15, gain=2e-3)
+    bench.loop.on_obstacles("camera", ObstacleSet(0.0, 60.0, (block,)), bench.t)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    output = bench.run(20.0, until=lambda o: o.state == "stalled")
+    assert output.state == "stalled"
+    assert "balanced by repulsion" in output.message and "camera/block" in output.message
+    bench.run(0.5)
+    assert np.max(np.abs(bench.commands()[-1].velocity)) < 1e-9
+    bench.loop.on_obstacles("camera", ObstacleSet(bench.t, 60.0, ()), bench.t)
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged"
+
+
+def test_commanded_state_is_reseeded_when_the_robot_diverges(bench):
+    bench.run(0.2)
+    bench.q = bench.q + np.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])  # pushed by hand
+    output = bench.run(0.05)
+    np.testing.assert_allclose(output.command.position, bench.q, atol=1e-9)

@@ -1,0 +1,215 @@
+"""The wire contract: round trips, and every kind of malformed message rejected by name."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+
+from aapf_service.protocol import (
+    MAX_PAYLOAD_BYTES,
+    GoalCancel,
+    GoalRequest,
+    JointCommand,
+    JointState,
+    Keys,
+    ObstacleSet,
+    ProtocolError,
+    Sphere,
+    Status,
+    decode_goal,
+    decode_joint_command,
+    decode_joint_state,
+    decode_obstacles,
+    decode_status,
+    encode_cancel,
+    encode_goal,
+    encode_joint_command,
+    encode_joint_state,
+    encode_obstacles,
+    encode_status,
+)
+
+STATE = JointState(1.5, 7, (0.0, -1.5, 0.1, -1.5, 1.5, 0.0), (0.0,) * 6)
+
+
+def pack(body: dict) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def state_body(**changes) -> dict:
+    body = {"v": 1, "stamp": 1.0, "seq": 3, "position": [0.0] * 6, "velocity": [0.0] * 6}
+    body.update(changes)
+    return body
+
+
+def test_keys_of_a_namespace():
+    keys = Keys("cell_a")
+    assert keys.joint_states == "cell_a/joint_states"
+    assert keys.joint_command == "cell_a/joint_command"
+    assert keys.obstacles("camera") == "cell_a/obstacles/camera"
+    assert keys.obstacles_all == "cell_a/obstacles/*"
+    assert keys.goal == "cell_a/goal" and keys.status == "cell_a/status"
+    assert keys.config == "cell_a/config"
+    assert keys.alive_planner == "cell_a/alive/planner"
+    assert keys.alive_robot == "cell_a/alive/robot"
+    assert keys.source_of("cell_a/obstacles/camera") == "camera"
+    with pytest.raises(ProtocolError):
+        keys.source_of("cell_b/obstacles/camera")
+    for bad in ("", "a/*", "/abs"):
+        with pytest.raises(ProtocolError):
+            Keys(bad)
+
+
+def test_round_trips():
+    assert decode_joint_state("t", encode_joint_state(STATE)) == STATE
+    command = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6)
+    assert decode_joint_command("t", encode_joint_command(command)) == command
+    obstacles = ObstacleSet(
+        3.0,
+        0.5,
+        (Sphere("a", (1.0, 2.0, 3.0), 0.1, 0.2), Sphere("b", (0, 0, 0), 0, 0.1, 1e-3, True)),
+    )
+    assert decode_obstacles("t", encode_obstacles(obstacles)) == obstacles
+    goal = GoalRequest("g", (0.1, 0.2, 0.3), quaternion=(0, 0, 0, 1), position_tolerance=0.02)
+    assert decode_goal("t", encode_goal(goal)) == goal
+    goal_rpy = GoalRequest("g", (0.1, 0.2, 0.3), rpy=(3.1, 0.0, 0.2), method="apf")
+    assert decode_goal("t", encode_goal(goal_rpy)) == goal_rpy
+    assert decode_goal("t", encode_cancel(GoalCancel("g"))) == GoalCancel("g")
+    status = Status(
+        1.0,
+        "moving",
+        "g",
+        0.1,
+        math.nan,
+        1.0,
+        0.0,
+        math.inf,
+        0.008,
+        1e-3,
+        2e-3,
+        3e-3,
+        5e-3,
+        0,
+        2,
+        "x",
+    )
+    decoded = decode_status("t", encode_status(status))
+    assert (
+        decoded["state"] == "moving"
+        and decoded["rejected"] == 2
+        and math.isnan(decoded["orientation_error"])
+    )
+
+
+def test_position_only_goal_has_no_orientation_control():
+    goal = decode_goal("t", pack({"v": 1, "id": "g", "position": [0.1, 0.2, 0.3]}))
+    assert isinstance(goal, GoalRequest)
+    assert goal.quaternion is None and goal.rpy is None and not goal.orientation_control
+    assert goal.method == "aapf"
+
+
+@pytest.mark.parametrize(
+    ("payload", "field"),
+    [
+        (b"\xc1\xc1 not msgpack", ""),
+        (pack([1, 2, 3]), ""),
+        (pack(state_body(v=2)), "v"),
+        (pack({k: v for k, v in state_body().items() if k != "v"}), "v"),
+        (pack({k: v for k, v in state_body().items() if k != "position"}), "position"),
+        (pack(state_body(position=[0.0] * 5)), "position"),
+        (pack(state_body(position=[0.0] * 5 + ["x"])), "position"),
+        (pack(state_body(position=[0.0] * 5 + [math.nan])), "position"),
+        (pack(state_body(velocity=[0.0] * 5 + [math.inf])), "velocity"),
+        (pack(state_body(stamp="now")), "stamp"),
+        (pack(state_body(stamp=math.nan)), "stamp"),
+        (pack(state_body(seq=1.5)), "seq"),
+        (pack(state_body(seq=True)), "seq"),
+        (pack(state_body(position=[True] * 6)), "position"),
+    ],
+)
+def test_malformed_joint_states_are_rejected(payload, field):
+    with pytest.raises(ProtocolError) as error:
+        decode_joint_state("ur5/joint_states", payload)
+    assert error.value.field == field
+    assert error.value.topic == "ur5/joint_states"
+
+
+def test_oversized_payload_is_rejected_before_decoding():
+    payload = pack(state_body(padding="x" * MAX_PAYLOAD_BYTES))
+    with pytest.raises(ProtocolError, match="exceeds"):
+        decode_joint_state("t", payload)
+
+
+def sphere(**changes) -> dict:
+    body = {"id": "s", "center": [0.0, 0.0, 0.0], "radius": 0.1, "influence": 0.1}
+    body.update(changes)
+    return body
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"v": 1, "stamp": 0.0}, "spheres"),
+        ({"v": 1, "stamp": 0.0, "spheres": "none"}, "spheres"),
+        ({"v": 1, "stamp": 0.0, "ttl": -1.0, "spheres": []}, "ttl"),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(radius=-0.1)]}, "spheres[0].radius"),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(influence=0.0)]}, "spheres[0].influence"),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(center=[0.0, 0.0])]}, "spheres[0].center"),
+        (
+            {"v": 1, "stamp": 0.0, "spheres": [sphere(center=[0.0, 0.0, math.nan])]},
+            "spheres[0].center",
+        ),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(gain=-1.0)]}, "spheres[0].gain"),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(adaptive="yes")]}, "spheres[0].adaptive"),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(), sphere()]}, "spheres[1].id"),
+        ({"v": 1, "stamp": 0.0, "spheres": [sphere(id="")]}, "spheres[0].id"),
+        ({"v": 1, "stamp": 0.0, "spheres": [7]}, "spheres[0]"),
+    ],
+)
+def test_malformed_obstacles_are_rejected(body, field):
+    with pytest.raises(ProtocolError) as error:
+        decode_obstacles("ur5/obstacles/cam", pack(body))
+    assert error.value.field == field
+
+
+def test_empty_obstacle_list_is_valid_and_ttl_defaults_to_one_second():
+    message = decode_obstacles("t", pack({"v": 1, "stamp": 0.0, "spheres": []}))
+    assert message.spheres == () and message.ttl == 1.0
+
+
+def goal_body(**changes) -> dict:
+    body = {"v": 1, "id": "g", "position": [0.3, 0.2, 0.4]}
+    body.update(changes)
+    return body
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"v": 1, "position": [0, 0, 0]}, "id"),
+        (goal_body(id=5), "id"),
+        (goal_body(position=[0, 0]), "position"),
+        (goal_body(orientation={"quaternion": [0, 0, 0]}), "quaternion"),
+        (goal_body(orientation={"quaternion": [0, 0, 0, 0]}), "orientation.quaternion"),
+        (goal_body(orientation={"euler": [0, 0, 0]}), "orientation"),
+        (goal_body(orientation={"rpy": [0, 0, 0], "quaternion": [0, 0, 0, 1]}), "orientation"),
+        (goal_body(orientation=[0, 0, 0, 1]), "orientation"),
+        (goal_body(orientation_control=True), "orientation_control"),
+        (goal_body(method="rrt"), "method"),
+        (goal_body(tolerance={"position": -0.01}), "tolerance.position"),
+        (goal_body(tolerance=0.01), "tolerance"),
+        (goal_body(cancel="yes"), "cancel"),
+    ],
+)
+def test_malformed_goals_are_rejected(body, field):
+    with pytest.raises(ProtocolError) as error:
+        decode_goal("ur5/goal", pack(body))
+    assert error.value.field == field
+    assert field in str(error.value)
+
+
+def test_unknown_status_state_is_rejected():
+    with pytest.raises(ProtocolError):
+        decode_status("t", pack({"v": 1, "state": "dancing"}))

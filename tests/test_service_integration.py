@@ -1,0 +1,257 @@
+"""The planner service as its own process over Zenoh on loopback, against an echo robot."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from support import EchoRobot, endpoint, free_port, open_session, running
+
+from aapf_service.client import PlannerClient
+from aapf_service.kinematics import RobotModel
+from aapf_service.protocol import (
+    GoalRequest,
+    Keys,
+    ObstacleSet,
+    Sphere,
+    encode_obstacles,
+)
+from aapf_service.smoothing import MotionLimits
+
+START = [0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0]
+GOAL = GoalRequest("free", (0.4, 0.2, 0.3), rpy=(math.pi, 0.0, 0.0))
+TIMEOUT = 60.0  # generous: a shared 2-core machine
+
+
+@dataclass
+class System:
+    process: subprocess.Popen
+    session: zenoh.Session
+    keys: Keys
+    client: PlannerClient
+    start_robot: Callable[..., EchoRobot]
+    log: Path
+
+
+@pytest.fixture()
+def system(tmp_path):
+    """A planner process, a session connected to it, an echo robot and a client; all stopped."""
+    port = free_port()
+    keys = Keys("ur5")
+    with running(
+        ["-m", "aapf_service", "--listen", endpoint(port), "--log-level", "INFO"],
+        tmp_path / "planner.log",
+    ) as process:
+        session = open_session(port)
+        robots: list[EchoRobot] = []
+
+        def start_robot(position=START):
+            robot = EchoRobot(session, keys, list(position)).start()
+            robots.append(robot)
+            return robot
+
+        client = PlannerClient(session, keys)
+        try:
+            yield System(process, session, keys, client, start_robot, tmp_path / "planner.log")
+        finally:
+            for robot in robots:
+                robot.stop()
+            session.close()
+
+
+def wait_state(client, states, timeout=TIMEOUT):
+    status = client.wait_for(lambda s: s["state"] in states, timeout)
+    assert status is not None, f"no status in {states} within {timeout} s: {client.last_status}"
+    return status
+
+
+def check_command_stream(commands, limits: MotionLimits | None = None, period=0.008):
+    """Limits of the recorded stream. Each command is one Ruckig step of exactly one period
+    (its stamp is the tick's start, which jitters), so rates use ``seq`` differences."""
+    limits = limits if limits is not None else MotionLimits()
+    seqs = np.array([c.seq for _, c in commands])
+    positions = np.array([c.position for _, c in commands])
+    velocities = np.array([c.velocity for _, c in commands])
+    accelerations = np.array([c.acceleration for _, c in commands])
+    assert np.all(np.diff(seqs) > 0)
+    assert np.all(np.abs(velocities) <= np.array(limits.max_velocity) + 1e-9)
+    assert np.all(np.abs(accelerations) <= np.array(limits.max_acceleration) + 1e-9)
+    intervals = np.diff(seqs) * period
+    jerk = np.diff(accelerations, axis=0) / intervals[:, None]
+    assert np.all(np.abs(jerk) <= np.array(limits.max_jerk) * 1.001 + 1e-6)
+    robot = RobotModel()
+    assert np.all(positions >= robot.lower_limits + limits.position_margin - 1e-9)
+    assert np.all(positions <= robot.upper_limits - limits.position_margin + 1e-9)
+
+
+def test_reaches_a_free_space_goal_within_the_limits(system):
+    client, keys = system.client, system.keys
+    wait_state(client, ["waiting_for_robot", "idle"])
+    robot = system.start_robot()
+    wait_state(client, ["idle"])
+    config = client.config()
+    assert config is not None and config["loop"]["rate"] == 125.0
+    alive = [
+        str(r.ok.key_expr)
+        for r in system.session.liveliness().get(f"{keys.ns}/alive/**", timeout=5)
+        if r.ok
+    ]
+    assert keys.alive_planner in alive and keys.alive_robot in alive
+    client.send_goal(GOAL)
+    status = wait_state(client, ["converged", "stalled", "fault"])
+    assert status["state"] == "converged", status
+    assert status["goal_id"] == "free"
+    assert status["position_error"] <= 0.01 and status["orientation_error"] <= 0.05
+    time.sleep(1.0)
+    status = client.wait_for(lambda s: True, 5)
+    assert status["state"] == "converged" and status["overruns"] >= 0
+    assert status["period"] == pytest.approx(0.008)
+    check_command_stream(robot.commands)
+    assert len(robot.commands) > 200
+
+
+def test_cancel_brings_the_arm_to_a_smooth_stop(system):
+    client = system.client
+    robot = system.start_robot()
+    wait_state(client, ["idle"])
+    client.send_goal(GOAL)
+    wait_state(client, ["moving"])
+    time.sleep(1.5)
+    client.cancel("free")
+    status = wait_state(client, ["idle"])
+    assert "cancelled" in status["message"]
+    time.sleep(1.0)
+    commands = robot.commands
+    assert np.allclose(commands[-1][1].velocity, 0.0, atol=1e-9)
+    check_command_stream(commands)
+    moving = max(np.max(np.abs(c.velocity)) for _, c in commands)
+    assert moving > 0.1  # it was really moving before the cancel
+
+
+def test_halts_within_150_ms_when_the_robot_stops_and_resumes_when_it_returns(system):
+    client = system.client
+    robot = system.start_robot()
+    wait_state(client, ["idle"])
+    client.send_goal(GOAL)
+    wait_state(client, ["moving"])
+    time.sleep(1.0)
+    robot.stop()
+    stopped = time.monotonic()  # no state is published after stop() returns
+    status = wait_state(client, ["halted"], timeout=5.0)
+    halted_after = time.monotonic() - stopped
+    assert halted_after <= 0.15, f"halted after {halted_after:.3f} s"
+    assert "no joint state" in status["message"]
+    position = robot.position
+    system.start_robot(position)
+    status = wait_state(client, ["moving", "converged"], timeout=10.0)
+    status = wait_state(client, ["converged"])
+    assert status["goal_id"] == "free"
+
+
+def pack(body):
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def test_malformed_messages_are_rejected_counted_and_harmless(system):
+    client, keys = system.client, system.keys
+    robot = system.start_robot()
+    wait_state(client, ["idle"])
+    good_state = {"v": 1, "stamp": 0.0, "seq": 1, "position": START, "velocity": [0.0] * 6}
+    bad = [
+        (keys.goal, b"\xc1 definitely not msgpack"),
+        (keys.goal, pack({"v": 2, "id": "g", "position": [0.3, 0.2, 0.3]})),
+        (keys.goal, pack({"v": 1, "id": "g", "position": [0.3, math.nan, 0.3]})),
+        (keys.goal, pack({"v": 1, "id": "g", "position": [0.3, 0.2]})),
+        (
+            keys.goal,
+            pack(
+                {
+                    "v": 1,
+                    "id": "g",
+                    "position": [0.3, 0.2, 0.3],
+                    "orientation": {"quaternion": [0, 0, 0, 0]},
+                }
+            ),
+        ),
+        (keys.goal, pack({"v": 1, "id": "far", "position": [3.0, 0.0, 0.3]})),
+        (
+            keys.goal,
+            pack({"v": 1, "id": "g", "position": [0.3, 0.2, 0.3], "padding": "x" * 70_000}),
+        ),
+        (
+            keys.obstacles("cam"),
+            pack(
+                {
+                    "v": 1,
+                    "stamp": 0.0,
+                    "spheres": [{"id": "a", "center": [0, 0, 1], "radius": -0.1, "influence": 0.1}],
+                }
+            ),
+        ),
+        (
+            keys.obstacles("cam"),
+            pack(
+                {
+                    "v": 1,
+                    "stamp": 0.0,
+                    "spheres": [
+                        {"id": "a", "center": [0, 0, math.inf], "radius": 0.1, "influence": 0.1}
+                    ],
+                }
+            ),
+        ),
+        (keys.obstacles("cam"), b"\x00\x01\x02"),
+    ]
+    bad_states = [
+        (keys.joint_states, pack({**good_state, "position": START[:5]})),
+        (keys.joint_states, pack({**good_state, "velocity": [math.nan] * 6})),
+        (keys.joint_states, pack({**good_state, "seq": "one"})),
+    ]
+    publisher = {
+        key: system.session.declare_publisher(key) for key in {k for k, _ in bad + bad_states}
+    }
+    before = client.wait_for(lambda s: True, 5)["rejected"]
+    for key, payload in bad:
+        publisher[key].put(payload)
+        time.sleep(0.05)
+    # Joint states are read as latest values: with the robot publishing, a bad one may be
+    # overtaken before the loop reads it. Send them while the robot is quiet.
+    robot.stop()
+    for key, payload in bad_states:
+        publisher[key].put(payload)
+        time.sleep(0.05)
+    robot = system.start_robot(robot.position)
+    expected = before + len(bad) + len(bad_states)
+    status = client.wait_for(lambda s: s["rejected"] >= expected, 10)
+    assert status is not None, client.last_status
+    assert status["rejected"] == expected
+    status = wait_state(client, ["idle"], timeout=10)
+    assert system.process.poll() is None
+    log_text = system.log.read_text()
+    assert "out of reach" in log_text and "not msgpack" in log_text and "radius" in log_text
+    # ... and it still works: a valid obstacle set and a goal.
+    system.session.put(
+        keys.obstacles("cam"),
+        encode_obstacles(ObstacleSet(0.0, 30.0, (Sphere("far", (-0.8, -0.8, 0.2), 0.05, 0.1),))),
+    )
+    client.send_goal(GOAL)
+    status = wait_state(client, ["converged", "stalled", "fault"])
+    assert status["state"] == "converged", status
+    assert status["obstacle_sources"] == ["cam"] and status["obstacles"] == 1
+    assert status["min_clearance"] > 0.3
+
+
+def test_multicast_scouting_is_off_in_the_default_session(tmp_path):
+    from aapf_service.session import ZenohOptions
+
+    config = ZenohOptions(listen=(endpoint(free_port()),)).zenoh_config()
+    assert '"enabled":false' in config.get_json("scouting/multicast").replace(" ", "")
+    assert isinstance(config, zenoh.Config)

@@ -46,12 +46,12 @@ def parabolic_conic_force(error: FloatArray, gain: float, switch_distance: float
 
 @dataclass(frozen=True, eq=False)
 class PairGeometry:
-    """Distances between N control point spheres and M obstacle spheres.
+    """Distances of K (control point, obstacle) pairs.
 
     Attributes:
-        distance: ``rho``, distance between the two surfaces, shape (N, M) [m]; negative when
-            the spheres overlap.
-        direction: Unit vectors from each obstacle centre to each point, shape (N, M, 3): the
+        distance: ``rho``, distance between the two surfaces, shape (K,) [m]; negative when the
+            spheres overlap.
+        direction: Unit vectors from each obstacle centre to its point, shape (K, 3): the
             gradient of ``rho`` with respect to the point (eq. 7).
     """
 
@@ -62,22 +62,42 @@ class PairGeometry:
 def pair_geometry(
     points: FloatArray, point_radii: FloatArray, centers: FloatArray, radii: FloatArray
 ) -> PairGeometry:
-    """Surface distances and directions of every (control point, obstacle) pair.
+    """Surface distances and directions of K pairs, row by row.
 
     Args:
-        points: Control point centres, shape (N, 3) [m].
-        point_radii: Control point radii, shape (N,) [m].
-        centers: Obstacle centres, shape (M, 3) [m].
-        radii: Obstacle radii, shape (M,) [m] (0 for a point obstacle).
+        points: Control point centres, shape (K, 3) [m].
+        point_radii: Their radii, shape (K,) [m].
+        centers: Obstacle centres, shape (K, 3) [m].
+        radii: Obstacle radii, shape (K,) [m] (0 for a point obstacle).
     """
-    offsets = points[:, None, :] - centers[None, :, :]
-    norms = np.linalg.norm(offsets, axis=2)
+    offsets = points - centers
+    norms = np.sqrt(np.einsum("kd,kd->k", offsets, offsets))
     # A centre exactly on an obstacle's centre has no direction; push it up (+z) rather than
     # returning no force at all.
-    safe = np.where(norms > 1e-12, norms, 1.0)
-    direction = np.where(norms[..., None] > 1e-12, offsets / safe[..., None], [0.0, 0.0, 1.0])
-    distance = norms - point_radii[:, None] - radii[None, :]
-    return PairGeometry(distance, direction)
+    degenerate = norms <= 1e-12
+    direction = offsets / np.where(degenerate, 1.0, norms)[:, None]
+    if np.any(degenerate):
+        direction[degenerate] = (0.0, 0.0, 1.0)
+    return PairGeometry(norms - point_radii - radii, direction)
+
+
+def surface_distance_matrix(
+    points: FloatArray, point_radii: FloatArray, centers: FloatArray, radii: FloatArray
+) -> FloatArray:
+    """Surface distances of every (point, obstacle) pair, shape (N, M) [m].
+
+    Fast (one matrix product) and accurate to about 1e-8 m: for screening pairs and for
+    clearances; the fields recompute the pairs they use with :func:`pair_geometry`.
+    """
+    squared = (
+        np.einsum("nd,nd->n", points, points)[:, None]
+        + np.einsum("md,md->m", centers, centers)[None, :]
+        - 2.0 * points @ centers.T
+    )
+    return np.asarray(
+        np.sqrt(np.maximum(squared, 0.0)) - point_radii[:, None] - radii[None, :],
+        dtype=np.float64,
+    )
 
 
 def classic_repulsion(
@@ -90,20 +110,22 @@ def classic_repulsion(
     Distances below ``min_distance`` (contact or penetration) are evaluated at ``min_distance``
     so that the field stays finite; there the force is no longer the potential's gradient.
 
+    All arguments are element-wise (any shape, broadcast together).
+
     Args:
-        distance: ``rho``, shape (N, M) [m].
-        influence: ``rho0`` of each obstacle, shape (M,) [m].
-        gain: ``eta`` of each obstacle, shape (M,) [N m^3].
+        distance: ``rho`` [m].
+        influence: ``rho0`` [m].
+        gain: ``eta`` [N m^3].
         min_distance: Floor applied to ``rho`` [m].
 
     Returns:
-        ``(potential, magnitude)``, both shape (N, M), [J] and [N].
+        ``(potential, magnitude)`` [J] and [N].
     """
     rho = np.maximum(distance, min_distance)
-    inside = distance <= influence[None, :]
-    excess = np.where(inside, 1.0 / rho - 1.0 / influence[None, :], 0.0)
-    potential = 0.5 * gain[None, :] * excess**2
-    magnitude = gain[None, :] * excess / rho**2
+    inside = distance <= influence
+    excess = np.where(inside, 1.0 / rho - 1.0 / influence, 0.0)
+    potential = 0.5 * gain * excess**2
+    magnitude = gain * excess / rho**2
     return potential, magnitude
 
 
@@ -135,22 +157,24 @@ def adaptive_repulsion(
     of the user's choosing instead of one metre. For ``n > 1`` both components vanish at the
     goal; for ``n = 1``, ``F_rep2`` tends to ``1/2 eta (1/rho - 1/rho0)^2 / L`` there.
 
+    ``distance``, ``influence``, ``gain`` and ``goal_distance`` are element-wise (any shape,
+    broadcast together).
+
     Args:
-        distance: ``rho``, shape (N, M) [m].
-        influence: ``rho0`` of each obstacle, shape (M,) [m].
-        gain: ``eta`` of each obstacle, shape (M,) [N m^3].
-        goal_distance: ``rho_g`` of each control point, shape (N,) [m].
+        distance: ``rho`` [m].
+        influence: ``rho0`` [m].
+        gain: ``eta`` [N m^3].
+        goal_distance: ``rho_g`` of the control point [m].
         exponent: ``n > 0``.
         length_scale: ``L`` [m].
         min_distance: Floor applied to ``rho`` [m], as in :func:`classic_repulsion`.
 
     Returns:
-        ``(potential, rep1, rep2)``, each shape (N, M): [J], [N] along obstacle->point, [N]
-        along point->goal.
+        ``(potential, rep1, rep2)``: [J], [N] along obstacle->point, [N] along point->goal.
     """
     rho = np.maximum(distance, min_distance)
-    inside = distance <= influence[None, :]
-    excess = np.where(inside, 1.0 / rho - 1.0 / influence[None, :], 0.0)
+    inside = distance <= influence
+    excess = np.where(inside, 1.0 / rho - 1.0 / influence, 0.0)
     scaled_distance = goal_distance / length_scale
     power = np.power(scaled_distance, exponent)
     weight = power / (1.0 + power)
@@ -159,9 +183,9 @@ def adaptive_repulsion(
             scaled_distance > 0.0, np.power(scaled_distance, exponent - 1.0), 0.0
         )
     if exponent == 1.0:
-        power_minus_one = np.ones_like(scaled_distance)
+        power_minus_one = np.ones_like(np.asarray(scaled_distance, dtype=np.float64))
     slope = exponent * power_minus_one / (length_scale * (1.0 + power) ** 2)
-    potential = 0.5 * gain[None, :] * excess**2 * weight[:, None]
-    rep1 = gain[None, :] * excess / rho**2 * weight[:, None]
-    rep2 = 0.5 * gain[None, :] * excess**2 * slope[:, None]
+    potential = 0.5 * gain * excess**2 * weight
+    rep1 = gain * excess / rho**2 * weight
+    rep2 = 0.5 * gain * excess**2 * slope
     return potential, rep1, rep2

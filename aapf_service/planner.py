@@ -41,6 +41,7 @@ from aapf_service.fields import (
     pair_geometry,
     parabolic_conic_force,
     parabolic_conic_potential,
+    surface_distance_matrix,
 )
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.obstacles import ObstacleArrays
@@ -333,10 +334,11 @@ class FieldPlanner:
                 for p in robot.control_points
             ]
         )
-        self._aapf_rows_tool = np.flatnonzero(
-            [p.offset_in_grasp is not None for p in robot.control_points]
+        self._aapf_mask_tool = np.array(
+            [p.offset_in_grasp is not None for p in robot.control_points], dtype=np.bool_
         )
-        self._aapf_rows_grasp = np.array([self._grasp_index], dtype=np.int64)
+        self._aapf_mask_grasp = np.zeros(len(robot.control_points), dtype=np.bool_)
+        self._aapf_mask_grasp[self._grasp_index] = True
 
     # -- inputs -------------------------------------------------------------------------------
     def set_obstacles(self, obstacles: ObstacleArrays) -> None:
@@ -426,12 +428,12 @@ class FieldPlanner:
             closest=closest,
         )
 
-    def _aapf_rows(self) -> npt.NDArray[np.int64]:
+    def _aapf_mask(self) -> npt.NDArray[np.bool_]:
         """Control points on which AAPF applies: those whose goal position is known."""
         goal = self.goal
         if self.method.adaptive_on_tool and goal is not None and goal.rotation is not None:
-            return self._aapf_rows_tool
-        return self._aapf_rows_grasp
+            return self._aapf_mask_tool
+        return self._aapf_mask_grasp
 
     def _point_goals(self) -> FloatArray:
         """Goal position of every control point attached to the grasp frame [m]."""
@@ -444,43 +446,62 @@ class FieldPlanner:
     def _repulsion(
         self, config: Configuration
     ) -> tuple[FloatArray, float, float, tuple[str, str] | None]:
+        """Repulsive forces on the control points, total potential, clearance, closest pair.
+
+        Only pairs inside their influence distance contribute (the fields are exactly zero
+        beyond it), so the pairs are screened first and the forces computed for those alone.
+        """
         obstacles = self.obstacles
         points = config.point_positions
+        forces = np.zeros_like(points)
         if len(obstacles) == 0:
-            return np.zeros_like(points), 0.0, math.inf, None
+            return forces, 0.0, math.inf, None
         f = self.fields
-        geometry = pair_geometry(points, self._radii, obstacles.centers, obstacles.radii)
-        potential, magnitude = classic_repulsion(
-            geometry.distance, obstacles.influences, obstacles.gains, f.min_distance
+        matrix = surface_distance_matrix(points, self._radii, obstacles.centers, obstacles.radii)
+        n_closest, m_closest = divmod(int(np.argmin(matrix)), len(obstacles))
+        closest_geometry = pair_geometry(
+            points[[n_closest]],
+            self._radii[[n_closest]],
+            obstacles.centers[[m_closest]],
+            obstacles.radii[[m_closest]],
         )
-        forces = np.einsum("nm,nmk->nk", magnitude, geometry.direction)
-        rows = self._aapf_rows()
-        if self.method.adaptive and rows.size and np.any(obstacles.adaptive):
+        clearance = float(closest_geometry.distance[0])
+        closest = (self._names[n_closest], obstacles.ids[m_closest])
+        # A margin keeps pairs whose screened distance is within round-off of the influence.
+        n, m = np.nonzero(matrix <= obstacles.influences[None, :] + 1e-6)
+        if n.size == 0:
+            return forces, 0.0, clearance, closest
+        geometry = pair_geometry(
+            points[n], self._radii[n], obstacles.centers[m], obstacles.radii[m]
+        )
+        influence, gain = obstacles.influences[m], obstacles.gains[m]
+        potential, magnitude = classic_repulsion(geometry.distance, influence, gain, f.min_distance)
+        contributions = magnitude[:, None] * geometry.direction
+        if self.method.adaptive:
             # AAPF replaces classic APF on the pairs (control point with a goal, adaptive obstacle).
-            to_goal = self._point_goals()[rows] - points[rows]
-            goal_distance = np.sqrt(np.einsum("rk,rk->r", to_goal, to_goal))
-            toward_goal = to_goal / np.where(goal_distance > 1e-12, goal_distance, np.inf)[:, None]
-            a_potential, rep1, rep2 = adaptive_repulsion(
-                geometry.distance[rows],
-                obstacles.influences,
-                obstacles.gains,
-                goal_distance,
-                f.adaptive_exponent,
-                f.adaptive_length_scale,
-                f.min_distance,
-            )
-            pairs = np.broadcast_to(obstacles.adaptive, rep1.shape)
-            potential[rows] = np.where(pairs, a_potential, potential[rows])
-            rep1 = np.where(pairs, rep1, magnitude[rows])
-            rep2_total = np.where(pairs, rep2, 0.0).sum(axis=1)
-            forces[rows] = (
-                np.einsum("rm,rmk->rk", rep1, geometry.direction[rows])
-                + rep2_total[:, None] * toward_goal
-            )
-        flat = int(np.argmin(geometry.distance))
-        n, m = divmod(flat, len(obstacles))
-        closest = (self._names[n], obstacles.ids[m])
-        return forces, float(potential.sum()), float(geometry.distance[n, m]), closest
+            adaptive = np.flatnonzero(self._aapf_mask()[n] & obstacles.adaptive[m])
+            if adaptive.size:
+                rows = n[adaptive]
+                to_goal = self._point_goals()[rows] - points[rows]
+                goal_distance = np.sqrt(np.einsum("kd,kd->k", to_goal, to_goal))
+                toward_goal = (
+                    to_goal / np.where(goal_distance > 1e-12, goal_distance, np.inf)[:, None]
+                )
+                a_potential, rep1, rep2 = adaptive_repulsion(
+                    geometry.distance[adaptive],
+                    influence[adaptive],
+                    gain[adaptive],
+                    goal_distance,
+                    f.adaptive_exponent,
+                    f.adaptive_length_scale,
+                    f.min_distance,
+                )
+                potential[adaptive] = a_potential
+                contributions[adaptive] = (
+                    rep1[:, None] * geometry.direction[adaptive] + rep2[:, None] * toward_goal
+                )
+        np.add.at(forces, n, contributions)
+        return forces, float(potential.sum()), clearance, closest
 
     def potential(self, q: FloatArray) -> float:
         """Total potential at ``q`` [J] (forward kinematics only, no Jacobians)."""

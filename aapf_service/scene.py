@@ -1,16 +1,23 @@
-"""Scenes: obstacles for the planner, a start pose, a grasp goal and the walls they stand for.
+"""Scenes: obstacles for the planner, bodies for the sim, a start pose and a grasp goal.
 
-The paper's printer scene (Section 5) is defined here; all coordinates are in ``base_link`` [m].
+Scene files are TOML (``aapf_service/scenes/*.toml``, format in ``docs/scenes.md``); all
+coordinates are in ``base_link`` [m]. The paper's printer scene is ``scenes/printer.toml``.
 """
 
 from __future__ import annotations
 
+import math
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from aapf_service.errors import ConfigError
 from aapf_service.obstacles import Obstacle
+from aapf_service.orientation import quaternion_from_rotation, rotation_from_rpy
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -63,36 +70,179 @@ class Scene:
     panel: PanelWindow | None
 
 
-PAPER_TRAY_GAIN = 5e-4
-"""eta of the tray [N m^3]."""
-PAPER_WINDOW_GAIN = 2e-4
-"""eta of each front-window point [N m^3]."""
+@dataclass(frozen=True)
+class Body:
+    """A collision body of a simulated scene (PyBullet), in the world frame.
+
+    Attributes:
+        name: Name, reported with contacts.
+        shape: ``"box"`` or ``"sphere"``.
+        center: Centre [m].
+        half_extents: Box half extents [m] (boxes).
+        radius: Sphere radius [m] (spheres).
+    """
+
+    name: str
+    shape: str
+    center: tuple[float, float, float]
+    half_extents: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 0.0
+
+
+@dataclass(frozen=True)
+class SceneFile:
+    """A scene file: the planner's spheres, the sim's bodies, a start and a goal.
+
+    Attributes:
+        scene: Start, goal, the explicitly listed spheres and the panel (see :class:`Scene`).
+        grid_spheres: Spheres generated from ``[[sphere_grids]]`` (e.g. covering a panel).
+        bodies: Collision bodies for the sim.
+        description: In words.
+    """
+
+    scene: Scene
+    grid_spheres: tuple[Obstacle, ...]
+    bodies: tuple[Body, ...]
+    description: str
+
+    @property
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        """Every sphere the planner should see."""
+        return self.scene.obstacles + self.grid_spheres
+
+
+SCENES_DIR = Path(__file__).parent / "scenes"
+
+
+def scene_path(name_or_path: str) -> Path:
+    """A shipped scene by name (``printer``), or a path to a scene file."""
+    candidate = Path(name_or_path)
+    if candidate.suffix == ".toml" or candidate.exists():
+        return candidate
+    return SCENES_DIR / f"{name_or_path}.toml"
+
+
+def _vector(data: dict[str, Any], key: str, length: int, where: str) -> tuple[float, ...]:
+    value = data.get(key)
+    if not isinstance(value, list) or len(value) != length:
+        raise ConfigError(f"{where}.{key}", value, f"a list of {length} numbers")
+    try:
+        numbers = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}.{key}", value, f"a list of {length} numbers") from None
+    if not all(math.isfinite(v) for v in numbers):
+        raise ConfigError(f"{where}.{key}", value, "finite numbers")
+    return numbers
+
+
+def _grid(data: dict[str, Any], where: str) -> list[Obstacle]:
+    x = float(data["x"])
+    y_range = _vector(data, "y", 2, where)
+    z_range = _vector(data, "z", 2, where)
+    spacing = float(data["spacing"])
+    if not spacing > 0.0:
+        raise ConfigError(f"{where}.spacing", spacing, "> 0 m")
+    exclude_y = _vector(data, "exclude_y", 2, where) if "exclude_y" in data else None
+    exclude_z = _vector(data, "exclude_z", 2, where) if "exclude_z" in data else None
+    ys = np.arange(y_range[0], y_range[1] + 1e-9, spacing)
+    zs = np.arange(z_range[0], z_range[1] + 1e-9, spacing)
+    spheres = []
+    for y in ys:
+        for z in zs:
+            inside = (
+                exclude_y is not None
+                and exclude_z is not None
+                and exclude_y[0] < y < exclude_y[1]
+                and exclude_z[0] < z < exclude_z[1]
+            )
+            if inside:
+                continue
+            spheres.append(
+                Obstacle(
+                    f"{data['id']}_{len(spheres)}",
+                    (x, float(y), float(z)),
+                    influence=float(data["influence"]),
+                    radius=float(data.get("radius", 0.0)),
+                    gain=float(data["gain"]) if "gain" in data else None,
+                    adaptive=bool(data.get("adaptive", False)),
+                )
+            )
+    return spheres
+
+
+def load_scene(name_or_path: str) -> SceneFile:
+    """Load a scene file (format: ``docs/scenes.md``); raises :class:`ConfigError`."""
+    path = scene_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        known = ", ".join(sorted(p.stem for p in SCENES_DIR.glob("*.toml")))
+        raise ConfigError("scene", name_or_path, f"a scene file or one of: {known}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError("scene", str(path), f"valid TOML ({error})") from None
+    try:
+        start = _vector(data, "start", 6, "scene")
+        goal = data.get("goal", {})
+        quaternion = None
+        if "quaternion" in goal:
+            quaternion = _vector(goal, "quaternion", 4, "goal")
+        elif "rpy" in goal:
+            rpy = _vector(goal, "rpy", 3, "goal")
+            quaternion = tuple(quaternion_from_rotation(rotation_from_rpy(rpy)))
+        spheres = tuple(
+            Obstacle(
+                str(s["id"]),
+                _vector(s, "center", 3, f"spheres.{s.get('id')}"),  # type: ignore[arg-type]
+                influence=float(s["influence"]),
+                radius=float(s.get("radius", 0.0)),
+                gain=float(s["gain"]) if "gain" in s else None,
+                adaptive=bool(s.get("adaptive", False)),
+            )
+            for s in data.get("spheres", [])
+        )
+        grid = tuple(
+            sphere
+            for index, g in enumerate(data.get("sphere_grids", []))
+            for sphere in _grid(g, f"sphere_grids[{index}]")
+        )
+        bodies = []
+        for index, b in enumerate(data.get("bodies", [])):
+            where = f"bodies[{index}]"
+            shape = b.get("shape")
+            if shape == "box":
+                half = _vector(b, "half_extents", 3, where)
+                bodies.append(Body(str(b["name"]), "box", _vector(b, "center", 3, where), half))  # type: ignore[arg-type]
+            elif shape == "sphere":
+                center = _vector(b, "center", 3, where)
+                bodies.append(Body(str(b["name"]), "sphere", center, radius=float(b["radius"])))  # type: ignore[arg-type]
+            else:
+                raise ConfigError(f"{where}.shape", shape, '"box" or "sphere"')
+        panel = (
+            PanelWindow(**{k: float(v) for k, v in data["panel"].items()})
+            if "panel" in data
+            else None
+        )
+    except KeyError as error:
+        raise ConfigError(f"scene {path.name}", str(error), "the field to be present") from None
+    except TypeError as error:
+        raise ConfigError(f"scene {path.name}", str(error), "fields as documented") from None
+    scene = Scene(
+        name=str(data.get("name", path.stem)),
+        obstacles=spheres,
+        start=start,
+        goal_position=_vector(goal, "position", 3, "goal"),  # type: ignore[arg-type]
+        goal_quaternion=quaternion,  # type: ignore[arg-type]
+        panel=panel,
+    )
+    return SceneFile(scene, grid, tuple(bodies), str(data.get("description", "")))
 
 
 def paper_printer_scene() -> Scene:
-    """The paper's 3D-printer approach: a tray (adaptive) and twelve front-window points.
+    """The paper's printer scene (``scenes/printer.toml``) with the paper's spheres only.
 
     Point obstacles (radius 0), as in the paper: the tray at (-0.9, 0, 0.375) with influence
     0.15 m, AAPF; twelve points of the front window at x = -0.76 with influence 0.09 m, classic
     APF. Start ``[0, -1.5707, 0, -1.5707, 1.5707, 0]``; goal (-0.9, 0, 0.45), inside the tray's
     influence (the GNRON case), with the grasp frame's orientation at the start.
     """
-    window_x = -0.76
-    front = [(0.0, 0.55), (0.0925, 0.55), (-0.0925, 0.55), (0.185, 0.55), (-0.185, 0.55)]
-    front += [(0.185, 0.455), (-0.185, 0.455)]
-    front += [(0.0, 0.345), (0.0925, 0.345), (-0.0925, 0.345), (0.185, 0.345), (-0.185, 0.345)]
-    obstacles = [
-        Obstacle("tray", (-0.9, 0.0, 0.375), influence=0.15, gain=PAPER_TRAY_GAIN, adaptive=True)
-    ]
-    obstacles += [
-        Obstacle(f"front_{i}", (window_x, y, z), influence=0.09, gain=PAPER_WINDOW_GAIN)
-        for i, (y, z) in enumerate(front)
-    ]
-    return Scene(
-        name="paper-printer",
-        obstacles=tuple(obstacles),
-        start=(0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0),
-        goal_position=(-0.9, 0.0, 0.45),
-        goal_quaternion=None,
-        panel=PanelWindow(plane_x=window_x, y_min=-0.185, y_max=0.185, z_min=0.345, z_max=0.55),
-    )
+    return load_scene("printer").scene

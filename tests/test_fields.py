@@ -16,6 +16,7 @@ from aapf_service.fields import (
     pair_geometry,
     parabolic_conic_force,
     parabolic_conic_potential,
+    surface_distance_matrix,
 )
 
 coordinate = st.floats(-1.0, 1.0, allow_nan=False)
@@ -79,7 +80,7 @@ def repulsion_at(point, center, point_radius, radius, influence, gain, adaptive=
         potential, magnitude = classic_repulsion(
             geometry.distance, np.array([influence]), np.array([gain]), 1e-9
         )
-        return potential[0, 0], magnitude[0, 0] * geometry.direction[0, 0]
+        return potential[0], magnitude[0] * geometry.direction[0]
     goal, exponent, scale = adaptive
     to_goal = goal - point
     goal_distance = np.array([np.linalg.norm(to_goal)])
@@ -93,7 +94,7 @@ def repulsion_at(point, center, point_radius, radius, influence, gain, adaptive=
         1e-9,
     )
     toward = to_goal / goal_distance[0] if goal_distance[0] > 0 else np.zeros(3)
-    return potential[0, 0], rep1[0, 0] * geometry.direction[0, 0] + rep2[0, 0] * toward
+    return potential[0], rep1[0] * geometry.direction[0] + rep2[0] * toward
 
 
 obstacle_case = st.fixed_dictionaries(
@@ -170,10 +171,23 @@ def test_classic_repulsion_grows_toward_the_obstacle():
 
 def test_pair_geometry_distances_between_surfaces():
     points = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    geometry = pair_geometry(points, np.array([0.1, 0.0]), np.zeros((1, 3)), np.array([0.2]))
-    np.testing.assert_allclose(geometry.distance[:, 0], [0.7, -0.2])
-    np.testing.assert_allclose(geometry.direction[0, 0], [1.0, 0.0, 0.0])
-    np.testing.assert_allclose(np.linalg.norm(geometry.direction, axis=2), 1.0)
+    centers = np.zeros((2, 3))
+    geometry = pair_geometry(points, np.array([0.1, 0.0]), centers, np.array([0.2, 0.2]))
+    np.testing.assert_allclose(geometry.distance, [0.7, -0.2])
+    np.testing.assert_allclose(geometry.direction[0], [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(geometry.direction[1], [0.0, 0.0, 1.0])  # degenerate: pushed up
+    np.testing.assert_allclose(np.linalg.norm(geometry.direction, axis=1), 1.0)
+
+
+def test_distance_matrix_matches_pairwise_geometry(rng):
+    points, centers = rng.uniform(-1, 1, (7, 3)), rng.uniform(-1, 1, (5, 3))
+    point_radii, radii = rng.uniform(0, 0.1, 7), rng.uniform(0, 0.1, 5)
+    matrix = surface_distance_matrix(points, point_radii, centers, radii)
+    n, m = np.meshgrid(np.arange(7), np.arange(5), indexing="ij")
+    exact = pair_geometry(
+        points[n.ravel()], point_radii[n.ravel()], centers[m.ravel()], radii[m.ravel()]
+    )
+    np.testing.assert_allclose(matrix.ravel(), exact.distance, atol=1e-9)
 
 
 # -- AAPF ----------------------------------------------------------------------------------------
@@ -212,10 +226,8 @@ def test_adaptive_components_follow_equations_11_and_12(case, goal):
         geometry.distance, np.array([rho0]), np.array([eta]), np.array([rho_g]), n, 1.0, 1e-9
     )
     excess = 1 / rho - 1 / rho0
-    assert rep1[0, 0] == pytest.approx(
-        eta * excess * rho_g**n / (rho**2 * (1 + rho_g**n)), rel=1e-9
-    )
-    assert rep2[0, 0] == pytest.approx(
+    assert rep1[0] == pytest.approx(eta * excess * rho_g**n / (rho**2 * (1 + rho_g**n)), rel=1e-9)
+    assert rep2[0] == pytest.approx(
         n / 2 * eta * excess**2 * rho_g ** (n - 1) / (1 + rho_g**n) ** 2, rel=1e-9
     )
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from aapf_service.fields import pair_geometry
+from aapf_service.fields import surface_distance_matrix
 from aapf_service.kinematics import RobotModel
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.scene import PanelWindow
@@ -58,8 +58,10 @@ class ArmProbe:
         """Smallest surface distance between the arm's spheres and the obstacles [m]."""
         if len(obstacles) == 0:
             return math.inf
-        geometry = pair_geometry(positions, self.robot.radii, obstacles.centers, obstacles.radii)
-        return float(geometry.distance.min())
+        matrix = surface_distance_matrix(
+            positions, self.robot.radii, obstacles.centers, obstacles.radii
+        )
+        return float(matrix.min())
 
     def wall_crossings(
         self, positions: FloatArray, panel: PanelWindow

@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format experiment clean
+.PHONY: demo test lint format experiment soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -13,10 +13,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# The main job: sim robot, planner and perception over loopback Zenoh, the printer approach.
 demo: $(STAMP)
+	$(BIN)/python -m aapf_service.demo --out results/demo
+
+# The paper's experiment, offline (figures and tables in results/paper).
+experiment: $(STAMP)
 	$(BIN)/python -m aapf_service.experiments paper --out results/paper
 
-experiment: demo
+# The end-to-end tests ten times in a row (they must never flake).
+soak: $(STAMP)
+	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q tests/test_end_to_end.py || exit 1; done
 
 lint: $(STAMP)
 	$(BIN)/ruff format --check .

@@ -108,6 +108,10 @@ class Keys:
     def alive_robot(self) -> str:
         return f"{self.ns}/alive/robot"
 
+    @property
+    def sim_contacts(self) -> str:
+        return f"{self.ns}/sim/contacts"
+
     def source_of(self, key: str) -> str:
         """The ``{source}`` of an obstacle key expression."""
         if not key.startswith(self.obstacles_prefix):
@@ -265,6 +269,30 @@ class Status:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class SimContacts:
+    """``{ns}/sim/contacts`` (sim robot -> tests, demo), about 25 Hz.
+
+    Attributes:
+        stamp: Sim clock [s].
+        contacts: Current robot-scene contacts ``(link, body, distance)``, distance <= 0 [m].
+        min_distance: Closest robot-scene distance now [m] (inf beyond the query distance).
+        closest_link, closest_body: That pair ("" without one).
+        contact_steps: Physics steps with any robot-scene contact since the sim started.
+        steps: Physics steps since the sim started.
+        min_distance_ever: Smallest ``min_distance`` seen since the sim started [m].
+    """
+
+    stamp: float
+    contacts: tuple[tuple[str, str, float], ...]
+    min_distance: float
+    closest_link: str
+    closest_body: str
+    contact_steps: int
+    steps: int
+    min_distance_ever: float
+
+
 # -- encoding -------------------------------------------------------------------------------------
 def _pack(body: dict[str, Any]) -> bytes:
     data: bytes = msgpack.packb({"v": VERSION, **body}, use_bin_type=True)
@@ -357,6 +385,24 @@ def encode_status(message: Status) -> bytes:
     }
     body.update(message.extra)
     return _pack(body)
+
+
+def encode_sim_contacts(message: SimContacts) -> bytes:
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "contacts": [
+                {"link": link, "body": body, "distance": distance}
+                for link, body, distance in message.contacts
+            ],
+            "min_distance": message.min_distance,
+            "closest_link": message.closest_link,
+            "closest_body": message.closest_body,
+            "contact_steps": message.contact_steps,
+            "steps": message.steps,
+            "min_distance_ever": message.min_distance_ever,
+        }
+    )
 
 
 def encode_map(body: Mapping[str, Any]) -> bytes:
@@ -578,6 +624,33 @@ def decode_status(topic: str, payload: bytes) -> dict[str, Any]:
     if state not in STATES:
         raise r.error("state", f"expected one of {', '.join(STATES)}, got {state!r}")
     return r.body
+
+
+def decode_sim_contacts(topic: str, payload: bytes) -> SimContacts:
+    r = _Reader.decode(topic, payload)
+    raw = r.body.get("contacts")
+    if not isinstance(raw, list):
+        raise r.error("contacts", "expected a list")
+    contacts = []
+    for index, item in enumerate(raw):
+        if not isinstance(item, dict):
+            raise r.error(f"contacts[{index}]", "expected a map")
+        sub = _Reader(topic, item)
+        contacts.append((sub.string("link"), sub.string("body"), sub.number("distance")))
+    min_distance = r.body.get("min_distance")
+    ever = r.body.get("min_distance_ever")
+    if not isinstance(min_distance, float | int) or not isinstance(ever, float | int):
+        raise r.error("min_distance", "expected numbers (inf allowed)")
+    return SimContacts(
+        stamp=r.number("stamp"),
+        contacts=tuple(contacts),
+        min_distance=float(min_distance),
+        closest_link=str(r.body.get("closest_link", "")),
+        closest_body=str(r.body.get("closest_body", "")),
+        contact_steps=r.integer("contact_steps"),
+        steps=r.integer("steps"),
+        min_distance_ever=float(ever),
+    )
 
 
 def decode_map(topic: str, payload: bytes) -> dict[str, Any]:

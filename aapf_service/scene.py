@@ -146,7 +146,7 @@ def _grid(data: dict[str, Any], where: str) -> list[Obstacle]:
     exclude_z = _vector(data, "exclude_z", 2, where) if "exclude_z" in data else None
     ys = np.arange(y_range[0], y_range[1] + 1e-9, spacing)
     zs = np.arange(z_range[0], z_range[1] + 1e-9, spacing)
-    spheres = []
+    spheres: list[Obstacle] = []
     for y in ys:
         for z in zs:
             inside = (

@@ -4,10 +4,12 @@ Every entry point takes the same options (:func:`add_zenoh_arguments`): ``--zeno
 (a Zenoh JSON5 file), ``--connect ENDPOINT`` and ``--listen ENDPOINT`` (repeatable), ``--mode
 peer|client|router`` and ``--ns NAMESPACE``.
 
-Without a configuration file the session is a peer with multicast scouting **off** and only the
-explicit endpoints; the planner listens on :data:`DEFAULT_ENDPOINT` and the other processes
-connect to it, so one machine needs no router. A configuration file is taken as it is, then
-``--mode``, ``--connect`` and ``--listen`` override it.
+Without a configuration file a session has multicast scouting **off** and only explicit
+endpoints: the planner is a peer listening on :data:`DEFAULT_ENDPOINT`; every other process (sim
+robot, bridge, perception, tools) is a Zenoh *client* of it by default, so the planner's embedded
+peer routes between them and one machine needs no router. (Peers do not route between other
+peers: two peers connected only to the planner would not hear each other.) A configuration file
+is taken as it is, then ``--mode``, ``--connect`` and ``--listen`` override it.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from aapf_service.protocol import DEFAULT_NAMESPACE, Keys
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the planner listens, and where the other processes connect, by default."""
+CLIENT_CONNECT_TIMEOUT = 30.0
+"""How long a client waits for the planner when it starts [s]."""
 
 Mode = Literal["peer", "client", "router"]
 
@@ -62,12 +66,23 @@ class ZenohOptions:
         return Keys(self.ns)
 
     def with_defaults(
-        self, connect: Sequence[str] = (), listen: Sequence[str] = ()
+        self,
+        connect: Sequence[str] = (),
+        listen: Sequence[str] = (),
+        mode: Mode | None = None,
     ) -> ZenohOptions:
-        """These options, with endpoints filled in where none were given and no file is used."""
-        if self.config_path or self.connect or self.listen:
+        """These options, completed where the user gave nothing and no configuration file.
+
+        Endpoints are filled in when none were given; the mode when none was given.
+        """
+        if self.config_path:
             return self
-        return replace(self, connect=tuple(connect), listen=tuple(listen))
+        options = self
+        if not self.connect and not self.listen:
+            options = replace(options, connect=tuple(connect), listen=tuple(listen))
+        if options.mode is None and mode is not None:
+            options = replace(options, mode=mode)
+        return options
 
     def zenoh_config(self) -> zenoh.Config:
         """The Zenoh configuration these options describe."""
@@ -85,6 +100,13 @@ class ZenohOptions:
             config.insert_json5("connect/endpoints", "[]")
         if self.mode is not None:
             config.insert_json5("mode", json.dumps(self.mode))
+        if not self.config_path:
+            # A client waits up to CLIENT_CONNECT_TIMEOUT for the planner at start-up (it may
+            # be started a moment later) instead of failing at once; peers retry forever.
+            timeout_ms = int(1000 * CLIENT_CONNECT_TIMEOUT)
+            config.insert_json5(
+                "connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": timeout_ms})
+            )
         if self.connect:
             config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.listen:
@@ -94,6 +116,11 @@ class ZenohOptions:
     def open(self) -> zenoh.Session:
         """Open a Zenoh session."""
         return zenoh.open(self.zenoh_config())
+
+
+def client_options(options: ZenohOptions) -> ZenohOptions:
+    """Defaults of every process but the planner: a client of the planner's endpoint."""
+    return options.with_defaults(connect=[DEFAULT_ENDPOINT], mode="client")
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:

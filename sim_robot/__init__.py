@@ -1,4 +1,6 @@
-"""The PyBullet robot that will stand in for the UR5 bridge on the same topics.
+"""The PyBullet UR5: a separate process that speaks exactly the robot side of the wire contract.
 
-Not implemented yet: it is the subject of a later issue.
+``python -m sim_robot`` (or ``aapf-sim``): the planner cannot tell it from the real bridge. It
+also publishes robot-scene contacts on ``{ns}/sim/contacts`` so that tests can prove a motion was
+collision-free.
 """

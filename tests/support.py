@@ -39,8 +39,8 @@ def endpoint(port: int) -> str:
 
 
 def open_session(port: int, ns: str = "ur5") -> zenoh.Session:
-    """A loopback peer (multicast scouting off) connected to ``port``."""
-    return ZenohOptions(connect=(endpoint(port),), ns=ns).open()
+    """A loopback client of the planner at ``port`` (multicast scouting off), as the tools are."""
+    return ZenohOptions(connect=(endpoint(port),), mode="client", ns=ns).open()
 
 
 @contextlib.contextmanager

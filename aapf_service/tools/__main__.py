@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from aapf_service.client import PlannerClient, status_line
 from aapf_service.protocol import GoalRequest
 from aapf_service.session import (
-    DEFAULT_ENDPOINT,
     ZenohOptions,
     add_zenoh_arguments,
+    client_options,
     zenoh_options_from_args,
 )
 
@@ -43,7 +43,7 @@ class GoalConfig:
 
 def send_goal(config: GoalConfig) -> int:
     """Send a goal; with ``wait``, show a live status line until it ends."""
-    with config.zenoh.with_defaults(connect=[DEFAULT_ENDPOINT]).open() as session:
+    with client_options(config.zenoh).open() as session:
         client = PlannerClient(session, config.zenoh.keys)
         time.sleep(0.3)  # let the session meet the planner before publishing
         client.send_goal(config.goal)
@@ -77,7 +77,7 @@ def send_goal(config: GoalConfig) -> int:
 
 def cancel(zenoh: ZenohOptions, goal_id: str) -> int:
     """Cancel a goal (``*``: whatever goal is active)."""
-    with zenoh.with_defaults(connect=[DEFAULT_ENDPOINT]).open() as session:
+    with client_options(zenoh).open() as session:
         client = PlannerClient(session, zenoh.keys)
         time.sleep(0.3)
         client.cancel(goal_id)
@@ -87,7 +87,7 @@ def cancel(zenoh: ZenohOptions, goal_id: str) -> int:
 
 def watch(zenoh: ZenohOptions, once: bool, show_config: bool) -> int:
     """Show the planner's status on one live line (or once), or its parameters."""
-    with zenoh.with_defaults(connect=[DEFAULT_ENDPOINT]).open() as session:
+    with client_options(zenoh).open() as session:
         client = PlannerClient(session, zenoh.keys)
         if show_config:
             parameters = client.config(timeout=5.0)

@@ -1,0 +1,297 @@
+"""The main job, end to end: sim robot, planner and perception as processes over Zenoh.
+
+``python -m aapf_service.demo`` (``make demo``) starts the three processes on an embedded
+loopback Zenoh (multicast scouting off, a free port), sends the paper's printer goal, shows the
+progress on one live line, stops everything when the goal is reached (or a timeout passes),
+prints a summary and writes plots of the run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from aapf_service.client import PlannerClient, status_line
+from aapf_service.kinematics import RobotModel
+from aapf_service.orientation import quaternion_from_rotation, rotation_from_quaternion
+from aapf_service.protocol import (
+    GoalRequest,
+    Keys,
+    ProtocolError,
+    decode_joint_state,
+    decode_sim_contacts,
+)
+from aapf_service.scene import load_scene
+from aapf_service.session import ZenohOptions
+from aapf_service.smoothing import MotionLimits
+
+STOP_TIMEOUT = 10.0
+"""How long a process gets to exit after SIGINT before it is killed [s]."""
+
+
+def free_port() -> int:
+    """A free TCP port on the loopback interface."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def process(args: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """Run ``python args...`` with its output in ``log``; always stopped on leaving."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("wb") as out:
+        child = subprocess.Popen(
+            [sys.executable, *args], stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+        try:
+            yield child
+        finally:
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGINT)
+                try:
+                    child.wait(timeout=STOP_TIMEOUT)
+                except subprocess.TimeoutExpired:
+                    os.killpg(child.pid, signal.SIGKILL)
+                    child.wait(timeout=STOP_TIMEOUT)
+
+
+@dataclass
+class Recording:
+    """What the demo saw, per message."""
+
+    status: list[dict[str, object]] = field(default_factory=list)
+    joint_time: list[float] = field(default_factory=list)
+    joint_position: list[list[float]] = field(default_factory=list)
+    joint_velocity: list[list[float]] = field(default_factory=list)
+    contact_steps: int = 0
+    min_distance_ever: float = math.inf
+    contact_examples: list[tuple[str, str, float]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo.
+
+    Attributes:
+        out: Directory for logs, plots and the summary.
+        scene: Scene name or file.
+        timeout: Longest wait for the goal [s].
+        settle: Converged for this long ends the run [s].
+        startup_timeout: Longest wait for the processes to be up [s].
+    """
+
+    out: Path
+    scene: str = "printer"
+    timeout: float = 60.0
+    settle: float = 1.0
+    startup_timeout: float = 60.0
+
+
+def goal_of(scene_name: str, robot: RobotModel) -> GoalRequest:
+    """The scene's goal as a goal message (orientation: the scene's or the start's)."""
+    scene = load_scene(scene_name).scene
+    if scene.goal_quaternion is not None:
+        rotation = rotation_from_quaternion(scene.goal_quaternion)
+    else:
+        rotation = robot.configuration(scene.start, jacobians=False).grasp_rotation
+    x, y, z, w = (float(v) for v in quaternion_from_rotation(rotation))
+    return GoalRequest(scene.name, scene.goal_position, quaternion=(x, y, z, w))
+
+
+def record(
+    session: zenoh.Session, keys: Keys, recording: Recording
+) -> list[zenoh.Subscriber[None]]:
+    """Subscribe the recording to joint states and sim contacts (callbacks only append)."""
+
+    def on_state(sample: zenoh.Sample) -> None:
+        try:
+            state = decode_joint_state(str(sample.key_expr), sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        recording.joint_time.append(time.monotonic())
+        recording.joint_position.append(list(state.position))
+        recording.joint_velocity.append(list(state.velocity))
+
+    def on_contacts(sample: zenoh.Sample) -> None:
+        try:
+            report = decode_sim_contacts(str(sample.key_expr), sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        recording.contact_steps = max(recording.contact_steps, report.contact_steps)
+        recording.min_distance_ever = min(recording.min_distance_ever, report.min_distance_ever)
+        if report.contacts and len(recording.contact_examples) < 10:
+            recording.contact_examples.extend(report.contacts[:2])
+
+    return [
+        session.declare_subscriber(keys.joint_states, on_state),
+        session.declare_subscriber(keys.sim_contacts, on_contacts),
+    ]
+
+
+def summarize(recording: Recording, reached_at: float | None, started: float) -> dict[str, object]:
+    """The run in numbers."""
+    last = recording.status[-1] if recording.status else {}
+    velocities = np.abs(np.array(recording.joint_velocity)) if recording.joint_velocity else None
+    limit = np.array(MotionLimits().max_velocity)
+    return {
+        "reached": reached_at is not None,
+        "time_to_goal": None if reached_at is None else round(reached_at - started, 3),
+        "final_state": last.get("state"),
+        "final_position_error": last.get("position_error"),
+        "final_orientation_error": last.get("orientation_error"),
+        "min_clearance_planner": min(
+            (float(s["min_clearance"]) for s in recording.status if "min_clearance" in s),  # type: ignore[arg-type]
+            default=math.inf,
+        ),
+        "min_distance_sim": recording.min_distance_ever,
+        "contact_steps": recording.contact_steps,
+        "contacts": recording.contact_examples,
+        "max_joint_velocity": None
+        if velocities is None
+        else velocities.max(axis=0).round(4).tolist(),
+        "joint_velocity_limit": limit.tolist(),
+        "overruns": last.get("overruns"),
+        "rejected": last.get("rejected"),
+    }
+
+
+def write_plots(recording: Recording, started: float, out: Path) -> list[Path]:
+    """Distance, orientation error, forces and joint angles against time (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aapf_service import JOINT_NAMES
+
+    times = np.array([float(s["stamp"]) for s in recording.status])  # type: ignore[arg-type]
+    if times.size == 0:
+        return []
+    times = times - times[0]
+
+    def column(name: str) -> np.ndarray:
+        return np.array([float(s.get(name, math.nan)) for s in recording.status])  # type: ignore[arg-type]
+
+    written = []
+    figure, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    axes[0].plot(times, column("position_error"))
+    axes[0].axhline(0.01, color="grey", linestyle=":", label="tolerance")
+    axes[0].set_ylabel("grasp point to goal [m]")
+    axes[0].set_yscale("log")
+    axes[0].legend()
+    axes[1].plot(times, column("orientation_error"))
+    axes[1].axhline(0.05, color="grey", linestyle=":", label="tolerance")
+    axes[1].set_ylabel("orientation error [rad]")
+    axes[1].set_yscale("log")
+    axes[2].plot(times, column("attractive_force"), label="attractive")
+    axes[2].plot(times, column("repulsive_force"), label="repulsive")
+    axes[2].set_ylabel("force [N]")
+    axes[2].set_xlabel("time [s]")
+    axes[2].legend()
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    figure.suptitle("Printer approach, end to end (planner status)")
+    figure.tight_layout()
+    path = out / "errors_and_forces.png"
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    written.append(path)
+    if recording.joint_position:
+        joint_times = np.array(recording.joint_time) - started
+        positions = np.array(recording.joint_position)
+        figure, axes = plt.subplots(figsize=(9, 5))
+        for index, name in enumerate(JOINT_NAMES):
+            axes.plot(joint_times, positions[:, index], label=name)
+        axes.set_xlabel("time [s]")
+        axes.set_ylabel("measured joint angle [rad]")
+        axes.grid(True, alpha=0.3)
+        axes.legend(fontsize=8)
+        figure.tight_layout()
+        path = out / "joint_angles.png"
+        figure.savefig(path, dpi=110)
+        plt.close(figure)
+        written.append(path)
+    return written
+
+
+def main(config: DemoConfig) -> int:
+    """Run the demo; exit status 0 when the goal was reached without any contact."""
+    out = config.out
+    out.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    options = ZenohOptions(connect=(endpoint,), mode="client")
+    keys = options.keys
+    robot = RobotModel()
+    goal = goal_of(config.scene, robot)
+    print(f"starting planner, sim robot and perception on {endpoint} ...", flush=True)
+    recording = Recording()
+    started = time.monotonic()
+    reached_at: float | None = None
+    with (
+        process(["-m", "aapf_service", "--listen", endpoint], out / "planner.log"),
+        process(
+            ["-m", "sim_robot", "--scene", config.scene, "--connect", endpoint], out / "sim.log"
+        ),
+        process(
+            ["-m", "sim_robot.perception", "--scene", config.scene, "--connect", endpoint],
+            out / "perception.log",
+        ),
+        options.open() as session,
+    ):
+        client = PlannerClient(session, keys)
+        subscribers = record(session, keys, recording)
+        ready = client.wait_for(
+            lambda s: s["state"] == "idle" and int(s.get("obstacles", 0)) > 0,
+            config.startup_timeout,
+        )
+        if ready is None:
+            print(f"the processes did not come up: {client.last_status}; logs in {out}")
+            return 2
+        print(f"up: {ready['obstacles']} obstacle spheres; sending goal {goal.id}", flush=True)
+        started = time.monotonic()
+        client.send_goal(goal)
+        deadline = started + config.timeout
+        while time.monotonic() < deadline:
+            status = client.poll_status()
+            if status is None:
+                time.sleep(0.01)
+                continue
+            recording.status.append(status)
+            line = f"{time.monotonic() - started:6.2f} s  " + status_line(status)
+            print("\r" + line[:170].ljust(170), end="", flush=True)
+            if status["state"] == "converged" and status.get("goal_id") == goal.id:
+                reached_at = reached_at or time.monotonic()
+                if time.monotonic() - reached_at >= config.settle:
+                    break
+            else:
+                if status["state"] in ("stalled", "fault"):
+                    break
+                reached_at = None
+        print()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    summary = summarize(recording, reached_at, started)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    (out / "status.json").write_text(json.dumps(recording.status, default=str) + "\n")
+    plots = write_plots(recording, started, out)
+    print("summary:")
+    for key, value in summary.items():
+        print(f"  {key}: {value}")
+    print("wrote " + ", ".join(str(p) for p in [out / "summary.json", *plots]))
+    success = bool(summary["reached"]) and summary["contact_steps"] == 0
+    return 0 if success else 1

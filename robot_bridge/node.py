@@ -1,0 +1,150 @@
+"""The robot side of the wire contract, shared by the simulated and the real robot.
+
+At the robot rate the node publishes ``{ns}/joint_states``, takes the newest
+``{ns}/joint_command`` (a ``RingChannel(1)``: only the latest matters), and applies it if it is
+fresh. A command older than ``command_timeout`` (from its arrival) is not applied: the node
+brings the arm to a smooth stop on its own, jerk-limited from the last commanded state, and
+holds. It declares ``{ns}/alive/robot``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from aapf_service.errors import ConfigError
+from aapf_service.protocol import (
+    JointState,
+    Keys,
+    ProtocolError,
+    decode_joint_command,
+    encode_joint_state,
+)
+from aapf_service.rate import Rate
+from aapf_service.smoothing import MotionLimits, MotionSmoother
+from robot_bridge.backend import RobotBackend
+
+log = logging.getLogger("robot_bridge")
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """The robot node.
+
+    Attributes:
+        rate: Joint state and control rate [Hz] (125: CB3, 500: e-series).
+        command_timeout: A command older than this (since it arrived) is not applied [s].
+        stop_limits: Limits of the node's own smooth stop.
+    """
+
+    rate: float = 125.0
+    command_timeout: float = 0.1
+    stop_limits: MotionLimits = field(default_factory=MotionLimits)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
+            raise ConfigError("robot.rate", self.rate, "a rate in [1, 1000] Hz")
+        if not (math.isfinite(self.command_timeout) and self.command_timeout > 0.0):
+            raise ConfigError("robot.command_timeout", self.command_timeout, "> 0 s")
+
+
+class RobotNode:
+    """Runs a :class:`RobotBackend` on the wire contract."""
+
+    def __init__(
+        self,
+        backend: RobotBackend,
+        session: zenoh.Session,
+        keys: Keys,
+        params: NodeParams,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.backend = backend
+        self.keys = keys
+        self.params = params
+        self._clock = clock
+        self._commands = session.declare_subscriber(
+            keys.joint_command, zenoh.handlers.RingChannel(1)
+        )
+        self._states = session.declare_publisher(keys.joint_states, express=True)
+        self._token = session.liveliness().declare_token(keys.alive_robot)
+        self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
+        self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._stopping = False
+        self.rejected = 0
+        self.seq = 0
+        self._start: float | None = None
+        self._robot_time = 0.0
+
+    def _take_command(self, now: float) -> None:
+        sample = self._commands.try_recv()
+        if sample is None:
+            return
+        try:
+            command = decode_joint_command(str(sample.key_expr), sample.payload.to_bytes())
+        except ProtocolError as error:
+            self.rejected += 1
+            log.warning("rejected: %s", error)
+            return
+        self._last_command = (now, np.array(command.position), np.array(command.velocity))
+
+    def cycle(self) -> None:
+        """One control cycle: publish the state, apply or stop, let one period pass."""
+        now = self._clock()
+        position, velocity = self.backend.read()
+        self.seq += 1
+        self._states.put(
+            encode_joint_state(JointState(now, self.seq, tuple(position), tuple(velocity)))
+        )
+        self._take_command(now)
+        fresh = (
+            self._last_command is not None
+            and now - self._last_command[0] <= self.params.command_timeout
+        )
+        if fresh:
+            assert self._last_command is not None
+            _, target, target_velocity = self._last_command
+            self.backend.command(target, target_velocity)
+            self._stopping = False
+        else:
+            if not self._stopping:
+                # Stop from where the arm was last told to be, not from a jump.
+                start, start_velocity = (
+                    (self._last_command[1], self._last_command[2])
+                    if self._last_command is not None
+                    else (position, np.zeros_like(position))
+                )
+                self._stopper.reset(start, start_velocity)
+                self._stopping = True
+                if self._last_command is not None:
+                    log.warning("no fresh joint command: stopping smoothly and holding")
+            state = self._stopper.stop()
+            self.backend.command(state.position, state.velocity)
+        # Robot time keeps up with wall-clock time: after a late cycle a simulator steps the
+        # time that really passed (bounded), so the commands, which come in real time, are
+        # not followed by an arm running slow motion.
+        period = 1.0 / self.params.rate
+        if self._start is None:
+            self._start = now
+        behind = (now - self._start + period) - self._robot_time
+        duration = min(max(behind, 0.0), 5.0 * period)
+        self._robot_time += duration
+        self.backend.advance(duration)
+
+    def run(self, stop: threading.Event) -> None:
+        """Cycle at the robot rate until ``stop`` is set; then bring the arm to rest."""
+        rate = Rate(1.0 / self.params.rate, self._clock)
+        log.info("robot node running at %.0f Hz on namespace %s", self.params.rate, self.keys.ns)
+        while not stop.is_set():
+            self.cycle()
+            rate.sleep()
+        self._token.undeclare()

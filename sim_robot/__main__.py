@@ -1,0 +1,135 @@
+"""``python -m sim_robot`` / ``aapf-sim``: the simulated UR5 on the wire contract."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from aapf_service.errors import AapfError
+from aapf_service.kinematics import RobotModel
+from aapf_service.protocol import SimContacts, encode_sim_contacts
+from aapf_service.rate import Rate
+from aapf_service.scene import SceneFile, load_scene
+from aapf_service.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    client_options,
+    zenoh_options_from_args,
+)
+from robot_bridge.node import NodeParams, RobotNode
+from sim_robot.pybullet_backend import PyBulletUR5, SimParams
+
+log = logging.getLogger("sim_robot")
+CONTACT_RATE = 25.0
+"""Contact reports per second [Hz]."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything the sim process runs with.
+
+    Attributes:
+        zenoh: Network options.
+        node: Robot rate and command timeout.
+        sim: Physics.
+        scene: Scene name or file whose bodies are loaded ("" for none).
+        start: Start joint positions [rad] (empty: the scene's, else upright).
+    """
+
+    zenoh: ZenohOptions
+    node: NodeParams
+    sim: SimParams
+    scene: str
+    start: tuple[float, ...]
+
+
+UPRIGHT = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
+
+
+def main(config: SimConfig) -> int:
+    """Run the simulated robot until SIGINT or SIGTERM."""
+    scene: SceneFile | None = load_scene(config.scene) if config.scene else None
+    start = config.start or (scene.scene.start if scene is not None else UPRIGHT)
+    backend = PyBulletUR5(config.sim, np.array(start), scene.bodies if scene is not None else ())
+    model = RobotModel()
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    session = client_options(config.zenoh).open()
+    keys = config.zenoh.keys
+    try:
+        node = RobotNode(
+            backend, session, keys, config.node, model.lower_limits, model.upper_limits
+        )
+        contacts_publisher = session.declare_publisher(keys.sim_contacts)
+        rate = Rate(1.0 / config.node.rate)
+        every = max(1, round(config.node.rate / CONTACT_RATE))
+        ever = math.inf
+        cycles = 0
+        log.info(
+            "sim robot: scene %s, %d bodies, %.0f Hz",
+            config.scene or "none",
+            len(backend.bodies),
+            config.node.rate,
+        )
+        while not stop.is_set():
+            node.cycle()
+            cycles += 1
+            if cycles % every == 0:
+                closest = backend.closest()
+                distance = closest.distance if closest is not None else math.inf
+                ever = min(ever, distance)
+                report = SimContacts(
+                    stamp=rate.tick_started(),
+                    contacts=tuple((c.link, c.body, c.distance) for c in backend.contacts()),
+                    min_distance=distance,
+                    closest_link=closest.link if closest else "",
+                    closest_body=closest.body if closest else "",
+                    contact_steps=backend.contact_steps,
+                    steps=backend.steps,
+                    min_distance_ever=ever,
+                )
+                contacts_publisher.put(encode_sim_contacts(report))
+            rate.sleep()
+    finally:
+        session.close()
+        backend.close()
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="aapf-sim", description="the simulated UR5 (PyBullet)")
+    parser.add_argument("--scene", default="", help="scene name (e.g. printer) or file")
+    parser.add_argument("--start", type=float, nargs=6, metavar="Q", help="start joints [rad]")
+    parser.add_argument("--rate", type=float, default=125.0, help="robot rate [Hz]: 125 or 500")
+    parser.add_argument("--command-timeout", type=float, default=0.1, help="[s]")
+    parser.add_argument("--time-step", type=float, default=0.001, help="physics step [s]")
+    parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    try:
+        config = SimConfig(
+            zenoh=zenoh_options_from_args(args),
+            node=NodeParams(rate=args.rate, command_timeout=args.command_timeout),
+            sim=SimParams(time_step=args.time_step, gui=args.gui),
+            scene=args.scene,
+            start=tuple(args.start) if args.start else (),
+        )
+    except AapfError as error:
+        parser.error(str(error))
+    return main(config)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

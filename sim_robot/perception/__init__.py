@@ -1,0 +1,121 @@
+"""A perception stand-in: publishes a scene's spheres on ``{ns}/obstacles/{source}``.
+
+Like a real perception process it publishes at a steady rate with a ttl, so the planner sees the
+set expire if the process dies. It can also move one sphere back and forth along a segment, for
+dynamic-obstacle tests.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from aapf_service.errors import ConfigError
+from aapf_service.obstacles import Obstacle
+from aapf_service.protocol import Keys, ObstacleSet, Sphere, encode_obstacles
+from aapf_service.rate import Rate
+
+
+@dataclass(frozen=True)
+class MovingSphere:
+    """A sphere going back and forth between two points (cosine profile).
+
+    Attributes:
+        id: Its id.
+        start: One end [m]; the sphere is there at ``t = delay``.
+        end: The other end [m].
+        period: Time for a full back-and-forth [s].
+        radius: [m].
+        influence: rho0 [m].
+        gain: eta [N m^3], or ``None`` for the planner's default.
+        delay: Time before it starts moving [s] (it waits at ``start``).
+    """
+
+    id: str
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    period: float
+    radius: float
+    influence: float
+    gain: float | None = None
+    delay: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period) and self.period > 0.0):
+            raise ConfigError("moving.period", self.period, "> 0 s")
+
+    def center_at(self, elapsed: float) -> tuple[float, float, float]:
+        """Centre [m] ``elapsed`` seconds after the stand-in started."""
+        t = max(0.0, elapsed - self.delay)
+        phase = 0.5 - 0.5 * math.cos(2.0 * math.pi * t / self.period)
+        a, b = np.array(self.start), np.array(self.end)
+        x, y, z = (float(v) for v in a + phase * (b - a))
+        return (x, y, z)
+
+
+@dataclass(frozen=True)
+class PerceptionParams:
+    """What the stand-in publishes.
+
+    Attributes:
+        source: The ``{source}`` of the topic.
+        rate: Messages per second [Hz].
+        ttl: Time to live of each message [s].
+    """
+
+    source: str = "perception"
+    rate: float = 20.0
+    ttl: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate) and 0.5 <= self.rate <= 200.0):
+            raise ConfigError("perception.rate", self.rate, "a rate in [0.5, 200] Hz")
+        if not (math.isfinite(self.ttl) and self.ttl > 1.0 / self.rate):
+            raise ConfigError("perception.ttl", self.ttl, "longer than one period")
+
+
+def as_spheres(obstacles: tuple[Obstacle, ...]) -> tuple[Sphere, ...]:
+    """Scene obstacles as wire spheres."""
+    return tuple(
+        Sphere(o.id, o.center, o.radius, o.influence, o.gain, o.adaptive) for o in obstacles
+    )
+
+
+class PerceptionStandIn:
+    """Publishes a fixed set of spheres, plus optionally a moving one, at a steady rate."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        params: PerceptionParams,
+        spheres: tuple[Sphere, ...],
+        moving: MovingSphere | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.params = params
+        self.spheres = spheres
+        self.moving = moving
+        self._clock = clock
+        self._publisher = session.declare_publisher(keys.obstacles(params.source))
+        self._start = clock()
+
+    def message(self, now: float) -> ObstacleSet:
+        spheres = self.spheres
+        if self.moving is not None:
+            m = self.moving
+            center = m.center_at(now - self._start)
+            spheres = (*spheres, Sphere(m.id, center, m.radius, m.influence, m.gain))
+        return ObstacleSet(stamp=now, ttl=self.params.ttl, spheres=spheres)
+
+    def run(self, stop: threading.Event) -> None:
+        rate = Rate(1.0 / self.params.rate, self._clock)
+        while not stop.is_set():
+            self._publisher.put(encode_obstacles(self.message(self._clock())))
+            rate.sleep()

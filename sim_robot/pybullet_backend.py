@@ -1,0 +1,257 @@
+"""The UR5 in PyBullet, as a :class:`robot_bridge.backend.RobotBackend`.
+
+It loads example-robot-data's ``ur5_robot.urdf`` (its ``package://`` mesh paths resolved), adds a
+simple gripper body from the flange to the grasp point (a cylinder along tool0's z axis, so the
+tool itself can collide), fixes the base at the origin, and loads a scene's bodies as static
+collision boxes and spheres. The joints track commanded positions and velocities with position
+motors limited to the URDF's efforts. Contacts and closest distances between the robot and the
+scene come from PyBullet's collision queries.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pybullet
+
+from aapf_service import JOINT_NAMES
+from aapf_service.errors import ConfigError
+from aapf_service.kinematics import default_urdf_path, example_robot_data_dir
+from aapf_service.scene import Body
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """The simulation.
+
+    Attributes:
+        time_step: Physics step [s].
+        gui: Open PyBullet's window (needs a screen) instead of running headless (DIRECT).
+        gripper_length: Gripper body from the flange to the grasp point [m].
+        gripper_radius: Its radius [m].
+        position_gain: ``k`` of the joint drives' position correction [1/s].
+        contact_query_distance: Closest points are searched up to this distance [m].
+    """
+
+    time_step: float = 0.001
+    gui: bool = False
+    gripper_length: float = 0.15
+    gripper_radius: float = 0.025
+    position_gain: float = 20.0
+    contact_query_distance: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.time_step) and 1e-4 <= self.time_step <= 0.01):
+            raise ConfigError("sim.time_step", self.time_step, "a step in [0.0001, 0.01] s")
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A contact or the closest approach between a robot link and a scene body.
+
+    Attributes:
+        link: Robot link name.
+        body: Scene body name.
+        distance: Signed distance [m]; <= 0 is a contact (penetration depth).
+    """
+
+    link: str
+    body: str
+    distance: float
+
+
+GRIPPER_LINK = "gripper"
+
+
+def _prepared_urdf(params: SimParams, directory: Path) -> Path:
+    """The UR5 URDF with absolute mesh paths and a gripper link, written to ``directory``."""
+    text = default_urdf_path().read_text()
+    share = example_robot_data_dir().parent.parent
+    text = text.replace("package://", f"{share}/")
+    half = params.gripper_length / 2.0
+    cylinder = f'<cylinder radius="{params.gripper_radius}" length="{params.gripper_length}"/>'
+    gripper = f"""
+  <link name="{GRIPPER_LINK}">
+    <visual>
+      <origin xyz="0 0 {half}" rpy="0 0 0"/>
+      <geometry>{cylinder}</geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0 {half}" rpy="0 0 0"/>
+      <geometry>{cylinder}</geometry>
+    </collision>
+    <inertial>
+      <mass value="0.3"/>
+      <origin xyz="0 0 {half}" rpy="0 0 0"/>
+      <inertia ixx="0.0006" ixy="0" ixz="0" iyy="0.0006" iyz="0" izz="0.0001"/>
+    </inertial>
+  </link>
+  <joint name="tool0-{GRIPPER_LINK}_fixed_joint" type="fixed">
+    <parent link="tool0"/>
+    <child link="{GRIPPER_LINK}"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/>
+  </joint>
+</robot>"""
+    text = text.replace("</robot>", gripper, 1)
+    path = directory / "ur5_with_gripper.urdf"
+    path.write_text(text)
+    return path
+
+
+class PyBulletUR5:
+    """A simulated UR5 with a gripper in a static scene."""
+
+    def __init__(self, params: SimParams, start: FloatArray, bodies: tuple[Body, ...] = ()) -> None:
+        self.params = params
+        self._client = pybullet.connect(pybullet.GUI if params.gui else pybullet.DIRECT)
+        self._p = pybullet
+        cid = self._client
+        pybullet.setTimeStep(params.time_step, physicsClientId=cid)
+        pybullet.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
+        with tempfile.TemporaryDirectory() as directory:
+            urdf = _prepared_urdf(params, Path(directory))
+            self.robot = pybullet.loadURDF(
+                str(urdf),
+                useFixedBase=True,
+                flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=cid,
+            )
+        names = {}
+        self.link_names = {-1: "base_link"}
+        for index in range(pybullet.getNumJoints(self.robot, physicsClientId=cid)):
+            info = pybullet.getJointInfo(self.robot, index, physicsClientId=cid)
+            names[info[1].decode()] = index
+            self.link_names[index] = info[12].decode()
+        missing = [n for n in JOINT_NAMES if n not in names]
+        if missing:
+            raise ConfigError("sim urdf", missing, "the six UR5 joints")
+        self.joints = [names[n] for n in JOINT_NAMES]
+        self.efforts = [
+            pybullet.getJointInfo(self.robot, j, physicsClientId=cid)[10] for j in self.joints
+        ]
+        for joint, q in zip(self.joints, start, strict=True):
+            pybullet.resetJointState(self.robot, joint, float(q), 0.0, physicsClientId=cid)
+        self.bodies: dict[int, str] = {}
+        for body in bodies:
+            self.add_body(body)
+        self._target = np.array(start, dtype=np.float64)
+        self._target_velocity = np.zeros(6)
+        self.command(self._target, self._target_velocity)
+        self.contact_steps = 0
+        self.steps = 0
+        self._owed = 0.0
+        self.last_contacts: list[Contact] = []
+
+    def add_body(self, body: Body) -> int:
+        """Add a static collision body; returns its PyBullet id."""
+        cid = self._client
+        if body.shape == "box":
+            shape = pybullet.createCollisionShape(
+                pybullet.GEOM_BOX, halfExtents=list(body.half_extents), physicsClientId=cid
+            )
+            visual = pybullet.createVisualShape(
+                pybullet.GEOM_BOX,
+                halfExtents=list(body.half_extents),
+                rgbaColor=[0.6, 0.6, 0.7, 0.8],
+                physicsClientId=cid,
+            )
+        else:
+            shape = pybullet.createCollisionShape(
+                pybullet.GEOM_SPHERE, radius=body.radius, physicsClientId=cid
+            )
+            visual = pybullet.createVisualShape(
+                pybullet.GEOM_SPHERE,
+                radius=body.radius,
+                rgbaColor=[0.8, 0.3, 0.3, 0.8],
+                physicsClientId=cid,
+            )
+        body_id = pybullet.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=shape,
+            baseVisualShapeIndex=visual,
+            basePosition=list(body.center),
+            physicsClientId=cid,
+        )
+        self.bodies[body_id] = body.name
+        return int(body_id)
+
+    def move_body(self, body_id: int, center: FloatArray) -> None:
+        """Move a scene body (dynamic obstacles of the tests)."""
+        pybullet.resetBasePositionAndOrientation(
+            body_id, [float(c) for c in center], [0, 0, 0, 1], physicsClientId=self._client
+        )
+
+    # -- RobotBackend -----------------------------------------------------------------------------
+    def read(self) -> tuple[FloatArray, FloatArray]:
+        states = pybullet.getJointStates(self.robot, self.joints, physicsClientId=self._client)
+        return (
+            np.array([s[0] for s in states], dtype=np.float64),
+            np.array([s[1] for s in states], dtype=np.float64),
+        )
+
+    def command(self, position: FloatArray, velocity: FloatArray) -> None:
+        self._target = np.asarray(position, dtype=np.float64)
+        self._target_velocity = np.asarray(velocity, dtype=np.float64)
+
+    def _drive(self) -> None:
+        """Joint velocity motors: the commanded velocity plus a correction of the position
+        error, ``v = v_cmd + k (q_cmd - q)``, with the URDF's effort limits (each physics step)."""
+        position, _ = self.read()
+        velocity = self._target_velocity + self.params.position_gain * (self._target - position)
+        pybullet.setJointMotorControlArray(
+            self.robot,
+            self.joints,
+            pybullet.VELOCITY_CONTROL,
+            targetVelocities=[float(v) for v in velocity],
+            forces=self.efforts,
+            physicsClientId=self._client,
+        )
+
+    def advance(self, duration: float) -> None:
+        self._owed += duration
+        steps = int(self._owed / self.params.time_step + 1e-9)
+        self._owed -= steps * self.params.time_step
+        for _ in range(steps):
+            self._drive()
+            pybullet.stepSimulation(physicsClientId=self._client)
+            self.steps += 1
+            if self.bodies and pybullet.getContactPoints(
+                bodyA=self.robot, physicsClientId=self._client
+            ):
+                self.contact_steps += 1
+
+    def close(self) -> None:
+        if pybullet.isConnected(self._client):
+            pybullet.disconnect(self._client)
+
+    # -- collision queries ------------------------------------------------------------------------
+    def contacts(self) -> list[Contact]:
+        """Current contacts between the robot and the scene."""
+        found = []
+        for point in pybullet.getContactPoints(bodyA=self.robot, physicsClientId=self._client):
+            body = self.bodies.get(point[2])
+            if body is not None:
+                found.append(Contact(self.link_names.get(point[3], "?"), body, float(point[8])))
+        return found
+
+    def closest(self) -> Contact | None:
+        """The closest robot link-scene body pair within the query distance, or ``None``."""
+        best: Contact | None = None
+        for body_id, name in self.bodies.items():
+            for point in pybullet.getClosestPoints(
+                self.robot,
+                body_id,
+                self.params.contact_query_distance,
+                physicsClientId=self._client,
+            ):
+                distance = float(point[8])
+                if best is None or distance < best.distance:
+                    best = Contact(self.link_names.get(point[3], "?"), name, distance)
+        return best

@@ -303,6 +303,10 @@ class PlanStep:
     converged: bool
 
 
+EVASION_RATIO = 2.0
+"""Repulsion this many times stronger (in joint speed) than attraction is evaded unslowed."""
+
+
 def _approach_cap(error: float, deceleration: float, gain: float, floor: float) -> float:
     """Speed that closes ``error`` braking at ``deceleration``, at most ``gain * error``."""
     return min(math.sqrt(2.0 * deceleration * error), gain * error) + floor
@@ -508,51 +512,72 @@ class FieldPlanner:
         return self.evaluate(self.robot.configuration(q, jacobians=False)).potential
 
     # -- motion -------------------------------------------------------------------------------
-    def _limit(
-        self, velocity: FloatArray, config: Configuration, evaluation: FieldEvaluation
-    ) -> FloatArray:
-        """Scale ``velocity`` down (direction kept) to the joint speed cap and the approach caps."""
-        s = self.step_params
-        scale = 1.0
+    def _joint_cap(self, velocity: FloatArray) -> FloatArray:
+        """``velocity`` scaled down as a whole (direction kept) to the joint speed cap."""
         peak = float(np.max(np.abs(velocity)))
-        if peak > s.max_joint_velocity:
-            scale = s.max_joint_velocity / peak
+        cap = self.step_params.max_joint_velocity
+        return velocity * (cap / peak) if peak > cap else velocity
+
+    def _approach_scale(
+        self, velocity: FloatArray, config: Configuration, evaluation: FieldEvaluation
+    ) -> float:
+        """Largest factor <= 1 keeping the grasp frame's speed under ``velocity`` within the
+        approach caps (see :class:`StepParams`)."""
+        s = self.step_params
         jacobian = config.grasp_jacobian
         goal = self.goal
-        if jacobian is not None and goal is not None:
-            twist = jacobian @ (scale * velocity)
-            # Position and orientation errors are combined with a length of L metres per radian,
-            # so that a grasp frame still turning at its target may still move, and vice versa.
-            angle = evaluation.orientation_error if goal.orientation_control else 0.0
-            distance = evaluation.target_distance
-            length = s.approach_length_per_radian
-            caps = []
-            if s.approach_deceleration > 0.0:
-                error = distance + length * angle
-                caps.append(
-                    (
-                        float(np.linalg.norm(twist[:3])),
-                        _approach_cap(
-                            error, s.approach_deceleration, s.approach_gain, s.approach_min_speed
-                        ),
-                    )
-                )
-            if s.approach_angular_deceleration > 0.0 and goal.orientation_control:
-                error = angle + distance / length
-                caps.append(
-                    (
-                        float(np.linalg.norm(twist[3:])),
-                        _approach_cap(
-                            error,
-                            s.approach_angular_deceleration,
-                            s.approach_angular_gain,
-                            s.approach_min_angular_speed,
-                        ),
-                    )
-                )
-            # Both speeds were measured after the joint cap; the tighter cap wins.
-            scale *= min([1.0] + [cap / speed for speed, cap in caps if speed > cap])
-        return velocity * scale
+        if jacobian is None or goal is None:
+            return 1.0
+        twist = jacobian @ velocity
+        # Position and orientation errors are combined with a length of L metres per radian,
+        # so that a grasp frame still turning at its target may still move, and vice versa.
+        angle = evaluation.orientation_error if goal.orientation_control else 0.0
+        distance = evaluation.target_distance
+        length = s.approach_length_per_radian
+        caps = []
+        if s.approach_deceleration > 0.0:
+            cap = _approach_cap(
+                distance + length * angle,
+                s.approach_deceleration,
+                s.approach_gain,
+                s.approach_min_speed,
+            )
+            caps.append((float(np.linalg.norm(twist[:3])), cap))
+        if s.approach_angular_deceleration > 0.0 and goal.orientation_control:
+            cap = _approach_cap(
+                angle + distance / length,
+                s.approach_angular_deceleration,
+                s.approach_angular_gain,
+                s.approach_min_angular_speed,
+            )
+            caps.append((float(np.linalg.norm(twist[3:])), cap))
+        return min([1.0] + [cap / speed for speed, cap in caps if speed > cap])
+
+    def _proposals(self, config: Configuration, evaluation: FieldEvaluation) -> list[FloatArray]:
+        """Joint velocities to try, in order [rad/s].
+
+        Normally the whole velocity (attraction plus repulsion) slowed as a whole by the joint
+        cap and the approach caps: a positive multiple of a descent direction of ``U``, well
+        damped where attraction and repulsion balance near the goal. When the repulsion
+        dominates (its joint velocity is more than ``EVASION_RATIO`` times the attraction's,
+        e.g. an obstacle moving onto the arm), it is not slowed: first the attraction slowed
+        by the approach caps plus the repulsion at full speed, then the whole as above.
+        """
+        assert (
+            evaluation.attractive_torque is not None and evaluation.orientation_torque is not None
+        )
+        assert evaluation.repulsive_torque is not None
+        attraction = self._direction(
+            config, evaluation.attractive_torque + evaluation.orientation_torque
+        )
+        repulsion = self._direction(config, evaluation.repulsive_torque)
+        whole = self._joint_cap(attraction + repulsion)
+        proposals = [whole * self._approach_scale(whole, config, evaluation)]
+        if np.linalg.norm(repulsion) > EVASION_RATIO * np.linalg.norm(attraction):
+            scale = self._approach_scale(self._joint_cap(attraction), config, evaluation)
+            if scale < 1.0:
+                proposals.insert(0, self._joint_cap(scale * attraction + repulsion))
+        return proposals
 
     def _direction(self, config: Configuration, torque: FloatArray) -> FloatArray:
         """Joint velocity [rad/s] along which the arm descends ``U``, before the speed cap."""
@@ -607,28 +632,31 @@ class FieldPlanner:
         )
         s = self.step_params
         assert evaluation.torque is not None
-        velocity = self._limit(self._direction(config, evaluation.torque), config, evaluation)
+        proposals = self._proposals(config, evaluation)
         if self.method.step_rule == "gradient":
-            q_next = self.robot.clip_to_limits(config.q + velocity * s.period, s.joint_limit_margin)
+            q_next = self.robot.clip_to_limits(
+                config.q + proposals[0] * s.period, s.joint_limit_margin
+            )
             return PlanStep(
                 q_next, (q_next - config.q) / s.period, evaluation, self.phase, 1.0, converged
             )
         start = evaluation.potential
-        fraction = 1.0
-        for _ in range(s.max_backtracks + 1):
-            q_try = self.robot.clip_to_limits(
-                config.q + fraction * velocity * s.period, s.joint_limit_margin
-            )
-            if self.potential(q_try) < start:
-                return PlanStep(
-                    q_try,
-                    (q_try - config.q) / s.period,
-                    evaluation,
-                    self.phase,
-                    fraction,
-                    converged,
+        for velocity in proposals:
+            fraction = 1.0
+            for _ in range(s.max_backtracks + 1):
+                q_try = self.robot.clip_to_limits(
+                    config.q + fraction * velocity * s.period, s.joint_limit_margin
                 )
-            fraction *= 0.5
+                if self.potential(q_try) < start:
+                    return PlanStep(
+                        q_try,
+                        (q_try - config.q) / s.period,
+                        evaluation,
+                        self.phase,
+                        fraction,
+                        converged,
+                    )
+                fraction *= 0.5
         return PlanStep(
             config.q.copy(), np.zeros_like(config.q), evaluation, self.phase, 0.0, converged
         )

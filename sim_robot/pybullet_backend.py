@@ -37,6 +37,7 @@ class SimParams:
         gripper_length: Gripper body from the flange to the grasp point [m].
         gripper_radius: Its radius [m].
         position_gain: ``k`` of the joint drives' position correction [1/s].
+        command_period: Period of the incoming commands [s] (the planner's).
         contact_query_distance: Closest points are searched up to this distance [m].
     """
 
@@ -45,6 +46,7 @@ class SimParams:
     gripper_length: float = 0.15
     gripper_radius: float = 0.025
     position_gain: float = 20.0
+    command_period: float = 0.008
     contact_query_distance: float = 0.3
 
     def __post_init__(self) -> None:
@@ -141,12 +143,10 @@ class PyBulletUR5:
         self.bodies: dict[int, str] = {}
         for body in bodies:
             self.add_body(body)
-        self._target = np.array(start, dtype=np.float64)
-        self._target_velocity = np.zeros(6)
-        self.command(self._target, self._target_velocity)
         self.contact_steps = 0
         self.steps = 0
         self._owed = 0.0
+        self.command(np.array(start, dtype=np.float64), np.zeros(6))
         self.last_contacts: list[Contact] = []
 
     def add_body(self, body: Body) -> int:
@@ -199,12 +199,20 @@ class PyBulletUR5:
     def command(self, position: FloatArray, velocity: FloatArray) -> None:
         self._target = np.asarray(position, dtype=np.float64)
         self._target_velocity = np.asarray(velocity, dtype=np.float64)
+        self._target_time = self.steps * self.params.time_step
 
     def _drive(self) -> None:
-        """Joint velocity motors: the commanded velocity plus a correction of the position
-        error, ``v = v_cmd + k (q_cmd - q)``, with the URDF's effort limits (each physics step)."""
+        """Joint velocity motors tracking the command, with the URDF's effort limits.
+
+        A command's position is where the arm should be one command period after it arrived.
+        The reference follows it continuously along the commanded velocity (so a command that
+        arrives late or early does not make the arm jerk to catch up), and the drive is
+        ``v = v_cmd + k (q_ref - q)``.
+        """
         position, _ = self.read()
-        velocity = self._target_velocity + self.params.position_gain * (self._target - position)
+        since = self.steps * self.params.time_step - self._target_time
+        reference = self._target + self._target_velocity * (since - self.params.command_period)
+        velocity = self._target_velocity + self.params.position_gain * (reference - position)
         pybullet.setJointMotorControlArray(
             self.robot,
             self.joints,

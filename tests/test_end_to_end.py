@@ -1,0 +1,256 @@
+"""Sim robot, planner and perception as three processes over Zenoh on loopback.
+
+Every process is stopped by the fixture, also when a test fails; the port is free per test.
+Wall-clock limits are generous: these run on a shared 2-core machine (``make soak`` runs them
+ten times in a row).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from support import endpoint, free_port, open_session, running
+
+from aapf_service.client import PlannerClient
+from aapf_service.demo import goal_of
+from aapf_service.experiments.metrics import ArmProbe
+from aapf_service.fields import surface_distance_matrix
+from aapf_service.kinematics import RobotModel
+from aapf_service.orientation import angle_between, rotation_from_quaternion
+from aapf_service.protocol import (
+    GoalRequest,
+    Keys,
+    SimContacts,
+    decode_joint_state,
+    decode_obstacles,
+    decode_sim_contacts,
+)
+from aapf_service.smoothing import MotionLimits
+
+TIMEOUT = 90.0
+
+
+@dataclass
+class Observer:
+    """Everything the test hears: measured joint states, obstacle sets, sim contact reports."""
+
+    joint_states: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    obstacles: list[tuple[float, list]] = field(default_factory=list)
+    contacts: list[SimContacts] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def subscribe(self, session: zenoh.Session, keys: Keys) -> list:
+        def on_state(sample):
+            state = decode_joint_state(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.joint_states.append(
+                    (time.monotonic(), np.array(state.position), np.array(state.velocity))
+                )
+
+        def on_obstacles(sample):
+            message = decode_obstacles(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.obstacles.append((time.monotonic(), list(message.spheres)))
+
+        def on_contacts(sample):
+            report = decode_sim_contacts(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.contacts.append(report)
+
+        return [
+            session.declare_subscriber(keys.joint_states, on_state),
+            session.declare_subscriber(keys.obstacles_all, on_obstacles),
+            session.declare_subscriber(keys.sim_contacts, on_contacts),
+        ]
+
+
+@dataclass
+class Cell:
+    port: int
+    keys: Keys
+    client: PlannerClient
+    observer: Observer
+    stack: ExitStack
+    logs: Path
+    sim: object = None
+
+    def start_sim(self, scene: str) -> None:
+        self.sim = self.stack.enter_context(
+            running(
+                ["-m", "sim_robot", "--scene", scene, "--connect", endpoint(self.port)],
+                self.logs / f"sim-{time.monotonic():.0f}.log",
+            )
+        )
+
+    def kill_sim(self) -> None:
+        os.killpg(self.sim.pid, signal.SIGKILL)  # a crash, not a clean stop
+        self.sim.wait(timeout=10)
+
+
+@pytest.fixture()
+def cell(tmp_path, request) -> Iterator[Cell]:
+    scene, perception = request.param
+    port = free_port()
+    keys = Keys("ur5")
+    with ExitStack() as stack:
+        stack.enter_context(
+            running(["-m", "aapf_service", "--listen", endpoint(port)], tmp_path / "planner.log")
+        )
+        session = stack.enter_context(open_session(port))
+        observer = Observer()
+        subscribers = observer.subscribe(session, keys)
+        stack.callback(lambda: [s.undeclare() for s in subscribers])
+        cell = Cell(port, keys, PlannerClient(session, keys), observer, stack, tmp_path)
+        cell.start_sim(scene)
+        stack.enter_context(
+            running(
+                ["-m", "sim_robot.perception", *perception, "--connect", endpoint(port)],
+                tmp_path / "perception.log",
+            )
+        )
+        yield cell
+
+
+def wait_state(client, states, timeout=TIMEOUT, goal_id=None):
+    status = client.wait_for(
+        lambda s: s["state"] in states and (goal_id is None or s.get("goal_id") == goal_id),
+        timeout,
+    )
+    assert status is not None, f"no {states} within {timeout} s; last: {client.last_status}"
+    return status
+
+
+def grasp_errors(robot: RobotModel, q: np.ndarray, goal: GoalRequest) -> tuple[float, float]:
+    config = robot.configuration(q, jacobians=False)
+    position = float(np.linalg.norm(config.grasp_position - np.array(goal.position)))
+    assert goal.quaternion is not None
+    angle = angle_between(config.grasp_rotation, rotation_from_quaternion(goal.quaternion))
+    return position, angle
+
+
+PRINTER = ("printer", ["--scene", "printer"])
+
+
+@pytest.mark.parametrize("cell", [PRINTER], indirect=True)
+def test_printer_goal_is_reached_without_contact_within_the_limits(cell):
+    client = cell.client
+    wait_state(client, ["idle"], timeout=TIMEOUT)
+    robot = RobotModel()
+    goal = goal_of("printer", robot)
+    client.wait_for(lambda s: s.get("obstacles", 0) > 300, 30)
+    client.send_goal(goal)
+    status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    assert status["state"] == "converged", status
+    time.sleep(1.5)  # settle, and let a few more contact reports arrive
+    status = client.wait_for(lambda s: True, 5)
+    assert status["state"] == "converged"
+    with cell.observer.lock:
+        states = list(cell.observer.joint_states)
+        contacts = list(cell.observer.contacts)
+    # Independently of the planner: forward kinematics of the measured joints.
+    position_error, orientation_error = grasp_errors(robot, states[-1][1], goal)
+    assert position_error <= 0.01 and orientation_error <= 0.05
+    assert contacts and contacts[-1].steps > 1000
+    assert contacts[-1].contact_steps == 0, contacts[-1]
+    assert contacts[-1].min_distance_ever > 0.0
+    # Measured joint speeds: within the UR5's own limits, and within 5 % of the commands'
+    # limit (the commands meet it exactly, see test_service_integration; the sim's drive adds
+    # its position correction on top, which was measured at under 1 %).
+    peaks = np.abs(np.array([v for _, _, v in states])).max(axis=0)
+    assert np.all(peaks <= robot.velocity_limits)
+    assert np.all(peaks <= 1.05 * np.array(MotionLimits().max_velocity)), peaks
+    assert peaks.max() > 0.3  # it really moved
+
+
+# A ball of 5 cm radius crossing the arm's path at up to 0.39 m/s (1 m back and forth in 8 s),
+# along a line that cuts the path of the arm's links but stays 0.27 m from the arm at its goal
+# and 0.18 m from the arm at rest at the start (measured offline with the planner).
+# Perception publishes it 2 cm larger: what it travels in one 50 ms publication period, so that
+# the planner's view is never behind the real ball.
+BALL_RADIUS = 0.05
+INFLATION = 0.02
+MOVING = (
+    "",
+    [
+        "--move-from", "0.3", "-0.4", "0.9",
+        "--move-to", "0.3", "0.6", "0.9",
+        "--move-period", "8.0",
+        "--move-radius", str(BALL_RADIUS + INFLATION),
+        "--move-influence", "0.2",
+        "--move-gain", "2e-3",
+    ],
+)  # fmt: skip
+
+
+def ball_center_at(t: float, obstacles: list[tuple[float, list]]) -> np.ndarray:
+    """The ball's centre at time ``t``, interpolated between the messages around it."""
+    times = np.array([time_ for time_, _ in obstacles])
+    centers = np.array([spheres[-1].center for _, spheres in obstacles])
+    return np.array([np.interp(t, times, centers[:, k]) for k in range(3)])
+
+
+@pytest.mark.parametrize("cell", [MOVING], indirect=True)
+def test_a_moving_obstacle_crossing_the_path_is_avoided(cell):
+    client = cell.client
+    wait_state(client, ["idle"], timeout=TIMEOUT)
+    goal = GoalRequest("across", (0.4, 0.2, 0.3), rpy=(math.pi, 0.0, 0.0))
+    client.send_goal(goal)
+    sent = time.monotonic()
+    repulsed = client.wait_for(lambda s: s["repulsive_force"] > 0.05, TIMEOUT)
+    assert repulsed is not None, "the obstacle never came near the arm: the test proves nothing"
+    status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    assert status["state"] == "converged", status
+    with cell.observer.lock:
+        states = list(cell.observer.joint_states)
+        obstacles = list(cell.observer.obstacles)
+    probe = ArmProbe()
+    assert all(spheres[-1].id == "moving" for _, spheres in obstacles)
+    states = [s for s in states if obstacles[0][0] <= s[0] <= obstacles[-1][0]]
+    worst, worst_time = math.inf, math.nan
+    for t, q, _ in states:
+        distance = surface_distance_matrix(
+            probe.positions(q),
+            probe.robot.radii,
+            ball_center_at(t, obstacles)[None, :],
+            np.array([BALL_RADIUS]),
+        ).min()
+        if distance < worst:
+            worst, worst_time = float(distance), t - sent
+    # Clear of the real ball at every measured state, and it did come close.
+    assert worst > 0.0, f"{worst:.4f} m at {worst_time:.2f} s after the goal"
+    assert worst < 0.2, "the ball stayed beyond its influence: nothing was avoided"
+
+
+@pytest.mark.parametrize("cell", [PRINTER], indirect=True)
+def test_killing_the_sim_halts_the_planner_and_a_restarted_sim_completes_a_new_goal(cell):
+    client = cell.client
+    wait_state(client, ["idle"], timeout=TIMEOUT)
+    robot = RobotModel()
+    goal = goal_of("printer", robot)
+    client.wait_for(lambda s: s.get("obstacles", 0) > 300, 30)
+    client.send_goal(goal)
+    wait_state(client, ["moving"], goal_id=goal.id)
+    time.sleep(1.5)
+    cell.kill_sim()
+    status = wait_state(client, ["halted"], timeout=5.0)
+    assert "no joint state" in status["message"]
+    status = wait_state(client, ["fault"], timeout=10.0)
+    assert "goal dropped" in status["message"]
+    cell.start_sim("printer")
+    status = wait_state(client, ["fault"], timeout=TIMEOUT)
+    client.wait_for(lambda s: "robot is back" in s.get("message", ""), TIMEOUT)
+    again = GoalRequest("again", goal.position, quaternion=goal.quaternion)
+    client.send_goal(again)
+    status = wait_state(client, ["converged", "stalled", "fault"], goal_id="again")
+    assert status["state"] == "converged", status

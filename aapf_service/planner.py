@@ -13,16 +13,18 @@ gradient in joint space (checked by finite differences in the tests).
 
 Step rules (joint velocity ``v`` [rad/s] over one period ``dt`` [s]):
 
-- ``gradient``: ``v = k tau`` with the joint mobility ``k`` [rad/s per N m]; when some
-  ``|v_i|`` exceeds the joint speed cap, or the grasp point moves faster than it could brake
-  to its target (``sqrt(2 a e)``, see :class:`StepParams`), the whole vector is scaled down
-  (the direction is kept); ``q_next = clip(q + v dt)`` inside the joint limits shrunk by a
-  margin. This is gradient descent on ``U`` with a fixed gain, as in the paper.
-- ``monotone``: the same direction (or, with ``attraction_mapping = "dls"``, the attractive and
-  orientation terms through damped least squares instead of the transpose), then backtracking:
-  the step is halved until the total potential decreases; if no fraction of it decreases ``U``,
-  the plain gradient direction is tried the same way; if that fails too, the arm does not move
-  (a stationary point of ``U``: the goal, or a local minimum). ``U`` never increases.
+- mapping: ``transpose`` (the paper): ``v = k tau`` with the joint mobility ``k``
+  [rad/s per N m]; ``dls``: ``v = (J^T G J + lambda^2 I)^-1 tau`` with the grasp frame's Jacobian
+  (see :meth:`FieldPlanner._direction`). Both are descent directions of ``U``.
+- caps: the whole vector is scaled down (direction kept) when a joint would exceed its speed
+  cap, or the grasp frame would move faster than it could brake to its target
+  (:class:`StepParams` ``approach_*``); repulsion that dominates the attraction is exempt from
+  the approach caps (:meth:`FieldPlanner._proposals`).
+- ``gradient``: ``q_next = clip(q + v dt)`` inside the joint limits shrunk by a margin: gradient
+  descent on ``U`` with a fixed gain, as in the paper.
+- ``monotone``: then backtracking: the step is halved until the total potential decreases; if
+  no fraction of any proposal decreases ``U``, the arm does not move (a stationary point of
+  ``U``: the goal, or a local minimum). ``U`` never increases.
 """
 
 from __future__ import annotations

@@ -21,7 +21,8 @@ class RobotBackend(Protocol):
         ...
 
     def command(self, position: FloatArray, velocity: FloatArray) -> None:
-        """Track this joint position [rad] and velocity [rad/s] from now on."""
+        """A new command: be at ``position`` [rad] one command period from now, moving at
+        ``velocity`` [rad/s]; until the next one, follow it on along that velocity."""
         ...
 
     def advance(self, duration: float) -> None:

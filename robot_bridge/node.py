@@ -80,12 +80,14 @@ class RobotNode:
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
         self._stopping = False
+        self._new_command = False
         self.rejected = 0
         self.seq = 0
         self._start: float | None = None
         self._robot_time = 0.0
 
     def _take_command(self, now: float) -> None:
+        self._new_command = False
         sample = self._commands.try_recv()
         if sample is None:
             return
@@ -96,6 +98,7 @@ class RobotNode:
             log.warning("rejected: %s", error)
             return
         self._last_command = (now, np.array(command.position), np.array(command.velocity))
+        self._new_command = True
 
     def cycle(self) -> None:
         """One control cycle: publish the state, apply or stop, let one period pass."""
@@ -112,18 +115,16 @@ class RobotNode:
         )
         if fresh:
             assert self._last_command is not None
-            _, target, target_velocity = self._last_command
-            self.backend.command(target, target_velocity)
+            if self._new_command or self._stopping:
+                # Each command once: between commands the backend follows the last one on.
+                _, target, target_velocity = self._last_command
+                self.backend.command(target, target_velocity)
             self._stopping = False
         else:
             if not self._stopping:
-                # Stop from where the arm was last told to be, not from a jump.
-                start, start_velocity = (
-                    (self._last_command[1], self._last_command[2])
-                    if self._last_command is not None
-                    else (position, np.zeros_like(position))
-                )
-                self._stopper.reset(start, start_velocity)
+                # Stop from where the arm is and how it moves now: no jump back to the last
+                # command, which it has followed on since.
+                self._stopper.reset(position, velocity)
                 self._stopping = True
                 if self._last_command is not None:
                     log.warning("no fresh joint command: stopping smoothly and holding")

@@ -20,8 +20,8 @@ class RobotBackend(Protocol):
         """Measured joint positions [rad] and velocities [rad/s]."""
         ...
 
-    def command(self, position: FloatArray, velocity: FloatArray) -> None:
-        """A new command: be at ``position`` [rad] one command period from now, moving at
+    def command(self, position: FloatArray, velocity: FloatArray, lead: float) -> None:
+        """A new command: be at ``position`` [rad] ``lead`` seconds from now, moving at
         ``velocity`` [rad/s]; until the next one, follow it on along that velocity."""
         ...
 

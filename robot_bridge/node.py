@@ -32,6 +32,8 @@ from aapf_service.smoothing import MotionLimits, MotionSmoother
 from robot_bridge.backend import RobotBackend
 
 log = logging.getLogger("robot_bridge")
+ORIGIN_CREEP = 1e-3
+"""How fast the command stream's time origin may move later, per command, in periods."""
 
 
 @dataclass(frozen=True)
@@ -40,17 +42,23 @@ class NodeParams:
 
     Attributes:
         rate: Joint state and control rate [Hz] (125: CB3, 500: e-series).
+        command_period: Period of the planner's commands [s]: command ``seq`` n is due at
+            ``t0 + (n + 1) * command_period``, ``t0`` estimated from the earliest arrivals, so
+            that jitter in their arrival does not jerk the arm.
         command_timeout: A command older than this (since it arrived) is not applied [s].
         stop_limits: Limits of the node's own smooth stop.
     """
 
     rate: float = 125.0
+    command_period: float = 0.008
     command_timeout: float = 0.1
     stop_limits: MotionLimits = field(default_factory=MotionLimits)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
             raise ConfigError("robot.rate", self.rate, "a rate in [1, 1000] Hz")
+        if not (math.isfinite(self.command_period) and 0.0 < self.command_period <= 1.0):
+            raise ConfigError("robot.command_period", self.command_period, "a period in (0, 1] s")
         if not (math.isfinite(self.command_timeout) and self.command_timeout > 0.0):
             raise ConfigError("robot.command_timeout", self.command_timeout, "> 0 s")
 
@@ -81,6 +89,9 @@ class RobotNode:
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
         self._stopping = False
         self._new_command = False
+        self._origin: float | None = None
+        self._last_seq = -1
+        self._due = 0.0
         self.rejected = 0
         self.seq = 0
         self._start: float | None = None
@@ -99,6 +110,20 @@ class RobotNode:
             return
         self._last_command = (now, np.array(command.position), np.array(command.velocity))
         self._new_command = True
+        # The time origin of the command stream: the earliest arrival seen, allowed to creep up
+        # slowly (clock drift) and reset when the stream restarts (a new planner).
+        period = self.params.command_period
+        origin = now - command.seq * period
+        if (
+            self._origin is None
+            or command.seq <= self._last_seq
+            or abs(origin - self._origin) > 10 * period
+        ):
+            self._origin = origin
+        else:
+            self._origin = min(self._origin + ORIGIN_CREEP * period, origin)
+        self._last_seq = command.seq
+        self._due = self._origin + (command.seq + 1) * period
 
     def cycle(self) -> None:
         """One control cycle: publish the state, apply or stop, let one period pass."""
@@ -118,7 +143,7 @@ class RobotNode:
             if self._new_command or self._stopping:
                 # Each command once: between commands the backend follows the last one on.
                 _, target, target_velocity = self._last_command
-                self.backend.command(target, target_velocity)
+                self.backend.command(target, target_velocity, self._due - now)
             self._stopping = False
         else:
             if not self._stopping:
@@ -129,7 +154,7 @@ class RobotNode:
                 if self._last_command is not None:
                     log.warning("no fresh joint command: stopping smoothly and holding")
             state = self._stopper.stop()
-            self.backend.command(state.position, state.velocity)
+            self.backend.command(state.position, state.velocity, 1.0 / self.params.rate)
         # Robot time keeps up with wall-clock time: after a late cycle a simulator steps the
         # time that really passed (bounded), so the commands, which come in real time, are
         # not followed by an arm running slow motion.

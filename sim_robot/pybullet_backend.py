@@ -37,7 +37,6 @@ class SimParams:
         gripper_length: Gripper body from the flange to the grasp point [m].
         gripper_radius: Its radius [m].
         position_gain: ``k`` of the joint drives' position correction [1/s].
-        command_period: Period of the incoming commands [s] (the planner's).
         contact_query_distance: Closest points are searched up to this distance [m].
     """
 
@@ -46,7 +45,6 @@ class SimParams:
     gripper_length: float = 0.15
     gripper_radius: float = 0.025
     position_gain: float = 20.0
-    command_period: float = 0.008
     contact_query_distance: float = 0.3
 
     def __post_init__(self) -> None:
@@ -146,7 +144,7 @@ class PyBulletUR5:
         self.contact_steps = 0
         self.steps = 0
         self._owed = 0.0
-        self.command(np.array(start, dtype=np.float64), np.zeros(6))
+        self.command(np.array(start, dtype=np.float64), np.zeros(6), 0.0)
         self.last_contacts: list[Contact] = []
 
     def add_body(self, body: Body) -> int:
@@ -196,22 +194,21 @@ class PyBulletUR5:
             np.array([s[1] for s in states], dtype=np.float64),
         )
 
-    def command(self, position: FloatArray, velocity: FloatArray) -> None:
+    def command(self, position: FloatArray, velocity: FloatArray, lead: float) -> None:
         self._target = np.asarray(position, dtype=np.float64)
         self._target_velocity = np.asarray(velocity, dtype=np.float64)
-        self._target_time = self.steps * self.params.time_step
+        self._target_time = self.steps * self.params.time_step + lead
 
     def _drive(self) -> None:
         """Joint velocity motors tracking the command, with the URDF's effort limits.
 
-        A command's position is where the arm should be one command period after it arrived.
-        The reference follows it continuously along the commanded velocity (so a command that
-        arrives late or early does not make the arm jerk to catch up), and the drive is
+        The reference is the commanded position at its due time, followed on along the commanded
+        velocity, ``q_ref(t) = q_cmd + v_cmd (t - t_due)``, and the drive is
         ``v = v_cmd + k (q_ref - q)``.
         """
         position, _ = self.read()
         since = self.steps * self.params.time_step - self._target_time
-        reference = self._target + self._target_velocity * (since - self.params.command_period)
+        reference = self._target + self._target_velocity * since
         velocity = self._target_velocity + self.params.position_gain * (reference - position)
         pybullet.setJointMotorControlArray(
             self.robot,

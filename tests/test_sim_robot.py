@@ -41,7 +41,7 @@ def test_tracks_a_smooth_command_stream(sim):
     for tick in range(300):
         target = np.array([0.3, 0.5, -0.8, 0.6, -0.4, 0.2]) if tick < 200 else np.zeros(6)
         state = smoother.track(target)
-        sim.command(state.position, state.velocity)
+        sim.command(state.position, state.velocity, 0.008)
         sim.advance(0.008)
         errors.append(np.max(np.abs(sim.read()[0] - state.position)))
     assert max(errors) < 0.01

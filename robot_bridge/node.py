@@ -32,8 +32,8 @@ from aapf_service.smoothing import MotionLimits, MotionSmoother
 from robot_bridge.backend import RobotBackend
 
 log = logging.getLogger("robot_bridge")
-ORIGIN_CREEP = 1e-3
-"""How fast the command stream's time origin may move later, per command, in periods."""
+OFFSET_CREEP = 1e-3
+"""How fast the estimated planner-to-robot clock offset may grow, per command, in periods."""
 
 
 @dataclass(frozen=True)
@@ -42,9 +42,9 @@ class NodeParams:
 
     Attributes:
         rate: Joint state and control rate [Hz] (125: CB3, 500: e-series).
-        command_period: Period of the planner's commands [s]: command ``seq`` n is due at
-            ``t0 + (n + 1) * command_period``, ``t0`` estimated from the earliest arrivals, so
-            that jitter in their arrival does not jerk the arm.
+        command_period: Period of the planner's commands [s]: a command is due this long after
+            its stamp (on the planner's clock, mapped to the robot's by the smallest arrival
+            delay seen), so that jitter in their arrival does not jerk the arm.
         command_timeout: A command older than this (since it arrived) is not applied [s].
         stop_limits: Limits of the node's own smooth stop.
     """
@@ -89,8 +89,7 @@ class RobotNode:
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
         self._stopping = False
         self._new_command = False
-        self._origin: float | None = None
-        self._last_seq = -1
+        self._offset: float | None = None
         self._due = 0.0
         self.rejected = 0
         self.seq = 0
@@ -110,20 +109,16 @@ class RobotNode:
             return
         self._last_command = (now, np.array(command.position), np.array(command.velocity))
         self._new_command = True
-        # The time origin of the command stream: the earliest arrival seen, allowed to creep up
-        # slowly (clock drift) and reset when the stream restarts (a new planner).
+        # A command is due one period after the planner's tick that made it (its stamp, on the
+        # planner's clock). The offset between the clocks is the smallest arrival delay seen,
+        # allowed to creep up slowly (clock drift) and reset when it jumps (a new planner).
         period = self.params.command_period
-        origin = now - command.seq * period
-        if (
-            self._origin is None
-            or command.seq <= self._last_seq
-            or abs(origin - self._origin) > 10 * period
-        ):
-            self._origin = origin
+        delay = now - command.stamp
+        if self._offset is None or abs(delay - self._offset) > 10 * period:
+            self._offset = delay
         else:
-            self._origin = min(self._origin + ORIGIN_CREEP * period, origin)
-        self._last_seq = command.seq
-        self._due = self._origin + (command.seq + 1) * period
+            self._offset = min(self._offset + OFFSET_CREEP * period, delay)
+        self._due = command.stamp + self._offset + period
 
     def cycle(self) -> None:
         """One control cycle: publish the state, apply or stop, let one period pass."""

@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import contextlib
-import os
-import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
+from contextlib import AbstractContextManager as ContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
+from aapf_service.processes import child_process, free_port
 from aapf_service.protocol import (
     JointCommand,
     JointState,
@@ -25,13 +21,9 @@ from aapf_service.protocol import (
 )
 from aapf_service.session import ZenohOptions
 
+__all__ = ["EchoRobot", "endpoint", "free_port", "open_session", "running"]
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def endpoint(port: int) -> str:
@@ -43,28 +35,9 @@ def open_session(port: int, ns: str = "ur5") -> zenoh.Session:
     return ZenohOptions(connect=(endpoint(port),), mode="client", ns=ns).open()
 
 
-@contextlib.contextmanager
-def running(args: list[str], log_path: Path) -> Iterator[subprocess.Popen[bytes]]:
-    """Start ``python -m args...``; always stop it (SIGINT, then SIGKILL) on leaving."""
-    log = log_path.open("wb")
-    process = subprocess.Popen(
-        [sys.executable, *args],
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    try:
-        yield process
-    finally:
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGINT)
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
-                process.wait(timeout=10)
-        log.close()
+def running(args: list[str], log_path: Path) -> ContextManager[subprocess.Popen[bytes]]:
+    """Start ``python -m args...`` from the repository; always stopped on leaving."""
+    return child_process(args, log_path, cwd=ROOT)
 
 
 @dataclass

@@ -142,14 +142,20 @@ def grasp_errors(robot: RobotModel, q: np.ndarray, goal: GoalRequest) -> tuple[f
 PRINTER = ("printer", ["--scene", "printer"])
 
 
+def send_printer_goal(cell: Cell) -> tuple[RobotModel, GoalRequest]:
+    """Wait until the planner is idle and sees the printer, then send the printer goal."""
+    wait_state(cell.client, ["idle"], timeout=TIMEOUT)
+    robot = RobotModel()
+    goal = goal_of("printer", robot)
+    cell.client.wait_for(lambda s: s.get("obstacles", 0) > 300, 30)
+    cell.client.send_goal(goal)
+    return robot, goal
+
+
 @pytest.mark.parametrize("cell", [PRINTER], indirect=True)
 def test_printer_goal_is_reached_without_contact_within_the_limits(cell):
     client = cell.client
-    wait_state(client, ["idle"], timeout=TIMEOUT)
-    robot = RobotModel()
-    goal = goal_of("printer", robot)
-    client.wait_for(lambda s: s.get("obstacles", 0) > 300, 30)
-    client.send_goal(goal)
+    robot, goal = send_printer_goal(cell)
     status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
     assert status["state"] == "converged", status
     time.sleep(1.5)  # settle, and let a few more contact reports arrive
@@ -235,11 +241,7 @@ def test_a_moving_obstacle_crossing_the_path_is_avoided(cell):
 @pytest.mark.parametrize("cell", [PRINTER], indirect=True)
 def test_killing_the_sim_halts_the_planner_and_a_restarted_sim_completes_a_new_goal(cell):
     client = cell.client
-    wait_state(client, ["idle"], timeout=TIMEOUT)
-    robot = RobotModel()
-    goal = goal_of("printer", robot)
-    client.wait_for(lambda s: s.get("obstacles", 0) > 300, 30)
-    client.send_goal(goal)
+    _, goal = send_printer_goal(cell)
     wait_state(client, ["moving"], goal_id=goal.id)
     time.sleep(1.5)
     cell.kill_sim()

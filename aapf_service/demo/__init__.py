@@ -8,16 +8,10 @@ prints a summary and writes plots of the run.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
-import signal
-import socket
-import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +21,7 @@ import zenoh
 from aapf_service.client import PlannerClient, status_line
 from aapf_service.kinematics import RobotModel
 from aapf_service.orientation import quaternion_from_rotation, rotation_from_quaternion
+from aapf_service.processes import child_process, free_port
 from aapf_service.protocol import (
     GoalRequest,
     Keys,
@@ -37,36 +32,6 @@ from aapf_service.protocol import (
 from aapf_service.scene import load_scene
 from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
-
-STOP_TIMEOUT = 10.0
-"""How long a process gets to exit after SIGINT before it is killed [s]."""
-
-
-def free_port() -> int:
-    """A free TCP port on the loopback interface."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.contextmanager
-def process(args: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
-    """Run ``python args...`` with its output in ``log``; always stopped on leaving."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("wb") as out:
-        child = subprocess.Popen(
-            [sys.executable, *args], stdout=out, stderr=subprocess.STDOUT, start_new_session=True
-        )
-        try:
-            yield child
-        finally:
-            if child.poll() is None:
-                os.killpg(child.pid, signal.SIGINT)
-                try:
-                    child.wait(timeout=STOP_TIMEOUT)
-                except subprocess.TimeoutExpired:
-                    os.killpg(child.pid, signal.SIGKILL)
-                    child.wait(timeout=STOP_TIMEOUT)
 
 
 @dataclass
@@ -243,11 +208,11 @@ def main(config: DemoConfig) -> int:
     started = time.monotonic()
     reached_at: float | None = None
     with (
-        process(["-m", "aapf_service", "--listen", endpoint], out / "planner.log"),
-        process(
+        child_process(["-m", "aapf_service", "--listen", endpoint], out / "planner.log"),
+        child_process(
             ["-m", "sim_robot", "--scene", config.scene, "--connect", endpoint], out / "sim.log"
         ),
-        process(
+        child_process(
             ["-m", "sim_robot.perception", "--scene", config.scene, "--connect", endpoint],
             out / "perception.log",
         ),

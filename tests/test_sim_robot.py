@@ -105,7 +105,12 @@ def test_node_applies_fresh_commands_and_stops_smoothly_on_stale_ones(sim):
             commands.put(
                 encode_joint_command(
                     JointCommand(
-                        0.0, seq, -1, tuple(state.position), tuple(state.velocity), (0.0,) * 6
+                        clock[0],  # the planner's tick, on a clock the node has to map
+                        seq,
+                        -1,
+                        tuple(state.position),
+                        tuple(state.velocity),
+                        (0.0,) * 6,
                     )
                 )
             )
@@ -130,5 +135,51 @@ def test_node_applies_fresh_commands_and_stops_smoothly_on_stale_ones(sim):
             received.append(decode_joint_state(str(sample.key_expr), sample.payload.to_bytes()))
         assert len(received) >= 390
         assert all(b.seq == a.seq + 1 for a, b in itertools.pairwise(received))
+    finally:
+        session.close()
+
+
+def test_jitter_in_command_arrival_does_not_jerk_the_arm(sim, rng):
+    """The planner ticks on its own 8 ms grid; each command arrives 0.5 to 12 ms later (network
+    and scheduling jitter), so a robot cycle sees 0, 1 or 2 new ones. The arm follows without
+    speed spikes beyond the commanded speed."""
+    keys = Keys("jitter_test")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        commands = session.declare_publisher(keys.joint_command)
+        clock = [0.0]
+        node = RobotNode(
+            sim,
+            session,
+            keys,
+            NodeParams(),
+            -np.full(6, 6.28),
+            np.full(6, 6.28),
+            clock=lambda: clock[0],
+        )
+        smoother = MotionSmoother(MotionLimits(), 0.008, -np.full(6, 6.0), np.full(6, 6.0))
+        smoother.reset(START)
+        pending = []
+        for k in range(320):
+            stamp = 0.003 + 0.008 * k
+            state = smoother.track(np.array([0.0, 0.0, 0.9, 0.0, 0.0, 0.0]))
+            command = JointCommand(
+                stamp, k, -1, tuple(state.position), tuple(state.velocity), (0.0,) * 6
+            )
+            pending.append((stamp + rng.uniform(0.0005, 0.012), command))
+        pending.sort(key=lambda item: item[0])
+        peak, counts = 0.0, []
+        for _ in range(300):
+            arrived = [c for t, c in pending if t <= clock[0]]
+            pending = [(t, c) for t, c in pending if t > clock[0]]
+            for command in arrived:
+                commands.put(encode_joint_command(command))
+            counts.append(len(arrived))
+            time.sleep(0.002)
+            node.cycle()
+            clock[0] += 0.008
+            peak = max(peak, abs(sim.read()[1][2]))
+        assert {0, 1, 2} <= set(counts)  # the jitter really happened
+        assert 0.85 < peak <= 1.03 * 0.9, peak
     finally:
         session.close()

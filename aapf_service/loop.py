@@ -125,7 +125,8 @@ class PlannerLoop:
                 return
             log.info("goal %s cancelled", message.id)
             self._drop_goal()
-            self._set_state("idle", f"goal {message.id} cancelled")
+            without_robot = self.state in ("waiting_for_robot", "halted", "fault")
+            self._set_state(self.state if without_robot else "idle", f"goal {message.id} cancelled")
             return
         try:
             accepted = self.validator.accept(message)

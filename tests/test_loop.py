@@ -218,3 +218,14 @@ def test_commanded_state_is_reseeded_when_the_robot_diverges(bench):
     bench.q = bench.q + np.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])  # pushed by hand
     output = bench.run(0.05)
     np.testing.assert_allclose(output.command.position, bench.q, atol=1e-9)
+
+
+def test_cancel_without_a_robot_keeps_waiting(dense_robot):
+    bench = Bench(dense_robot)
+    bench.robot_alive = False
+    bench.loop.on_goal(FREE_GOAL, 0.0)
+    bench.run(0.05)
+    bench.loop.on_goal(GoalCancel("*"), bench.t)
+    output = bench.run(0.05)
+    assert output.state == "waiting_for_robot" and bench.loop.goal is None
+    assert output.command is None

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import threading
 from dataclasses import replace
 
 from aapf_service.config import ServiceConfig, load_config
 from aapf_service.errors import AapfError
+from aapf_service.processes import stop_on_signals
 from aapf_service.service import PlannerService
 from aapf_service.session import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_options_from_args
 
@@ -19,9 +18,7 @@ def main(config: ServiceConfig) -> int:
     """Run the planner service until SIGINT or SIGTERM; the arm is stopped smoothly on exit."""
     zenoh_options = config.zenoh.with_defaults(listen=[DEFAULT_ENDPOINT])
     session = zenoh_options.open()
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         PlannerService(config, session).run(stop)
     finally:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Protocol
 
 STOP_TIMEOUT = 10.0
 """How long a process gets to exit after SIGINT before it is killed [s]."""
@@ -47,3 +48,35 @@ def child_process(
                 except subprocess.TimeoutExpired:
                     os.killpg(child.pid, signal.SIGKILL)
                     child.wait(timeout=STOP_TIMEOUT)
+
+
+class Stoppable(Protocol):
+    """What the run loops check: a :class:`StopFlag` or a :class:`threading.Event`."""
+
+    def is_set(self) -> bool: ...
+
+
+class StopFlag:
+    """Set from signal handlers, read by the loops.
+
+    A plain attribute, not a :class:`threading.Event`: ``Event.set`` takes a lock, and a second
+    signal arriving while a handler is inside it deadlocks the process (seen with SIGTERM then
+    SIGINT on the planner).
+    """
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+
+def stop_on_signals() -> StopFlag:
+    """A flag that SIGINT and SIGTERM set."""
+    flag = StopFlag()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: flag.set())
+    return flag

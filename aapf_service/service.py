@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 
@@ -20,6 +19,7 @@ import zenoh
 
 from aapf_service.config import ServiceConfig
 from aapf_service.loop import PlannerLoop, TickOutput
+from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
     ProtocolError,
     Status,
@@ -140,7 +140,7 @@ class PlannerService:
         )
 
     # -- running ----------------------------------------------------------------------------------
-    def run(self, stop: threading.Event, max_ticks: int | None = None) -> None:
+    def run(self, stop: Stoppable, max_ticks: int | None = None) -> None:
         """Tick until ``stop`` is set (or ``max_ticks``), then stop the arm smoothly."""
         period = self.config.loop.period
         status_period = 1.0 / self.config.loop.status_rate

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ import numpy as np
 import zenoh
 
 from aapf_service.errors import ConfigError
+from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
     JointState,
     Keys,
@@ -161,7 +161,7 @@ class RobotNode:
         self._robot_time += duration
         self.backend.advance(duration)
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: Stoppable) -> None:
         """Cycle at the robot rate until ``stop`` is set; then bring the arm to rest."""
         rate = Rate(1.0 / self.params.rate, self._clock)
         log.info("robot node running at %.0f Hz on namespace %s", self.params.rate, self.keys.ns)

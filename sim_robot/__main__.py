@@ -5,15 +5,14 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
-import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from aapf_service.errors import AapfError
 from aapf_service.kinematics import RobotModel
+from aapf_service.processes import stop_on_signals
 from aapf_service.protocol import SimContacts, encode_sim_contacts
 from aapf_service.rate import Rate
 from aapf_service.scene import SceneFile, load_scene
@@ -59,9 +58,7 @@ def main(config: SimConfig) -> int:
     start = config.start or (scene.scene.start if scene is not None else UPRIGHT)
     backend = PyBulletUR5(config.sim, np.array(start), scene.bodies if scene is not None else ())
     model = RobotModel()
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
+    stop = stop_on_signals()
     session = client_options(config.zenoh).open()
     keys = config.zenoh.keys
     try:

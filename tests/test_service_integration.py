@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import time
 from collections.abc import Callable
@@ -255,3 +256,17 @@ def test_multicast_scouting_is_off_in_the_default_session(tmp_path):
     config = ZenohOptions(listen=(endpoint(free_port()),)).zenoh_config()
     assert '"enabled":false' in config.get_json("scouting/multicast").replace(" ", "")
     assert isinstance(config, zenoh.Config)
+
+
+def test_the_planner_exits_cleanly_on_a_storm_of_signals(tmp_path):
+    """SIGTERM then SIGINT, several times: it once deadlocked in its signal handler."""
+    port = free_port()
+    with running(["-m", "aapf_service", "--listen", endpoint(port)], tmp_path / "p.log") as process:
+        with open_session(port) as session:
+            client = PlannerClient(session, Keys("ur5"))
+            assert client.wait_for(lambda s: True, TIMEOUT) is not None
+        for _ in range(3):
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                process.send_signal(signum)
+        assert process.wait(timeout=10) == 0
+    assert "planner stopped" in (tmp_path / "p.log").read_text()

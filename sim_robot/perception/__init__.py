@@ -8,7 +8,6 @@ dynamic-obstacle tests.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ import zenoh
 
 from aapf_service.errors import ConfigError
 from aapf_service.obstacles import Obstacle
+from aapf_service.processes import Stoppable
 from aapf_service.protocol import Keys, ObstacleSet, Sphere, encode_obstacles
 from aapf_service.rate import Rate
 
@@ -114,7 +114,7 @@ class PerceptionStandIn:
             spheres = (*spheres, Sphere(m.id, center, m.radius, m.influence, m.gain))
         return ObstacleSet(stamp=now, ttl=self.params.ttl, spheres=spheres)
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: Stoppable) -> None:
         rate = Rate(1.0 / self.params.rate, self._clock)
         while not stop.is_set():
             self._publisher.put(encode_obstacles(self.message(self._clock())))

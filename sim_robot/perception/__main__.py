@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import threading
 from dataclasses import dataclass
 
 from aapf_service.errors import AapfError
+from aapf_service.processes import stop_on_signals
 from aapf_service.scene import load_scene
 from aapf_service.session import (
     ZenohOptions,
@@ -35,9 +34,7 @@ class PerceptionConfig:
 def main(config: PerceptionConfig) -> int:
     """Publish until SIGINT or SIGTERM."""
     spheres = as_spheres(load_scene(config.scene).obstacles) if config.scene else ()
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
+    stop = stop_on_signals()
     with client_options(config.zenoh).open() as session:
         log.info(
             "publishing %d spheres%s on %s at %.0f Hz",

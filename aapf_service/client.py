@@ -39,10 +39,6 @@ class PlannerClient:
     def cancel(self, goal_id: str) -> None:
         self._goal.put(encode_cancel(GoalCancel(goal_id)))
 
-    def send_raw(self, payload: bytes) -> None:
-        """Publish any payload on the goal topic (for tests of malformed input)."""
-        self._goal.put(payload)
-
     def poll_status(self) -> dict[str, Any] | None:
         """The newest status since the last call, or ``None``."""
         sample = self._status.try_recv()

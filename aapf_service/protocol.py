@@ -11,7 +11,7 @@ units, radians; positions in the robot's world frame (the URDF's ``base_link``);
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -656,8 +656,3 @@ def decode_sim_contacts(topic: str, payload: bytes) -> SimContacts:
 def decode_map(topic: str, payload: bytes) -> dict[str, Any]:
     """Any versioned map (the config reply)."""
     return _Reader.decode(topic, payload).body
-
-
-def joint_map(values: Sequence[float]) -> dict[str, float]:
-    """Name the joints of a joint vector (for logs and people)."""
-    return dict(zip(JOINT_NAMES, (float(v) for v in values), strict=True))

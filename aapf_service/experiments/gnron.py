@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from aapf_service.experiments.paper import PAPER_FIELDS, PAPER_STEP, goal_for
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import ModelParams, RobotModel
@@ -73,12 +71,3 @@ def gnron_table(rows: list[GnronRow]) -> str:
         for r in rows
     ]
     return "\n".join(lines) + "\n"
-
-
-def as_arrays(rows: list[GnronRow]) -> dict[str, np.ndarray]:
-    """Columns of the table as arrays (for plots)."""
-    return {
-        "gain": np.array([r.attractive_gain for r in rows]),
-        "apf": np.array([r.apf_position_error for r in rows]),
-        "aapf": np.array([r.aapf_position_error for r in rows]),
-    }

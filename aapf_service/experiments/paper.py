@@ -7,7 +7,6 @@ grasp point has stayed within the goal's tolerances for ``settle_time`` or after
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -289,8 +288,3 @@ def markdown_table(rows: list[Row], labels: dict[str, str]) -> str:
         if r.first_panel_crossing
     ]
     return header + "\n".join(lines) + ("\n\n" + "\n".join(notes) if notes else "") + "\n"
-
-
-def finite(value: float) -> float | None:
-    """``value``, or ``None`` where JSON has no number for it."""
-    return value if math.isfinite(value) else None

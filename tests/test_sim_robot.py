@@ -76,6 +76,21 @@ def test_printer_scene_at_start_is_clear():
         backend.close()
 
 
+def node_on_robot_time(sim, session, keys) -> tuple[RobotNode, list[float]]:
+    """A node whose clock is ``clock[0]``: robot time the test advances, not the wall clock."""
+    clock = [0.0]
+    node = RobotNode(
+        sim,
+        session,
+        keys,
+        NodeParams(),
+        -np.full(6, 6.28),
+        np.full(6, 6.28),
+        clock=lambda: clock[0],
+    )
+    return node, clock
+
+
 def test_node_applies_fresh_commands_and_stops_smoothly_on_stale_ones(sim):
     keys = Keys("node_test")
     port = free_port()
@@ -83,16 +98,7 @@ def test_node_applies_fresh_commands_and_stops_smoothly_on_stale_ones(sim):
     try:
         states = session.declare_subscriber(keys.joint_states, zenoh.handlers.FifoChannel(10000))
         commands = session.declare_publisher(keys.joint_command)
-        clock = [0.0]  # robot time: one 8 ms cycle per call, whatever the wall clock does
-        node = RobotNode(
-            sim,
-            session,
-            keys,
-            NodeParams(),
-            -np.full(6, 6.28),
-            np.full(6, 6.28),
-            clock=lambda: clock[0],
-        )
+        node, clock = node_on_robot_time(sim, session, keys)
 
         def cycle() -> None:
             node.cycle()
@@ -147,16 +153,7 @@ def test_jitter_in_command_arrival_does_not_jerk_the_arm(sim, rng):
     session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
     try:
         commands = session.declare_publisher(keys.joint_command)
-        clock = [0.0]
-        node = RobotNode(
-            sim,
-            session,
-            keys,
-            NodeParams(),
-            -np.full(6, 6.28),
-            np.full(6, 6.28),
-            clock=lambda: clock[0],
-        )
+        node, clock = node_on_robot_time(sim, session, keys)
         smoother = MotionSmoother(MotionLimits(), 0.008, -np.full(6, 6.0), np.full(6, 6.0))
         smoother.reset(START)
         pending = []

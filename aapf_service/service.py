@@ -80,32 +80,37 @@ class PlannerService:
     # -- inputs -----------------------------------------------------------------------------------
     def _read_inputs(self, now: float) -> None:
         loop = self.loop
-        sample = self._states.try_recv()
-        if sample is not None:
-            try:
-                loop.on_joint_state(
-                    decode_joint_state(str(sample.key_expr), sample.payload.to_bytes()), now
-                )
-            except ProtocolError as error:
-                loop.reject(error, now)
-        for _ in range(MAX_QUEUED_MESSAGES):
-            sample = self._obstacles.try_recv()
+        keys = self.keys
+
+        def on_state(key: str, payload: bytes) -> None:
+            loop.on_joint_state(decode_joint_state(key, payload), now)
+
+        def on_obstacles(key: str, payload: bytes) -> None:
+            loop.on_obstacles(keys.source_of(key), decode_obstacles(key, payload), now)
+
+        def on_goal(key: str, payload: bytes) -> None:
+            loop.on_goal(decode_goal(key, payload), now)
+
+        self._drain(self._states, on_state, 1, now)  # a RingChannel(1): the newest state
+        self._drain(self._obstacles, on_obstacles, MAX_QUEUED_MESSAGES, now)
+        self._drain(self._goals, on_goal, MAX_QUEUED_MESSAGES, now)
+
+    def _drain(
+        self,
+        subscriber: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]],
+        handle: Callable[[str, bytes], None],
+        limit: int,
+        now: float,
+    ) -> None:
+        """Hand up to ``limit`` queued samples to ``handle``; reject the malformed ones."""
+        for _ in range(limit):
+            sample = subscriber.try_recv()
             if sample is None:
-                break
-            key = str(sample.key_expr)
+                return
             try:
-                source = self.keys.source_of(key)
-                loop.on_obstacles(source, decode_obstacles(key, sample.payload.to_bytes()), now)
+                handle(str(sample.key_expr), sample.payload.to_bytes())
             except ProtocolError as error:
-                loop.reject(error, now)
-        for _ in range(MAX_QUEUED_MESSAGES):
-            sample = self._goals.try_recv()
-            if sample is None:
-                break
-            try:
-                loop.on_goal(decode_goal(str(sample.key_expr), sample.payload.to_bytes()), now)
-            except ProtocolError as error:
-                loop.reject(error, now)
+                self.loop.reject(error, now)
 
     # -- outputs ----------------------------------------------------------------------------------
     def _status_message(self, now: float, output: TickOutput) -> Status:

@@ -42,7 +42,7 @@ def test_project_method_converges_through_the_window(probe):
     assert not row.through_panel, row.first_panel_crossing
     assert row.min_clearance > 0.0
     assert row.path_length <= 1.2 * row.straight_line
-    # The arm stayed in front of the panel except for the tool, which passed the window.
+    # It approached through the pre-grasp pose, then went for the goal.
     assert trace.phase[0] == "pregrasp" and trace.phase[-1] == "grasp"
 
 

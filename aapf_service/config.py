@@ -1,8 +1,8 @@
 """The planner service's parameters: frozen dataclasses, defaults <- TOML file <- command line.
 
 A TOML file has one table per section (``[loop]``, ``[limits]``, ``[model]``, ``[fields]``,
-``[method]``, ``[step]``, ``[zenoh]``) whose keys are the fields of the matching dataclass;
-unknown sections or keys are errors. Command-line overrides use the same dotted names
+``[method]``, ``[step]``, ``[clearance]``, ``[zenoh]``) whose keys are the fields of the matching
+dataclass; unknown sections or keys are errors. Command-line overrides use the same dotted names
 (``--set loop.rate=500``). ``step.period`` is always the loop's period.
 """
 
@@ -16,8 +16,9 @@ import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from aapf_service.clearance import ClearanceParams
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import ModelParams
 from aapf_service.planner import FieldParams, MethodParams, StepParams
@@ -43,6 +44,10 @@ class LoopParams:
         orientation_tolerance: Default goal tolerance [rad].
         required_sources: Perception sources that must be fresh for the arm to move.
         goal_reach_margin: A goal farther than the arm's sampled reach times this is rejected.
+        plan_from: ``"command"``: the fields run on the last commanded state, so the motion is
+            the same whatever the timing of the measurements (the measured state seeds the
+            motion, and re-seeds it when the two diverge by ``resync_threshold``);
+            ``"measured"``: on the newest measured state.
     """
 
     rate: float = 125.0
@@ -57,6 +62,7 @@ class LoopParams:
     orientation_tolerance: float = 0.05
     required_sources: tuple[str, ...] = ()
     goal_reach_margin: float = 1.02
+    plan_from: Literal["command", "measured"] = "command"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
@@ -80,6 +86,8 @@ class LoopParams:
             raise ConfigError("loop.fault_timeout", self.fault_timeout, "> loop.state_timeout")
         if not (1.0 <= self.goal_reach_margin <= 1.5):
             raise ConfigError("loop.goal_reach_margin", self.goal_reach_margin, "[1, 1.5]")
+        if self.plan_from not in ("command", "measured"):
+            raise ConfigError("loop.plan_from", self.plan_from, '"command" or "measured"')
 
     @property
     def period(self) -> float:
@@ -107,6 +115,7 @@ class ServiceConfig:
     fields: FieldParams = field(default_factory=FieldParams)
     method: MethodParams = field(default_factory=_project_method)
     step: StepParams = field(default_factory=StepParams)
+    clearance: ClearanceParams = field(default_factory=ClearanceParams)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:

@@ -46,3 +46,17 @@ class GoalError(AapfError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
+
+
+class PlannerError(AapfError):
+    """A computation of the planner failed at run time (a solver, a trajectory).
+
+    Attributes:
+        what: The computation that failed.
+        detail: What went wrong.
+    """
+
+    def __init__(self, what: str, detail: str) -> None:
+        super().__init__(f"{what}: {detail}")
+        self.what = what
+        self.detail = detail

@@ -1,7 +1,8 @@
 """The UR5 model and its control points, behind one object per configuration.
 
-``RobotModel`` loads ``ur5_robot.urdf`` from example-robot-data with Pinocchio and adds one
-operational frame per control point and one for the grasp point (TCP). ``Configuration`` runs
+``RobotModel`` loads ``ur5_robot.urdf`` from example-robot-data with Pinocchio, fits the
+collision model's spheres to its collision meshes (:mod:`aapf_service.collision_model`) and adds
+one operational frame per control point and one for the grasp point (TCP). ``Configuration`` runs
 forward kinematics (and, when asked, the frame Jacobians) once for a joint vector; the fields read
 poses and Jacobians only through it. Nothing here is hand-derived: every position and Jacobian
 comes from Pinocchio.
@@ -13,7 +14,7 @@ the angular velocity of the frame in the world frame [rad/s per rad/s].
 
 from __future__ import annotations
 
-import itertools
+import functools
 import math
 import sys
 from dataclasses import dataclass
@@ -25,6 +26,17 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from aapf_service import JOINT_NAMES
+from aapf_service.collision_model import (
+    BASE_BODY,
+    SELF_COLLISION_CHAIN_DISTANCE,
+    TOOL_BODY,
+    BodySpheres,
+    ToolParams,
+    chain_distance,
+    fit_link_spheres,
+    load_collision_geometry,
+    tool_spheres,
+)
 from aapf_service.errors import ConfigError, ModelError
 
 FloatArray = npt.NDArray[np.float64]
@@ -50,52 +62,6 @@ def default_urdf_path() -> Path:
 
 Vec3 = tuple[float, float, float]
 
-
-@dataclass(frozen=True)
-class Segment:
-    """A rigid piece of the arm, approximated by spheres along a polyline.
-
-    Attributes:
-        name: Human-readable name, used to name its control points.
-        polyline: Points ``(frame, offset)``: the origin of the URDF frame ``frame`` moved by
-            ``offset`` [m] expressed in that frame. All points must be rigidly attached to the
-            body that carries the first one (checked by the tests at random configurations).
-        radius: Radius of the spheres on this segment [m].
-    """
-
-    name: str
-    polyline: tuple[tuple[str, Vec3], ...]
-    radius: float
-
-
-# Geometry of the UR5 (CB3) read off ur5_robot.urdf: the upper arm runs along the upper-arm
-# frame's z axis for 0.425 m, then the elbow housing steps back 0.1197 m to the forearm frame.
-# Radii are those of the link housings (about 0.12 m wide at the shoulder and elbow, 0.09 m at
-# the wrists), rounded up.
-UR5_SEGMENTS: tuple[Segment, ...] = (
-    Segment(
-        "upper_arm",
-        (
-            ("upper_arm_link", (0.0, 0.0, 0.0)),
-            ("upper_arm_link", (0.0, 0.0, 0.425)),
-            ("forearm_link", (0.0, 0.0, 0.0)),
-        ),
-        0.06,
-    ),
-    Segment(
-        "forearm", (("forearm_link", (0.0, 0.0, 0.0)), ("wrist_1_link", (0.0, 0.0, 0.0))), 0.05
-    ),
-    Segment(
-        "wrist_1", (("wrist_1_link", (0.0, 0.0, 0.0)), ("wrist_2_link", (0.0, 0.0, 0.0))), 0.045
-    ),
-    Segment(
-        "wrist_2", (("wrist_2_link", (0.0, 0.0, 0.0)), ("wrist_3_link", (0.0, 0.0, 0.0))), 0.045
-    ),
-    Segment("wrist_3", (("wrist_3_link", (0.0, 0.0, 0.0)), ("tool0", (0.0, 0.0, 0.0))), 0.045),
-    Segment("tool", (("tool0", (0.0, 0.0, 0.0)), (GRASP_FRAME, (0.0, 0.0, 0.0))), 0.025),
-)
-"""The arm from the upper arm to the grasp point. The base and shoulder are not covered."""
-
 PAPER_POINT_FRAMES: tuple[str, ...] = (
     "upper_arm_link",
     "forearm_link",
@@ -106,39 +72,63 @@ PAPER_POINT_FRAMES: tuple[str, ...] = (
 )
 """The paper's six control points: the link frame origins and the grasp point."""
 
+SELF_COLLISION_SAMPLES = 256
+"""Random configurations that decide which sphere pairs of two bodies always touch."""
+HOME = (0.0, -math.pi / 2, 0.0, -math.pi / 2, math.pi / 2, 0.0)
+"""The arm upright, the UR5's usual home pose [rad]."""
+
 
 @dataclass(frozen=True)
 class ModelParams:
-    """How the UR5 is modelled.
+    """How the UR5 and its tool are modelled.
 
     Attributes:
         urdf_path: URDF file; empty means example-robot-data's ``ur5_robot.urdf``.
-        tcp_offset: Grasp point along tool0's z axis [m] (0.15 m: the paper's gripper).
-        layout: ``"dense"``: spheres along every segment of ``UR5_SEGMENTS`` so that no segment
-            can sweep through an obstacle between two control points; ``"paper"``: the paper's
-            six points (``PAPER_POINT_FRAMES``).
-        spacing_ratio: Dense layout: largest distance between neighbouring spheres on a segment,
-            as a fraction of their radius. With a ratio of 1 the spheres overlap and their union
-            contains the capsule of radius ``radius * sqrt(3)/2`` around the segment.
+        tcp_offset: Grasp point along tool0's z axis [m] (0.15 m: the tip of the default tool).
+        layout: ``"collision"``: the control points are the collision model's spheres, fitted to
+            every link's collision mesh plus the tool (:mod:`aapf_service.collision_model`);
+            ``"paper"``: the paper's six points (``PAPER_POINT_FRAMES``), for the paper's
+            experiment.
+        sphere_spacing: Collision model: about one sphere per this length of a link's largest
+            extent [m]; smaller fits tighter with more spheres.
         paper_point_radius: Paper layout: radius of every control point [m] (the paper treats
             them as points: 0).
+        tool_length, tool_radius, tool_finger_length, tool_finger_opening,
+        tool_finger_thickness: The tool on the flange (:class:`ToolParams`) [m].
     """
 
     urdf_path: str = ""
     tcp_offset: float = 0.15
-    layout: Literal["dense", "paper"] = "dense"
-    spacing_ratio: float = 1.0
+    layout: Literal["collision", "paper"] = "collision"
+    sphere_spacing: float = 0.045
     paper_point_radius: float = 0.0
+    tool_length: float = 0.15
+    tool_radius: float = 0.025
+    tool_finger_length: float = 0.0
+    tool_finger_opening: float = 0.0
+    tool_finger_thickness: float = 0.01
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tcp_offset) and 0.0 <= self.tcp_offset <= 0.5):
             raise ConfigError("model.tcp_offset", self.tcp_offset, "a length in [0, 0.5] m")
-        if self.layout not in ("dense", "paper"):
-            raise ConfigError("model.layout", self.layout, '"dense" or "paper"')
-        if not (math.isfinite(self.spacing_ratio) and 0.1 <= self.spacing_ratio <= 2.0):
-            raise ConfigError("model.spacing_ratio", self.spacing_ratio, "a ratio in [0.1, 2]")
+        if self.layout not in ("collision", "paper"):
+            raise ConfigError("model.layout", self.layout, '"collision" or "paper"')
+        if not (math.isfinite(self.sphere_spacing) and 0.01 <= self.sphere_spacing <= 0.3):
+            raise ConfigError("model.sphere_spacing", self.sphere_spacing, "[0.01, 0.3] m")
         if not (math.isfinite(self.paper_point_radius) and 0.0 <= self.paper_point_radius < 0.2):
             raise ConfigError("model.paper_point_radius", self.paper_point_radius, "[0, 0.2) m")
+        self.tool  # noqa: B018 - validates the tool's parameters
+
+    @property
+    def tool(self) -> ToolParams:
+        """The tool's geometry."""
+        return ToolParams(
+            length=self.tool_length,
+            radius=self.tool_radius,
+            finger_length=self.tool_finger_length,
+            finger_opening=self.tool_finger_opening,
+            finger_thickness=self.tool_finger_thickness,
+        )
 
 
 @dataclass(frozen=True)
@@ -149,7 +139,7 @@ class ControlPoint:
         name: Unique name, e.g. ``forearm_3``.
         frame_id: Pinocchio frame at the sphere's centre.
         radius: Sphere radius [m].
-        segment: Name of the segment it belongs to.
+        body: Name of the body it belongs to (:data:`collision_model.BODY_CHAIN`).
         offset_in_grasp: Centre in the grasp frame [m] when the point is rigidly attached to the
             grasp frame (the wrist-3 body: flange and tool), else ``None``. Such a point has a
             known goal position once the grasp pose is given.
@@ -158,18 +148,23 @@ class ControlPoint:
     name: str
     frame_id: int
     radius: float
-    segment: str
+    body: str
     offset_in_grasp: Vec3 | None
 
 
-def _polyline_samples(points: list[FloatArray], max_spacing: float) -> list[FloatArray]:
-    """Points along a polyline, both ends included, never more than ``max_spacing`` apart."""
-    samples = [points[0]]
-    for start, end in itertools.pairwise(points):
-        length = float(np.linalg.norm(end - start))
-        count = max(1, math.ceil(length / max_spacing - 1e-9))
-        samples.extend(start + (end - start) * (k / count) for k in range(1, count + 1))
-    return samples
+MESH_SAMPLE_STEP = 0.004
+"""Grid on the collision meshes' triangles for the sphere fit [m] (the spheres are padded by
+this over sqrt(3), 2.3 mm)."""
+
+
+@functools.lru_cache(maxsize=4)
+def fitted_link_spheres(urdf_path: str, sphere_spacing: float) -> tuple[BodySpheres, ...]:
+    """The collision model's link spheres for a URDF, fitted once per process (about 1 s)."""
+    model = pin.buildModelFromUrdf(urdf_path)
+    geometry = load_collision_geometry(
+        model, Path(urdf_path), example_robot_data_dir().parent.parent
+    )
+    return fit_link_spheres(model, geometry, sphere_spacing, MESH_SAMPLE_STEP)
 
 
 class RobotModel:
@@ -181,7 +176,12 @@ class RobotModel:
         lower_limits: Lower joint position limits [rad].
         upper_limits: Upper joint position limits [rad].
         velocity_limits: Joint velocity limits from the URDF [rad/s].
-        control_points: The spheres on which the fields act.
+        control_points: The moving spheres on which the fields act (shoulder to tool).
+        base_centers: Spheres of the fixed base in the world frame, shape (B, 3) [m] (collision
+            layout; they only take part in self-collision).
+        base_radii: Their radii, shape (B,) [m].
+        self_pairs: Sphere pairs checked for self-collision, shape (P, 2): indices into the
+            control points followed by the base spheres (``N + b`` is base sphere ``b``).
         grasp_frame_id: Pinocchio frame id of the grasp point.
     """
 
@@ -207,13 +207,76 @@ class RobotModel:
         self.grasp_frame_id = self.model.addFrame(
             pin.Frame(GRASP_FRAME, tool0.parentJoint, grasp_placement, pin.FrameType.OP_FRAME)
         )
-        self.control_points = self._add_control_points()
+        self.base_centers: FloatArray = np.zeros((0, 3))
+        self.base_radii: FloatArray = np.zeros(0)
+        self.control_points = self._add_control_points(path)
         self.data = self.model.createData()
         frames = [self.model.frames[p.frame_id] for p in self.control_points]
-        self._point_joints = np.array([f.parentJoint for f in frames], dtype=np.int64)
-        self._point_local = np.array([f.placement.translation for f in frames], dtype=np.float64)
-        self._joint_groups = tuple(
-            (int(j), np.flatnonzero(self._point_joints == j)) for j in np.unique(self._point_joints)
+        self.point_joints = np.array([f.parentJoint for f in frames], dtype=np.int64)
+        """Parent joint of every control point (Pinocchio joint index, 1-based)."""
+        self.point_local = np.array([f.placement.translation for f in frames], dtype=np.float64)
+        """Every control point's centre in its parent joint's frame [m]."""
+        # Serial chain: joint column c moves a point on joint j iff c < j (columns are 0-based).
+        self.point_support = np.arange(self.model.nv)[None, :] < self.point_joints[:, None]
+        self.radii: FloatArray = np.array([p.radius for p in self.control_points])
+        """Control point radii [m], in the order of ``control_points``."""
+        self._axes = self._joint_axes()
+        self.self_pairs = self._self_collision_pairs()
+        self.lever_bounds = self._lever_bounds()
+        """Upper bound of every sphere centre's distance from each joint's axis, shape
+        (N + B, 6) [m] (0 where the joint does not move it): a motion ``dq`` moves sphere ``s``
+        by at most ``lever_bounds[s] @ |dq|``."""
+
+    def _joint_axes(self) -> npt.NDArray[np.int64]:
+        axes = []
+        for i in range(1, self.model.njoints):
+            short = self.model.joints[i].shortname()
+            if short not in ("JointModelRX", "JointModelRY", "JointModelRZ"):
+                raise ModelError(
+                    self.model.names[i], f"a revolute joint about x, y or z, not {short}"
+                )
+            axes.append("XYZ".index(short[-1]))
+        return np.array(axes, dtype=np.int64)
+
+    def _lever_bounds(self) -> FloatArray:
+        model = self.model
+        step = [
+            float(np.linalg.norm(model.jointPlacements[j].translation))
+            for j in range(model.njoints)
+        ]
+        bounds = np.zeros((len(self.control_points) + len(self.base_radii), model.nv))
+        for s, (joint, local) in enumerate(zip(self.point_joints, self.point_local, strict=True)):
+            for column in range(joint):  # joint index column + 1 moves the sphere
+                bounds[s, column] = sum(step[column + 2 : joint + 1]) + float(np.linalg.norm(local))
+        return bounds
+
+    def point_positions_batch(self, qs: FloatArray) -> FloatArray:
+        """Control point centres at K configurations, shape (K, N, 3) [m]; vectorised forward
+        kinematics of the serial chain (checked against Pinocchio in the tests)."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.model.nq)
+        count = len(qs)
+        rotations = [np.broadcast_to(np.eye(3), (count, 3, 3))]
+        translations = [np.zeros((count, 3))]
+        for i in range(1, self.model.njoints):
+            placement = self.model.jointPlacements[i]
+            parent = self.model.parents[i]
+            c, s = np.cos(qs[:, i - 1]), np.sin(qs[:, i - 1])
+            axis_rotation = np.zeros((count, 3, 3))
+            a = int(self._axes[i - 1])
+            b, d = (a + 1) % 3, (a + 2) % 3
+            axis_rotation[:, a, a] = 1.0
+            axis_rotation[:, b, b] = c
+            axis_rotation[:, d, d] = c
+            axis_rotation[:, b, d] = -s
+            axis_rotation[:, d, b] = s
+            parent_rotation = rotations[parent]
+            rotations.append(parent_rotation @ placement.rotation @ axis_rotation)
+            translations.append(translations[parent] + parent_rotation @ placement.translation)
+        stacked_rotations = np.stack(rotations, axis=1)[:, self.point_joints]
+        stacked_translations = np.stack(translations, axis=1)[:, self.point_joints]
+        return np.asarray(
+            np.einsum("knij,nj->kni", stacked_rotations, self.point_local) + stacked_translations,
+            dtype=np.float64,
         )
 
     def _frame_id(self, name: str) -> int:
@@ -221,11 +284,11 @@ class RobotModel:
             raise ModelError(name, "frame not in the URDF")
         return int(self.model.getFrameId(name))
 
-    def _add_control_points(self) -> tuple[ControlPoint, ...]:
+    def _add_control_points(self, urdf_path: Path) -> tuple[ControlPoint, ...]:
         model = self.model
         data = model.createData()  # frames added below do not invalidate the existing ones
         pin.framesForwardKinematics(model, data, pin.neutral(model))
-        # (name, segment, parent joint, centre in the parent joint's frame, radius)
+        # (name, body, parent joint, centre in the parent joint's frame, radius)
         specs: list[tuple[str, str, int, FloatArray, float]] = []
         if self.params.layout == "paper":
             for name in PAPER_POINT_FRAMES:
@@ -234,49 +297,94 @@ class RobotModel:
                 radius = self.params.paper_point_radius
                 specs.append((f"paper_{name}", name, frame.parentJoint, centre, radius))
         else:
-            previous_end: FloatArray | None = None
-            for segment in UR5_SEGMENTS:
-                joint = model.frames[self._frame_id(segment.polyline[0][0])].parentJoint
-                to_joint = data.oMi[joint].inverse()
-                corners = [
-                    to_joint.act(data.oMf[self._frame_id(frame)].act(np.array(offset)))
-                    for frame, offset in segment.polyline
-                ]
-                samples = _polyline_samples(corners, self.params.spacing_ratio * segment.radius)
-                numbered = list(enumerate(samples))
-                start = data.oMi[joint].act(samples[0])
-                if previous_end is not None and np.allclose(start, previous_end, atol=1e-9):
-                    numbered = numbered[1:]  # the joint between two segments is already covered
-                previous_end = data.oMi[joint].act(samples[-1])
+            for link in fitted_link_spheres(str(urdf_path), self.params.sphere_spacing):
+                if link.joint == 0:
+                    self.base_centers = link.centers.copy()
+                    self.base_radii = link.radii.copy()
+                    continue
                 specs += [
-                    (f"{segment.name}_{k}", segment.name, joint, centre, segment.radius)
-                    for k, centre in numbered
+                    (f"{link.body}_{k}", link.body, link.joint, centre, float(radius))
+                    for k, (centre, radius) in enumerate(zip(link.centers, link.radii, strict=True))
                 ]
+            tool0 = model.frames[self._frame_id("tool0")]
+            centers, radii = tool_spheres(self.params.tool)
+            specs += [
+                (f"{TOOL_BODY}_{k}", TOOL_BODY, tool0.parentJoint, tool0.placement.act(c), float(r))
+                for k, (c, r) in enumerate(zip(centers, radii, strict=True))
+            ]
         wrist_3 = model.frames[self.grasp_frame_id].parentJoint
         grasp_inverse = data.oMf[self.grasp_frame_id].inverse()
         points = []
-        for name, segment_name, joint, centre, radius in specs:
+        for name, body, joint, centre, radius in specs:
             placement = pin.SE3(np.eye(3), centre)
             frame_id = model.addFrame(pin.Frame(name, joint, placement, pin.FrameType.OP_FRAME))
             offset: Vec3 | None = None
             if joint == wrist_3:
                 x, y, z = (float(v) for v in grasp_inverse.act(data.oMi[joint].act(centre)))
                 offset = (x, y, z)
-            points.append(ControlPoint(name, int(frame_id), float(radius), segment_name, offset))
+            points.append(ControlPoint(name, int(frame_id), float(radius), body, offset))
         return tuple(points)
+
+    def _self_collision_pairs(self) -> npt.NDArray[np.int64]:
+        """Sphere pairs of non-adjacent bodies checked for self-collision.
+
+        The rule of MoveIt's default collision matrix, applied to sphere pairs: pairs of bodies
+        closer than ``SELF_COLLISION_CHAIN_DISTANCE`` in the chain, pairs that touch in at least
+        half of ``SELF_COLLISION_SAMPLES`` random configurations (a structural overlap) and
+        pairs that touch at the home pose are left out. Deterministic.
+        """
+        if self.params.layout == "paper":
+            return np.zeros((0, 2), dtype=np.int64)
+        bodies = [p.body for p in self.control_points] + [BASE_BODY] * len(self.base_radii)
+        candidates = np.array(
+            [
+                (i, j)
+                for i in range(len(bodies))
+                for j in range(i + 1, len(bodies))
+                if chain_distance(bodies[i], bodies[j]) >= SELF_COLLISION_CHAIN_DISTANCE
+            ],
+            dtype=np.int64,
+        ).reshape(-1, 2)
+        radii = np.concatenate((self.radii, self.base_radii))
+        rng = np.random.default_rng(0)
+        touching = np.zeros(len(candidates))
+        for q in rng.uniform(self.lower_limits, self.upper_limits, (SELF_COLLISION_SAMPLES, 6)):
+            centres = self.sphere_centers(self.configuration(q, jacobians=False).point_positions)
+            gaps = (
+                np.linalg.norm(centres[candidates[:, 0]] - centres[candidates[:, 1]], axis=1)
+                - radii[candidates[:, 0]]
+                - radii[candidates[:, 1]]
+            )
+            touching += gaps <= 0.0
+        centres = self.sphere_centers(self.configuration(HOME, jacobians=False).point_positions)
+        home_gaps = (
+            np.linalg.norm(centres[candidates[:, 0]] - centres[candidates[:, 1]], axis=1)
+            - radii[candidates[:, 0]]
+            - radii[candidates[:, 1]]
+        )
+        keep = (touching < SELF_COLLISION_SAMPLES / 2) & (home_gaps > 0.0)
+        return candidates[keep]
+
+    def sphere_centers(self, point_positions: FloatArray) -> FloatArray:
+        """Control point centres followed by the base spheres' (the ``self_pairs`` indexing)."""
+        return np.concatenate((point_positions, self.base_centers))
+
+    @property
+    def sphere_radii(self) -> FloatArray:
+        """Control point radii followed by the base spheres' (the ``self_pairs`` indexing)."""
+        return np.concatenate((self.radii, self.base_radii))
 
     @property
     def grasp_point_index(self) -> int:
-        """Index in ``control_points`` of the control point at the grasp point."""
-        for index, point in enumerate(self.control_points):
-            if point.offset_in_grasp is not None and np.allclose(point.offset_in_grasp, 0.0):
-                return index
-        raise ModelError(GRASP_FRAME, "no control point at the grasp point")
-
-    @property
-    def radii(self) -> FloatArray:
-        """Control point radii [m], in the order of ``control_points``."""
-        return np.array([p.radius for p in self.control_points])
+        """Index in ``control_points`` of the control point closest to the grasp point."""
+        attached = [
+            (float(np.linalg.norm(p.offset_in_grasp)), k)
+            for k, p in enumerate(self.control_points)
+            if p.offset_in_grasp is not None
+        ]
+        if not attached:
+            raise ModelError(GRASP_FRAME, "no control point on the grasp frame's body")
+        return min(attached)[1]
 
     def configuration(self, q: npt.ArrayLike, jacobians: bool = True) -> Configuration:
         """Forward kinematics (and Jacobians when asked) at joint positions ``q`` [rad]."""
@@ -322,15 +430,12 @@ class Configuration:
             pin.computeJointJacobians(model, data, q_array)
         else:
             pin.forwardKinematics(model, data, q_array)
-        points = robot.control_points
         # Each control point frame is a fixed translation in its parent joint's frame, so its
         # position is that joint's placement applied to it (what updateFramePlacements does),
-        # here once per joint rather than once per frame.
-        positions = np.empty((len(points), 3))
-        local = robot._point_local
-        for joint, rows in robot._joint_groups:
-            placement = data.oMi[joint]
-            positions[rows] = local[rows] @ placement.rotation.T + placement.translation
+        # here for all of them in one step.
+        placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
+        rows = placements[robot.point_joints]
+        positions = np.einsum("nij,nj->ni", rows[:, :3, :3], robot.point_local) + rows[:, :3, 3]
         self.point_positions: FloatArray = positions
         grasp = pin.updateFramePlacement(model, data, robot.grasp_frame_id)
         self.grasp_position: FloatArray = grasp.translation.copy()
@@ -338,8 +443,14 @@ class Configuration:
         self.point_jacobians: FloatArray | None = None
         self.grasp_jacobian: FloatArray | None = None
         if jacobians:
+            # data.J holds every joint's motion in the world frame, as the velocity of the point
+            # at the world origin and the angular velocity: a point p moves at v + w x p. One
+            # vectorised step for all the control points, masked by the chain's support.
+            joint_jacobian = np.asarray(data.J)
+            w = joint_jacobian[3:]
+            x, y, z = positions[:, 0:1], positions[:, 1:2], positions[:, 2:3]
+            w_cross_p = np.stack((w[1] * z - w[2] * y, w[2] * x - w[0] * z, w[0] * y - w[1] * x), 1)
+            moved = joint_jacobian[:3][None] + w_cross_p
+            self.point_jacobians = np.where(robot.point_support[:, None, :], moved, 0.0)
             frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            self.point_jacobians = np.array(
-                [pin.getFrameJacobian(model, data, p.frame_id, frame)[:3] for p in points]
-            )
             self.grasp_jacobian = pin.getFrameJacobian(model, data, robot.grasp_frame_id, frame)

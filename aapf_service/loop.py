@@ -28,12 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from aapf_service.clearance import ClearanceLayer, ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.goals import AcceptedGoal, GoalValidator
 from aapf_service.kinematics import RobotModel
 from aapf_service.perception import ObstacleStore
-from aapf_service.planner import FieldEvaluation, FieldPlanner
+from aapf_service.planner import FieldEvaluation, FieldPlanner, Goal
 from aapf_service.protocol import (
     GoalCancel,
     GoalRequest,
@@ -41,6 +42,7 @@ from aapf_service.protocol import (
     JointState,
     ObstacleSet,
 )
+from aapf_service.shield import StopShield
 from aapf_service.smoothing import MotionSmoother, SmoothedState
 
 FloatArray = npt.NDArray[np.float64]
@@ -59,7 +61,8 @@ class TickOutput:
         state: The planner state (see the module's documentation).
         state_changed: The state differs from the previous tick's.
         message: Why the state is what it is, when it is not plainly fine.
-        evaluation: The fields at the measured state, when they were evaluated.
+        evaluation: The fields at the planning state, when they were evaluated.
+        clearance: What the clearance layer did, when it ran.
     """
 
     command: JointCommand | None
@@ -67,6 +70,7 @@ class TickOutput:
     state_changed: bool
     message: str
     evaluation: FieldEvaluation | None
+    clearance: ClearanceResult | None = None
 
 
 class PlannerLoop:
@@ -80,6 +84,8 @@ class PlannerLoop:
             config.limits, loop.period, self.robot.lower_limits, self.robot.upper_limits
         )
         self.obstacles = ObstacleStore(config.fields.repulsive_gain, loop.required_sources)
+        self.clearance = ClearanceLayer(self.robot, config.clearance, config.limits)
+        self.shield = StopShield(self.clearance.pairs, config.limits, loop.period)
         self.validator = GoalValidator(
             self.robot,
             config.method,
@@ -98,6 +104,9 @@ class PlannerLoop:
         self.last_rejection = ""
         self.last_rejection_time = -math.inf
         self.last_evaluation: FieldEvaluation | None = None
+        self.last_clearance: ClearanceResult | None = None
+        self._motion_ticks = 0
+        """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
         self._progress: deque[tuple[float, float, float]] = deque()
         self._stalled_obstacles_version = -1
@@ -130,6 +139,9 @@ class PlannerLoop:
             return
         try:
             accepted = self.validator.accept(message)
+            problem = self._goal_pose_problem(accepted.goal)
+            if problem:
+                raise GoalError(f"goal {accepted.id} rejected: {problem}")
         except AapfError as error:
             self.reject(error, now)
             return
@@ -153,18 +165,57 @@ class PlannerLoop:
         self.last_rejection_time = now
         log.warning("rejected: %s", error)
 
+    def _goal_pose_problem(self, goal: Goal) -> str:
+        """Why the arm may not be at ``goal`` among the known obstacles, or ``""``."""
+        pairs = self.clearance.pairs
+        distance, point, obstacle = pairs.goal_pose_clearance(
+            goal.position, goal.rotation, self.obstacles.arrays
+        )
+        safety = self.config.clearance.safety_distance
+        if distance > safety:
+            return ""
+        return (
+            f"at the goal pose {point} would be {distance:.3f} m from obstacle {obstacle}, "
+            f"within the safety distance of {safety:.3f} m"
+        )
+
     # -- the tick ---------------------------------------------------------------------------------
     def tick(self, now: float) -> TickOutput:
-        """One planner tick at ``now`` [s, loop clock]."""
+        """One planner tick at ``now`` [s, loop clock]. Never raises: an exception inside is a
+        ``fault`` with its reason and a smooth stop."""
         previous = self.state
-        self.obstacles.expire(now)
-        command_state, evaluation = self._decide(now)
+        self.last_clearance = None
+        try:
+            self.obstacles.expire(now)
+            command_state, evaluation = self._decide(now)
+        except Exception as error:  # any failure of a tick must stop the arm, not the process
+            command_state, evaluation = self._fail(error), None
         command = self._command(command_state, now)
         message = self.message
         if not message and now - self.last_rejection_time < REJECTION_DISPLAY_TIME:
             message = f"rejected: {self.last_rejection}"
         self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
-        return TickOutput(command, self.state, self.state != previous, message, evaluation)
+        return TickOutput(
+            command, self.state, self.state != previous, message, evaluation, self.last_clearance
+        )
+
+    def _fail(self, error: Exception) -> SmoothedState | None:
+        """A tick failed: say why once, drop the goal, stop smoothly from the last command."""
+        reason = f"internal error in a tick: {type(error).__name__}: {error}"
+        if self.state != "fault" or self.message != reason:
+            log.exception("tick failed; stopping")
+        self._drop_goal()
+        self._set_state("fault", f"{reason}: stopping; send a new goal")
+        if not self.smoother.seeded:
+            return None
+        try:
+            return self.smoother.stop()
+        except Exception:  # the smoother itself failed: hold where the last command was
+            log.exception("smooth stop failed; holding the last commanded position")
+            held = self.smoother.state()
+            return SmoothedState(
+                held.position, np.zeros_like(held.position), np.zeros_like(held.position)
+            )
 
     def _decide(self, now: float) -> tuple[SmoothedState | None, FieldEvaluation | None]:
         loop = self.config.loop
@@ -200,38 +251,52 @@ class PlannerLoop:
             return self._stop(), None
 
         planner = self.planner
+        goal = self.goal.goal
         if self._planner_obstacles_version != self.obstacles.version:
             planner.set_obstacles(self.obstacles.arrays)
             self._planner_obstacles_version = self.obstacles.version
-        step = planner.step(measured)
+            problem = self._goal_pose_problem(goal)
+            if problem and self.state != "stalled":
+                self._stalled_obstacles_version = self.obstacles.version
+                self._set_state("stalled", f"goal pose in collision with the obstacles: {problem}")
+        planning = self.smoother.state().position if loop.plan_from == "command" else measured
+        step = planner.step(planning)
         evaluation = step.evaluation
-        goal = self.goal.goal
+        result = self.clearance.filter(step.config, step.velocity, self.obstacles.arrays)
+        self.last_clearance = result
+        clear = self.clearance.pairs.clear(result.clearance)
         if self.state == "converged":
-            drifted = evaluation.position_error > 2 * goal.position_tolerance or (
-                goal.rotation is not None
-                and evaluation.orientation_error > 2 * goal.orientation_tolerance
+            drifted = (
+                not clear
+                or evaluation.position_error > 2 * goal.position_tolerance
+                or (
+                    goal.rotation is not None
+                    and evaluation.orientation_error > 2 * goal.orientation_tolerance
+                )
             )
             if not drifted:
                 # Keep following the field: near the goal it is a well, so the arm settles at
                 # its bottom instead of freezing on the edge of the tolerance.
-                return self.smoother.track(step.velocity), evaluation
-            self._set_state("moving", "left the goal's tolerance: moving back")
+                return self._track(result.velocity), evaluation
+            reason = "closer than the safety distance" if not clear else "left the goal's tolerance"
+            self._set_state("moving", f"{reason}: moving back")
             self._progress.clear()
-        elif step.converged:
+        elif step.converged and clear:
             self._set_state("converged", "")
-            return self.smoother.track(step.velocity), evaluation
+            return self._track(result.velocity), evaluation
         if self.state == "stalled":
             if self.obstacles.version == self._stalled_obstacles_version:
                 return self._stop(), evaluation
             self._set_state("moving", "obstacles changed: retrying")
             self._progress.clear()
-        if self._is_stalled(now, evaluation):
+        self._motion_ticks += 1
+        if self._is_stalled(self._motion_ticks * loop.period, evaluation):
             self._stalled_obstacles_version = self.obstacles.version
             self._set_state("stalled", self._stall_reason(evaluation))
             return self._stop(), evaluation
         if self.state != "moving":
             self._set_state("moving", "")
-        return self.smoother.track(step.velocity), evaluation
+        return self._track(result.velocity), evaluation
 
     def stop_tick(self, now: float) -> JointCommand | None:
         """One tick of a smooth stop whatever the state (shutting down); ``None`` if unseeded."""
@@ -265,18 +330,31 @@ class PlannerLoop:
         self.planner = None
         self._progress.clear()
 
+    def _track(self, velocity: FloatArray) -> SmoothedState:
+        """Ruckig toward ``velocity`` [rad/s], the result let through by the shield."""
+        current = self.smoother.state()
+        candidate = self.smoother.track(velocity)
+        decision = self.shield.choose(current, candidate, self.obstacles.arrays)
+        if decision.intervened:
+            self.smoother.set_state(decision.state)
+        return decision.state
+
     def _stop(self) -> SmoothedState | None:
         if not self.smoother.seeded:
             if self.joint_state is None:
                 return None
-            self.smoother.reset(np.array(self.joint_state.position))
-        return self.smoother.stop()
+            self._reset_smoother(np.array(self.joint_state.position), None)
+        return self._track(np.zeros(len(self.robot.joint_names)))
+
+    def _reset_smoother(self, position: FloatArray, velocity: FloatArray | None) -> None:
+        self.smoother.reset(position, velocity)
+        self.shield.reset()
 
     def _resync(self, measured: FloatArray, velocity: FloatArray) -> None:
         """Seed Ruckig from the measured state when motion (re)starts or when they diverge."""
         resume = self.state in ("waiting_for_robot", "halted", "fault")
         if not self.smoother.seeded or resume:
-            self.smoother.reset(measured, velocity)
+            self._reset_smoother(measured, velocity)
             return
         # Only a new measurement says anything about divergence: a robot that stopped
         # reporting leaves a frozen state behind, which the state timeout deals with.
@@ -287,9 +365,10 @@ class PlannerLoop:
         commanded = self.smoother.state().position
         if float(np.max(np.abs(commanded - measured))) > self.config.loop.resync_threshold:
             log.warning("commanded and measured positions diverged: re-seeding from measured")
-            self.smoother.reset(measured, velocity)
+            self._reset_smoother(measured, velocity)
 
     def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
+        """No progress over the stall window; ``now`` is the planner's motion time [s]."""
         loop = self.config.loop
         orientation = evaluation.orientation_error
         orientation = 0.0 if math.isnan(orientation) else orientation

@@ -27,6 +27,7 @@ class Obstacle:
         gain: ``eta`` [N m^3]; ``None`` uses the planner's default.
         adaptive: Whether AAPF (rather than classic APF) applies between this obstacle and the
             control points that have a goal (the grasp point and the tool).
+        velocity: Velocity of the centre in the world frame [m/s].
     """
 
     id: str
@@ -35,6 +36,7 @@ class Obstacle:
     radius: float = 0.0
     gain: float | None = None
     adaptive: bool = False
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if len(self.center) != 3 or not all(math.isfinite(c) for c in self.center):
@@ -47,6 +49,8 @@ class Obstacle:
             )
         if self.gain is not None and not (math.isfinite(self.gain) and self.gain >= 0.0):
             raise ConfigError(f"obstacle {self.id}.gain", self.gain, "a finite gain >= 0 N m^3")
+        if len(self.velocity) != 3 or not all(math.isfinite(v) for v in self.velocity):
+            raise ConfigError(f"obstacle {self.id}.velocity", self.velocity, "3 finite m/s")
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,6 +64,7 @@ class ObstacleArrays:
         influences: ``rho0``, shape (M,) [m].
         gains: ``eta``, shape (M,) [N m^3].
         adaptive: Shape (M,), True where AAPF applies.
+        velocities: Shape (M, 3) [m/s].
     """
 
     ids: tuple[str, ...]
@@ -68,6 +73,7 @@ class ObstacleArrays:
     influences: FloatArray
     gains: FloatArray
     adaptive: BoolArray
+    velocities: FloatArray
 
     @classmethod
     def pack(cls, obstacles: Sequence[Obstacle], default_gain: float) -> ObstacleArrays:
@@ -81,6 +87,7 @@ class ObstacleArrays:
                 [default_gain if o.gain is None else o.gain for o in obstacles], dtype=np.float64
             ),
             adaptive=np.array([o.adaptive for o in obstacles], dtype=np.bool_),
+            velocities=np.array([o.velocity for o in obstacles], dtype=np.float64).reshape(-1, 3),
         )
 
     def __len__(self) -> int:

@@ -69,6 +69,7 @@ class ObstacleStore:
                 radius=s.radius,
                 gain=s.gain,
                 adaptive=s.adaptive,
+                velocity=s.velocity,
             )
             for source, entry in sorted(self._entries.items())
             for s in entry.message.spheres

@@ -295,6 +295,7 @@ class PlanStep:
         step_fraction: Fraction of the proposed step taken (monotone rule; 0: no fraction of
             it decreased ``U``, the arm is at a stationary point), 1 for the gradient rule.
         converged: Within the goal's tolerances at ``q``.
+        config: The kinematics at ``q`` (with Jacobians).
     """
 
     q_next: FloatArray
@@ -303,6 +304,7 @@ class PlanStep:
     phase: str
     step_fraction: float
     converged: bool
+    config: Configuration
 
 
 EVASION_RATIO = 2.0
@@ -640,7 +642,13 @@ class FieldPlanner:
                 config.q + proposals[0] * s.period, s.joint_limit_margin
             )
             return PlanStep(
-                q_next, (q_next - config.q) / s.period, evaluation, self.phase, 1.0, converged
+                q_next,
+                (q_next - config.q) / s.period,
+                evaluation,
+                self.phase,
+                1.0,
+                converged,
+                config,
             )
         start = evaluation.potential
         for velocity in proposals:
@@ -657,8 +665,9 @@ class FieldPlanner:
                         self.phase,
                         fraction,
                         converged,
+                        config,
                     )
                 fraction *= 0.5
         return PlanStep(
-            config.q.copy(), np.zeros_like(config.q), evaluation, self.phase, 0.0, converged
+            config.q.copy(), np.zeros_like(config.q), evaluation, self.phase, 0.0, converged, config
         )

@@ -172,6 +172,8 @@ class Sphere:
         influence: ``rho0`` beyond the surface [m], > 0.
         gain: ``eta`` [N m^3], or ``None`` for the planner's default.
         adaptive: AAPF on the grasp point (and tool) for this sphere.
+        velocity: Velocity of the centre in the world frame [m/s] (optional, default zero):
+            the clearance layer keeps the arm moving away from a sphere that moves onto it.
     """
 
     id: str
@@ -180,6 +182,7 @@ class Sphere:
     influence: float
     gain: float | None = None
     adaptive: bool = False
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -242,6 +245,12 @@ class Status:
         attractive_force: Magnitude on the grasp point [N].
         repulsive_force: Root sum of squares over the control points [N].
         min_clearance: Smallest control point-obstacle surface distance [m] (inf: none).
+        closest_pair: That pair, ``"sphere / obstacle"`` (``""``: none).
+        self_clearance: Smallest distance between spheres of non-adjacent bodies [m].
+        closest_self_pair: That pair, ``"sphere / sphere"``.
+        constraints: Clearance-layer constraints inside their influence distance this tick.
+        binding: Of those, how many limit the motion.
+        shield_interventions: Commands replaced by the verified smooth stop since the start.
         period: Nominal loop period [s].
         compute_p50, compute_p99, compute_max: Tick compute time over the last second [s].
         slack_min: Smallest time left before a deadline over the last second [s].
@@ -266,6 +275,12 @@ class Status:
     overruns: int
     rejected: int
     message: str = ""
+    closest_pair: str = ""
+    self_clearance: float = math.inf
+    closest_self_pair: str = ""
+    constraints: int = 0
+    binding: int = 0
+    shield_interventions: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -335,6 +350,8 @@ def encode_obstacles(message: ObstacleSet) -> bytes:
         }
         if s.gain is not None:
             sphere["gain"] = s.gain
+        if any(s.velocity):
+            sphere["velocity"] = list(s.velocity)
         spheres.append(sphere)
     return _pack({"stamp": message.stamp, "ttl": message.ttl, "spheres": spheres})
 
@@ -382,6 +399,12 @@ def encode_status(message: Status) -> bytes:
         "overruns": message.overruns,
         "rejected": message.rejected,
         "message": message.message,
+        "closest_pair": message.closest_pair,
+        "self_clearance": message.self_clearance,
+        "closest_self_pair": message.closest_self_pair,
+        "constraints": message.constraints,
+        "binding": message.binding,
+        "shield_interventions": message.shield_interventions,
     }
     body.update(message.extra)
     return _pack(body)
@@ -549,6 +572,7 @@ def decode_obstacles(topic: str, payload: bytes) -> ObstacleSet:
             influence = sub.number("influence")
             gain = sub.number("gain") if "gain" in item else None
             adaptive = sub.boolean("adaptive", False)
+            velocity = sub.vector("velocity", 3) if "velocity" in item else (0.0, 0.0, 0.0)
         except ProtocolError as error:
             raise r.error(f"spheres[{index}].{error.field}", error.reason) from None
         if radius < 0.0:
@@ -560,7 +584,7 @@ def decode_obstacles(topic: str, payload: bytes) -> ObstacleSet:
         if sphere_id in seen:
             raise r.error(f"spheres[{index}].id", f"duplicate id {sphere_id!r}")
         seen.add(sphere_id)
-        spheres.append(Sphere(sphere_id, center, radius, influence, gain, adaptive))  # type: ignore[arg-type]
+        spheres.append(Sphere(sphere_id, center, radius, influence, gain, adaptive, velocity))  # type: ignore[arg-type]
     return ObstacleSet(stamp=r.number("stamp"), ttl=ttl, spheres=tuple(spheres))
 
 

@@ -136,31 +136,48 @@ def _vector(data: dict[str, Any], key: str, length: int, where: str) -> tuple[fl
 
 
 def _grid(data: dict[str, Any], where: str) -> list[Obstacle]:
-    x = float(data["x"])
-    y_range = _vector(data, "y", 2, where)
-    z_range = _vector(data, "z", 2, where)
+    """Spheres on a plane normal to x, y or z: the plane's axis has a number (``x = -0.76``),
+    the other two have ranges (``y = [a, b]``, ``z = [c, d]``), optionally ``exclude_<axis>``
+    ranges for an opening."""
+    planes = [axis for axis in "xyz" if isinstance(data.get(axis), int | float)]
+    if len(planes) != 1:
+        raise ConfigError(f"{where}", data, "one of x, y, z as a number (the plane)")
+    normal = planes[0]
+    u_axis, v_axis = (axis for axis in "xyz" if axis != normal)
+    offset = float(data[normal])
+    u_range = _vector(data, u_axis, 2, where)
+    v_range = _vector(data, v_axis, 2, where)
     spacing = float(data["spacing"])
     if not spacing > 0.0:
         raise ConfigError(f"{where}.spacing", spacing, "> 0 m")
-    exclude_y = _vector(data, "exclude_y", 2, where) if "exclude_y" in data else None
-    exclude_z = _vector(data, "exclude_z", 2, where) if "exclude_z" in data else None
-    ys = np.arange(y_range[0], y_range[1] + 1e-9, spacing)
-    zs = np.arange(z_range[0], z_range[1] + 1e-9, spacing)
+    exclude_u = (
+        _vector(data, f"exclude_{u_axis}", 2, where) if f"exclude_{u_axis}" in data else None
+    )
+    exclude_v = (
+        _vector(data, f"exclude_{v_axis}", 2, where) if f"exclude_{v_axis}" in data else None
+    )
+    us = np.arange(u_range[0], u_range[1] + 1e-9, spacing)
+    vs = np.arange(v_range[0], v_range[1] + 1e-9, spacing)
+    index = {axis: k for k, axis in enumerate("xyz")}
     spheres: list[Obstacle] = []
-    for y in ys:
-        for z in zs:
+    for u in us:
+        for v in vs:
             inside = (
-                exclude_y is not None
-                and exclude_z is not None
-                and exclude_y[0] < y < exclude_y[1]
-                and exclude_z[0] < z < exclude_z[1]
+                exclude_u is not None
+                and exclude_v is not None
+                and exclude_u[0] < u < exclude_u[1]
+                and exclude_v[0] < v < exclude_v[1]
             )
             if inside:
                 continue
+            center = [0.0, 0.0, 0.0]
+            center[index[normal]] = offset
+            center[index[u_axis]] = float(u)
+            center[index[v_axis]] = float(v)
             spheres.append(
                 Obstacle(
                     f"{data['id']}_{len(spheres)}",
-                    (x, float(y), float(z)),
+                    (center[0], center[1], center[2]),
                     influence=float(data["influence"]),
                     radius=float(data.get("radius", 0.0)),
                     gain=float(data["gain"]) if "gain" in data else None,

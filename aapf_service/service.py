@@ -13,6 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -137,12 +138,28 @@ class PlannerService:
             overruns=timing.overruns if timing else 0,
             rejected=loop.rejected,
             message=output.message,
+            **self._clearance_fields(output),
             extra={
                 "obstacle_sources": list(loop.obstacles.sources),
                 "obstacles": len(loop.obstacles.arrays),
                 "last_rejection": loop.last_rejection,
             },
         )
+
+    def _clearance_fields(self, output: TickOutput) -> dict[str, Any]:
+        result = output.clearance
+        fields: dict[str, Any] = {"shield_interventions": self.loop.shield.interventions}
+        if result is None:
+            return fields
+        c = result.clearance
+        fields.update(
+            closest_pair=" / ".join(c.closest_obstacle) if c.closest_obstacle else "",
+            self_clearance=c.min_self,
+            closest_self_pair=" / ".join(c.closest_self) if c.closest_self else "",
+            constraints=result.constraints,
+            binding=result.binding,
+        )
+        return fields
 
     # -- running ----------------------------------------------------------------------------------
     def run(self, stop: Stoppable, max_ticks: int | None = None) -> None:

@@ -17,7 +17,7 @@ import numpy.typing as npt
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
 
 from aapf_service import JOINT_NAMES
-from aapf_service.errors import ConfigError
+from aapf_service.errors import ConfigError, PlannerError
 
 FloatArray = npt.NDArray[np.float64]
 N_JOINTS = len(JOINT_NAMES)
@@ -111,6 +111,13 @@ class MotionSmoother:
         self._input.current_acceleration = [0.0] * N_JOINTS
         self._seeded = True
 
+    def set_state(self, state: SmoothedState) -> None:
+        """Make ``state`` the last commanded state (the shield replaced Ruckig's)."""
+        self._input.current_position = [float(v) for v in state.position]
+        self._input.current_velocity = [float(v) for v in state.velocity]
+        self._input.current_acceleration = [float(v) for v in state.acceleration]
+        self._seeded = True
+
     def braking_velocity(self, distance: FloatArray) -> FloatArray:
         """Largest speed [rad/s] from which each joint stops within ``distance`` [rad].
 
@@ -124,7 +131,7 @@ class MotionSmoother:
     def track(self, target_velocity: FloatArray) -> SmoothedState:
         """One tick toward ``target_velocity`` [rad/s]; returns the new commanded state."""
         if not self._seeded:
-            raise ConfigError("smoother", "unseeded", "reset() with a measured state first")
+            raise PlannerError("smoother", "not seeded: reset() with a measured state first")
         target = np.clip(np.asarray(target_velocity), -self._max_velocity, self._max_velocity)
         position = np.array(self._input.current_position)
         up = self.braking_velocity(self.upper - position)
@@ -133,9 +140,9 @@ class MotionSmoother:
         self._input.target_velocity = [float(v) for v in target]
         result = self._ruckig.update(self._input, self._output)
         if result not in (Result.Working, Result.Finished):
-            # Invalid input (should not happen with clipped targets): hold the state rather than
-            # publish anything Ruckig did not compute.
-            raise ConfigError("ruckig", result, "a valid motion (Working or Finished)")
+            # Invalid input (should not happen with clipped targets): publish nothing Ruckig
+            # did not compute; the loop turns this into a fault and a stop.
+            raise PlannerError("ruckig", f"no valid motion ({result})")
         self._output.pass_to_input(self._input)
         return SmoothedState(
             np.array(self._output.new_position),

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +20,7 @@ import numpy.typing as npt
 import pybullet
 
 from aapf_service import JOINT_NAMES
+from aapf_service.collision_model import ToolParams
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import default_urdf_path, example_robot_data_dir
 from aapf_service.scene import Body
@@ -34,16 +35,15 @@ class SimParams:
     Attributes:
         time_step: Physics step [s].
         gui: Open PyBullet's window (needs a screen) instead of running headless (DIRECT).
-        gripper_length: Gripper body from the flange to the grasp point [m].
-        gripper_radius: Its radius [m].
+        tool: The gripper body on the flange: the planner's tool model (its body cylinder from
+            the flange to the tip, the fingers' envelope beyond when it has fingers).
         position_gain: ``k`` of the joint drives' position correction [1/s].
         contact_query_distance: Closest points are searched up to this distance [m].
     """
 
     time_step: float = 0.001
     gui: bool = False
-    gripper_length: float = 0.15
-    gripper_radius: float = 0.025
+    tool: ToolParams = field(default_factory=ToolParams)
     position_gain: float = 20.0
     contact_query_distance: float = 0.3
 
@@ -75,8 +75,10 @@ def _prepared_urdf(params: SimParams, directory: Path) -> Path:
     text = default_urdf_path().read_text()
     share = example_robot_data_dir().parent.parent
     text = text.replace("package://", f"{share}/")
-    half = params.gripper_length / 2.0
-    cylinder = f'<cylinder radius="{params.gripper_radius}" length="{params.gripper_length}"/>'
+    tool = params.tool
+    radius = tool.finger_radius if tool.finger_length > 0.0 else tool.radius
+    half = tool.length / 2.0
+    cylinder = f'<cylinder radius="{radius}" length="{tool.length}"/>'
     gripper = f"""
   <link name="{GRIPPER_LINK}">
     <visual>

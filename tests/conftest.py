@@ -14,7 +14,7 @@ settings.load_profile("aapf")
 
 @pytest.fixture(scope="session")
 def dense_robot() -> RobotModel:
-    return RobotModel(ModelParams(layout="dense"))
+    return RobotModel(ModelParams(layout="collision"))
 
 
 @pytest.fixture(scope="session")

@@ -1,8 +1,6 @@
-"""The UR5 model: Pinocchio's Jacobians against finite differences, the control point layout."""
+"""The UR5 model: Jacobians against finite differences, batched kinematics, the layouts."""
 
 from __future__ import annotations
-
-import itertools
 
 import numpy as np
 import pinocchio as pin
@@ -12,7 +10,6 @@ from aapf_service import JOINT_NAMES
 from aapf_service.errors import ConfigError, ModelError
 from aapf_service.kinematics import (
     PAPER_POINT_FRAMES,
-    UR5_SEGMENTS,
     Configuration,
     ModelParams,
     RobotModel,
@@ -29,9 +26,9 @@ def test_joint_order_and_limits(dense_robot):
     assert dense_robot.velocity_limits.shape == (6,)
 
 
-@pytest.mark.parametrize("layout", ["dense", "paper"])
+@pytest.mark.parametrize("layout", ["collision", "paper"])
 def test_point_jacobians_match_finite_differences(layout, rng, dense_robot, paper_robot):
-    robot = dense_robot if layout == "dense" else paper_robot
+    robot = dense_robot if layout == "collision" else paper_robot
     h = 1e-6
     for q in random_configurations(rng, 10):
         config = robot.configuration(q)
@@ -84,51 +81,30 @@ def test_grasp_point_is_tool0_plus_offset_along_z(offset, rng):
             config.grasp_position, tool0.translation + offset * tool0.rotation[:, 2], atol=1e-12
         )
         np.testing.assert_allclose(config.grasp_rotation, tool0.rotation, atol=1e-12)
-        grasp_point = config.point_positions[robot.grasp_point_index]
-        np.testing.assert_allclose(grasp_point, config.grasp_position, atol=1e-12)
+        if offset == robot.params.tool_length:  # a tool sphere is centred on its tip
+            grasp_point = config.point_positions[robot.grasp_point_index]
+            np.testing.assert_allclose(grasp_point, config.grasp_position, atol=1e-12)
 
 
-def _segment_corners(robot: RobotModel, q: np.ndarray) -> dict[str, list[np.ndarray]]:
-    data = robot.model.createData()
-    pin.framesForwardKinematics(robot.model, data, q)
-    corners = {}
-    for segment in UR5_SEGMENTS:
-        corners[segment.name] = [
-            data.oMf[robot.model.getFrameId(frame)].act(np.array(offset))
-            for frame, offset in segment.polyline
-        ]
-    return corners
+def test_batched_forward_kinematics_equals_pinocchio(rng, dense_robot):
+    qs = rng.uniform(-2 * np.pi, 2 * np.pi, (40, 6))
+    batch = dense_robot.point_positions_batch(qs)
+    expected = np.array([dense_robot.configuration(q, jacobians=False).point_positions for q in qs])
+    np.testing.assert_allclose(batch, expected, atol=1e-12)
 
 
-def _distance_to_polyline(point: np.ndarray, corners: list[np.ndarray]) -> float:
-    best = np.inf
-    for a, b in itertools.pairwise(corners):
-        t = np.clip(np.dot(point - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
-        best = min(best, float(np.linalg.norm(point - (a + t * (b - a)))))
-    return best
-
-
-def test_dense_points_stay_on_their_link_at_any_configuration(rng, dense_robot):
-    """Each segment is rigid in its first frame's body: its spheres stay on the link."""
-    for q in random_configurations(rng, 10):
-        corners = _segment_corners(dense_robot, q)
-        positions = dense_robot.configuration(q, jacobians=False).point_positions
-        for point, position in zip(dense_robot.control_points, positions, strict=True):
-            assert _distance_to_polyline(position, corners[point.segment]) < 1e-9, point.name
-
-
-def test_dense_points_cover_every_segment(dense_robot):
-    """Neighbouring spheres are at most one radius apart, and every corner is a sphere centre."""
-    q = np.zeros(6)
-    positions = dense_robot.configuration(q, jacobians=False).point_positions
-    points = dense_robot.control_points
-    for a in range(len(points) - 1):
-        gap = np.linalg.norm(positions[a + 1] - positions[a])
-        assert gap <= max(points[a].radius, points[a + 1].radius) + 1e-9
-    corners = _segment_corners(dense_robot, q)
-    for name, segment_corners in corners.items():
-        for corner in segment_corners:
-            assert np.min(np.linalg.norm(positions - corner, axis=1)) < 1e-9, name
+def test_lever_bounds_bound_every_sphere_displacement(rng, dense_robot):
+    """A joint motion dq moves sphere s by at most lever_bounds[s] @ |dq| (triangle inequality)."""
+    robot = dense_robot
+    for _ in range(50):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        dq = rng.normal(0.0, 0.3, 6)
+        before = robot.sphere_centers(robot.configuration(q, jacobians=False).point_positions)
+        after = robot.sphere_centers(robot.configuration(q + dq, jacobians=False).point_positions)
+        moved = np.linalg.norm(after - before, axis=1)
+        assert np.all(moved <= robot.lever_bounds @ np.abs(dq) + 1e-12)
+    # and the bound is not vacuous: the tool's spheres move with every joint
+    assert np.all(robot.lever_bounds[robot.grasp_point_index] > 0.0)
 
 
 def test_points_on_the_grasp_body_know_their_offset(rng, dense_robot):
@@ -141,11 +117,9 @@ def test_points_on_the_grasp_body_know_their_offset(rng, dense_robot):
                 point.offset_in_grasp
             )
             np.testing.assert_allclose(position, expected, atol=1e-12)
-    tool = [p for p in dense_robot.control_points if p.segment == "tool"]
+    tool = [p for p in dense_robot.control_points if p.body == "tool"]
     assert tool and all(p.offset_in_grasp is not None for p in tool)
-    assert all(
-        p.offset_in_grasp is None for p in dense_robot.control_points if p.segment == "forearm"
-    )
+    assert all(p.offset_in_grasp is None for p in dense_robot.control_points if p.body == "forearm")
 
 
 def test_paper_layout_is_the_six_link_origins(paper_robot, rng):

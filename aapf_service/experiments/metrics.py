@@ -1,8 +1,9 @@
 """What the paper experiment measures on a path: clearances, wall crossings, lengths.
 
-The measurements use one fixed model of the arm for every method (the dense control point
-layout with the link radii, ``ModelParams()``), whatever points a method's fields act on, so that
-a method with six point-sized control points cannot hide a collision of its links.
+The measurements use one fixed model of the arm for every method (the collision model's spheres,
+``ModelParams()``), whatever points a method's fields act on, so that a method with six
+point-sized control points cannot hide a collision of its links. Wall crossings are judged on the
+chain of link origins, each piece as thick as its body's largest sphere.
 """
 
 from __future__ import annotations
@@ -37,22 +38,47 @@ class PanelCrossing:
     z: float
 
 
+CHAIN_FRAMES: tuple[tuple[str, str], ...] = (
+    ("upper_arm_link", "upper_arm"),
+    ("forearm_link", "forearm"),
+    ("wrist_1_link", "wrist_1"),
+    ("wrist_2_link", "wrist_2"),
+    ("wrist_3_link", "wrist_3"),
+    ("tool0", "tool"),
+    ("grasp", "tool"),
+)
+"""The arm's chain of frame origins from the upper arm to the grasp point, and the body each
+piece of it (to the next origin) belongs to."""
+
+
 class ArmProbe:
     """Measures one configuration with a fixed model of the arm's volume."""
 
     def __init__(self, robot: RobotModel | None = None) -> None:
         self.robot = robot if robot is not None else RobotModel()
-        points = self.robot.control_points
-        # Neighbouring control points of the chain, from the upper arm to the grasp point.
-        self._pairs = [(i, i + 1) for i in range(len(points) - 1)]
-        self._pair_names = [f"{points[i].name}-{points[j].name}" for i, j in self._pairs]
-        self._pair_radii = np.array(
-            [max(points[i].radius, points[j].radius) for i, j in self._pairs]
-        )
+        model = self.robot.model
+        self._frames = [model.getFrameId(name) for name, _ in CHAIN_FRAMES]
+        largest: dict[str, float] = {}
+        for point in self.robot.control_points:
+            largest[point.body] = max(largest.get(point.body, 0.0), point.radius)
+        pieces = range(len(CHAIN_FRAMES) - 1)
+        self._pairs = [(i, i + 1) for i in pieces]
+        self._pair_names = [f"{CHAIN_FRAMES[i][1]}" for i in pieces]
+        self._pair_radii = np.array([largest.get(CHAIN_FRAMES[i][1], 0.0) for i in pieces])
 
     def positions(self, q: FloatArray) -> FloatArray:
         """Control point centres at ``q`` [m], shape (N, 3)."""
         return self.robot.configuration(q, jacobians=False).point_positions
+
+    def chain(self, q: FloatArray) -> FloatArray:
+        """The chain's frame origins at ``q`` [m], shape (7, 3) (:data:`CHAIN_FRAMES`)."""
+        import pinocchio as pin
+
+        robot = self.robot
+        robot.configuration(q, jacobians=False)  # forward kinematics into robot.data
+        return np.array(
+            [pin.updateFramePlacement(robot.model, robot.data, f).translation for f in self._frames]
+        )
 
     def clearance(self, positions: FloatArray, obstacles: ObstacleArrays) -> float:
         """Smallest surface distance between the arm's spheres and the obstacles [m]."""
@@ -67,6 +93,8 @@ class ArmProbe:
         self, positions: FloatArray, panel: PanelWindow
     ) -> list[tuple[str, float, float]]:
         """Segments of the arm that cross the wall's plane outside its opening.
+
+        ``positions`` is the chain of frame origins (:meth:`chain`).
 
         A segment crosses where its end points lie on opposite sides of the plane; the crossing
         must lie inside the opening shrunk by the segment's radius (a thick link through a thin

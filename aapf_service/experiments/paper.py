@@ -104,7 +104,7 @@ def project_method() -> MethodSpec:
     return MethodSpec(
         "project",
         "AAPF + orientation control + pre-grasp, DLS, monotone (project)",
-        ModelParams(layout="dense"),
+        ModelParams(layout="collision"),
         PAPER_FIELDS,
         MethodParams(
             adaptive=True,
@@ -237,7 +237,7 @@ def run_method(
         trace.phase.append(result.phase)
         trace.step_fraction.append(result.step_fraction)
         if scene.panel is not None and not crossing:
-            crossings = probe.wall_crossings(positions, scene.panel)
+            crossings = probe.wall_crossings(probe.chain(q), scene.panel)
             if crossings:
                 name, y, z = crossings[0]
                 crossing = f"{name} at t={steps * period:.2f} s, y={y:.3f} m, z={z:.3f} m"

@@ -1,0 +1,354 @@
+"""The hard clearance layer: velocity dampers on every sphere pair, solved as a small QP.
+
+After the fields, every tick, the joint velocity ``v_f`` they ask for passes through::
+
+    minimise    |v - v_f|^2
+    subject to  approach speed of pair p  <=  xi (d_p - d_s) / (d_i - d_s)   for d_p < d_i
+                joint speed and joint-limit dampers (box bounds on v)
+
+for every pair of a control sphere and an obstacle sphere, and of two spheres of non-adjacent
+bodies (self-collision), as in NEO (Haviland and Corke): ``d_p`` is the distance between the two
+surfaces, ``d_i`` the influence distance, ``d_s`` the safety distance, ``xi`` the approach speed
+allowed at ``d_i`` [m/s]; the approach speed is ``-n^T (J_a - J_b) v + n^T v_obstacle`` with
+``n`` the unit vector from the other sphere to the arm's. At ``d_s`` the pair may not approach at
+all; inside it, it must separate at ``xi (d_s - d_p) / (d_i - d_s)`` (capped at
+``max_separation_speed``): an arm that finds an obstacle on it moves out. The QP is solved by
+proxsuite; when the separations asked for conflict (the arm squeezed), they are relaxed to "do
+not approach", which ``v = 0`` always satisfies, so the layer always has an answer.
+
+No field gain changes the constraints: they are the last word on the joint velocity. Ruckig's
+smoothing comes after; :mod:`aapf_service.shield` checks that the commanded positions keep the
+clearance too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import proxsuite
+
+from aapf_service.errors import ConfigError
+from aapf_service.kinematics import Configuration, RobotModel
+from aapf_service.obstacles import ObstacleArrays
+from aapf_service.smoothing import MotionLimits
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class ClearanceParams:
+    """The clearance layer (``[clearance]``).
+
+    Attributes:
+        enabled: Whether the layer acts (off only for the paper's own methods).
+        safety_distance: ``d_s``: smallest distance kept between the surfaces of a control
+            sphere and an obstacle sphere [m].
+        influence_distance: ``d_i``: pairs closer than this are constrained [m].
+        approach_speed: ``xi``: approach speed allowed at ``d_i`` [m/s]; it falls linearly to
+            zero at ``d_s``.
+        self_collision: Whether pairs of non-adjacent bodies are constrained too.
+        self_safety_distance: ``d_s`` between two spheres of the arm [m].
+        self_influence_distance: ``d_i`` between two spheres of the arm [m].
+        max_separation_speed: Largest separation speed asked of a pair inside ``d_s`` [m/s].
+        joint_limit_distance: Joint-limit damper: within this of a limit (after the motion
+            limits' position margin), the speed toward it falls linearly to zero [rad].
+
+    The joint speed cap and the joint-limit margin are the motion limits' (``[limits]``).
+    """
+
+    enabled: bool = True
+    safety_distance: float = 0.01
+    influence_distance: float = 0.08
+    approach_speed: float = 0.25
+    self_collision: bool = True
+    self_safety_distance: float = 0.005
+    self_influence_distance: float = 0.05
+    max_separation_speed: float = 0.1
+    joint_limit_distance: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name, unit in (
+            ("safety_distance", "m"),
+            ("self_safety_distance", "m"),
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 0.2):
+                raise ConfigError(f"clearance.{name}", value, f"a distance in [0, 0.2] {unit}")
+        for name, unit in (
+            ("approach_speed", "m/s"),
+            ("max_separation_speed", "m/s"),
+            ("joint_limit_distance", "rad"),
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"clearance.{name}", value, f"a finite value > 0 {unit}")
+        if not (self.safety_distance < self.influence_distance <= 1.0):
+            raise ConfigError(
+                "clearance.influence_distance",
+                self.influence_distance,
+                "in (clearance.safety_distance, 1] m",
+            )
+        if not (self.self_safety_distance < self.self_influence_distance <= 1.0):
+            raise ConfigError(
+                "clearance.self_influence_distance",
+                self.self_influence_distance,
+                "in (clearance.self_safety_distance, 1] m",
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class PairClearance:
+    """Surface distances of the pairs that matter at one configuration.
+
+    Attributes:
+        min_obstacle: Smallest control sphere-obstacle distance [m] (inf without obstacles).
+        closest_obstacle: ``(control point, obstacle id)`` of that pair, or ``None``.
+        min_self: Smallest distance between spheres of non-adjacent bodies [m] (inf: none).
+        closest_self: ``(sphere, sphere)`` of that pair, or ``None``.
+    """
+
+    min_obstacle: float
+    closest_obstacle: tuple[str, str] | None
+    min_self: float
+    closest_self: tuple[str, str] | None
+
+
+@dataclass(frozen=True, eq=False)
+class ClearanceResult:
+    """What the layer did this tick.
+
+    Attributes:
+        velocity: The joint velocity it lets through [rad/s].
+        constraints: Pair constraints inside their influence distance.
+        binding: Of those, how many limit the velocity (active at the solution).
+        relaxed: The separations asked for could not all be met and were relaxed.
+        clearance: The pair distances at the configuration.
+    """
+
+    velocity: FloatArray
+    constraints: int
+    binding: int
+    relaxed: bool
+    clearance: PairClearance
+
+
+class ArmClearance:
+    """Distances and approach-speed rows of the arm's sphere pairs (obstacles and self)."""
+
+    def __init__(self, robot: RobotModel, params: ClearanceParams) -> None:
+        self.robot = robot
+        self.params = params
+        self.names = tuple(p.name for p in robot.control_points) + tuple(
+            f"base_{k}" for k in range(len(robot.base_radii))
+        )
+        self.radii = robot.radii
+        self.all_radii = robot.sphere_radii
+        self.self_pairs: IntArray = (
+            robot.self_pairs if params.self_collision else np.zeros((0, 2), dtype=np.int64)
+        )
+        # Spheres fixed in the world (the base, and any control sphere with no joint moving it)
+        # cannot be moved away from an obstacle: they take no obstacle pairs.
+        moving = np.any(robot.point_support, axis=1)
+        self.obstacle_rows: IntArray = np.flatnonzero(moving)
+
+    def obstacle_distances(self, positions: FloatArray, obstacles: ObstacleArrays) -> FloatArray:
+        """Surface distances, shape (N_moving, M) [m]."""
+        points = positions[self.obstacle_rows]
+        offsets = points[:, None, :] - obstacles.centers[None, :, :]
+        return np.asarray(
+            np.sqrt(np.einsum("nmd,nmd->nm", offsets, offsets))
+            - self.radii[self.obstacle_rows][:, None]
+            - obstacles.radii[None, :],
+            dtype=np.float64,
+        )
+
+    def self_distances(self, positions: FloatArray) -> FloatArray:
+        """Surface distances of the self-collision pairs, shape (P,) [m]."""
+        centres = self.robot.sphere_centers(positions)
+        a, b = self.self_pairs[:, 0], self.self_pairs[:, 1]
+        return np.asarray(
+            np.linalg.norm(centres[a] - centres[b], axis=1) - self.all_radii[a] - self.all_radii[b],
+            dtype=np.float64,
+        )
+
+    def measure(self, positions: FloatArray, obstacles: ObstacleArrays) -> PairClearance:
+        """The closest obstacle pair and the closest self pair at ``positions``."""
+        min_obstacle, closest_obstacle = math.inf, None
+        if len(obstacles) and len(self.obstacle_rows):
+            matrix = self.obstacle_distances(positions, obstacles)
+            n, m = divmod(int(np.argmin(matrix)), matrix.shape[1])
+            min_obstacle = float(matrix[n, m])
+            closest_obstacle = (self.names[self.obstacle_rows[n]], obstacles.ids[m])
+        min_self, closest_self = math.inf, None
+        if len(self.self_pairs):
+            gaps = self.self_distances(positions)
+            k = int(np.argmin(gaps))
+            min_self = float(gaps[k])
+            a, b = self.self_pairs[k]
+            closest_self = (self.names[a], self.names[b])
+        return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self)
+
+    def goal_pose_clearance(
+        self, position: FloatArray, rotation: FloatArray | None, obstacles: ObstacleArrays
+    ) -> tuple[float, str, str]:
+        """Distance of the spheres fixed to the grasp frame (flange, tool) to the obstacles at
+        a goal pose [m], with that pair; ``(inf, "", "")`` without obstacles. Without a goal
+        orientation only the sphere at the grasp point has a known position."""
+        points = self.robot.control_points
+        if rotation is None:
+            rows = [self.robot.grasp_point_index]
+        else:
+            rows = [k for k, p in enumerate(points) if p.offset_in_grasp is not None]
+        if not len(obstacles):
+            return math.inf, "", ""
+        offsets = np.array([points[k].offset_in_grasp for k in rows], dtype=np.float64)
+        centres = position + (offsets @ rotation.T if rotation is not None else 0.0 * offsets)
+        distance = (
+            np.linalg.norm(centres[:, None] - obstacles.centers[None], axis=2)
+            - self.radii[rows][:, None]
+            - obstacles.radii[None]
+        )
+        n, m = divmod(int(np.argmin(distance)), distance.shape[1])
+        return float(distance[n, m]), self.names[rows[n]], obstacles.ids[m]
+
+    def clear(self, clearance: PairClearance) -> bool:
+        """Whether every pair keeps its safety distance."""
+        p = self.params
+        return clearance.min_obstacle > p.safety_distance and (
+            clearance.min_self > p.self_safety_distance
+        )
+
+    def damper_rows(
+        self, config: Configuration, obstacles: ObstacleArrays
+    ) -> tuple[FloatArray, FloatArray, PairClearance]:
+        """Constraint rows ``A v <= b`` of the pairs inside their influence distance.
+
+        ``A`` has the approach speed of each pair per joint velocity, ``b`` the speed allowed.
+        """
+        p = self.params
+        jacobians = config.point_jacobians
+        assert jacobians is not None
+        positions = config.point_positions
+        rows: list[FloatArray] = []
+        bounds: list[FloatArray] = []
+        clearance = self.measure(positions, obstacles)
+        if len(obstacles) and len(self.obstacle_rows):
+            matrix = self.obstacle_distances(positions, obstacles)
+            n, m = np.nonzero(matrix < p.influence_distance)
+            if n.size:
+                points = self.obstacle_rows[n]
+                offsets = positions[points] - obstacles.centers[m]
+                normals = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-12)[:, None]
+                # approach speed = -d' = -n^T J v + n^T v_obstacle
+                rows.append(-np.einsum("kd,kdj->kj", normals, jacobians[points]))
+                toward = np.einsum("kd,kd->k", normals, obstacles.velocities[m])
+                bounds.append(
+                    self._allowed(matrix[n, m], p.safety_distance, p.influence_distance) - toward
+                )
+        if len(self.self_pairs):
+            gaps = self.self_distances(positions)
+            near = np.flatnonzero(gaps < p.self_influence_distance)
+            if near.size:
+                a, b = self.self_pairs[near, 0], self.self_pairs[near, 1]
+                centres = self.robot.sphere_centers(positions)
+                offsets = centres[a] - centres[b]
+                normals = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-12)[:, None]
+                all_jacobians = np.concatenate(
+                    (jacobians, np.zeros((len(self.robot.base_radii), 3, jacobians.shape[2])))
+                )
+                relative = all_jacobians[a] - all_jacobians[b]
+                rows.append(-np.einsum("kd,kdj->kj", normals, relative))
+                bounds.append(
+                    self._allowed(gaps[near], p.self_safety_distance, p.self_influence_distance)
+                )
+        if not rows:
+            return np.zeros((0, 6)), np.zeros(0), clearance
+        return np.vstack(rows), np.concatenate(bounds), clearance
+
+    def _allowed(self, distance: FloatArray, safety: float, influence: float) -> FloatArray:
+        """Approach speed allowed at ``distance`` [m/s] (negative: separation required)."""
+        p = self.params
+        allowed = p.approach_speed * (distance - safety) / (influence - safety)
+        return np.asarray(np.maximum(allowed, -p.max_separation_speed), dtype=np.float64)
+
+
+class ClearanceLayer:
+    """Projects the fields' joint velocity onto the velocity dampers (one small QP per tick)."""
+
+    def __init__(self, robot: RobotModel, params: ClearanceParams, limits: MotionLimits) -> None:
+        self.robot = robot
+        self.params = params
+        self.pairs = ArmClearance(robot, params)
+        self._lower = robot.lower_limits + limits.position_margin
+        self._upper = robot.upper_limits - limits.position_margin
+        self._cap = np.array(limits.max_velocity, dtype=np.float64)
+
+    def joint_bounds(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Box bounds on the joint velocity [rad/s]: speed cap and joint-limit dampers."""
+        cap = self._cap
+        gain = cap / self.params.joint_limit_distance
+        lower = np.maximum(-cap, -gain * (q - self._lower))
+        upper = np.minimum(cap, gain * (self._upper - q))
+        # Outside the margin the damper asks to come back; never more than the cap.
+        return np.minimum(lower, cap), np.maximum(upper, -cap)
+
+    def filter(
+        self, config: Configuration, velocity: FloatArray, obstacles: ObstacleArrays
+    ) -> ClearanceResult:
+        """The joint velocity closest to ``velocity`` [rad/s] that every damper allows."""
+        A, b, clearance = self.pairs.damper_rows(config, obstacles)
+        lower, upper = self.joint_bounds(config.q)
+        desired = np.asarray(velocity, dtype=np.float64)
+        if not self.params.enabled:
+            return ClearanceResult(desired, 0, 0, False, clearance)
+        tolerance = 1e-9
+        inside_box = bool(
+            np.all(desired >= lower - tolerance) and np.all(desired <= upper + tolerance)
+        )
+        if inside_box and (len(b) == 0 or bool(np.all(A @ desired <= b + tolerance))):
+            return ClearanceResult(desired, len(b), 0, False, clearance)
+        solution = self._solve(desired, A, b, lower, upper)
+        relaxed = False
+        if solution is None:
+            relaxed = True
+            solution = self._solve(
+                desired, A, np.maximum(b, 0.0), np.minimum(lower, 0.0), np.maximum(upper, 0.0)
+            )
+            if solution is None:
+                solution = np.zeros(6)
+        binding = int(np.count_nonzero(A @ solution >= b - 1e-6)) if len(b) else 0
+        return ClearanceResult(solution, len(b), binding, relaxed, clearance)
+
+    @staticmethod
+    def _solve(
+        desired: FloatArray, A: FloatArray, b: FloatArray, lower: FloatArray, upper: FloatArray
+    ) -> FloatArray | None:
+        n = len(desired)
+        qp = proxsuite.proxqp.dense.QP(n, 0, len(b), True)
+        qp.settings.eps_abs = 1e-9
+        qp.settings.verbose = False
+        qp.init(
+            np.eye(n),
+            -desired,
+            None,
+            None,
+            A if len(b) else None,
+            np.full(len(b), -1e20) if len(b) else None,
+            b if len(b) else None,
+            lower,
+            upper,
+        )
+        qp.solve()
+        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+            return None
+        x = np.asarray(qp.results.x, dtype=np.float64)
+        # Accept only a solution that really meets the constraints (to round-off).
+        if np.any(x < lower - 1e-6) or np.any(x > upper + 1e-6):
+            return None
+        if len(b) and np.any(A @ x > b + 1e-6):
+            return None
+        return np.clip(x, lower, upper)

@@ -1,0 +1,138 @@
+"""An independent judge of contact: distances between the URDF's collision meshes (coal).
+
+The planner works on spheres; this module does not. It loads the UR5's collision meshes with
+Pinocchio's collision library, adds the tool as the cylinder the sim robot carries and the
+scene's bodies as coal boxes and spheres, and measures, at a joint configuration, the smallest
+distance between the arm and the scene and between non-adjacent bodies of the arm. Tests and
+benchmarks use it to judge outcomes; the planner never imports it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import coal
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from aapf_service.collision_model import BODY_CHAIN, LINK_BODIES, TOOL_BODY, load_collision_geometry
+from aapf_service.kinematics import ModelParams, RobotModel, example_robot_data_dir
+from aapf_service.scene import Body
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MeshDistances:
+    """Closest approaches at one configuration [m] (negative: penetration).
+
+    Attributes:
+        scene: Arm (meshes and tool) to the scene's bodies (inf without bodies).
+        scene_pair: ``(arm body, scene body)`` of that approach.
+        self: Between bodies of the arm at least two apart in the chain.
+        self_pair: That pair of bodies.
+    """
+
+    scene: float
+    scene_pair: tuple[str, str]
+    self: float
+    self_pair: tuple[str, str]
+
+
+class MeshJudge:
+    """Mesh distances of the UR5 with its tool, against a scene's bodies and itself."""
+
+    def __init__(self, bodies: tuple[Body, ...] = (), params: ModelParams | None = None) -> None:
+        params = params if params is not None else ModelParams()
+        robot = RobotModel(params)
+        self.model = robot.model
+        self.data = self.model.createData()
+        geometry = load_collision_geometry(
+            self.model, robot.urdf_path, example_robot_data_dir().parent.parent
+        )
+        link_body = dict(LINK_BODIES)
+        wrist_3 = int(self.model.frames[self.model.getFrameId("tool0")].parentJoint)
+        self.body_of: list[str] = []
+        for item in geometry.geometryObjects:
+            name = self.model.frames[item.parentFrame].name
+            self.body_of.append(
+                link_body.get(name, "wrist_3" if item.parentJoint == wrist_3 else "")
+            )
+        tool = params.tool
+        tool0 = self.model.frames[self.model.getFrameId("tool0")]
+        placement = tool0.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, tool.length / 2.0]))
+        geometry.addGeometryObject(
+            pin.GeometryObject(
+                TOOL_BODY,
+                tool0.parentJoint,
+                tool0.parentFrame,
+                placement,
+                coal.Cylinder(
+                    tool.finger_radius if tool.finger_length else tool.radius, tool.length
+                ),
+            )
+        )
+        self.body_of.append(TOOL_BODY)
+        arm = len(self.body_of)
+        self.scene_names = []
+        for body in bodies:
+            shape = (
+                coal.Box(*(2.0 * np.array(body.half_extents)))
+                if body.shape == "box"
+                else coal.Sphere(body.radius)
+            )
+            geometry.addGeometryObject(
+                pin.GeometryObject(
+                    f"scene_{body.name}", 0, 0, pin.SE3(np.eye(3), np.array(body.center)), shape
+                )
+            )
+            self.scene_names.append(body.name)
+        self.scene_pairs: list[int] = []
+        self.self_pairs: list[int] = []
+        index = 0
+        for i in range(arm):
+            for j in range(arm, arm + len(bodies)):
+                if self.body_of[i] != "base":
+                    geometry.addCollisionPair(pin.CollisionPair(i, j))
+                    self.scene_pairs.append(index)
+                    index += 1
+        for i in range(arm):
+            for j in range(i + 1, arm):
+                a, b = self.body_of[i], self.body_of[j]
+                if abs(BODY_CHAIN.index(a) - BODY_CHAIN.index(b)) >= 2:
+                    geometry.addCollisionPair(pin.CollisionPair(i, j))
+                    self.self_pairs.append(index)
+                    index += 1
+        self.geometry = geometry
+        self.geometry_data = pin.GeometryData(geometry)
+        self._pairs = [(p.first, p.second) for p in geometry.collisionPairs]
+
+    def _name(self, index: int) -> str:
+        return (
+            self.body_of[index]
+            if index < len(self.body_of)
+            else self.scene_names[index - len(self.body_of)]
+        )
+
+    def distances(self, q: npt.ArrayLike) -> MeshDistances:
+        """The closest approaches at joint positions ``q`` [rad]."""
+        pin.computeDistances(
+            self.model,
+            self.data,
+            self.geometry,
+            self.geometry_data,
+            np.asarray(q, dtype=np.float64),
+        )
+        results = self.geometry_data.distanceResults
+        out = []
+        for indices in (self.scene_pairs, self.self_pairs):
+            best, pair = math.inf, ("", "")
+            for k in indices:
+                distance = float(results[k].min_distance)
+                if distance < best:
+                    first, second = self._pairs[k]
+                    best, pair = distance, (self._name(first), self._name(second))
+            out.append((best, pair))
+        return MeshDistances(out[0][0], out[0][1], out[1][0], out[1][1])

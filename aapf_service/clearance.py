@@ -54,6 +54,9 @@ class ClearanceParams:
         self_safety_distance: ``d_s`` between two spheres of the arm [m].
         self_influence_distance: ``d_i`` between two spheres of the arm [m].
         max_separation_speed: Largest separation speed asked of a pair inside ``d_s`` [m/s].
+        prediction_horizon: An obstacle moving toward a sphere counts as closer by its approach
+            over this time [s], so the arm starts moving away before it arrives (speed and
+            separation monitoring).
         joint_limit_distance: Joint-limit damper: within this of a limit (after the motion
             limits' position margin), the speed toward it falls linearly to zero [rad].
 
@@ -68,6 +71,7 @@ class ClearanceParams:
     self_safety_distance: float = 0.005
     self_influence_distance: float = 0.05
     max_separation_speed: float = 0.1
+    prediction_horizon: float = 0.4
     joint_limit_distance: float = 0.2
 
     def __post_init__(self) -> None:
@@ -82,6 +86,7 @@ class ClearanceParams:
             ("approach_speed", "m/s"),
             ("max_separation_speed", "m/s"),
             ("joint_limit_distance", "rad"),
+            ("prediction_horizon", "s"),
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -238,7 +243,9 @@ class ArmClearance:
         clearance = self.measure(positions, obstacles)
         if len(obstacles) and len(self.obstacle_rows):
             matrix = self.obstacle_distances(positions, obstacles)
-            n, m = np.nonzero(matrix < p.influence_distance)
+            speeds = np.linalg.norm(obstacles.velocities, axis=1)
+            reach = p.influence_distance + speeds * p.prediction_horizon
+            n, m = np.nonzero(matrix < reach[None, :])
             if n.size:
                 points = self.obstacle_rows[n]
                 offsets = positions[points] - obstacles.centers[m]
@@ -246,8 +253,9 @@ class ArmClearance:
                 # approach speed = -d' = -n^T J v + n^T v_obstacle
                 rows.append(-np.einsum("kd,kdj->kj", normals, jacobians[points]))
                 toward = np.einsum("kd,kd->k", normals, obstacles.velocities[m])
+                predicted = matrix[n, m] - np.maximum(toward, 0.0) * p.prediction_horizon
                 bounds.append(
-                    self._allowed(matrix[n, m], p.safety_distance, p.influence_distance) - toward
+                    self._allowed(predicted, p.safety_distance, p.influence_distance) - toward
                 )
         if len(self.self_pairs):
             gaps = self.self_distances(positions)

@@ -105,6 +105,8 @@ class PlannerLoop:
         self.last_rejection_time = -math.inf
         self.last_evaluation: FieldEvaluation | None = None
         self.last_clearance: ClearanceResult | None = None
+        self._reseed = True
+        """Seed Ruckig from the next measurement (at start, and after the robot was lost)."""
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
@@ -222,6 +224,8 @@ class PlannerLoop:
         if self.joint_state is None:
             return None, None
         age = now - self.joint_state_time
+        if age > loop.state_timeout:
+            self._reseed = True
         if age > loop.fault_timeout:
             if self.state != "fault":
                 self._drop_goal()
@@ -248,7 +252,7 @@ class PlannerLoop:
         if self.goal is None or self.planner is None:
             if self.state != "idle":
                 self._set_state("idle", self.message if self.state == "idle" else "")
-            return self._stop(), None
+            return self._hold(), None
 
         planner = self.planner
         goal = self.goal.goal
@@ -339,6 +343,15 @@ class PlannerLoop:
             self.smoother.set_state(decision.state)
         return decision.state
 
+    def _hold(self) -> SmoothedState:
+        """Hold still, except to keep the clearances (an obstacle coming at an idle arm)."""
+        config = self.robot.configuration(self.smoother.state().position)
+        result = self.clearance.filter(
+            config, np.zeros(len(self.robot.joint_names)), self.obstacles.arrays
+        )
+        self.last_clearance = result
+        return self._track(result.velocity)
+
     def _stop(self) -> SmoothedState | None:
         if not self.smoother.seeded:
             if self.joint_state is None:
@@ -352,8 +365,8 @@ class PlannerLoop:
 
     def _resync(self, measured: FloatArray, velocity: FloatArray) -> None:
         """Seed Ruckig from the measured state when motion (re)starts or when they diverge."""
-        resume = self.state in ("waiting_for_robot", "halted", "fault")
-        if not self.smoother.seeded or resume:
+        if not self.smoother.seeded or self._reseed:
+            self._reseed = False
             self._reset_smoother(measured, velocity)
             return
         # Only a new measurement says anything about divergence: a robot that stopped

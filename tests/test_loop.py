@@ -195,12 +195,24 @@ def test_unreachable_goal_is_rejected_and_nothing_changes(bench):
     assert "out of reach" in output.message and "far" in output.message
 
 
+def test_a_goal_whose_tool_pose_is_in_collision_is_rejected(bench):
+    bench.run(0.1)
+    # The tool at the goal would pass through this sphere (tool down, flange at z = 0.45).
+    block = Sphere("block", (0.4, 0.2, 0.5), 0.08, 0.15)
+    bench.loop.on_obstacles("camera", ObstacleSet(0.0, 60.0, (block,)), bench.t)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    output = bench.run(0.1)
+    assert bench.loop.rejected == 1 and bench.loop.goal is None
+    assert output.state == "idle"
+    assert "camera/block" in output.message and "safety distance" in output.message
+
+
 def test_stalled_reports_the_balance_and_retries_when_obstacles_change(dense_robot):
     config = ServiceConfig(loop=LoopParams(stall_window=1.5))
     bench = Bench(dense_robot, config)
     bench.run(0.1)
-    # A big sphere sitting on the pre-grasp point: attraction and repulsion balance near it.
-    block = Sphere("block", (0.4, 0.2, 0.5), 0.08, 0.15, gain=2e-3)
+    # A big sphere just above the pre-grasp point: attraction and repulsion balance near it.
+    block = Sphere("block", (0.4, 0.2, 0.68), 0.08, 0.15, gain=2e-3)
     bench.loop.on_obstacles("camera", ObstacleSet(0.0, 60.0, (block,)), bench.t)
     bench.loop.on_goal(FREE_GOAL, bench.t)
     output = bench.run(20.0, until=lambda o: o.state == "stalled")

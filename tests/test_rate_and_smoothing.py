@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from aapf_service.errors import ConfigError
+from aapf_service.errors import ConfigError, PlannerError
 from aapf_service.rate import Rate
 from aapf_service.smoothing import MotionLimits, MotionSmoother
 
@@ -107,7 +107,7 @@ def test_joint_limits_are_never_crossed():
 
 def test_reset_clips_measured_velocity_and_requires_seed():
     smoother = MotionSmoother(LIMITS, 0.008, LOWER, UPPER)
-    with pytest.raises(ConfigError):
+    with pytest.raises(PlannerError, match="not seeded"):
         smoother.track(np.zeros(6))
     smoother.reset(np.zeros(6), np.full(6, 10.0))
     assert np.allclose(smoother.state().velocity, LIMITS.max_velocity)

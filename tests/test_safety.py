@@ -1,0 +1,137 @@
+"""The clearance guarantee: whatever the gains, the goal or the scene, no commanded position
+brings a control sphere closer than the safety distance to an obstacle or to a distant body of
+the arm; an arm with an obstacle on it moves out; a failing tick stops the arm smoothly.
+
+Every scene is random but seeded; the tests check that the obstacles really came close (the
+dampers bound), so that none of them passes by never being tested.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_loop import START, Bench
+
+from aapf_service.config import ServiceConfig
+from aapf_service.errors import PlannerError
+from aapf_service.loop import PlannerLoop
+from aapf_service.planner import FieldParams
+from aapf_service.protocol import GoalRequest, ObstacleSet, Sphere
+
+TOOL_DOWN = (np.pi, 0.0, 0.0)
+
+
+def commanded_clearance(bench: Bench) -> tuple[float, float]:
+    """Smallest obstacle and self clearance over every commanded position [m]."""
+    arm = bench.loop.clearance.pairs
+    robot = bench.loop.robot
+    obstacles = bench.loop.obstacles.arrays
+    worst_obstacle = worst_self = np.inf
+    for command in bench.commands():
+        positions = robot.configuration(command.position, jacobians=False).point_positions
+        measured = arm.measure(positions, obstacles)
+        worst_obstacle = min(worst_obstacle, measured.min_obstacle)
+        worst_self = min(worst_self, measured.min_self)
+    return worst_obstacle, worst_self
+
+
+def spheres_on_the_way(
+    rng: np.random.Generator, goal: np.ndarray, count: int, loop: PlannerLoop
+) -> tuple[Sphere, ...]:
+    """Spheres scattered around the straight line from the arm's start to the goal, clear of
+    the arm at the start (5 cm) and of the tool at the goal pose (3 cm)."""
+    from aapf_service.obstacles import Obstacle, ObstacleArrays
+    from aapf_service.orientation import rotation_from_rpy
+
+    robot = loop.robot
+    arm = loop.clearance.pairs
+    at_start = robot.configuration(np.array(START), jacobians=False)
+    start = at_start.grasp_position
+    rotation = rotation_from_rpy(TOOL_DOWN)
+    spheres: list[Sphere] = []
+    while len(spheres) < count:
+        along = start + rng.uniform(0.2, 0.8) * (goal - start)
+        center = along + rng.normal(0.0, 0.12, 3)
+        sphere = Sphere(f"s{len(spheres)}", tuple(center), rng.uniform(0.02, 0.06), 0.08)
+        one = ObstacleArrays.pack((Obstacle(sphere.id, sphere.center, 0.08, sphere.radius),), 1e-4)
+        clear_start = arm.measure(at_start.point_positions, one).min_obstacle > 0.05
+        clear_goal = arm.goal_pose_clearance(goal, rotation, one)[0] > 0.03
+        if clear_start and clear_goal:
+            spheres.append(sphere)
+    return tuple(spheres)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_no_commanded_position_comes_closer_than_the_safety_distance_whatever_the_gains(
+    seed, dense_robot
+):
+    rng = np.random.default_rng(seed)
+    # Absurd attraction, tiny repulsion: the fields alone would drive straight through.
+    fields = FieldParams(attractive_gain=float(rng.uniform(5e3, 5e4)), repulsive_gain=1e-7)
+    config = ServiceConfig(fields=fields)
+    bench = Bench(dense_robot, config)
+    bench.run(0.1)
+    goal = np.array([rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.4)])
+    spheres = spheres_on_the_way(rng, goal, 12, bench.loop)
+    bench.loop.on_obstacles("random", ObstacleSet(0.0, 1e9, spheres), bench.t)
+    bench.loop.on_goal(GoalRequest("g", tuple(goal), rpy=TOOL_DOWN), bench.t)
+    bench.run(8.0, until=lambda o: o.state in ("converged", "stalled", "fault"))
+    assert bench.loop.state != "fault", bench.loop.message
+    worst_obstacle, worst_self = commanded_clearance(bench)
+    p = config.clearance
+    assert worst_obstacle >= p.safety_distance - 1e-5
+    assert worst_self >= p.self_safety_distance - 1e-5
+    bound = [o.clearance.binding for _, o in bench.outputs if o.clearance is not None]
+    assert max(bound) > 0, "no damper ever bound: the scene never tested the layer"
+
+
+def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):
+    bench = Bench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(GoalRequest("g", (0.4, 0.2, 0.3), rpy=TOOL_DOWN), bench.t)
+    bench.run(0.5)
+    # A sphere appears on the forearm.
+    config = dense_robot.configuration(bench.q, jacobians=False)
+    forearm = next(k for k, p in enumerate(dense_robot.control_points) if p.body == "forearm")
+    center = config.point_positions[forearm] + np.array([0.0, 0.0, 0.03])
+    bench.loop.on_obstacles(
+        "new", ObstacleSet(bench.t, 1e9, (Sphere("on", tuple(center), 0.03, 0.08),)), bench.t
+    )
+    arm = bench.loop.clearance.pairs
+    before = arm.measure(config.point_positions, bench.loop.obstacles.arrays).min_obstacle
+    assert before < 0.0
+    bench.run(3.0)
+    after = arm.measure(
+        dense_robot.configuration(bench.q, jacobians=False).point_positions,
+        bench.loop.obstacles.arrays,
+    ).min_obstacle
+    assert after > before + 0.02, (before, after)
+
+
+def test_a_failing_tick_is_a_fault_with_a_smooth_stop_and_the_service_goes_on(dense_robot):
+    bench = Bench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(GoalRequest("g", (0.4, 0.2, 0.3), rpy=TOOL_DOWN), bench.t)
+    bench.run(1.0)
+    moving = np.abs(bench.commands()[-1].velocity).max()
+    assert moving > 0.1
+
+    def broken(*args, **kwargs):
+        raise PlannerError("solver", "injected failure")
+
+    bench.loop.clearance.filter = broken  # type: ignore[method-assign]
+    output = bench.run(2.0)
+    assert output.state == "fault"
+    assert any("injected failure" in o.message for _, o in bench.outputs)
+    assert bench.loop.goal is None
+    stopping = bench.commands(since=1.1)
+    assert stopping and np.abs(stopping[-1].velocity).max() < 1e-9
+    # jerk-limited on the way down
+    accelerations = np.array([s.acceleration for s in stopping])
+    assert np.abs(accelerations).max() <= 2.0 + 1e-6
+
+
+def test_a_loop_can_be_built_for_the_paper_layout(paper_robot):
+    """The paper's six points have no self pairs; the layer still runs on obstacles."""
+    loop = PlannerLoop(ServiceConfig(), paper_robot)
+    assert len(loop.clearance.pairs.self_pairs) == 0

@@ -31,6 +31,7 @@ import numpy.typing as npt
 import proxsuite
 
 from aapf_service.errors import ConfigError
+from aapf_service.fields import surface_distance_matrix
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.smoothing import MotionLimits
@@ -123,6 +124,19 @@ class PairClearance:
 
 
 @dataclass(frozen=True, eq=False)
+class PairDistances:
+    """Surface distances of every pair at one configuration [m] (negative: overlap).
+
+    Attributes:
+        obstacles: Control sphere to obstacle, shape (N, M).
+        self: The self-collision pairs, shape (P,).
+    """
+
+    obstacles: FloatArray
+    self: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
 class ClearanceResult:
     """What the layer did this tick.
 
@@ -131,7 +145,9 @@ class ClearanceResult:
         constraints: Pair constraints inside their influence distance.
         binding: Of those, how many limit the velocity (active at the solution).
         relaxed: The separations asked for could not all be met and were relaxed.
-        clearance: The pair distances at the configuration.
+        clearance: The closest pairs at the configuration.
+        distances: Every pair's distance at the configuration.
+        q: The configuration [rad].
     """
 
     velocity: FloatArray
@@ -139,6 +155,8 @@ class ClearanceResult:
     binding: int
     relaxed: bool
     clearance: PairClearance
+    distances: PairDistances
+    q: FloatArray
 
 
 class ArmClearance:
@@ -155,21 +173,6 @@ class ArmClearance:
         self.self_pairs: IntArray = (
             robot.self_pairs if params.self_collision else np.zeros((0, 2), dtype=np.int64)
         )
-        # Spheres fixed in the world (the base, and any control sphere with no joint moving it)
-        # cannot be moved away from an obstacle: they take no obstacle pairs.
-        moving = np.any(robot.point_support, axis=1)
-        self.obstacle_rows: IntArray = np.flatnonzero(moving)
-
-    def obstacle_distances(self, positions: FloatArray, obstacles: ObstacleArrays) -> FloatArray:
-        """Surface distances, shape (N_moving, M) [m]."""
-        points = positions[self.obstacle_rows]
-        offsets = points[:, None, :] - obstacles.centers[None, :, :]
-        return np.asarray(
-            np.sqrt(np.einsum("nmd,nmd->nm", offsets, offsets))
-            - self.radii[self.obstacle_rows][:, None]
-            - obstacles.radii[None, :],
-            dtype=np.float64,
-        )
 
     def self_distances(self, positions: FloatArray) -> FloatArray:
         """Surface distances of the self-collision pairs, shape (P,) [m]."""
@@ -180,22 +183,32 @@ class ArmClearance:
             dtype=np.float64,
         )
 
-    def measure(self, positions: FloatArray, obstacles: ObstacleArrays) -> PairClearance:
-        """The closest obstacle pair and the closest self pair at ``positions``."""
+    def distances(self, positions: FloatArray, obstacles: ObstacleArrays) -> PairDistances:
+        """Every pair's surface distance at control point ``positions`` (N, 3) [m]."""
+        return PairDistances(
+            surface_distance_matrix(positions, self.radii, obstacles.centers, obstacles.radii),
+            self.self_distances(positions),
+        )
+
+    def summarize(self, distances: PairDistances, obstacles: ObstacleArrays) -> PairClearance:
+        """The closest obstacle pair and the closest self pair."""
         min_obstacle, closest_obstacle = math.inf, None
-        if len(obstacles) and len(self.obstacle_rows):
-            matrix = self.obstacle_distances(positions, obstacles)
+        matrix = distances.obstacles
+        if matrix.size:
             n, m = divmod(int(np.argmin(matrix)), matrix.shape[1])
             min_obstacle = float(matrix[n, m])
-            closest_obstacle = (self.names[self.obstacle_rows[n]], obstacles.ids[m])
+            closest_obstacle = (self.names[n], obstacles.ids[m])
         min_self, closest_self = math.inf, None
-        if len(self.self_pairs):
-            gaps = self.self_distances(positions)
-            k = int(np.argmin(gaps))
-            min_self = float(gaps[k])
+        if distances.self.size:
+            k = int(np.argmin(distances.self))
+            min_self = float(distances.self[k])
             a, b = self.self_pairs[k]
             closest_self = (self.names[a], self.names[b])
         return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self)
+
+    def measure(self, positions: FloatArray, obstacles: ObstacleArrays) -> PairClearance:
+        """The closest obstacle pair and the closest self pair at ``positions``."""
+        return self.summarize(self.distances(positions, obstacles), obstacles)
 
     def goal_pose_clearance(
         self, position: FloatArray, rotation: FloatArray | None, obstacles: ObstacleArrays
@@ -212,10 +225,8 @@ class ArmClearance:
             return math.inf, "", ""
         offsets = np.array([points[k].offset_in_grasp for k in rows], dtype=np.float64)
         centres = position + (offsets @ rotation.T if rotation is not None else 0.0 * offsets)
-        distance = (
-            np.linalg.norm(centres[:, None] - obstacles.centers[None], axis=2)
-            - self.radii[rows][:, None]
-            - obstacles.radii[None]
+        distance = surface_distance_matrix(
+            centres, self.radii[rows], obstacles.centers, obstacles.radii
         )
         n, m = divmod(int(np.argmin(distance)), distance.shape[1])
         return float(distance[n, m]), self.names[rows[n]], obstacles.ids[m]
@@ -229,53 +240,51 @@ class ArmClearance:
 
     def damper_rows(
         self, config: Configuration, obstacles: ObstacleArrays
-    ) -> tuple[FloatArray, FloatArray, PairClearance]:
-        """Constraint rows ``A v <= b`` of the pairs inside their influence distance.
-
-        ``A`` has the approach speed of each pair per joint velocity, ``b`` the speed allowed.
-        """
+    ) -> tuple[FloatArray, FloatArray, PairDistances]:
+        """Constraint rows ``A v <= b`` of the pairs inside their influence distance, and every
+        pair's distance. ``A`` has the approach speed of each pair per joint velocity, ``b``
+        the speed allowed."""
         p = self.params
         jacobians = config.point_jacobians
         assert jacobians is not None
         positions = config.point_positions
+        distances = self.distances(positions, obstacles)
         rows: list[FloatArray] = []
         bounds: list[FloatArray] = []
-        clearance = self.measure(positions, obstacles)
-        if len(obstacles) and len(self.obstacle_rows):
-            matrix = self.obstacle_distances(positions, obstacles)
+        if distances.obstacles.size:
+            matrix = distances.obstacles
             speeds = np.linalg.norm(obstacles.velocities, axis=1)
             reach = p.influence_distance + speeds * p.prediction_horizon
             n, m = np.nonzero(matrix < reach[None, :])
             if n.size:
-                points = self.obstacle_rows[n]
-                offsets = positions[points] - obstacles.centers[m]
+                offsets = positions[n] - obstacles.centers[m]
                 normals = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-12)[:, None]
                 # approach speed = -d' = -n^T J v + n^T v_obstacle
-                rows.append(-np.einsum("kd,kdj->kj", normals, jacobians[points]))
+                rows.append(-np.einsum("kd,kdj->kj", normals, jacobians[n]))
                 toward = np.einsum("kd,kd->k", normals, obstacles.velocities[m])
                 predicted = matrix[n, m] - np.maximum(toward, 0.0) * p.prediction_horizon
                 bounds.append(
                     self._allowed(predicted, p.safety_distance, p.influence_distance) - toward
                 )
-        if len(self.self_pairs):
-            gaps = self.self_distances(positions)
-            near = np.flatnonzero(gaps < p.self_influence_distance)
-            if near.size:
-                a, b = self.self_pairs[near, 0], self.self_pairs[near, 1]
-                centres = self.robot.sphere_centers(positions)
-                offsets = centres[a] - centres[b]
-                normals = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-12)[:, None]
-                all_jacobians = np.concatenate(
-                    (jacobians, np.zeros((len(self.robot.base_radii), 3, jacobians.shape[2])))
+        near = np.flatnonzero(distances.self < p.self_influence_distance)
+        if near.size:
+            a, b = self.self_pairs[near, 0], self.self_pairs[near, 1]
+            centres = self.robot.sphere_centers(positions)
+            offsets = centres[a] - centres[b]
+            normals = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-12)[:, None]
+            all_jacobians = np.concatenate(
+                (jacobians, np.zeros((len(self.robot.base_radii), 3, jacobians.shape[2])))
+            )
+            relative = all_jacobians[a] - all_jacobians[b]
+            rows.append(-np.einsum("kd,kdj->kj", normals, relative))
+            bounds.append(
+                self._allowed(
+                    distances.self[near], p.self_safety_distance, p.self_influence_distance
                 )
-                relative = all_jacobians[a] - all_jacobians[b]
-                rows.append(-np.einsum("kd,kdj->kj", normals, relative))
-                bounds.append(
-                    self._allowed(gaps[near], p.self_safety_distance, p.self_influence_distance)
-                )
+            )
         if not rows:
-            return np.zeros((0, 6)), np.zeros(0), clearance
-        return np.vstack(rows), np.concatenate(bounds), clearance
+            return np.zeros((0, 6)), np.zeros(0), distances
+        return np.vstack(rows), np.concatenate(bounds), distances
 
     def _allowed(self, distance: FloatArray, safety: float, influence: float) -> FloatArray:
         """Approach speed allowed at ``distance`` [m/s] (negative: separation required)."""
@@ -308,17 +317,18 @@ class ClearanceLayer:
         self, config: Configuration, velocity: FloatArray, obstacles: ObstacleArrays
     ) -> ClearanceResult:
         """The joint velocity closest to ``velocity`` [rad/s] that every damper allows."""
-        A, b, clearance = self.pairs.damper_rows(config, obstacles)
+        A, b, distances = self.pairs.damper_rows(config, obstacles)
+        clearance = self.pairs.summarize(distances, obstacles)
         lower, upper = self.joint_bounds(config.q)
         desired = np.asarray(velocity, dtype=np.float64)
         if not self.params.enabled:
-            return ClearanceResult(desired, 0, 0, False, clearance)
+            return ClearanceResult(desired, 0, 0, False, clearance, distances, config.q)
         tolerance = 1e-9
         inside_box = bool(
             np.all(desired >= lower - tolerance) and np.all(desired <= upper + tolerance)
         )
         if inside_box and (len(b) == 0 or bool(np.all(A @ desired <= b + tolerance))):
-            return ClearanceResult(desired, len(b), 0, False, clearance)
+            return ClearanceResult(desired, len(b), 0, False, clearance, distances, config.q)
         solution = self._solve(desired, A, b, lower, upper)
         relaxed = False
         if solution is None:
@@ -329,7 +339,7 @@ class ClearanceLayer:
             if solution is None:
                 solution = np.zeros(6)
         binding = int(np.count_nonzero(A @ solution >= b - 1e-6)) if len(b) else 0
-        return ClearanceResult(solution, len(b), binding, relaxed, clearance)
+        return ClearanceResult(solution, len(b), binding, relaxed, clearance, distances, config.q)
 
     @staticmethod
     def _solve(

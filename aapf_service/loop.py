@@ -48,6 +48,8 @@ from aapf_service.smoothing import MotionSmoother, SmoothedState
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("aapf_service")
 
+MAX_PERIODS_PER_TICK = 10
+"""After missed ticks, the commanded state advances by the periods that passed, at most this."""
 REJECTION_DISPLAY_TIME = 2.0
 """How long the last rejection stays in the status message when nothing else is wrong [s]."""
 
@@ -105,6 +107,9 @@ class PlannerLoop:
         self.last_rejection_time = -math.inf
         self.last_evaluation: FieldEvaluation | None = None
         self.last_clearance: ClearanceResult | None = None
+        self._periods = 1
+        """Periods since the previous tick: the commanded motion advances by as many."""
+        self._last_tick = -math.inf
         self._reseed = True
         """Seed Ruckig from the next measurement (at start, and after the robot was lost)."""
         self._motion_ticks = 0
@@ -187,6 +192,9 @@ class PlannerLoop:
         ``fault`` with its reason and a smooth stop."""
         previous = self.state
         self.last_clearance = None
+        elapsed = (now - self._last_tick) / self.config.loop.period
+        self._periods = round(min(max(elapsed, 1.0), MAX_PERIODS_PER_TICK))
+        self._last_tick = now
         try:
             self.obstacles.expire(now)
             command_state, evaluation = self._decide(now)
@@ -211,7 +219,7 @@ class PlannerLoop:
         if not self.smoother.seeded:
             return None
         try:
-            return self.smoother.stop()
+            return self.smoother.stop(self._periods)
         except Exception:  # the smoother itself failed: hold where the last command was
             log.exception("smooth stop failed; holding the last commanded position")
             held = self.smoother.state()
@@ -281,13 +289,13 @@ class PlannerLoop:
             if not drifted:
                 # Keep following the field: near the goal it is a well, so the arm settles at
                 # its bottom instead of freezing on the edge of the tolerance.
-                return self._track(result.velocity), evaluation
+                return self._track(result.velocity, result), evaluation
             reason = "closer than the safety distance" if not clear else "left the goal's tolerance"
             self._set_state("moving", f"{reason}: moving back")
             self._progress.clear()
         elif step.converged and clear:
             self._set_state("converged", "")
-            return self._track(result.velocity), evaluation
+            return self._track(result.velocity, result), evaluation
         if self.state == "stalled":
             if self.obstacles.version == self._stalled_obstacles_version:
                 return self._stop(), evaluation
@@ -300,7 +308,7 @@ class PlannerLoop:
             return self._stop(), evaluation
         if self.state != "moving":
             self._set_state("moving", "")
-        return self._track(result.velocity), evaluation
+        return self._track(result.velocity, result), evaluation
 
     def stop_tick(self, now: float) -> JointCommand | None:
         """One tick of a smooth stop whatever the state (shutting down); ``None`` if unseeded."""
@@ -334,11 +342,18 @@ class PlannerLoop:
         self.planner = None
         self._progress.clear()
 
-    def _track(self, velocity: FloatArray) -> SmoothedState:
-        """Ruckig toward ``velocity`` [rad/s], the result let through by the shield."""
+    def _track(self, velocity: FloatArray, result: ClearanceResult | None = None) -> SmoothedState:
+        """Ruckig toward ``velocity`` [rad/s], the result let through by the shield.
+
+        ``result``: the clearance layer's at the current commanded state, whose pair distances
+        the shield then reuses."""
         current = self.smoother.state()
-        candidate = self.smoother.track(velocity)
-        decision = self.shield.choose(current, candidate, self.obstacles.arrays)
+        candidate = self.smoother.track(velocity, self._periods)
+        reuse = result is not None and np.array_equal(result.q, current.position)
+        distances = result.distances if reuse and result is not None else None
+        decision = self.shield.choose(
+            current, candidate, self.obstacles.arrays, distances, self._periods
+        )
         if decision.intervened:
             self.smoother.set_state(decision.state)
         return decision.state
@@ -350,7 +365,7 @@ class PlannerLoop:
             config, np.zeros(len(self.robot.joint_names)), self.obstacles.arrays
         )
         self.last_clearance = result
-        return self._track(result.velocity)
+        return self._track(result.velocity, result)
 
     def _stop(self) -> SmoothedState | None:
         if not self.smoother.seeded:

@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
 
-from aapf_service.clearance import ArmClearance
+from aapf_service.clearance import ArmClearance, PairDistances
 from aapf_service.errors import PlannerError
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.smoothing import MotionLimits, SmoothedState
@@ -96,12 +96,17 @@ class StopShield:
         return np.array(positions, dtype=np.float64)
 
     def violation(
-        self, trajectory: Trajectory, start: float, obstacles: ObstacleArrays, allowance: FloatArray
+        self,
+        trajectory: Trajectory,
+        start: float,
+        obstacles: ObstacleArrays,
+        allowance: PairDistances,
     ) -> tuple[float, int]:
-        """Deepest incursion below a safety distance along the stop [m], and the ticks checked.
+        """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
+        ticks checked.
 
-        ``allowance`` (obstacle pairs flattened, then self pairs) is how far each pair was
-        already inside its safety distance: that much is not counted again.
+        ``allowance`` is how far each pair was already inside its safety distance (see
+        :meth:`allowance`): that much is not counted again.
 
         Three stages, each exact for what it lets pass: the joint excursions of the stop bound
         how far each sphere can move (``lever_bounds``); where that bound leaves a pair in
@@ -119,83 +124,81 @@ class StopShield:
                 for i in range(N_JOINTS)
             ]
         )
-        reach = self.robot.lever_bounds @ excursion  # how far each sphere can move [m]
         start_positions = self.robot.configuration(first, jacobians=False).point_positions
-        has_obstacles = bool(len(obstacles) and len(arm.obstacle_rows))
-        matrix = arm.obstacle_distances(start_positions, obstacles) if has_obstacles else None
-        gaps = arm.self_distances(start_positions) if len(arm.self_pairs) else None
-        n_obstacle_pairs = 0 if matrix is None else matrix.size
-        self_allowance = allowance[n_obstacle_pairs:]
+        start_distances = arm.distances(start_positions, obstacles)
+        # Margin left to each pair once both spheres moved as far as they can [m].
+        obstacle_slack = start_distances.obstacles - p.safety_distance + allowance.obstacles
+        self_slack = start_distances.self - p.self_safety_distance + allowance.self
+        a, b = arm.self_pairs[:, 0], arm.self_pairs[:, 1]
 
         def doubtful(reach: FloatArray) -> tuple[IntArray, IntArray]:
-            obstacle_pairs = np.zeros(0, dtype=np.int64)
-            if matrix is not None:
-                margin = matrix - reach[arm.obstacle_rows][:, None] - p.safety_distance
-                obstacle_pairs = np.flatnonzero(margin.ravel() + allowance[:n_obstacle_pairs] < 0.0)
-            self_pairs = np.zeros(0, dtype=np.int64)
-            if gaps is not None:
-                a, b = arm.self_pairs[:, 0], arm.self_pairs[:, 1]
-                margin = gaps - reach[a] - reach[b] - p.self_safety_distance
-                self_pairs = np.flatnonzero(margin + self_allowance < 0.0)
+            """Pairs whose spheres could close their margin (obstacle pairs flattened)."""
+            n = len(arm.radii)
+            obstacle_pairs = np.flatnonzero((obstacle_slack - reach[:n, None]).ravel() < 0.0)
+            self_pairs = np.flatnonzero(self_slack - reach[a] - reach[b] < 0.0)
             return obstacle_pairs, self_pairs
 
-        obstacle_pairs, self_pairs = doubtful(reach)
+        obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
         if obstacle_pairs.size == 0 and self_pairs.size == 0:
             return 0.0, 0
         samples = self._sample(trajectory, start)
         positions = self.robot.point_positions_batch(samples)  # (K, N, 3)
         moved = np.linalg.norm(positions - start_positions[None], axis=2).max(axis=0)
-        exact_reach = np.concatenate((moved, np.zeros(len(self.robot.base_radii))))
-        obstacle_pairs, self_pairs = doubtful(exact_reach)
+        obstacle_pairs, self_pairs = doubtful(
+            np.concatenate((moved, np.zeros(len(self.robot.base_radii))))
+        )
         worst = 0.0
         if obstacle_pairs.size:
-            rows, columns = np.divmod(obstacle_pairs, len(obstacles))
-            spheres = arm.obstacle_rows[rows]
+            spheres, columns = np.divmod(obstacle_pairs, len(obstacles))
             distance = (
                 np.linalg.norm(positions[:, spheres] - obstacles.centers[columns][None], axis=2)
                 - arm.radii[spheres][None]
                 - obstacles.radii[columns][None]
             )
-            depth = p.safety_distance - distance - allowance[obstacle_pairs][None]
+            depth = p.safety_distance - distance - allowance.obstacles.ravel()[obstacle_pairs][None]
             worst = max(worst, float(depth.max()))
         if self_pairs.size:
             base = np.broadcast_to(
                 self.robot.base_centers, (len(positions), *self.robot.base_centers.shape)
             )
             centres = np.concatenate((positions, base), axis=1)
-            a, b = arm.self_pairs[self_pairs, 0], arm.self_pairs[self_pairs, 1]
+            first_sphere, second_sphere = a[self_pairs], b[self_pairs]
             distance = (
-                np.linalg.norm(centres[:, a] - centres[:, b], axis=2)
-                - arm.all_radii[a][None]
-                - arm.all_radii[b][None]
+                np.linalg.norm(centres[:, first_sphere] - centres[:, second_sphere], axis=2)
+                - arm.all_radii[first_sphere][None]
+                - arm.all_radii[second_sphere][None]
             )
-            depth = p.self_safety_distance - distance - self_allowance[self_pairs][None]
+            depth = p.self_safety_distance - distance - allowance.self[self_pairs][None]
             worst = max(worst, float(depth.max()))
         return (worst if worst > TOLERANCE else 0.0), len(samples)
 
-    def allowance(self, position: FloatArray, obstacles: ObstacleArrays) -> FloatArray:
-        """How far each pair is inside its safety distance at ``position`` (0 when clear) [m]."""
-        arm = self.clearance
-        p = arm.params
-        config = self.robot.configuration(position, jacobians=False)
-        parts = []
-        if len(obstacles) and len(arm.obstacle_rows):
-            matrix = arm.obstacle_distances(config.point_positions, obstacles)
-            parts.append(np.maximum(p.safety_distance - matrix, 0.0).ravel())
-        else:
-            parts.append(np.zeros(len(obstacles) * len(arm.obstacle_rows)))
-        if len(arm.self_pairs):
-            gaps = arm.self_distances(config.point_positions)
-            parts.append(np.maximum(p.self_safety_distance - gaps, 0.0))
-        return np.concatenate(parts)
+    def allowance(self, distances: PairDistances) -> PairDistances:
+        """How far each pair is inside its safety distance (0 when clear) [m]."""
+        p = self.clearance.params
+        return PairDistances(
+            np.maximum(p.safety_distance - distances.obstacles, 0.0),
+            np.maximum(p.self_safety_distance - distances.self, 0.0),
+        )
 
     def choose(
-        self, current: SmoothedState, candidate: SmoothedState, obstacles: ObstacleArrays
+        self,
+        current: SmoothedState,
+        candidate: SmoothedState,
+        obstacles: ObstacleArrays,
+        current_distances: PairDistances | None = None,
+        periods: int = 1,
     ) -> ShieldDecision:
-        """The candidate if its stop keeps every clearance, else the verified stop's next state."""
+        """The candidate if its stop keeps every clearance, else the verified stop's state
+        ``periods`` periods on (the candidate is that far from ``current`` too).
+
+        ``current_distances``: the pair distances at ``current`` when the caller has them.
+        """
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0)
-        allowance = self.allowance(current.position, obstacles)
+        if current_distances is None:
+            positions = self.robot.configuration(current.position, jacobians=False).point_positions
+            current_distances = self.clearance.distances(positions, obstacles)
+        allowance = self.allowance(current_distances)
         candidate_stop = self.stop_trajectory(candidate)
         candidate_violation, ticks = self.violation(candidate_stop, 0.0, obstacles, allowance)
         if candidate_violation == 0.0:

@@ -128,28 +128,30 @@ class MotionSmoother:
         d = np.maximum(distance, 0.0)
         return np.asarray(a * (-a / j + np.sqrt((a / j) ** 2 + 2.0 * d / a)), dtype=np.float64)
 
-    def track(self, target_velocity: FloatArray) -> SmoothedState:
-        """One tick toward ``target_velocity`` [rad/s]; returns the new commanded state."""
+    def track(self, target_velocity: FloatArray, periods: int = 1) -> SmoothedState:
+        """``periods`` periods toward ``target_velocity`` [rad/s] (more than one after a missed
+        tick, so that the commanded state stays the reference at the time it is sent);
+        returns the new commanded state."""
         if not self._seeded:
             raise PlannerError("smoother", "not seeded: reset() with a measured state first")
-        target = np.clip(np.asarray(target_velocity), -self._max_velocity, self._max_velocity)
-        position = np.array(self._input.current_position)
-        up = self.braking_velocity(self.upper - position)
-        down = self.braking_velocity(position - self.lower)
-        target = np.clip(target, -down, up)
-        self._input.target_velocity = [float(v) for v in target]
-        result = self._ruckig.update(self._input, self._output)
-        if result not in (Result.Working, Result.Finished):
-            # Invalid input (should not happen with clipped targets): publish nothing Ruckig
-            # did not compute; the loop turns this into a fault and a stop.
-            raise PlannerError("ruckig", f"no valid motion ({result})")
-        self._output.pass_to_input(self._input)
+        requested = np.clip(np.asarray(target_velocity), -self._max_velocity, self._max_velocity)
+        for _ in range(max(1, periods)):
+            position = np.array(self._input.current_position)
+            up = self.braking_velocity(self.upper - position)
+            down = self.braking_velocity(position - self.lower)
+            self._input.target_velocity = [float(v) for v in np.clip(requested, -down, up)]
+            result = self._ruckig.update(self._input, self._output)
+            if result not in (Result.Working, Result.Finished):
+                # Invalid input (should not happen with clipped targets): publish nothing Ruckig
+                # did not compute; the loop turns this into a fault and a stop.
+                raise PlannerError("ruckig", f"no valid motion ({result})")
+            self._output.pass_to_input(self._input)
         return SmoothedState(
             np.array(self._output.new_position),
             np.array(self._output.new_velocity),
             np.array(self._output.new_acceleration),
         )
 
-    def stop(self) -> SmoothedState:
-        """One tick of a smooth stop (target velocity zero); holds once stopped."""
-        return self.track(np.zeros(N_JOINTS))
+    def stop(self, periods: int = 1) -> SmoothedState:
+        """``periods`` periods of a smooth stop (target velocity zero); holds once stopped."""
+        return self.track(np.zeros(N_JOINTS), periods)

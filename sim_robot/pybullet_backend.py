@@ -38,6 +38,10 @@ class SimParams:
         tool: The gripper body on the flange: the planner's tool model (its body cylinder from
             the flange to the tip, the fingers' envelope beyond when it has fingers).
         position_gain: ``k`` of the joint drives' position correction [1/s].
+        max_correction: Largest speed the position correction adds to the commanded velocity
+            [rad/s]: after the sim process stalled (the machine paused it), the arm comes back
+            to its reference this fast at most, as a servo with bounded catch-up would, instead
+            of overshooting the command's speed.
         contact_query_distance: Closest points are searched up to this distance [m].
     """
 
@@ -45,6 +49,7 @@ class SimParams:
     gui: bool = False
     tool: ToolParams = field(default_factory=ToolParams)
     position_gain: float = 20.0
+    max_correction: float = 0.05
     contact_query_distance: float = 0.3
 
     def __post_init__(self) -> None:
@@ -206,12 +211,14 @@ class PyBulletUR5:
 
         The reference is the commanded position at its due time, followed on along the commanded
         velocity, ``q_ref(t) = q_cmd + v_cmd (t - t_due)``, and the drive is
-        ``v = v_cmd + k (q_ref - q)``.
+        ``v = v_cmd + clip(k (q_ref - q), +-max_correction)``.
         """
         position, _ = self.read()
         since = self.steps * self.params.time_step - self._target_time
         reference = self._target + self._target_velocity * since
-        velocity = self._target_velocity + self.params.position_gain * (reference - position)
+        correction = self.params.position_gain * (reference - position)
+        limit = self.params.max_correction
+        velocity = self._target_velocity + np.clip(correction, -limit, limit)
         pybullet.setJointMotorControlArray(
             self.robot,
             self.joints,

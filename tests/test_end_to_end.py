@@ -152,12 +152,6 @@ def send_printer_goal(cell: Cell) -> tuple[RobotModel, GoalRequest]:
     return robot, goal
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="REGRESSION (issue 7 work in progress): with the true-size collision spheres the "
-    "printer approach through the sim converges at the edge of the 1 cm tolerance, then may "
-    "leave it or stall (seen in 2 of 2 runs); in-process it converges in 4.9 s. docs/safety.md",
-)
 @pytest.mark.parametrize("cell", [PRINTER], indirect=True)
 def test_printer_goal_is_reached_without_contact_within_the_limits(cell):
     client = cell.client

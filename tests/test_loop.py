@@ -241,3 +241,22 @@ def test_cancel_without_a_robot_keeps_waiting(dense_robot):
     output = bench.run(0.05)
     assert output.state == "waiting_for_robot" and bench.loop.goal is None
     assert output.command is None
+
+
+def test_after_a_missed_tick_the_command_advances_by_the_time_that_passed(bench):
+    """A command's position is the reference at its stamp: after an overrun the motion is not
+    one period behind (the robot, which follows the commands on in time, would overshoot)."""
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(1.0)
+    before = bench.commands()[-1]
+    assert np.abs(before.velocity).max() > 0.3  # cruising
+    bench.t += bench.period  # one tick missed
+    bench.run(bench.period)
+    after = bench.commands()[-1]
+    # two periods of motion at about the commanded velocity (Ruckig's jerk limit bends it little)
+    expected = before.position + before.velocity * 2 * bench.period
+    assert (
+        np.abs(after.position - expected).max() < 0.1 * np.abs(before.velocity).max() * bench.period
+    )
+    check_limits([before, after], 2 * bench.period)

@@ -18,6 +18,7 @@ from support import EchoRobot, endpoint, free_port, open_session, running
 
 from aapf_service.client import PlannerClient
 from aapf_service.kinematics import RobotModel
+from aapf_service.loop import MAX_PERIODS_PER_TICK
 from aapf_service.protocol import (
     GoalRequest,
     Keys,
@@ -75,8 +76,9 @@ def wait_state(client, states, timeout=TIMEOUT):
 
 
 def check_command_stream(commands, limits: MotionLimits | None = None, period=0.008):
-    """Limits of the recorded stream. Each command is one Ruckig step of exactly one period
-    (its stamp is the tick's start, which jitters), so rates use ``seq`` differences."""
+    """Limits of the recorded stream. A command is the reference at its stamp: one Ruckig step
+    of one period after the previous command, or several after missed ticks (as many whole
+    periods as its stamp is later, at most MAX_PERIODS_PER_TICK)."""
     limits = limits if limits is not None else MotionLimits()
     seqs = np.array([c.seq for _, c in commands])
     positions = np.array([c.position for _, c in commands])
@@ -85,7 +87,9 @@ def check_command_stream(commands, limits: MotionLimits | None = None, period=0.
     assert np.all(np.diff(seqs) > 0)
     assert np.all(np.abs(velocities) <= np.array(limits.max_velocity) + 1e-9)
     assert np.all(np.abs(accelerations) <= np.array(limits.max_acceleration) + 1e-9)
-    intervals = np.diff(seqs) * period
+    stamps = np.array([c.stamp for _, c in commands])
+    periods = np.clip(np.round(np.diff(stamps) / period), 1, MAX_PERIODS_PER_TICK)
+    intervals = periods * period
     jerk = np.diff(accelerations, axis=0) / intervals[:, None]
     assert np.all(np.abs(jerk) <= np.array(limits.max_jerk) * 1.001 + 1e-6)
     robot = RobotModel()

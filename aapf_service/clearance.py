@@ -183,11 +183,10 @@ class ArmClearance:
             dtype=np.float64,
         )
 
-    def distances(self, positions: FloatArray, obstacles: ObstacleArrays) -> PairDistances:
-        """Every pair's surface distance at control point ``positions`` (N, 3) [m]."""
+    def distances(self, config: Configuration, obstacles: ObstacleArrays) -> PairDistances:
+        """Every pair's surface distance at ``config`` [m]."""
         return PairDistances(
-            surface_distance_matrix(positions, self.radii, obstacles.centers, obstacles.radii),
-            self.self_distances(positions),
+            config.obstacle_distances(obstacles), self.self_distances(config.point_positions)
         )
 
     def summarize(self, distances: PairDistances, obstacles: ObstacleArrays) -> PairClearance:
@@ -206,9 +205,9 @@ class ArmClearance:
             closest_self = (self.names[a], self.names[b])
         return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self)
 
-    def measure(self, positions: FloatArray, obstacles: ObstacleArrays) -> PairClearance:
-        """The closest obstacle pair and the closest self pair at ``positions``."""
-        return self.summarize(self.distances(positions, obstacles), obstacles)
+    def measure(self, config: Configuration, obstacles: ObstacleArrays) -> PairClearance:
+        """The closest obstacle pair and the closest self pair at ``config``."""
+        return self.summarize(self.distances(config, obstacles), obstacles)
 
     def goal_pose_clearance(
         self, position: FloatArray, rotation: FloatArray | None, obstacles: ObstacleArrays
@@ -224,7 +223,7 @@ class ArmClearance:
         if not len(obstacles):
             return math.inf, "", ""
         offsets = np.array([points[k].offset_in_grasp for k in rows], dtype=np.float64)
-        centres = position + (offsets @ rotation.T if rotation is not None else 0.0 * offsets)
+        centres = position + offsets @ rotation.T if rotation is not None else position[None]
         distance = surface_distance_matrix(
             centres, self.radii[rows], obstacles.centers, obstacles.radii
         )
@@ -248,7 +247,7 @@ class ArmClearance:
         jacobians = config.point_jacobians
         assert jacobians is not None
         positions = config.point_positions
-        distances = self.distances(positions, obstacles)
+        distances = self.distances(config, obstacles)
         rows: list[FloatArray] = []
         bounds: list[FloatArray] = []
         if distances.obstacles.size:

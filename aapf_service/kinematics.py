@@ -38,6 +38,8 @@ from aapf_service.collision_model import (
     tool_spheres,
 )
 from aapf_service.errors import ConfigError, ModelError
+from aapf_service.fields import surface_distance_matrix
+from aapf_service.obstacles import ObstacleArrays
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -410,6 +412,7 @@ class Configuration:
     """
 
     __slots__ = (
+        "_distances",
         "grasp_jacobian",
         "grasp_position",
         "grasp_rotation",
@@ -442,6 +445,7 @@ class Configuration:
         self.grasp_rotation: FloatArray = grasp.rotation.copy()
         self.point_jacobians: FloatArray | None = None
         self.grasp_jacobian: FloatArray | None = None
+        self._distances: tuple[ObstacleArrays, FloatArray] | None = None
         if jacobians:
             # data.J holds every joint's motion in the world frame, as the velocity of the point
             # at the world origin and the angular velocity: a point p moves at v + w x p. One
@@ -454,3 +458,13 @@ class Configuration:
             self.point_jacobians = np.where(robot.point_support[:, None, :], moved, 0.0)
             frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
             self.grasp_jacobian = pin.getFrameJacobian(model, data, robot.grasp_frame_id, frame)
+
+    def obstacle_distances(self, obstacles: ObstacleArrays) -> FloatArray:
+        """Surface distances of every (control point, obstacle) pair, shape (N, M) [m]; computed
+        once per configuration and obstacle set (the fields and the clearance layer share it)."""
+        if self._distances is None or self._distances[0] is not obstacles:
+            matrix = surface_distance_matrix(
+                self.point_positions, self.robot.radii, obstacles.centers, obstacles.radii
+            )
+            self._distances = (obstacles, matrix)
+        return self._distances[1]

@@ -32,7 +32,7 @@ from aapf_service.clearance import ClearanceLayer, ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.goals import AcceptedGoal, GoalValidator
-from aapf_service.kinematics import RobotModel
+from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.perception import ObstacleStore
 from aapf_service.planner import FieldEvaluation, FieldPlanner, Goal
 from aapf_service.protocol import (
@@ -304,7 +304,7 @@ class PlannerLoop:
         self._motion_ticks += 1
         if self._is_stalled(self._motion_ticks * loop.period, evaluation):
             self._stalled_obstacles_version = self.obstacles.version
-            self._set_state("stalled", self._stall_reason(evaluation))
+            self._set_state("stalled", self._stall_reason(evaluation, step.config))
             return self._stop(), evaluation
         if self.state != "moving":
             self._set_state("moving", "")
@@ -360,6 +360,10 @@ class PlannerLoop:
 
     def _hold(self) -> SmoothedState:
         """Hold still, except to keep the clearances (an obstacle coming at an idle arm)."""
+        if len(self.obstacles.arrays) == 0:  # nothing can come at it: a plain stop
+            stopped = self._stop()
+            assert stopped is not None  # seeded by _resync before any hold
+            return stopped
         config = self.robot.configuration(self.smoother.state().position)
         result = self.clearance.filter(
             config, np.zeros(len(self.robot.joint_names)), self.obstacles.arrays
@@ -412,7 +416,7 @@ class PlannerLoop:
         )
         return not progressed
 
-    def _stall_reason(self, evaluation: FieldEvaluation) -> str:
+    def _stall_reason(self, evaluation: FieldEvaluation, config: Configuration) -> str:
         closest = (
             f"; closest: {evaluation.closest[0]} to {evaluation.closest[1]} at "
             f"{evaluation.min_clearance:.3f} m"
@@ -422,8 +426,23 @@ class PlannerLoop:
         attraction = float(np.linalg.norm(evaluation.attractive_force))
         repulsion = evaluation.repulsive_force_norm
         reason = f"attraction {attraction:.2f} N balanced by repulsion {repulsion:.2f} N{closest}"
-        if self.joint_state is not None and repulsion < 0.1 * attraction:
-            jacobian = self.robot.configuration(self.joint_state.position).grasp_jacobian
+        held = self.last_clearance
+        if held is not None and held.binding > 0:
+            c = held.clearance
+            pairs = [
+                f"{' / '.join(pair)} at {distance:.3f} m"
+                for pair, distance in (
+                    (c.closest_obstacle, c.min_obstacle),
+                    (c.closest_self, c.min_self),
+                )
+                if pair is not None
+            ]
+            reason = (
+                f"held by the clearance layer ({held.binding} of {held.constraints} "
+                f"constraints bind; closest: {'; '.join(pairs)})"
+            )
+        elif repulsion < 0.1 * attraction:
+            jacobian = config.grasp_jacobian
             assert jacobian is not None
             smallest = float(np.linalg.svd(jacobian, compute_uv=False)[-1])
             reason = (

@@ -43,7 +43,6 @@ from aapf_service.fields import (
     pair_geometry,
     parabolic_conic_force,
     parabolic_conic_potential,
-    surface_distance_matrix,
 )
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.obstacles import ObstacleArrays
@@ -465,7 +464,7 @@ class FieldPlanner:
         if len(obstacles) == 0:
             return forces, 0.0, math.inf, None
         f = self.fields
-        matrix = surface_distance_matrix(points, self._radii, obstacles.centers, obstacles.radii)
+        matrix = config.obstacle_distances(obstacles)
         n_closest, m_closest = divmod(int(np.argmin(matrix)), len(obstacles))
         closest_geometry = pair_geometry(
             points[[n_closest]],

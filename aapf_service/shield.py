@@ -23,12 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
+from ruckig import Result, Ruckig, Trajectory
 
 from aapf_service.clearance import ArmClearance, PairDistances
 from aapf_service.errors import PlannerError
 from aapf_service.obstacles import ObstacleArrays
-from aapf_service.smoothing import MotionLimits, SmoothedState
+from aapf_service.smoothing import MotionLimits, SmoothedState, load_state, velocity_input
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -62,13 +62,8 @@ class StopShield:
         self.robot = clearance.robot
         self.period = period
         self._ruckig = Ruckig(N_JOINTS)
-        self._input = InputParameter(N_JOINTS)
-        self._input.control_interface = ControlInterface.Velocity
-        self._input.max_velocity = list(limits.max_velocity)
-        self._input.max_acceleration = list(limits.max_acceleration)
-        self._input.max_jerk = list(limits.max_jerk)
+        self._input = velocity_input(limits)
         self._input.target_velocity = [0.0] * N_JOINTS
-        self._input.target_acceleration = [0.0] * N_JOINTS
         self._verified: Trajectory | None = None
         self._verified_time = 0.0
         self.interventions = 0
@@ -79,9 +74,7 @@ class StopShield:
 
     def stop_trajectory(self, state: SmoothedState) -> Trajectory:
         """The jerk-limited stop from ``state`` (Ruckig, velocity interface, target zero)."""
-        self._input.current_position = [float(v) for v in state.position]
-        self._input.current_velocity = [float(v) for v in state.velocity]
-        self._input.current_acceleration = [float(v) for v in state.acceleration]
+        load_state(self._input, state)
         trajectory = Trajectory(N_JOINTS)
         result = self._ruckig.calculate(self._input, trajectory)
         if result not in (Result.Working, Result.Finished):
@@ -124,8 +117,9 @@ class StopShield:
                 for i in range(N_JOINTS)
             ]
         )
-        start_positions = self.robot.configuration(first, jacobians=False).point_positions
-        start_distances = arm.distances(start_positions, obstacles)
+        at_start = self.robot.configuration(first, jacobians=False)
+        start_positions = at_start.point_positions
+        start_distances = arm.distances(at_start, obstacles)
         # Margin left to each pair once both spheres moved as far as they can [m].
         obstacle_slack = start_distances.obstacles - p.safety_distance + allowance.obstacles
         self_slack = start_distances.self - p.self_safety_distance + allowance.self
@@ -196,8 +190,8 @@ class StopShield:
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0)
         if current_distances is None:
-            positions = self.robot.configuration(current.position, jacobians=False).point_positions
-            current_distances = self.clearance.distances(positions, obstacles)
+            config = self.robot.configuration(current.position, jacobians=False)
+            current_distances = self.clearance.distances(config, obstacles)
         allowance = self.allowance(current_distances)
         candidate_stop = self.stop_trajectory(candidate)
         candidate_violation, ticks = self.violation(candidate_stop, 0.0, obstacles, allowance)

@@ -64,6 +64,24 @@ class SmoothedState:
     acceleration: FloatArray
 
 
+def velocity_input(limits: MotionLimits) -> InputParameter:
+    """A Ruckig input in its velocity interface with ``limits``, reaching zero acceleration."""
+    parameters = InputParameter(N_JOINTS)
+    parameters.control_interface = ControlInterface.Velocity
+    parameters.max_velocity = list(limits.max_velocity)
+    parameters.max_acceleration = list(limits.max_acceleration)
+    parameters.max_jerk = list(limits.max_jerk)
+    parameters.target_acceleration = [0.0] * N_JOINTS
+    return parameters
+
+
+def load_state(parameters: InputParameter, state: SmoothedState) -> None:
+    """Make ``state`` the current state of a Ruckig input."""
+    parameters.current_position = [float(v) for v in state.position]
+    parameters.current_velocity = [float(v) for v in state.velocity]
+    parameters.current_acceleration = [float(v) for v in state.acceleration]
+
+
 class MotionSmoother:
     """One Ruckig instance in its velocity interface, stepped once per planner tick."""
 
@@ -80,13 +98,8 @@ class MotionSmoother:
         self._max_acceleration = np.array(limits.max_acceleration)
         self._max_jerk = np.array(limits.max_jerk)
         self._ruckig = Ruckig(N_JOINTS, period)
-        self._input = InputParameter(N_JOINTS)
+        self._input = velocity_input(limits)
         self._output = OutputParameter(N_JOINTS)
-        self._input.control_interface = ControlInterface.Velocity
-        self._input.max_velocity = list(limits.max_velocity)
-        self._input.max_acceleration = list(limits.max_acceleration)
-        self._input.max_jerk = list(limits.max_jerk)
-        self._input.target_acceleration = [0.0] * N_JOINTS
         self._seeded = False
 
     @property
@@ -113,9 +126,7 @@ class MotionSmoother:
 
     def set_state(self, state: SmoothedState) -> None:
         """Make ``state`` the last commanded state (the shield replaced Ruckig's)."""
-        self._input.current_position = [float(v) for v in state.position]
-        self._input.current_velocity = [float(v) for v in state.velocity]
-        self._input.current_acceleration = [float(v) for v in state.acceleration]
+        load_state(self._input, state)
         self._seeded = True
 
     def braking_velocity(self, distance: FloatArray) -> FloatArray:

@@ -28,8 +28,7 @@ def commanded_clearance(bench: Bench) -> tuple[float, float]:
     obstacles = bench.loop.obstacles.arrays
     worst_obstacle = worst_self = np.inf
     for command in bench.commands():
-        positions = robot.configuration(command.position, jacobians=False).point_positions
-        measured = arm.measure(positions, obstacles)
+        measured = arm.measure(robot.configuration(command.position, jacobians=False), obstacles)
         worst_obstacle = min(worst_obstacle, measured.min_obstacle)
         worst_self = min(worst_self, measured.min_self)
     return worst_obstacle, worst_self
@@ -54,7 +53,7 @@ def spheres_on_the_way(
         center = along + rng.normal(0.0, 0.12, 3)
         sphere = Sphere(f"s{len(spheres)}", tuple(center), rng.uniform(0.02, 0.06), 0.08)
         one = ObstacleArrays.pack((Obstacle(sphere.id, sphere.center, 0.08, sphere.radius),), 1e-4)
-        clear_start = arm.measure(at_start.point_positions, one).min_obstacle > 0.05
+        clear_start = arm.measure(at_start, one).min_obstacle > 0.05
         clear_goal = arm.goal_pose_clearance(goal, rotation, one)[0] > 0.03
         if clear_start and clear_goal:
             spheres.append(sphere)
@@ -98,12 +97,11 @@ def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):
         "new", ObstacleSet(bench.t, 1e9, (Sphere("on", tuple(center), 0.03, 0.08),)), bench.t
     )
     arm = bench.loop.clearance.pairs
-    before = arm.measure(config.point_positions, bench.loop.obstacles.arrays).min_obstacle
+    before = arm.measure(config, bench.loop.obstacles.arrays).min_obstacle
     assert before < 0.0
     bench.run(3.0)
     after = arm.measure(
-        dense_robot.configuration(bench.q, jacobians=False).point_positions,
-        bench.loop.obstacles.arrays,
+        dense_robot.configuration(bench.q, jacobians=False), bench.loop.obstacles.arrays
     ).min_obstacle
     assert after > before + 0.02, (before, after)
 

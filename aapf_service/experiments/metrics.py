@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import pinocchio as pin
 
 from aapf_service.fields import surface_distance_matrix
 from aapf_service.kinematics import RobotModel
@@ -72,8 +73,6 @@ class ArmProbe:
 
     def chain(self, q: FloatArray) -> FloatArray:
         """The chain's frame origins at ``q`` [m], shape (7, 3) (:data:`CHAIN_FRAMES`)."""
-        import pinocchio as pin
-
         robot = self.robot
         robot.configuration(q, jacobians=False)  # forward kinematics into robot.data
         return np.array(

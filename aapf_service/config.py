@@ -21,7 +21,7 @@ from typing import Any, Literal
 from aapf_service.clearance import ClearanceParams
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import ModelParams
-from aapf_service.planner import FieldParams, MethodParams, StepParams
+from aapf_service.planner import PROJECT_METHOD, FieldParams, MethodParams, StepParams
 from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
 
@@ -95,16 +95,6 @@ class LoopParams:
         return 1.0 / self.rate
 
 
-def _project_method() -> MethodParams:
-    return MethodParams(
-        adaptive=True,
-        adaptive_on_tool=True,
-        attraction_mapping="dls",
-        step_rule="monotone",
-        pregrasp_distance=0.2,
-    )
-
-
 @dataclass(frozen=True)
 class ServiceConfig:
     """Everything the planner service runs with."""
@@ -113,7 +103,7 @@ class ServiceConfig:
     limits: MotionLimits = field(default_factory=MotionLimits)
     model: ModelParams = field(default_factory=ModelParams)
     fields: FieldParams = field(default_factory=FieldParams)
-    method: MethodParams = field(default_factory=_project_method)
+    method: MethodParams = PROJECT_METHOD
     step: StepParams = field(default_factory=StepParams)
     clearance: ClearanceParams = field(default_factory=ClearanceParams)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)

@@ -74,6 +74,10 @@ def solve_grasp_pose(
             break
         gram = jacobian @ jacobian.T + damping**2 * np.eye(len(error))
         q = q + gain * jacobian.T @ np.linalg.solve(gram, error)
+    # Revolute joints repeat every 2 pi: take each joint's turn nearest the seed (DLS may
+    # have wound it by whole turns), then judge the joint limits.
+    seed = np.asarray(q_seed, dtype=np.float64)
+    q = seed + np.mod(q - seed + np.pi, 2.0 * np.pi) - np.pi
     config = robot.configuration(q, jacobians=False)
     angle = 0.0
     if rotation is not None:

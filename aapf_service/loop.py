@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -32,6 +32,7 @@ from aapf_service.clearance import ClearanceLayer, ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.goals import AcceptedGoal, GoalValidator
+from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.perception import ObstacleStore
 from aapf_service.planner import FieldEvaluation, FieldPlanner, Goal
@@ -51,6 +52,16 @@ log = logging.getLogger("aapf_service")
 MAX_PERIODS_PER_TICK = 10
 """After missed ticks, the commanded state advances by the periods that passed, at most this."""
 REJECTION_DISPLAY_TIME = 2.0
+IK_RETRY_INTERVAL = 1.0
+"""Whole-arm AAPF: least time between two IK solves after obstacle changes [s]."""
+IK_EXTRA_SEEDS = 4
+"""Whole-arm AAPF: IK seeds tried besides the current state (deterministic perturbations)."""
+
+
+def _join(note: str, more: str) -> str:
+    return f"{note}; {more}" if note else more
+
+
 """How long the last rejection stays in the status message when nothing else is wrong [s]."""
 
 
@@ -112,6 +123,8 @@ class PlannerLoop:
         self._last_tick = -math.inf
         self._reseed = True
         """Seed Ruckig from the next measurement (at start, and after the robot was lost)."""
+        self._ik_time = -math.inf
+        """When the goal configuration was last solved [s, loop clock]."""
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
@@ -149,6 +162,8 @@ class PlannerLoop:
             problem = self._goal_pose_problem(accepted.goal)
             if problem:
                 raise GoalError(f"goal {accepted.id} rejected: {problem}")
+            accepted = self._with_goal_configuration(accepted)
+            self._ik_time = now
         except AapfError as error:
             self.reject(error, now)
             return
@@ -171,6 +186,67 @@ class PlannerLoop:
         self.last_rejection = str(error)
         self.last_rejection_time = now
         log.warning("rejected: %s", error)
+
+    def _with_goal_configuration(self, accepted: AcceptedGoal) -> AcceptedGoal:
+        """For whole-arm AAPF: the goal's configuration by inverse kinematics, the one nearest
+        the current state among those that reach the pose within the joint limits and keep
+        every clearance (seeds: the current state and ``IK_EXTRA_SEEDS`` fixed perturbations
+        of it); otherwise the goal as it is, with a note why."""
+        goal = accepted.goal
+        if not accepted.method.whole_arm or goal.rotation is None:
+            return accepted
+        if self.smoother.seeded:
+            seed = self.smoother.state().position
+        elif self.joint_state is not None:
+            seed = np.array(self.joint_state.position)
+        else:
+            return replace(accepted, note=_join(accepted.note, "whole-arm AAPF off: no state"))
+        pairs = self.clearance.pairs
+        rng = np.random.default_rng(0)  # the same seeds for the same state: the same outcome
+        seeds = [seed] + [seed + rng.normal(0.0, 0.5, len(seed)) for _ in range(IK_EXTRA_SEEDS)]
+        found: list[FloatArray] = []
+        colliding = 0
+        for start in seeds:
+            solution = solve_grasp_pose(self.robot, goal.position, goal.rotation, start)
+            if not solution.reached(1e-6, 1e-6):
+                continue
+            at_goal = self.robot.configuration(solution.q, jacobians=False)
+            if pairs.clear(pairs.measure(at_goal, self.obstacles.arrays)):
+                found.append(solution.q)
+            else:
+                colliding += 1
+        if not found:
+            why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
+            note = f"whole-arm AAPF off: of {len(seeds)} IK solutions {why}"
+            return replace(accepted, note=_join(accepted.note, note))
+        nearest = min(found, key=lambda q: float(np.linalg.norm(q - seed)))
+        return replace(accepted, goal=replace(goal, configuration=nearest))
+
+    def _refresh_goal_configuration(self, now: float) -> None:
+        """The obstacles changed: a whole-arm goal configuration that is missing or collides now
+        is solved again (at most every ``IK_RETRY_INTERVAL``; the first try is at acceptance)."""
+        accepted, planner = self.goal, self.planner
+        if accepted is None or planner is None or not accepted.method.whole_arm:
+            return
+        current = accepted.goal.configuration
+        if current is not None:
+            pairs = self.clearance.pairs
+            at_goal = self.robot.configuration(current, jacobians=False)
+            if pairs.clear(pairs.measure(at_goal, self.obstacles.arrays)):
+                return
+        if now - self._ik_time < IK_RETRY_INTERVAL:
+            return
+        self._ik_time = now
+        fresh = replace(accepted, goal=replace(accepted.goal, configuration=None), note="")
+        solved = self._with_goal_configuration(fresh)
+        if solved.goal.configuration is None and current is None:
+            return
+        self.goal = replace(accepted, goal=solved.goal)
+        planner.set_goal_configuration(solved.goal.configuration)
+        log.info(
+            "goal configuration %s",
+            "updated" if solved.goal.configuration is not None else "dropped: " + solved.note,
+        )
 
     def _goal_pose_problem(self, goal: Goal) -> str:
         """Why the arm may not be at ``goal`` among the known obstacles, or ``""``."""
@@ -267,6 +343,8 @@ class PlannerLoop:
         if self._planner_obstacles_version != self.obstacles.version:
             planner.set_obstacles(self.obstacles.arrays)
             self._planner_obstacles_version = self.obstacles.version
+            self._refresh_goal_configuration(now)
+            goal = self.goal.goal
             problem = self._goal_pose_problem(goal)
             if problem and self.state != "stalled":
                 self._stalled_obstacles_version = self.obstacles.version

@@ -30,7 +30,7 @@ Step rules (joint velocity ``v`` [rad/s] over one period ``dt`` [s]):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -103,6 +103,13 @@ class MethodParams:
         adaptive_on_tool: AAPF also on the control points rigidly attached to the grasp frame
             (flange and tool), whose goals follow from the goal pose; False: the grasp point only
             (the paper).
+        adaptive_obstacles: Against which obstacles AAPF applies on those points: ``"marked"``
+            (the paper: obstacles flagged ``adaptive``, e.g. the tray) or ``"all"`` (every
+            obstacle, so that the goal pose is an equilibrium of their fields; the clearance
+            layer, not the repulsion, keeps the distance).
+        whole_arm: AAPF on every control sphere, whose goal positions come from the goal's
+            configuration, when the goal has one (else as ``adaptive_on_tool`` says): the goal
+            configuration is then an exact equilibrium of the total field.
         attraction_mapping: ``"transpose"`` (the paper: ``J^T F``) or ``"dls"``: the attractive
             and orientation forces as a task-space velocity through damped least squares.
         step_rule: ``"gradient"`` or ``"monotone"`` (see the module's documentation).
@@ -115,6 +122,8 @@ class MethodParams:
 
     adaptive: bool = True
     adaptive_on_tool: bool = False
+    adaptive_obstacles: Literal["marked", "all"] = "marked"
+    whole_arm: bool = False
     attraction_mapping: Literal["transpose", "dls"] = "transpose"
     step_rule: Literal["gradient", "monotone"] = "gradient"
     pregrasp_distance: float = 0.0
@@ -126,6 +135,10 @@ class MethodParams:
             raise ConfigError(
                 "method.attraction_mapping", self.attraction_mapping, '"transpose" or "dls"'
             )
+        if self.adaptive_obstacles not in ("marked", "all"):
+            raise ConfigError(
+                "method.adaptive_obstacles", self.adaptive_obstacles, '"marked" or "all"'
+            )
         if self.step_rule not in ("gradient", "monotone"):
             raise ConfigError("method.step_rule", self.step_rule, '"gradient" or "monotone"')
         _check_positive("method.pregrasp_distance", self.pregrasp_distance, "m", allow_zero=True)
@@ -133,6 +146,20 @@ class MethodParams:
         _check_positive(
             "method.pregrasp_orientation_tolerance", self.pregrasp_orientation_tolerance, "rad"
         )
+
+
+PROJECT_METHOD = MethodParams(
+    adaptive=True,
+    adaptive_on_tool=True,
+    adaptive_obstacles="all",
+    whole_arm=True,
+    attraction_mapping="dls",
+    step_rule="monotone",
+    pregrasp_distance=0.2,
+)
+"""The project's method (``docs/paper-reproduction.md``, ``docs/safety.md``): AAPF on every
+control sphere against every obstacle (the goal configuration is an exact equilibrium),
+orientation control, a pre-grasp, damped least squares and the monotone step rule."""
 
 
 @dataclass(frozen=True)
@@ -213,6 +240,8 @@ class Goal:
         orientation_control: Whether the orientation field acts (needs ``rotation``).
         position_tolerance: Converged when the grasp point is this close [m].
         orientation_tolerance: ... and the orientation error this small [rad].
+        configuration: Joint positions at the goal pose that keep every clearance [rad]
+            (whole-arm AAPF: every control sphere's goal position), or ``None``.
     """
 
     position: FloatArray
@@ -220,6 +249,7 @@ class Goal:
     orientation_control: bool = True
     position_tolerance: float = 0.01
     orientation_tolerance: float = 0.05
+    configuration: FloatArray | None = None
 
     def __post_init__(self) -> None:
         position = np.asarray(self.position, dtype=np.float64)
@@ -237,6 +267,11 @@ class Goal:
             object.__setattr__(self, "orientation_control", False)
         _check_positive("goal.position_tolerance", self.position_tolerance, "m")
         _check_positive("goal.orientation_tolerance", self.orientation_tolerance, "rad")
+        if self.configuration is not None:
+            configuration = np.asarray(self.configuration, dtype=np.float64)
+            if configuration.shape != (6,) or not np.all(np.isfinite(configuration)):
+                raise ConfigError("goal.configuration", self.configuration, "6 joint positions")
+            object.__setattr__(self, "configuration", configuration)
 
 
 @dataclass(frozen=True, eq=False)
@@ -344,6 +379,8 @@ class FieldPlanner:
         self._aapf_mask_tool = np.array(
             [p.offset_in_grasp is not None for p in robot.control_points], dtype=np.bool_
         )
+        self._aapf_mask_all = np.ones(len(robot.control_points), dtype=np.bool_)
+        self._goal_points: FloatArray | None = None
         self._aapf_mask_grasp = np.zeros(len(robot.control_points), dtype=np.bool_)
         self._aapf_mask_grasp[self._grasp_index] = True
 
@@ -355,10 +392,23 @@ class FieldPlanner:
     def set_goal(self, goal: Goal | None) -> None:
         """Replace the goal; a pre-grasp, when configured, is approached first."""
         self.goal = goal
+        self._goal_points = None
+        if goal is not None and goal.configuration is not None and self.method.whole_arm:
+            at_goal = self.robot.configuration(goal.configuration, jacobians=False)
+            self._goal_points = at_goal.point_positions
         use_pregrasp = (
             goal is not None and goal.rotation is not None and self.method.pregrasp_distance > 0.0
         )
         self.phase = "pregrasp" if use_pregrasp else "grasp"
+
+    def set_goal_configuration(self, configuration: FloatArray | None) -> None:
+        """Replace the goal's configuration (whole-arm AAPF), keeping the approach phase."""
+        goal = self.goal
+        if goal is None:
+            raise ConfigError("goal", None, "a goal before its configuration")
+        phase = self.phase
+        self.set_goal(replace(goal, configuration=configuration))
+        self.phase = phase
 
     def pregrasp_position(self) -> FloatArray | None:
         """Pre-grasp point: the goal moved back along the goal's tool axis [m], or ``None``."""
@@ -438,14 +488,19 @@ class FieldPlanner:
     def _aapf_mask(self) -> npt.NDArray[np.bool_]:
         """Control points on which AAPF applies: those whose goal position is known."""
         goal = self.goal
+        if self._goal_points is not None:
+            return self._aapf_mask_all
         if self.method.adaptive_on_tool and goal is not None and goal.rotation is not None:
             return self._aapf_mask_tool
         return self._aapf_mask_grasp
 
     def _point_goals(self) -> FloatArray:
-        """Goal position of every control point attached to the grasp frame [m]."""
+        """Goal position of every control point with a known one [m]: all of them with a goal
+        configuration (whole arm), else those attached to the grasp frame."""
         goal = self.goal
         assert goal is not None
+        if self._goal_points is not None:
+            return self._goal_points
         if goal.rotation is None:
             return np.broadcast_to(goal.position, self._offsets_in_grasp.shape)
         return np.asarray(goal.position + self._offsets_in_grasp @ goal.rotation.T)
@@ -486,7 +541,8 @@ class FieldPlanner:
         contributions = magnitude[:, None] * geometry.direction
         if self.method.adaptive:
             # AAPF replaces classic APF on the pairs (control point with a goal, adaptive obstacle).
-            adaptive = np.flatnonzero(self._aapf_mask()[n] & obstacles.adaptive[m])
+            marked = obstacles.adaptive[m] | (self.method.adaptive_obstacles == "all")
+            adaptive = np.flatnonzero(self._aapf_mask()[n] & marked)
             if adaptive.size:
                 rows = n[adaptive]
                 to_goal = self._point_goals()[rows] - points[rows]

@@ -47,12 +47,17 @@ class NodeParams:
             delay seen), so that jitter in their arrival does not jerk the arm.
         command_timeout: A command older than this (since it arrived) is not applied [s].
         stop_limits: Limits of the node's own smooth stop.
+        max_catch_up: A simulator that fell behind wall-clock time (its process was paused)
+            steps up to this much robot time in one cycle [s]: a real arm keeps moving while
+            our process pauses, so dropping that time would leave the simulated arm behind its
+            commands.
     """
 
     rate: float = 125.0
     command_period: float = 0.008
     command_timeout: float = 0.1
     stop_limits: MotionLimits = field(default_factory=MotionLimits)
+    max_catch_up: float = 0.25
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
@@ -61,6 +66,8 @@ class NodeParams:
             raise ConfigError("robot.command_period", self.command_period, "a period in (0, 1] s")
         if not (math.isfinite(self.command_timeout) and self.command_timeout > 0.0):
             raise ConfigError("robot.command_timeout", self.command_timeout, "> 0 s")
+        if not (math.isfinite(self.max_catch_up) and self.max_catch_up > 0.0):
+            raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
 
 
 class RobotNode:
@@ -157,7 +164,7 @@ class RobotNode:
         if self._start is None:
             self._start = now
         behind = (now - self._start + period) - self._robot_time
-        duration = min(max(behind, 0.0), 5.0 * period)
+        duration = min(max(behind, 0.0), max(self.params.max_catch_up, period))
         self._robot_time += duration
         self.backend.advance(duration)
 

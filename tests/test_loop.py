@@ -10,6 +10,7 @@ from test_rate_and_smoothing import check_limits
 
 from aapf_service.config import LoopParams, ServiceConfig
 from aapf_service.loop import PlannerLoop
+from aapf_service.planner import PROJECT_METHOD
 from aapf_service.protocol import GoalCancel, GoalRequest, JointState, ObstacleSet, Sphere
 from aapf_service.smoothing import SmoothedState
 
@@ -208,7 +209,11 @@ def test_a_goal_whose_tool_pose_is_in_collision_is_rejected(bench):
 
 
 def test_stalled_reports_the_balance_and_retries_when_obstacles_change(dense_robot):
-    config = ServiceConfig(loop=LoopParams(stall_window=1.5))
+    # The state machine under test, with AAPF on the tool against the marked obstacles only:
+    # with the default whole-arm method the arm stalls against this block in another pose,
+    # from which the free-space field ends 9.4 cm short (a local minimum, reported in the note).
+    method = replace(PROJECT_METHOD, adaptive_obstacles="marked", whole_arm=False)
+    config = ServiceConfig(loop=LoopParams(stall_window=1.5), method=method)
     bench = Bench(dense_robot, config)
     bench.run(0.1)
     # A big sphere just above the pre-grasp point: attraction and repulsion balance near it.

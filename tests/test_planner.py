@@ -14,17 +14,18 @@ import pytest
 from aapf_service.errors import ConfigError
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.obstacles import Obstacle, ObstacleArrays
-from aapf_service.planner import FieldParams, FieldPlanner, Goal, MethodParams, StepParams
+from aapf_service.planner import (
+    PROJECT_METHOD,
+    FieldParams,
+    FieldPlanner,
+    Goal,
+    MethodParams,
+    StepParams,
+)
 from aapf_service.scene import paper_printer_scene
 
 SCENE = paper_printer_scene()
-PROJECT = MethodParams(
-    adaptive=True,
-    adaptive_on_tool=True,
-    attraction_mapping="dls",
-    step_rule="monotone",
-    pregrasp_distance=0.2,
-)
+PROJECT = PROJECT_METHOD
 
 
 def make_planner(robot, method=PROJECT, obstacles=SCENE.obstacles, fields=None, step=None):

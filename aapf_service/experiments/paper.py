@@ -13,10 +13,18 @@ import numpy as np
 import numpy.typing as npt
 
 from aapf_service.experiments.metrics import ArmProbe, path_length
+from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import ModelParams, RobotModel
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.orientation import rotation_from_quaternion
-from aapf_service.planner import FieldParams, FieldPlanner, Goal, MethodParams, StepParams
+from aapf_service.planner import (
+    PROJECT_METHOD,
+    FieldParams,
+    FieldPlanner,
+    Goal,
+    MethodParams,
+    StepParams,
+)
 from aapf_service.scene import Scene
 
 FloatArray = npt.NDArray[np.float64]
@@ -103,16 +111,10 @@ def project_method() -> MethodSpec:
     """AAPF with orientation control plus the improvements of ``docs/paper-reproduction.md``."""
     return MethodSpec(
         "project",
-        "AAPF + orientation control + pre-grasp, DLS, monotone (project)",
+        "whole-arm AAPF + orientation control + pre-grasp, DLS, monotone (project)",
         ModelParams(layout="collision"),
         PAPER_FIELDS,
-        MethodParams(
-            adaptive=True,
-            adaptive_on_tool=True,
-            attraction_mapping="dls",
-            step_rule="monotone",
-            pregrasp_distance=0.2,
-        ),
+        PROJECT_METHOD,
         PAPER_STEP,
         True,
     )
@@ -212,6 +214,11 @@ def run_method(
     planner.set_obstacles(ObstacleArrays.pack(scene.obstacles, spec.fields.repulsive_gain))
     measured_obstacles = ObstacleArrays.pack(scene.obstacles, spec.fields.repulsive_gain)
     goal = goal_for(scene, robot, spec.orientation_control)
+    if spec.method.whole_arm and goal.rotation is not None:
+        # Whole-arm AAPF: the goal configuration on the start's IK branch (as the service does).
+        solution = solve_grasp_pose(robot, goal.position, goal.rotation, scene.start)
+        if solution.reached(1e-6, 1e-6):
+            goal = replace(goal, configuration=solution.q)
     planner.set_goal(goal)
     period = spec.step.period
     max_steps = round(run.max_time / period)

@@ -23,6 +23,7 @@ import zenoh
 from support import endpoint, free_port, open_session, running
 
 from aapf_service.client import PlannerClient
+from aapf_service.config import ServiceConfig
 from aapf_service.demo import goal_of
 from aapf_service.experiments.metrics import ArmProbe
 from aapf_service.fields import surface_distance_matrix
@@ -35,6 +36,7 @@ from aapf_service.protocol import (
     decode_joint_state,
     decode_obstacles,
     decode_sim_contacts,
+    decode_status,
 )
 from aapf_service.smoothing import MotionLimits
 
@@ -48,6 +50,7 @@ class Observer:
     joint_states: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
     obstacles: list[tuple[float, list]] = field(default_factory=list)
     contacts: list[SimContacts] = field(default_factory=list)
+    statuses: list[dict] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def subscribe(self, session: zenoh.Session, keys: Keys) -> list:
@@ -68,7 +71,13 @@ class Observer:
             with self.lock:
                 self.contacts.append(report)
 
+        def on_status(sample):
+            status = decode_status(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.statuses.append(status)
+
         return [
+            session.declare_subscriber(keys.status, on_status),
             session.declare_subscriber(keys.joint_states, on_state),
             session.declare_subscriber(keys.obstacles_all, on_obstacles),
             session.declare_subscriber(keys.sim_contacts, on_contacts),
@@ -147,7 +156,8 @@ def send_printer_goal(cell: Cell) -> tuple[RobotModel, GoalRequest]:
     wait_state(cell.client, ["idle"], timeout=TIMEOUT)
     robot = RobotModel()
     goal = goal_of("printer", robot)
-    cell.client.wait_for(lambda s: s.get("obstacles", 0) > 300, 30)
+    seen = cell.client.wait_for(lambda s: s.get("obstacles", 0) == 363, 30)
+    assert seen is not None, "the planner never saw the printer's 363 spheres"
     cell.client.send_goal(goal)
     return robot, goal
 
@@ -259,3 +269,59 @@ def test_killing_the_sim_halts_the_planner_and_a_restarted_sim_completes_a_new_g
     client.send_goal(again)
     status = wait_state(client, ["converged", "stalled", "fault"], goal_id="again")
     assert status["state"] == "converged", status
+
+
+SIDE_WINDOW = ("side_window", ["--scene", "side_window"])
+SHELF_SLOT = ("shelf_slot", ["--scene", "shelf_slot"])
+
+
+def judge_on_meshes(cell: Cell, scene: str) -> None:
+    """No contact, judged without the planner's spheres: the sim's contact report, and the coal
+    distances between the URDF's meshes (with the tool) and the scene's bodies at every tenth
+    measured state; never converged closer than the safety distance."""
+    from aapf_service.experiments.meshes import MeshJudge
+    from aapf_service.scene import load_scene
+
+    with cell.observer.lock:
+        states = list(cell.observer.joint_states)
+        contacts = list(cell.observer.contacts)
+        statuses = list(cell.observer.statuses)
+    assert contacts and contacts[-1].steps > 1000
+    assert contacts[-1].contact_steps == 0, contacts[-1]
+    judge = MeshJudge(load_scene(scene).bodies)
+    worst = min(judge.distances(q).scene for _, q, _ in states[::10])
+    assert worst > 0.0, f"the arm's meshes came {worst:.4f} m into the scene"
+    safety = ServiceConfig().clearance.safety_distance
+    converged = [s for s in statuses if s["state"] == "converged"]
+    assert all(s["min_clearance"] > safety for s in converged)
+    # and the layer was really tested: it constrained the motion at some point
+    assert max(s.get("constraints", 0) for s in statuses) > 0
+
+
+@pytest.mark.parametrize("cell", [SHELF_SLOT], indirect=True)
+def test_a_slot_in_a_shelf_is_entered_without_contact(cell):
+    client = cell.client
+    wait_state(client, ["idle"], timeout=TIMEOUT)
+    seen = client.wait_for(lambda s: s.get("obstacles", 0) == 630, 30)
+    assert seen is not None, "the planner never saw the shelf's 630 spheres"
+    goal = goal_of("shelf_slot", RobotModel())
+    client.send_goal(goal)
+    status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    assert status["state"] == "converged", status
+    time.sleep(1.0)
+    judge_on_meshes(cell, "shelf_slot")
+
+
+@pytest.mark.parametrize("cell", [SIDE_WINDOW], indirect=True)
+def test_a_window_in_a_side_wall_is_never_touched(cell):
+    """The field method does not reach this goal yet (a local minimum, the open issue on
+    generality): here the arm must stay clear of the wall whatever the outcome."""
+    client = cell.client
+    wait_state(client, ["idle"], timeout=TIMEOUT)
+    seen = client.wait_for(lambda s: s.get("obstacles", 0) == 634, 30)
+    assert seen is not None, "the planner never saw the wall's 634 spheres"
+    goal = goal_of("side_window", RobotModel())
+    client.send_goal(goal)
+    wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    time.sleep(1.0)
+    judge_on_meshes(cell, "side_window")

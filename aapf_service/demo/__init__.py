@@ -219,8 +219,9 @@ def main(config: DemoConfig) -> int:
     ):
         client = PlannerClient(session, keys)
         subscribers = record(session, keys, recording)
+        expected = len(load_scene(config.scene).obstacles)
         ready = client.wait_for(
-            lambda s: s["state"] == "idle" and int(s.get("obstacles", 0)) > 0,
+            lambda s: s["state"] == "idle" and int(s.get("obstacles", 0)) >= expected,
             config.startup_timeout,
         )
         if ready is None:

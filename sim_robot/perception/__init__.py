@@ -18,7 +18,7 @@ import zenoh
 from aapf_service.errors import ConfigError
 from aapf_service.obstacles import Obstacle
 from aapf_service.processes import Stoppable
-from aapf_service.protocol import Keys, ObstacleSet, Sphere, encode_obstacles
+from aapf_service.protocol import MAX_SPHERES, Keys, ObstacleSet, Sphere, encode_obstacles
 from aapf_service.rate import Rate
 
 
@@ -58,26 +58,43 @@ class MovingSphere:
         x, y, z = (float(v) for v in a + phase * (b - a))
         return (x, y, z)
 
+    def velocity_at(self, elapsed: float) -> tuple[float, float, float]:
+        """Velocity of the centre [m/s] ``elapsed`` seconds after the stand-in started."""
+        t = elapsed - self.delay
+        if t <= 0.0:
+            return (0.0, 0.0, 0.0)
+        rate = math.pi / self.period * math.sin(2.0 * math.pi * t / self.period)
+        x, y, z = (float(v) for v in rate * (np.array(self.end) - np.array(self.start)))
+        return (x, y, z)
+
 
 @dataclass(frozen=True)
 class PerceptionParams:
     """What the stand-in publishes.
 
     Attributes:
-        source: The ``{source}`` of the topic.
+        source: The ``{source}`` of the topic; a scene with more spheres than one message
+            takes is published as the sources ``{source}_0``, ``{source}_1``, ...
         rate: Messages per second [Hz].
         ttl: Time to live of each message [s].
+        spheres_per_message: Most spheres in one message (the wire allows
+            ``protocol.MAX_SPHERES`` and 64 KiB: about 110 bytes a sphere).
     """
 
     source: str = "perception"
     rate: float = 20.0
     ttl: float = 0.5
+    spheres_per_message: int = 256
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 0.5 <= self.rate <= 200.0):
             raise ConfigError("perception.rate", self.rate, "a rate in [0.5, 200] Hz")
         if not (math.isfinite(self.ttl) and self.ttl > 1.0 / self.rate):
             raise ConfigError("perception.ttl", self.ttl, "longer than one period")
+        if not (1 <= self.spheres_per_message <= MAX_SPHERES):
+            raise ConfigError(
+                "perception.spheres_per_message", self.spheres_per_message, f"1 to {MAX_SPHERES}"
+            )
 
 
 def as_spheres(obstacles: tuple[Obstacle, ...]) -> tuple[Sphere, ...]:
@@ -103,19 +120,42 @@ class PerceptionStandIn:
         self.spheres = spheres
         self.moving = moving
         self._clock = clock
-        self._publisher = session.declare_publisher(keys.obstacles(params.source))
         self._start = clock()
+        count = len(spheres) + (moving is not None)
+        chunks = max(1, math.ceil(count / params.spheres_per_message))
+        self.sources = (
+            (params.source,)
+            if chunks == 1
+            else tuple(f"{params.source}_{k}" for k in range(chunks))
+        )
+        self._publishers = [session.declare_publisher(keys.obstacles(s)) for s in self.sources]
 
-    def message(self, now: float) -> ObstacleSet:
+    def messages(self, now: float) -> list[tuple[str, ObstacleSet]]:
+        """Every source's set at ``now``; the moving sphere, with its velocity, comes last."""
         spheres = self.spheres
         if self.moving is not None:
             m = self.moving
-            center = m.center_at(now - self._start)
-            spheres = (*spheres, Sphere(m.id, center, m.radius, m.influence, m.gain))
-        return ObstacleSet(stamp=now, ttl=self.params.ttl, spheres=spheres)
+            elapsed = now - self._start
+            moving = Sphere(
+                m.id,
+                m.center_at(elapsed),
+                m.radius,
+                m.influence,
+                m.gain,
+                velocity=m.velocity_at(elapsed),
+            )
+            spheres = (*spheres, moving)
+        size = self.params.spheres_per_message
+        return [
+            (source, ObstacleSet(now, self.params.ttl, spheres[k * size : (k + 1) * size]))
+            for k, source in enumerate(self.sources)
+        ]
 
     def run(self, stop: Stoppable) -> None:
         rate = Rate(1.0 / self.params.rate, self._clock)
         while not stop.is_set():
-            self._publisher.put(encode_obstacles(self.message(self._clock())))
+            for publisher, (_, message) in zip(
+                self._publishers, self.messages(self._clock()), strict=True
+            ):
+                publisher.put(encode_obstacles(message))
             rate.sleep()

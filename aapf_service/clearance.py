@@ -13,8 +13,9 @@ allowed at ``d_i`` [m/s]; the approach speed is ``-n^T (J_a - J_b) v + n^T v_obs
 ``n`` the unit vector from the other sphere to the arm's. At ``d_s`` the pair may not approach at
 all; inside it, it must separate at ``xi (d_s - d_p) / (d_i - d_s)`` (capped at
 ``max_separation_speed``): an arm that finds an obstacle on it moves out. The QP is solved by
-proxsuite; when the separations asked for conflict (the arm squeezed), they are relaxed to "do
-not approach", which ``v = 0`` always satisfies, so the layer always has an answer.
+proxsuite; when the dampers cannot all be met (the arm squeezed, or an obstacle faster than the
+arm can move away), the layer takes the velocity that violates them least (weighted slacks),
+so it always has an answer, and the arm moves away as fast as it can.
 
 No field gain changes the constraints: they are the last word on the joint velocity. Ruckig's
 smoothing comes after; :mod:`aapf_service.shield` checks that the commanded positions keep the
@@ -38,6 +39,9 @@ from aapf_service.smoothing import MotionLimits
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+SLACK_WEIGHT = 1e4
+"""Weight of a damper's violation against the velocity change, when not all can be met
+[(rad/s)^2 per (m/s)^2]."""
 
 
 @dataclass(frozen=True)
@@ -332,13 +336,38 @@ class ClearanceLayer:
         relaxed = False
         if solution is None:
             relaxed = True
-            solution = self._solve(
-                desired, A, np.maximum(b, 0.0), np.minimum(lower, 0.0), np.maximum(upper, 0.0)
-            )
-            if solution is None:
-                solution = np.zeros(6)
+            solution = self._solve_softly(desired, A, b, lower, upper)
         binding = int(np.count_nonzero(A @ solution >= b - 1e-6)) if len(b) else 0
         return ClearanceResult(solution, len(b), binding, relaxed, clearance, distances, config.q)
+
+    @staticmethod
+    def _solve_softly(
+        desired: FloatArray, A: FloatArray, b: FloatArray, lower: FloatArray, upper: FloatArray
+    ) -> FloatArray:
+        """The dampers cannot all be met (an obstacle faster than the arm can move away, the
+        arm squeezed): the velocity that violates them least, ``A v <= b + s`` with slacks
+        ``s >= 0`` weighted ``SLACK_WEIGHT``, within the box. Always feasible; zero velocity
+        if the solver fails even so."""
+        n, k = len(desired), len(b)
+        hessian = np.diag(np.concatenate((np.ones(n), np.full(k, SLACK_WEIGHT))))
+        qp = proxsuite.proxqp.dense.QP(n + k, 0, k, True)
+        qp.settings.eps_abs = 1e-9
+        qp.settings.verbose = False
+        qp.init(
+            hessian,
+            np.concatenate((-desired, np.zeros(k))),
+            None,
+            None,
+            np.hstack((A, -np.eye(k))),
+            np.full(k, -1e20),
+            b,
+            np.concatenate((lower, np.zeros(k))),
+            np.concatenate((upper, np.full(k, 1e20))),
+        )
+        qp.solve()
+        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+            return np.zeros(n)
+        return np.clip(np.asarray(qp.results.x[:n], dtype=np.float64), lower, upper)
 
     @staticmethod
     def _solve(

@@ -8,6 +8,8 @@ dampers bound), so that none of them passes by never being tested.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_loop import START, Bench
@@ -104,6 +106,47 @@ def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):
         dense_robot.configuration(bench.q, jacobians=False), bench.loop.obstacles.arrays
     ).min_obstacle
     assert after > before + 0.02, (before, after)
+
+
+def drive_a_ball_at_the_arm(bench: Bench, seed: int) -> float:
+    """A 5 cm ball at 0.5 m/s aimed at a control sphere of the upright arm, starting 0.6 m
+    away, from a seeded direction in which the arm can move away: within 60 degrees of the
+    horizontal (the stretched arm cannot move up fast, so a ball from below reaches it: see
+    docs/safety.md). Returns the smallest clearance over every commanded position."""
+    robot = bench.loop.robot
+    rng = np.random.default_rng(seed)
+    config = robot.configuration(bench.q, jacobians=False)
+    body = ("forearm", "wrist_1", "wrist_2", "wrist_3", "tool")[seed % 5]
+    rows = [k for k, p in enumerate(robot.control_points) if p.body == body]
+    target = config.point_positions[rng.choice(rows)]
+    direction = rng.normal(size=3)
+    while abs(direction[2]) > 0.5 * np.linalg.norm(direction):
+        direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    velocity = -0.5 * direction
+    start = target + 0.6 * direction
+    arm = bench.loop.clearance.pairs
+    worst = np.inf
+    for k in range(round(2.4 / bench.period)):
+        ball = Sphere("ball", tuple(start + velocity * k * bench.period), 0.05, 0.1)
+        ball = replace(ball, velocity=tuple(velocity))
+        bench.loop.on_obstacles("ball", ObstacleSet(bench.t, 1.0, (ball,)), bench.t)
+        bench.run(bench.period)
+        at = robot.configuration(bench.q, jacobians=False)
+        worst = min(worst, arm.measure(at, bench.loop.obstacles.arrays).min_obstacle)
+    return worst
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_a_ball_driven_at_the_arm_at_half_a_metre_per_second_is_not_touched_while_it_can_move_away(
+    seed, dense_robot
+):
+    bench = Bench(dense_robot)
+    bench.run(0.1)
+    worst = drive_a_ball_at_the_arm(bench, seed)
+    assert worst > 0.0, f"touched by {-worst:.3f} m"
+    moved = float(np.abs(bench.q - np.array(START)).max())
+    assert moved > 0.05, "the arm never had to move: the ball proves nothing"
 
 
 def test_a_failing_tick_is_a_fault_with_a_smooth_stop_and_the_service_goes_on(dense_robot):

@@ -80,6 +80,7 @@ def check_command_stream(commands, limits: MotionLimits | None = None, period=0.
     of one period after the previous command, or several after missed ticks (as many whole
     periods as its stamp is later, at most MAX_PERIODS_PER_TICK)."""
     limits = limits if limits is not None else MotionLimits()
+    commands = list(commands)  # the echo robot's thread may still be appending
     seqs = np.array([c.seq for _, c in commands])
     positions = np.array([c.position for _, c in commands])
     velocities = np.array([c.velocity for _, c in commands])
@@ -224,20 +225,27 @@ def test_malformed_messages_are_rejected_counted_and_harmless(system):
         key: system.session.declare_publisher(key) for key in {k for k, _ in bad + bad_states}
     }
     before = client.wait_for(lambda s: True, 5)["rejected"]
-    for key, payload in bad:
+
+    def send_and_count(key: str, payload: bytes, count: int) -> None:
+        # One at a time, each counted before the next: joint states are read as latest
+        # values, so a second one sent while the loop is paused would overwrite the first.
         publisher[key].put(payload)
-        time.sleep(0.05)
-    # Joint states are read as latest values: with the robot publishing, a bad one may be
-    # overtaken before the loop reads it. Send them while the robot is quiet.
+        counted = client.wait_for(lambda s: s["rejected"] >= count, 10)
+        assert counted is not None, (key, payload[:40], client.last_status)
+
+    expected = before
+    for key, payload in bad:
+        expected += 1
+        send_and_count(key, payload, expected)
+    # With the robot publishing, a bad joint state may be overtaken before the loop reads it:
+    # send them while the robot is quiet.
     robot.stop()
     for key, payload in bad_states:
-        publisher[key].put(payload)
-        time.sleep(0.05)
+        expected += 1
+        send_and_count(key, payload, expected)
     robot = system.start_robot(robot.position)
-    expected = before + len(bad) + len(bad_states)
-    status = client.wait_for(lambda s: s["rejected"] >= expected, 10)
-    assert status is not None, client.last_status
-    assert status["rejected"] == expected
+    status = client.wait_for(lambda s: True, 5)
+    assert status is not None and status["rejected"] == expected, client.last_status
     status = wait_state(client, ["idle"], timeout=10)
     assert system.process.poll() is None
     log_text = system.log.read_text()

@@ -298,8 +298,9 @@ def chain_distance(body_a: str, body_b: str) -> int:
 SELF_COLLISION_CHAIN_DISTANCE = 4
 """Bodies at least this far apart in the chain are checked against each other.
 
-Bodies one apart share a joint and overlap there. Bodies two apart (base/upper arm, shoulder/
-forearm, upper arm/wrist 1, forearm/wrist 2, wrist 1/wrist 3, wrist 2/tool) sit so close across
-the body between them that their spheres, which add up to a few centimetres of air around the
-meshes, touch in ordinary poses (the printer approach stalls on forearm/wrist 2); they are not
-checked (``docs/safety.md`` gives what that leaves out)."""
+Bodies one apart share a joint and overlap there. Bodies two apart sit so close across the
+body between them (the forearm and wrist 2 meshes are 1.4 cm apart at home) that their spheres,
+which add up to a few centimetres of air around the meshes, touch in ordinary poses. Checking
+bodies three apart stalled a free-space tool-down goal on forearm/wrist 3 while their meshes
+were well apart. So bodies two and three apart are not checked: ``docs/safety.md`` says what
+that leaves out."""

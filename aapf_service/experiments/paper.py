@@ -145,9 +145,17 @@ def project_ablations() -> tuple[MethodSpec, ...]:
         ),
         replace(
             base,
+            key="aapf-tool",
+            label="project with AAPF on the flange and tool only, against the tray only",
+            method=replace(base.method, whole_arm=False, adaptive_obstacles="marked"),
+        ),
+        replace(
+            base,
             key="aapf-grasp-only",
-            label="project with AAPF on the grasp point only",
-            method=replace(base.method, adaptive_on_tool=False),
+            label="project with AAPF on the grasp point only, against the tray only",
+            method=replace(
+                base.method, whole_arm=False, adaptive_on_tool=False, adaptive_obstacles="marked"
+            ),
         ),
         replace(
             base,

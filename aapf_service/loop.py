@@ -1,21 +1,22 @@
 """The planner loop's logic, one tick at a time, with no network (the service wires Zenoh to it).
 
-Each tick reads the latest inputs, decides the state, runs the fields on the *measured* joint
-state, and turns the field's joint velocity into a smooth command with Ruckig (whose current
-state is the last command). States:
+Each tick reads the latest inputs, decides the state, runs the fields on the last commanded
+state (``loop.plan_from``), passes their joint velocity through the clearance layer, turns it
+into a smooth command with Ruckig and lets the shield check it (``docs/safety.md``). States:
 
 - ``waiting_for_robot``: no joint state yet; nothing is commanded.
 - ``idle``: no goal; the arm holds (a smooth stop first if it was moving).
 - ``moving``: following the fields toward the goal.
-- ``converged``: within the goal's tolerances; the arm keeps following the field, which near the
-  goal is a well, and settles at its bottom. Beyond twice the tolerance it is ``moving`` again.
+- ``converged``: within the goal's tolerances and every clearance above its safety distance; the
+  arm keeps following the field, which near the goal is a well, and settles at its bottom.
+  Beyond twice the tolerance, or closer than a safety distance, it is ``moving`` again.
 - ``stalled``: no progress over ``loop.stall_window`` while not converged; the arm stops and
   holds; the message says which forces balance. A change of the obstacles or a new goal retries.
 - ``halted``: no joint state for ``loop.state_timeout``, or a required perception source is
   stale: the command stream brings the arm to a smooth stop. Fresh inputs resume the motion
   from the measured state.
-- ``fault``: no joint state for ``loop.fault_timeout``: the goal is dropped; a new goal (or a
-  cancel) is needed once the robot is back.
+- ``fault``: no joint state for ``loop.fault_timeout``, or an exception in a tick: the goal is
+  dropped and the arm stops smoothly; a new goal (or a cancel) is needed once the robot is back.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ log = logging.getLogger("aapf_service")
 MAX_PERIODS_PER_TICK = 10
 """After missed ticks, the commanded state advances by the periods that passed, at most this."""
 REJECTION_DISPLAY_TIME = 2.0
+"""How long the last rejection stays in the status message when nothing else is wrong [s]."""
 IK_RETRY_INTERVAL = 1.0
 """Whole-arm AAPF: least time between two IK solves after obstacle changes [s]."""
 IK_EXTRA_SEEDS = 4
@@ -60,9 +62,6 @@ IK_EXTRA_SEEDS = 4
 
 def _join(note: str, more: str) -> str:
     return f"{note}; {more}" if note else more
-
-
-"""How long the last rejection stays in the status message when nothing else is wrong [s]."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -292,6 +291,9 @@ class PlannerLoop:
             log.exception("tick failed; stopping")
         self._drop_goal()
         self._set_state("fault", f"{reason}: stopping; send a new goal")
+        # This stop does not go through the shield: its verified stop no longer continues
+        # from the commanded state, so a later backup must start from the state itself.
+        self.shield.reset()
         if not self.smoother.seeded:
             return None
         try:

@@ -199,9 +199,8 @@ class StopShield:
             self._verified, self._verified_time = candidate_stop, 0.0
             return ShieldDecision(candidate, False, 0.0, ticks)
         backup = self._verified if self._verified is not None else self.stop_trajectory(current)
-        backup_time = (
-            self._verified_time + self.period if self._verified is not None else self.period
-        )
+        elapsed = periods * self.period
+        backup_time = self._verified_time + elapsed if self._verified is not None else elapsed
         backup_time = min(backup_time, backup.duration)
         backup_violation, more = self.violation(backup, backup_time, obstacles, allowance)
         ticks += more

@@ -151,13 +151,16 @@ def grasp_errors(robot: RobotModel, q: np.ndarray, goal: GoalRequest) -> tuple[f
 PRINTER = ("printer", ["--scene", "printer"])
 
 
-def send_printer_goal(cell: Cell) -> tuple[RobotModel, GoalRequest]:
-    """Wait until the planner is idle and sees the printer, then send the printer goal."""
+def send_scene_goal(cell: Cell, scene: str) -> tuple[RobotModel, GoalRequest]:
+    """Wait until the planner is idle and sees every sphere of ``scene``, then send its goal."""
+    from aapf_service.scene import load_scene
+
     wait_state(cell.client, ["idle"], timeout=TIMEOUT)
+    count = len(load_scene(scene).obstacles)
+    seen = cell.client.wait_for(lambda s: s.get("obstacles", 0) == count, 30)
+    assert seen is not None, f"the planner never saw the {count} spheres of {scene}"
     robot = RobotModel()
-    goal = goal_of("printer", robot)
-    seen = cell.client.wait_for(lambda s: s.get("obstacles", 0) == 363, 30)
-    assert seen is not None, "the planner never saw the printer's 363 spheres"
+    goal = goal_of(scene, robot)
     cell.client.send_goal(goal)
     return robot, goal
 
@@ -165,7 +168,7 @@ def send_printer_goal(cell: Cell) -> tuple[RobotModel, GoalRequest]:
 @pytest.mark.parametrize("cell", [PRINTER], indirect=True)
 def test_printer_goal_is_reached_without_contact_within_the_limits(cell):
     client = cell.client
-    robot, goal = send_printer_goal(cell)
+    robot, goal = send_scene_goal(cell, "printer")
     status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
     assert status["state"] == "converged", status
     time.sleep(1.5)  # settle, and let a few more contact reports arrive
@@ -223,11 +226,22 @@ def ball_center_at(t: float, obstacles: list[tuple[float, list]]) -> np.ndarray:
 def test_a_moving_obstacle_crossing_the_path_is_avoided(cell):
     client = cell.client
     wait_state(client, ["idle"], timeout=TIMEOUT)
+    # Send the goal as the ball passes y = 0 toward +y: it crosses the arm's y (about 0.2 m)
+    # half a second later, while the arm leaves its start 0.18 m from the ball's line.
+    deadline = time.monotonic() + TIMEOUT
+    while time.monotonic() < deadline:
+        with cell.observer.lock:
+            latest = cell.observer.obstacles[-1][1][-1] if cell.observer.obstacles else None
+        if latest is not None and -0.1 <= latest.center[1] <= 0.0 and latest.velocity[1] > 0.0:
+            break
+        time.sleep(0.005)
+    else:
+        pytest.fail("the ball never passed y = 0 toward +y")
     goal = GoalRequest("across", (0.4, 0.2, 0.3), rpy=(math.pi, 0.0, 0.0))
     client.send_goal(goal)
     sent = time.monotonic()
-    repulsed = client.wait_for(lambda s: s["repulsive_force"] > 0.05, TIMEOUT)
-    assert repulsed is not None, "the obstacle never came near the arm: the test proves nothing"
+    constrained = client.wait_for(lambda s: s.get("constraints", 0) > 0, TIMEOUT)
+    assert constrained is not None, "the ball never came within the clearance layer's reach"
     status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
     assert status["state"] == "converged", status
     with cell.observer.lock:
@@ -254,7 +268,7 @@ def test_a_moving_obstacle_crossing_the_path_is_avoided(cell):
 @pytest.mark.parametrize("cell", [PRINTER], indirect=True)
 def test_killing_the_sim_halts_the_planner_and_a_restarted_sim_completes_a_new_goal(cell):
     client = cell.client
-    _, goal = send_printer_goal(cell)
+    _, goal = send_scene_goal(cell, "printer")
     wait_state(client, ["moving"], goal_id=goal.id)
     time.sleep(1.5)
     cell.kill_sim()
@@ -300,13 +314,8 @@ def judge_on_meshes(cell: Cell, scene: str) -> None:
 
 @pytest.mark.parametrize("cell", [SHELF_SLOT], indirect=True)
 def test_a_slot_in_a_shelf_is_entered_without_contact(cell):
-    client = cell.client
-    wait_state(client, ["idle"], timeout=TIMEOUT)
-    seen = client.wait_for(lambda s: s.get("obstacles", 0) == 630, 30)
-    assert seen is not None, "the planner never saw the shelf's 630 spheres"
-    goal = goal_of("shelf_slot", RobotModel())
-    client.send_goal(goal)
-    status = wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    _, goal = send_scene_goal(cell, "shelf_slot")
+    status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
     assert status["state"] == "converged", status
     time.sleep(1.0)
     judge_on_meshes(cell, "shelf_slot")
@@ -316,12 +325,7 @@ def test_a_slot_in_a_shelf_is_entered_without_contact(cell):
 def test_a_window_in_a_side_wall_is_never_touched(cell):
     """The field method does not reach this goal yet (a local minimum, the open issue on
     generality): here the arm must stay clear of the wall whatever the outcome."""
-    client = cell.client
-    wait_state(client, ["idle"], timeout=TIMEOUT)
-    seen = client.wait_for(lambda s: s.get("obstacles", 0) == 634, 30)
-    assert seen is not None, "the planner never saw the wall's 634 spheres"
-    goal = goal_of("side_window", RobotModel())
-    client.send_goal(goal)
-    wait_state(client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    _, goal = send_scene_goal(cell, "side_window")
+    wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
     time.sleep(1.0)
     judge_on_meshes(cell, "side_window")

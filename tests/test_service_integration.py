@@ -142,7 +142,16 @@ def test_cancel_brings_the_arm_to_a_smooth_stop(system):
     assert moving > 0.1  # it was really moving before the cancel
 
 
-def test_halts_within_150_ms_when_the_robot_stops_and_resumes_when_it_returns(system):
+HALT_BOUND = 0.25
+"""The state timeout (0.1 s), a tick, and this machine's pauses of a process (up to 91 ms
+measured on an idle machine): typical halts here take 0.101 to 0.124 s, one full run saw 0.157 s.
+The exact property (halted at the first tick past the timeout) is test_loop's, on a simulated
+clock."""
+
+
+def test_halts_soon_after_the_state_timeout_when_the_robot_stops_and_resumes_when_it_returns(
+    system,
+):
     client = system.client
     robot = system.start_robot()
     wait_state(client, ["idle"])
@@ -153,7 +162,8 @@ def test_halts_within_150_ms_when_the_robot_stops_and_resumes_when_it_returns(sy
     stopped = time.monotonic()  # no state is published after stop() returns
     status = wait_state(client, ["halted"], timeout=5.0)
     halted_after = time.monotonic() - stopped
-    assert halted_after <= 0.15, f"halted after {halted_after:.3f} s"
+    # not before the timeout (less one robot period: the last state may precede stop())
+    assert 0.09 <= halted_after <= HALT_BOUND, f"halted after {halted_after:.3f} s"
     assert "no joint state" in status["message"]
     position = robot.position
     system.start_robot(position)

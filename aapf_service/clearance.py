@@ -35,6 +35,7 @@ from aapf_service.errors import ConfigError
 from aapf_service.fields import surface_distance_matrix
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.obstacles import ObstacleArrays
+from aapf_service.self_collision import NearDistances
 from aapf_service.smoothing import MotionLimits
 
 FloatArray = npt.NDArray[np.float64]
@@ -133,11 +134,16 @@ class PairDistances:
 
     Attributes:
         obstacles: Control sphere to obstacle, shape (N, M).
-        self: The self-collision pairs, shape (P,).
+        self: The self-collision sphere pairs, shape (P,).
+        near: The body pairs two or three joints apart, on their meshes' convex pieces, shape
+            (B,) (lower bounds; see :mod:`aapf_service.self_collision`).
+        near_detail: Their nearest points and normals, when measured.
     """
 
     obstacles: FloatArray
     self: FloatArray
+    near: FloatArray
+    near_detail: NearDistances | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -177,6 +183,7 @@ class ArmClearance:
         self.self_pairs: IntArray = (
             robot.self_pairs if params.self_collision else np.zeros((0, 2), dtype=np.int64)
         )
+        self.near = robot.near_pairs if params.self_collision else None
 
     def self_distances(self, positions: FloatArray) -> FloatArray:
         """Surface distances of the self-collision pairs, shape (P,) [m]."""
@@ -187,11 +194,30 @@ class ArmClearance:
             dtype=np.float64,
         )
 
-    def distances(self, config: Configuration, obstacles: ObstacleArrays) -> PairDistances:
-        """Every pair's surface distance at ``config`` [m]."""
+    def distances(
+        self, config: Configuration, obstacles: ObstacleArrays, near_cutoff: float | None = None
+    ) -> PairDistances:
+        """Every pair's surface distance at ``config`` [m]; near body pairs are measured
+        within ``near_cutoff`` [m] (default: the self influence distance) and bounded beyond."""
+        near = self.near_distances(config.joint_placements, near_cutoff)
         return PairDistances(
-            config.obstacle_distances(obstacles), self.self_distances(config.point_positions)
+            config.obstacle_distances(obstacles),
+            self.self_distances(config.point_positions),
+            near.distance if near is not None else np.zeros(0),
+            near,
         )
+
+    def near_distances(
+        self, joint_placements: FloatArray, cutoff: float | None = None
+    ) -> NearDistances | None:
+        """The near body pairs' distances with the joints at ``joint_placements``, measured
+        within ``cutoff`` (default: the self influence distance); ``None`` without
+        self-collision."""
+        if self.near is None:
+            return None
+        if cutoff is None:
+            cutoff = self.params.self_influence_distance
+        return self.near.measure(joint_placements, cutoff)
 
     def summarize(self, distances: PairDistances, obstacles: ObstacleArrays) -> PairClearance:
         """The closest obstacle pair and the closest self pair."""
@@ -207,6 +233,11 @@ class ArmClearance:
             min_self = float(distances.self[k])
             a, b = self.self_pairs[k]
             closest_self = (self.names[a], self.names[b])
+        if distances.near.size and self.near is not None:
+            k = int(np.argmin(distances.near))
+            if distances.near[k] < min_self:
+                min_self = float(distances.near[k])
+                closest_self = self.near.body_pairs[k]
         return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self)
 
     def measure(self, config: Configuration, obstacles: ObstacleArrays) -> PairClearance:
@@ -285,6 +316,17 @@ class ArmClearance:
                     distances.self[near], p.self_safety_distance, p.self_influence_distance
                 )
             )
+        detail = distances.near_detail
+        if detail is not None and self.near is not None:
+            close = np.flatnonzero(detail.measured & (detail.distance < p.self_influence_distance))
+            if close.size:
+                assert config.joint_jacobian is not None
+                rows.append(-self.near.rows(detail, close, config.joint_jacobian))
+                bounds.append(
+                    self._allowed(
+                        detail.distance[close], p.self_safety_distance, p.self_influence_distance
+                    )
+                )
         if not rows:
             return np.zeros((0, 6)), np.zeros(0), distances
         return np.vstack(rows), np.concatenate(bounds), distances

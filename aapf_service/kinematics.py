@@ -40,6 +40,7 @@ from aapf_service.collision_model import (
 from aapf_service.errors import ConfigError, ModelError
 from aapf_service.fields import surface_distance_matrix
 from aapf_service.obstacles import ObstacleArrays
+from aapf_service.self_collision import NearPairs, near_pairs_for
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -183,7 +184,9 @@ class RobotModel:
             layout; they only take part in self-collision).
         base_radii: Their radii, shape (B,) [m].
         self_pairs: Sphere pairs checked for self-collision, shape (P, 2): indices into the
-            control points followed by the base spheres (``N + b`` is base sphere ``b``).
+            control points followed by the base spheres (``N + b`` is base sphere ``b``);
+            bodies at least ``SELF_COLLISION_CHAIN_DISTANCE`` apart.
+        near_pairs: The bodies closer in the chain, checked on their meshes' convex pieces.
         grasp_frame_id: Pinocchio frame id of the grasp point.
     """
 
@@ -224,6 +227,13 @@ class RobotModel:
         """Control point radii [m], in the order of ``control_points``."""
         self._axes = self._joint_axes()
         self.self_pairs = self._self_collision_pairs()
+        self.near_pairs: NearPairs | None = (
+            near_pairs_for(str(path), str(example_robot_data_dir().parent.parent), self.params.tool)
+            if self.params.layout == "collision"
+            else None
+        )
+        """Bodies two or three joints apart, on convex pieces of their meshes (collision
+        layout only)."""
         self.lever_bounds = self._lever_bounds()
         """Upper bound of every sphere centre's distance from each joint's axis, shape
         (N + B, 6) [m] (0 where the joint does not move it): a motion ``dq`` moves sphere ``s``
@@ -255,6 +265,26 @@ class RobotModel:
     def point_positions_batch(self, qs: FloatArray) -> FloatArray:
         """Control point centres at K configurations, shape (K, N, 3) [m]; vectorised forward
         kinematics of the serial chain (checked against Pinocchio in the tests)."""
+        stacked_rotations, stacked_translations = self._joint_poses_batch(qs)
+        return np.asarray(
+            np.einsum("knij,nj->kni", stacked_rotations[:, self.point_joints], self.point_local)
+            + stacked_translations[:, self.point_joints],
+            dtype=np.float64,
+        )
+
+    def joint_placements_batch(self, qs: FloatArray) -> FloatArray:
+        """Every joint's placement in the world at K configurations, shape (K, njoints, 4, 4)
+        (homogeneous; what Pinocchio's ``data.oMi`` holds)."""
+        rotations, translations = self._joint_poses_batch(qs)
+        placements = np.zeros((*rotations.shape[:2], 4, 4))
+        placements[..., :3, :3] = rotations
+        placements[..., :3, 3] = translations
+        placements[..., 3, 3] = 1.0
+        return placements
+
+    def _joint_poses_batch(self, qs: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Joint rotations (K, njoints, 3, 3) and translations (K, njoints, 3) at K
+        configurations: forward kinematics of the serial chain, vectorised over K."""
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.model.nq)
         count = len(qs)
         rotations = [np.broadcast_to(np.eye(3), (count, 3, 3))]
@@ -274,12 +304,7 @@ class RobotModel:
             parent_rotation = rotations[parent]
             rotations.append(parent_rotation @ placement.rotation @ axis_rotation)
             translations.append(translations[parent] + parent_rotation @ placement.translation)
-        stacked_rotations = np.stack(rotations, axis=1)[:, self.point_joints]
-        stacked_translations = np.stack(translations, axis=1)[:, self.point_joints]
-        return np.asarray(
-            np.einsum("knij,nj->kni", stacked_rotations, self.point_local) + stacked_translations,
-            dtype=np.float64,
-        )
+        return np.stack(rotations, axis=1), np.stack(translations, axis=1)
 
     def _frame_id(self, name: str) -> int:
         if not self.model.existFrame(name):
@@ -407,6 +432,10 @@ class Configuration:
             [m/rad]; ``None`` when built without Jacobians.
         grasp_position: Grasp point in the world frame [m].
         grasp_rotation: Rotation of the grasp frame in the world frame.
+        joint_placements: Every joint's placement in the world, shape (njoints, 4, 4).
+        joint_jacobian: Pinocchio's ``data.J`` at ``q`` (world frame: the velocity of the point
+            at the world origin, then the angular velocity, per joint), shape (6, 6); ``None``
+            when built without Jacobians.
         grasp_jacobian: 6x6 Jacobian of the grasp frame (linear rows first, then angular),
             ``LOCAL_WORLD_ALIGNED``; ``None`` when built without Jacobians.
     """
@@ -416,6 +445,8 @@ class Configuration:
         "grasp_jacobian",
         "grasp_position",
         "grasp_rotation",
+        "joint_jacobian",
+        "joint_placements",
         "point_jacobians",
         "point_positions",
         "q",
@@ -437,6 +468,7 @@ class Configuration:
         # position is that joint's placement applied to it (what updateFramePlacements does),
         # here for all of them in one step.
         placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
+        self.joint_placements: FloatArray = placements
         rows = placements[robot.point_joints]
         positions = np.einsum("nij,nj->ni", rows[:, :3, :3], robot.point_local) + rows[:, :3, 3]
         self.point_positions: FloatArray = positions
@@ -445,12 +477,14 @@ class Configuration:
         self.grasp_rotation: FloatArray = grasp.rotation.copy()
         self.point_jacobians: FloatArray | None = None
         self.grasp_jacobian: FloatArray | None = None
+        self.joint_jacobian: FloatArray | None = None
         self._distances: tuple[ObstacleArrays, FloatArray] | None = None
         if jacobians:
             # data.J holds every joint's motion in the world frame, as the velocity of the point
             # at the world origin and the angular velocity: a point p moves at v + w x p. One
             # vectorised step for all the control points, masked by the chain's support.
-            joint_jacobian = np.asarray(data.J)
+            joint_jacobian = np.array(data.J)
+            self.joint_jacobian = joint_jacobian
             w = joint_jacobian[3:]
             x, y, z = positions[:, 0:1], positions[:, 1:2], positions[:, 2:3]
             w_cross_p = np.stack((w[1] * z - w[2] * y, w[2] * x - w[0] * z, w[0] * y - w[1] * x), 1)

@@ -71,6 +71,12 @@ class FieldParams:
         adaptive_length_scale: ``L`` [m]: AAPF uses ``rho_g / L``; the paper's equations are
             ``L = 1 m``.
         min_distance: Floor on surface distances in the repulsive fields [m].
+        configuration_gain: ``k_q`` of a joint-space attraction ``k_q |q - q_g|^2 / 2`` to the
+            goal's configuration, when whole-arm AAPF has one [N m/rad]. It vanishes at the goal
+            (which stays an exact equilibrium) and, through the damped least-squares mapping,
+            acts mostly where the grasp frame's task leaves the arm free: which way the elbow
+            and the wrist fold (from a singular start, the task alone picks a branch at
+            random). 0: off.
     """
 
     attractive_gain: float = 500.0
@@ -81,6 +87,7 @@ class FieldParams:
     adaptive_exponent: float = 2.0
     adaptive_length_scale: float = 1.0
     min_distance: float = 1e-3
+    configuration_gain: float = 1.0
 
     def __post_init__(self) -> None:
         _check_positive("fields.attractive_gain", self.attractive_gain, "N/m")
@@ -91,6 +98,9 @@ class FieldParams:
         _check_positive("fields.adaptive_exponent", self.adaptive_exponent, "")
         _check_positive("fields.adaptive_length_scale", self.adaptive_length_scale, "m")
         _check_positive("fields.min_distance", self.min_distance, "m")
+        _check_positive(
+            "fields.configuration_gain", self.configuration_gain, "N m/rad", allow_zero=True
+        )
 
 
 @dataclass(frozen=True)
@@ -280,7 +290,8 @@ class FieldEvaluation:
 
     Attributes:
         potential: Total potential ``U`` [J].
-        attractive_potential, orientation_potential, repulsive_potential: Its parts [J].
+        attractive_potential, orientation_potential, repulsive_potential: Its parts [J] (the
+            attractive part includes the joint-space attraction to a goal configuration).
         attractive_force: On the grasp point, toward the active target [N].
         orientation_force: Orientation attraction ``F_w`` [N m], world frame.
         repulsive_forces: Total repulsive force on each control point, shape (N, 3) [N].
@@ -458,17 +469,27 @@ class FieldPlanner:
 
         repulsive_forces, repulsive_potential, min_clearance, closest = self._repulsion(config)
 
+        configuration_potential = 0.0
+        configuration_torque = np.zeros(len(config.q))
+        if goal.configuration is not None and self._goal_points is not None:
+            offset = config.q - goal.configuration
+            configuration_potential = 0.5 * f.configuration_gain * float(offset @ offset)
+            configuration_torque = -f.configuration_gain * offset
+
         torque = attractive_torque = orientation_torque = repulsive_torque = None
         if config.grasp_jacobian is not None and config.point_jacobians is not None:
             jacobian = config.grasp_jacobian
-            attractive_torque = jacobian[:3].T @ attractive_force
+            attractive_torque = jacobian[:3].T @ attractive_force + configuration_torque
             orientation_torque = jacobian[3:].T @ orientation_force
             repulsive_torque = np.einsum("nij,ni->j", config.point_jacobians, repulsive_forces)
             torque = attractive_torque + orientation_torque + repulsive_torque
 
         return FieldEvaluation(
-            potential=attractive_potential + orientation_potential + repulsive_potential,
-            attractive_potential=attractive_potential,
+            potential=attractive_potential
+            + configuration_potential
+            + orientation_potential
+            + repulsive_potential,
+            attractive_potential=attractive_potential + configuration_potential,
             orientation_potential=orientation_potential,
             repulsive_potential=repulsive_potential,
             attractive_force=attractive_force,

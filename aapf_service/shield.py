@@ -119,7 +119,8 @@ class StopShield:
         )
         at_start = self.robot.configuration(first, jacobians=False)
         start_positions = at_start.point_positions
-        start_distances = arm.distances(at_start, obstacles)
+        # Near body pairs: a lower bound beyond twice their safety distance is enough here.
+        start_distances = arm.distances(at_start, obstacles, 2.0 * p.self_safety_distance)
         # Margin left to each pair once both spheres moved as far as they can [m].
         obstacle_slack = start_distances.obstacles - p.safety_distance + allowance.obstacles
         self_slack = start_distances.self - p.self_safety_distance + allowance.self
@@ -133,7 +134,11 @@ class StopShield:
             return obstacle_pairs, self_pairs
 
         obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
-        if obstacle_pairs.size == 0 and self_pairs.size == 0:
+        near_pairs = np.zeros(0, dtype=np.int64)
+        if arm.near is not None:
+            near_slack = start_distances.near - p.self_safety_distance + allowance.near
+            near_pairs = np.flatnonzero(near_slack - arm.near.levers @ excursion < 0.0)
+        if obstacle_pairs.size == 0 and self_pairs.size == 0 and near_pairs.size == 0:
             return 0.0, 0
         samples = self._sample(trajectory, start)
         positions = self.robot.point_positions_batch(samples)  # (K, N, 3)
@@ -164,7 +169,43 @@ class StopShield:
             )
             depth = p.self_safety_distance - distance - allowance.self[self_pairs][None]
             worst = max(worst, float(depth.max()))
+        if near_pairs.size:
+            worst = max(
+                worst, self._near_violation(samples, start_distances, allowance, near_pairs)
+            )
         return (worst if worst > TOLERANCE else 0.0), len(samples)
+
+    def _near_violation(
+        self,
+        samples: FloatArray,
+        start: PairDistances,
+        allowance: PairDistances,
+        pairs: IntArray,
+    ) -> float:
+        """Deepest incursion of the near body ``pairs`` along the sampled stop [m].
+
+        Conservative advancement: a pair's distance changes by at most ``levers @ |dq|``
+        from the last configuration where it was measured, so a tick is measured only when
+        that bound could bring a pair within its safety distance.
+        """
+        near = self.clearance.near
+        assert near is not None
+        safety = self.clearance.params.self_safety_distance
+        levers = near.levers[pairs]
+        allowed = safety - allowance.near[pairs]
+        reference_q, reference = samples[0], start.near[pairs]
+        placements: FloatArray | None = None
+        worst = 0.0
+        for k in range(1, len(samples)):
+            moved = levers @ np.abs(samples[k] - reference_q)
+            if np.all(reference - moved >= allowed):
+                continue
+            if placements is None:
+                placements = self.robot.joint_placements_batch(samples)
+            measured = near.measure(placements[k], 2.0 * safety, only=pairs).distance[pairs]
+            worst = max(worst, float(np.max(allowed - measured)))
+            reference_q, reference = samples[k], measured
+        return worst
 
     def allowance(self, distances: PairDistances) -> PairDistances:
         """How far each pair is inside its safety distance (0 when clear) [m]."""
@@ -172,6 +213,7 @@ class StopShield:
         return PairDistances(
             np.maximum(p.safety_distance - distances.obstacles, 0.0),
             np.maximum(p.self_safety_distance - distances.self, 0.0),
+            np.maximum(p.self_safety_distance - distances.near, 0.0),
         )
 
     def choose(

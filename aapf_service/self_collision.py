@@ -1,0 +1,343 @@
+"""Self-collision of bodies two or three joints apart, on convex pieces of their meshes.
+
+Spheres serve bodies far apart in the chain (``RobotModel.self_pairs``). Bodies two or three
+joints apart sit too close for the spheres' air (the forearm and wrist 2 meshes are 1.4 cm
+apart at home, less than the spheres add around them), yet they can meet: over random
+configurations the UR5's meshes of such pairs touch in 4-9 % of them (the forearm folded onto
+the shoulder, the wrist onto the forearm). So their meshes are cut into convex pieces: each
+mesh's triangles are clustered (k-means on their centroids) and every cluster is replaced by the
+convex hull of its vertices (qhull, through coal). A body's pieces contain every triangle of
+its mesh, so the distance between two pieces (GJK, ``coal.distance``) is a lower bound of the
+distance between the meshes, and equal to it wherever the nearest points lie on the mesh.
+
+Every piece also has a bounding sphere. Pairs of pieces whose bounding spheres are farther
+apart than the distance of interest are not measured: their bounding distance is a lower bound
+too. The tool is one or two cylinders (its body and its fingers' envelope).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import coal
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from aapf_service.collision_model import (
+    BODY_CHAIN,
+    LINK_BODIES,
+    SELF_COLLISION_CHAIN_DISTANCE,
+    TOOL_BODY,
+    ToolParams,
+    chain_distance,
+    load_collision_geometry,
+)
+from aapf_service.errors import ModelError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+PIECE_SIZE = 0.05
+"""Largest extent of a mesh piece before the mesh is cut further [m] (sets the piece count)."""
+NEAREST_CHAIN_DISTANCE = 2
+"""Bodies this far apart in the chain or more, and closer than
+``SELF_COLLISION_CHAIN_DISTANCE``, are checked here (bodies one apart share a joint)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ConvexPiece:
+    """A convex body rigidly attached to one joint.
+
+    Attributes:
+        body: Body of the chain it belongs to.
+        joint: Pinocchio index of the joint that carries it (0: the fixed base).
+        shape: Its coal geometry, in its own frame.
+        placement: Its frame in the joint's frame (4x4 homogeneous).
+        center: Its bounding sphere's centre in the joint's frame [m].
+        radius: Its bounding sphere's radius [m].
+    """
+
+    body: str
+    joint: int
+    shape: coal.ShapeBase
+    placement: FloatArray
+    center: FloatArray
+    radius: float
+
+
+def _hull(points: FloatArray) -> coal.ConvexBase:
+    vector = coal.StdVec_Vec3s()
+    for point in points:
+        vector.append(np.asarray(point, dtype=np.float64))
+    return coal.Convex.convexHull(vector, False, "Qt")
+
+
+def mesh_pieces(vertices: FloatArray, triangles: IntArray, piece_size: float) -> list[FloatArray]:
+    """Vertex sets whose convex hulls together contain every triangle of a mesh.
+
+    Triangles are clustered by their centroids (k-means, seeded, k from the mesh's extent);
+    each triangle's three vertices go to its cluster's set, so its hull contains the triangle.
+    """
+    centroids = vertices[triangles].mean(axis=1)
+    extent = float(np.max(centroids.max(axis=0) - centroids.min(axis=0)))
+    count = max(1, min(len(triangles), math.ceil(extent / piece_size)))
+    rng = np.random.default_rng(0)
+    centres = centroids[rng.choice(len(centroids), count, replace=False)]
+    owner = np.zeros(len(centroids), dtype=np.int64)
+    for _ in range(30):
+        owner = np.argmin(((centroids[:, None] - centres[None]) ** 2).sum(axis=2), axis=1)
+        for k in range(count):
+            members = centroids[owner == k]
+            if len(members):
+                centres[k] = members.mean(axis=0)
+    sets = []
+    for k in range(count):
+        used = np.unique(triangles[owner == k].ravel())
+        if len(used):
+            sets.append(vertices[used])
+    return sets
+
+
+def _piece(
+    body: str, joint: int, shape: coal.ShapeBase, placement: pin.SE3, local: FloatArray
+) -> ConvexPiece:
+    """A piece whose points, in its own frame, span ``local`` (for its bounding sphere)."""
+    in_joint = local @ placement.rotation.T + placement.translation
+    center = (in_joint.max(axis=0) + in_joint.min(axis=0)) / 2.0
+    radius = float(np.max(np.linalg.norm(in_joint - center, axis=1)))
+    return ConvexPiece(body, joint, shape, placement.homogeneous.copy(), center, radius)
+
+
+@functools.lru_cache(maxsize=4)
+def link_pieces(urdf_path: str, package_dir: str, piece_size: float) -> tuple[ConvexPiece, ...]:
+    """Convex pieces of every link's collision geometry (built once per process)."""
+    model = pin.buildModelFromUrdf(urdf_path)
+    geometry = load_collision_geometry(model, Path(urdf_path), Path(package_dir))
+    link_body = dict(LINK_BODIES)
+    joint_body = {
+        int(model.frames[model.getFrameId(link)].parentJoint): body for link, body in LINK_BODIES
+    }
+    pieces: list[ConvexPiece] = []
+    for item in geometry.geometryObjects:
+        frame = model.frames[item.parentFrame].name
+        body = link_body.get(frame, joint_body.get(int(item.parentJoint), ""))
+        if not body:
+            raise ModelError(item.name, "collision geometry on no known body")
+        shape = item.geometry
+        if hasattr(shape, "vertices"):
+            vertices = np.array(shape.vertices(), dtype=np.float64)
+            triangles = np.array(
+                [[shape.tri_indices(i)[k] for k in range(3)] for i in range(shape.num_tris)],
+                dtype=np.int64,
+            )
+            for points in mesh_pieces(vertices, triangles, piece_size):
+                pieces.append(
+                    _piece(body, int(item.parentJoint), _hull(points), item.placement, points)
+                )
+        elif hasattr(shape, "halfSide"):
+            half = np.array(shape.halfSide, dtype=np.float64)
+            corners = np.array(np.meshgrid(*([-1.0, 1.0],) * 3)).reshape(3, -1).T * half
+            pieces.append(_piece(body, int(item.parentJoint), shape, item.placement, corners))
+        else:
+            raise ModelError(type(shape).__name__, "unsupported collision geometry")
+    return tuple(pieces)
+
+
+def tool_pieces(model: pin.Model, tool: ToolParams) -> tuple[ConvexPiece, ...]:
+    """The tool as cylinders on tool0's z axis: its body, and its fingers' envelope."""
+    tool0 = model.frames[model.getFrameId("tool0")]
+    body_end = tool.length - tool.finger_length
+    parts = []
+    if body_end > 1e-9:
+        parts.append((0.0, body_end, tool.radius))
+    if tool.finger_length > 1e-9:
+        parts.append((body_end, tool.length, tool.finger_radius))
+    pieces = []
+    for z0, z1, radius in parts:
+        placement = tool0.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, (z0 + z1) / 2.0]))
+        half = (z1 - z0) / 2.0
+        ends = np.array([[0.0, 0.0, -half], [0.0, 0.0, half]])
+        rim = np.array([[radius, 0.0, 0.0], [-radius, 0.0, 0.0]])
+        local = np.vstack((ends[:, None] + rim[None]).reshape(-1, 3))
+        shape = coal.Cylinder(radius, z1 - z0)
+        pieces.append(_piece(TOOL_BODY, int(tool0.parentJoint), shape, placement, local))
+    return tuple(pieces)
+
+
+@dataclass(frozen=True, eq=False)
+class NearDistances:
+    """Distances of the near body pairs at one configuration [m] (negative: overlap).
+
+    Attributes:
+        distance: Per body pair, a lower bound of its meshes' distance, shape (B,).
+        measured: Whether ``distance`` was measured by GJK (else a bounding-sphere bound).
+        point_a: Nearest point on the pair's first body, world frame, shape (B, 3) [m].
+        point_b: Nearest point on the second body, shape (B, 3) [m].
+        normal: Unit vector from the second body to the first, shape (B, 3).
+    """
+
+    distance: FloatArray
+    measured: npt.NDArray[np.bool_]
+    point_a: FloatArray
+    point_b: FloatArray
+    normal: FloatArray
+
+
+class NearPairs:
+    """The body pairs two or three joints apart, measured on convex pieces of their meshes.
+
+    Attributes:
+        body_pairs: ``(first, second)`` body names, the first nearer the base.
+        joints: Pinocchio joint carrying each pair's ``(first, second)`` body, shape (B, 2).
+        levers: Bound of how far the second body's points move relative to the first per
+            radian of each joint, shape (B, 6) [m/rad]: a motion ``dq`` changes pair ``k``'s
+            distance by at most ``levers[k] @ |dq|``.
+    """
+
+    def __init__(self, model: pin.Model, pieces: tuple[ConvexPiece, ...]) -> None:
+        self.pieces = pieces
+        bodies = [piece.body for piece in pieces]
+        piece_pairs = [
+            (i, j)
+            for i in range(len(pieces))
+            for j in range(i + 1, len(pieces))
+            if NEAREST_CHAIN_DISTANCE
+            <= chain_distance(bodies[i], bodies[j])
+            < SELF_COLLISION_CHAIN_DISTANCE
+        ]
+        ordered = sorted(
+            {tuple(sorted((bodies[i], bodies[j]), key=BODY_CHAIN.index)) for i, j in piece_pairs},
+            key=lambda pair: (BODY_CHAIN.index(pair[0]), BODY_CHAIN.index(pair[1])),
+        )
+        self.body_pairs: tuple[tuple[str, str], ...] = tuple(ordered)  # type: ignore[arg-type]
+        index = {pair: k for k, pair in enumerate(self.body_pairs)}
+        first, second, owner = [], [], []
+        for i, j in piece_pairs:
+            if BODY_CHAIN.index(bodies[i]) > BODY_CHAIN.index(bodies[j]):
+                i, j = j, i
+            first.append(i)
+            second.append(j)
+            owner.append(index[(bodies[i], bodies[j])])
+        self._first = np.array(first, dtype=np.int64)
+        self._second = np.array(second, dtype=np.int64)
+        self._owner = np.array(owner, dtype=np.int64)
+        self._piece_joint = np.array([p.joint for p in pieces], dtype=np.int64)
+        self._piece_center = np.array([p.center for p in pieces], dtype=np.float64).reshape(-1, 3)
+        self._piece_radius = np.array([p.radius for p in pieces], dtype=np.float64)
+        self._piece_placement = np.array([p.placement for p in pieces], dtype=np.float64)
+        self._request = coal.DistanceRequest()
+        joint_of = {p.body: p.joint for p in pieces}
+        self.joints = np.array(
+            [(joint_of[a], joint_of[b]) for a, b in self.body_pairs], dtype=np.int64
+        ).reshape(-1, 2)
+        self.levers = self._levers(model, pieces)
+
+    def __len__(self) -> int:
+        return len(self.body_pairs)
+
+    def _levers(self, model: pin.Model, pieces: tuple[ConvexPiece, ...]) -> FloatArray:
+        step = [float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(7)]
+        reach: dict[str, float] = {}
+        for piece in pieces:
+            reach[piece.body] = max(
+                reach.get(piece.body, 0.0), float(np.linalg.norm(piece.center)) + piece.radius
+            )
+        levers = np.zeros((len(self.body_pairs), model.nv))
+        for k, ((_, second), (joint_a, joint_b)) in enumerate(
+            zip(self.body_pairs, self.joints, strict=True)
+        ):
+            # In the first body's frame only the joints after it move the second body; a
+            # point of it lies within the chain's lengths plus its reach of each joint's axis.
+            for column in range(int(joint_a), int(joint_b)):
+                levers[k, column] = sum(step[column + 2 : int(joint_b) + 1]) + reach[second]
+        return levers
+
+    def measure(
+        self, joint_placements: FloatArray, cutoff: float, only: IntArray | None = None
+    ) -> NearDistances:
+        """The pairs' distances with the joints at ``joint_placements`` (njoints, 4, 4).
+
+        Piece pairs whose bounding spheres are within ``cutoff`` [m] are measured by GJK; the
+        others count with their bounding-sphere distance. ``only``: body pairs to measure
+        (the others are ``inf``).
+        """
+        count = len(self.body_pairs)
+        distance = np.full(count, math.inf)
+        measured = np.zeros(count, dtype=bool)
+        point_a = np.zeros((count, 3))
+        point_b = np.zeros((count, 3))
+        normal = np.zeros((count, 3))
+        rotations = joint_placements[self._piece_joint, :3, :3]
+        translations = joint_placements[self._piece_joint, :3, 3]
+        centres = np.einsum("kij,kj->ki", rotations, self._piece_center) + translations
+        first, second, owner = self._first, self._second, self._owner
+        if only is not None:
+            keep = np.isin(owner, only)
+            first, second, owner = first[keep], second[keep], owner[keep]
+        gaps = (
+            np.linalg.norm(centres[first] - centres[second], axis=1)
+            - self._piece_radius[first]
+            - self._piece_radius[second]
+        )
+        far = gaps >= cutoff
+        np.minimum.at(distance, owner[far], gaps[far])
+        close = np.flatnonzero(~far)
+        involved = np.unique(np.concatenate((first[close], second[close])))
+        placements = joint_placements[self._piece_joint[involved]] @ self._piece_placement[involved]
+        transforms = {
+            int(piece): coal.Transform3s(placement[:3, :3], placement[:3, 3])
+            for piece, placement in zip(involved, placements, strict=True)
+        }
+        for k in close:
+            i, j, pair = int(first[k]), int(second[k]), int(owner[k])
+            result = coal.DistanceResult()
+            d = coal.distance(
+                self.pieces[i].shape,
+                transforms[i],
+                self.pieces[j].shape,
+                transforms[j],
+                self._request,
+                result,
+            )
+            if d < distance[pair]:
+                distance[pair] = d
+                measured[pair] = True
+                point_a[pair] = result.getNearestPoint1()
+                point_b[pair] = result.getNearestPoint2()
+        offsets = point_a - point_b
+        lengths = np.linalg.norm(offsets, axis=1)
+        normal[measured] = offsets[measured] / np.maximum(lengths[measured], 1e-12)[:, None]
+        return NearDistances(distance, measured, point_a, point_b, normal)
+
+    def rows(self, near: NearDistances, pairs: IntArray, joint_jacobian: FloatArray) -> FloatArray:
+        """Rate of change of the distance of ``pairs`` per joint velocity, shape (K, 6)
+        [m/rad]: ``n^T (v_a - v_b)`` at the nearest points, with ``joint_jacobian`` the
+        world-frame joint Jacobian (Pinocchio's ``data.J``: the velocity of the point at the
+        world origin, then the angular velocity, per joint)."""
+        linear, angular = joint_jacobian[:3], joint_jacobian[3:]
+        out = np.zeros((len(pairs), joint_jacobian.shape[1]))
+        for row, k in enumerate(pairs):
+            n = near.normal[k]
+            joint_a, joint_b = (int(v) for v in self.joints[k])
+            for point, joint, sign in (
+                (near.point_a[k], joint_a, 1.0),
+                (near.point_b[k], joint_b, -1.0),
+            ):
+                columns = slice(0, joint)  # the joints up to and including this one move it
+                velocity = linear[:, columns] + np.cross(angular[:, columns].T, point).T
+                out[row, columns] += sign * (n @ velocity)
+        return out
+
+
+@functools.lru_cache(maxsize=8)
+def near_pairs_for(
+    urdf_path: str, package_dir: str, tool: ToolParams, piece_size: float = PIECE_SIZE
+) -> NearPairs:
+    """The near pairs of a URDF with a tool (built once per process and tool, about 1.5 s)."""
+    model = pin.buildModelFromUrdf(urdf_path)
+    pieces = link_pieces(urdf_path, package_dir, piece_size) + tool_pieces(model, tool)
+    return NearPairs(model, pieces)

@@ -1,0 +1,128 @@
+"""Bodies two or three joints apart, on convex pieces of their meshes: the distances bound the
+meshes' from below, the rows are their derivatives, and the clearance layer with the shield
+keeps a fold of the arm onto itself outside the safety distance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from test_loop import START, Bench
+
+from aapf_service.collision_model import BODY_CHAIN
+from aapf_service.experiments.meshes import MeshJudge
+from aapf_service.obstacles import ObstacleArrays
+
+
+@pytest.fixture(scope="module")
+def judge() -> MeshJudge:
+    return MeshJudge()
+
+
+def mesh_pair_distances(judge: MeshJudge, q: np.ndarray) -> dict[tuple[str, str], float]:
+    """Smallest mesh distance of every pair of bodies (coal, on the URDF's meshes)."""
+    pin.computeDistances(judge.model, judge.data, judge.geometry, judge.geometry_data, q)
+    out: dict[tuple[str, str], float] = {}
+    for k, pair in enumerate(judge.geometry.collisionPairs):
+        a, b = judge.body_of[pair.first], judge.body_of[pair.second]
+        if a not in BODY_CHAIN or b not in BODY_CHAIN:
+            continue
+        key = tuple(sorted((a, b), key=BODY_CHAIN.index))
+        distance = float(judge.geometry_data.distanceResults[k].min_distance)
+        out[key] = min(out.get(key, np.inf), distance)  # type: ignore[index]
+    return out
+
+
+def test_near_pairs_are_the_bodies_two_and_three_apart(dense_robot):
+    near = dense_robot.near_pairs
+    assert near is not None
+    for a, b in near.body_pairs:
+        assert 2 <= abs(BODY_CHAIN.index(a) - BODY_CHAIN.index(b)) <= 3
+    assert ("forearm", "wrist_2") in near.body_pairs
+    assert ("shoulder", "forearm") in near.body_pairs
+    assert len(near.body_pairs) == 11
+
+
+def test_piece_distances_bound_the_mesh_distances_from_below(dense_robot, judge):
+    """Seeded random configurations, many of them in self-contact: every near pair's distance
+    is at most its meshes' and, where the meshes are apart, close to it."""
+    near = dense_robot.near_pairs
+    rng = np.random.default_rng(7)
+    gaps, contacts = [], 0
+    for q in rng.uniform(-np.pi, np.pi, (150, 6)):
+        config = dense_robot.configuration(q, jacobians=False)
+        measured = near.measure(config.joint_placements, cutoff=0.05)
+        meshes = mesh_pair_distances(judge, q)
+        for k, pair in enumerate(near.body_pairs):
+            mesh = meshes[pair]
+            assert measured.distance[k] <= mesh + 1e-5, (pair, q)
+            if mesh <= 0.0:
+                contacts += 1
+                assert measured.distance[k] <= 0.0
+            elif measured.measured[k]:
+                gaps.append(mesh - measured.distance[k])
+    assert contacts >= 20  # the contact branch is reached
+    assert np.median(gaps) < 1e-3
+    assert np.percentile(gaps, 90) < 0.01
+
+
+def test_rows_are_the_derivatives_of_the_distances(dense_robot):
+    """Finite differences of the measured distance along random joint velocities."""
+    near = dense_robot.near_pairs
+    rng = np.random.default_rng(3)
+    checked = 0
+    for q in rng.uniform(-np.pi, np.pi, (60, 6)):
+        config = dense_robot.configuration(q)
+        measured = near.measure(config.joint_placements, cutoff=0.05)
+        pairs = np.flatnonzero(
+            measured.measured & (measured.distance > 0.003) & (measured.distance < 0.05)
+        )
+        if not pairs.size:
+            continue
+        rows = near.rows(measured, pairs, config.joint_jacobian)
+        direction = rng.normal(size=6)
+        h = 1e-6
+        ahead = dense_robot.configuration(q + h * direction, jacobians=False)
+        behind = dense_robot.configuration(q - h * direction, jacobians=False)
+        d_ahead = near.measure(ahead.joint_placements, cutoff=0.05).distance[pairs]
+        d_behind = near.measure(behind.joint_placements, cutoff=0.05).distance[pairs]
+        numeric = (d_ahead - d_behind) / (2 * h)
+        np.testing.assert_allclose(rows @ direction, numeric, atol=2e-3, rtol=2e-2)
+        checked += len(pairs)
+    assert checked >= 10
+
+
+def test_levers_bound_how_fast_a_pair_distance_changes(dense_robot):
+    near = dense_robot.near_pairs
+    rng = np.random.default_rng(5)
+    for q in rng.uniform(-np.pi, np.pi, (40, 6)):
+        dq = rng.normal(0.0, 0.05, 6)
+        before = dense_robot.configuration(q, jacobians=False)
+        after = dense_robot.configuration(q + dq, jacobians=False)
+        d0 = near.measure(before.joint_placements, cutoff=np.inf).distance
+        d1 = near.measure(after.joint_placements, cutoff=np.inf).distance
+        assert np.all(np.abs(d1 - d0) <= near.levers @ np.abs(dq) + 1e-6)
+
+
+def test_folding_the_elbow_onto_the_shoulder_stops_outside_the_safety_distance(dense_robot, judge):
+    """The elbow driven at 1 rad/s toward the shoulder: 2.9 rad on, the meshes would touch.
+    Through the layer and the shield, every commanded position keeps the safety distance on
+    the meshes, and the fold stops there."""
+    bench = Bench(dense_robot)
+    bench.run(0.05)  # the loop seeds its state from the robot
+    loop = bench.loop
+    fold = np.zeros(6)
+    fold[2] = 1.0
+    free = np.array(START) + fold * 2.9
+    assert mesh_pair_distances(judge, free)[("shoulder", "forearm")] <= 0.0
+    empty = ObstacleArrays.pack((), 1e-4)
+    commanded = []
+    for _ in range(round(4.0 / bench.period)):
+        config = dense_robot.configuration(loop.smoother.state().position)
+        result = loop.clearance.filter(config, fold, empty)
+        commanded.append(loop._track(result.velocity, result).position)
+    safety = loop.clearance.params.self_safety_distance
+    worst = min(mesh_pair_distances(judge, q)[("shoulder", "forearm")] for q in commanded[::5])
+    assert worst >= safety - 1e-4
+    assert commanded[-1][2] - START[2] > 2.0  # it did fold most of the way
+    assert worst < 0.03  # and came close: the constraint was reached

@@ -195,16 +195,16 @@ class ArmClearance:
         )
 
     def distances(
-        self, config: Configuration, obstacles: ObstacleArrays, near_cutoff: float | None = None
+        self, config: Configuration, obstacles: ObstacleArrays, near: bool = True
     ) -> PairDistances:
         """Every pair's surface distance at ``config`` [m]; near body pairs are measured
-        within ``near_cutoff`` [m] (default: the self influence distance) and bounded beyond."""
-        near = self.near_distances(config.joint_placements, near_cutoff)
+        within the self influence distance and bounded beyond (``near=False``: not at all)."""
+        near_distances = self.near_distances(config.joint_placements) if near else None
         return PairDistances(
             config.obstacle_distances(obstacles),
             self.self_distances(config.point_positions),
-            near.distance if near is not None else np.zeros(0),
-            near,
+            near_distances.distance if near_distances is not None else np.zeros(0),
+            near_distances,
         )
 
     def near_distances(

@@ -1,9 +1,9 @@
 """The planner service's parameters: frozen dataclasses, defaults <- TOML file <- command line.
 
 A TOML file has one table per section (``[loop]``, ``[limits]``, ``[model]``, ``[fields]``,
-``[method]``, ``[step]``, ``[clearance]``, ``[zenoh]``) whose keys are the fields of the matching
-dataclass; unknown sections or keys are errors. Command-line overrides use the same dotted names
-(``--set loop.rate=500``). ``step.period`` is always the loop's period.
+``[method]``, ``[step]``, ``[clearance]``, ``[culling]``, ``[zenoh]``) whose keys are the fields
+of the matching dataclass; unknown sections or keys are errors. Command-line overrides use the
+same dotted names (``--set loop.rate=500``). ``step.period`` is always the loop's period.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from aapf_service.clearance import ClearanceParams
+from aapf_service.culling import CullParams
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import ModelParams
 from aapf_service.planner import PROJECT_METHOD, FieldParams, MethodParams, StepParams
@@ -35,8 +36,9 @@ class LoopParams:
         status_rate: Status messages per second besides those sent on every state change [Hz].
         state_timeout: No joint state for this long: smooth stop, ``halted`` [s].
         fault_timeout: No joint state for this long: ``fault``, the goal is dropped [s].
-        resync_threshold: Re-seed the smoother from the measured state when the commanded and
-            measured positions differ by more than this on any joint [rad].
+        resync_threshold: Re-seed the smoother from the measured state when the measured
+            position is further than this on some joint [rad] from every position commanded
+            over the last ``RESYNC_WINDOW`` (a robot that follows the path late is following).
         stall_window: No progress over this long while not converged: ``stalled`` [s].
         stall_position_progress: Progress means the grasp point got this much closer [m] ...
         stall_orientation_progress: ... or its orientation error shrank this much [rad].
@@ -106,6 +108,7 @@ class ServiceConfig:
     method: MethodParams = PROJECT_METHOD
     step: StepParams = field(default_factory=StepParams)
     clearance: ClearanceParams = field(default_factory=ClearanceParams)
+    culling: CullParams = field(default_factory=CullParams)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:

@@ -272,6 +272,14 @@ class RobotModel:
             dtype=np.float64,
         )
 
+    def point_positions_at(self, joint_placements: FloatArray) -> FloatArray:
+        """Control point centres from joint placements (K, njoints, 4, 4), shape (K, N, 3)."""
+        rows = joint_placements[:, self.point_joints]
+        return np.asarray(
+            np.einsum("knij,nj->kni", rows[..., :3, :3], self.point_local) + rows[..., :3, 3],
+            dtype=np.float64,
+        )
+
     def joint_placements_batch(self, qs: FloatArray) -> FloatArray:
         """Every joint's placement in the world at K configurations, shape (K, njoints, 4, 4)
         (homogeneous; what Pinocchio's ``data.oMi`` holds)."""

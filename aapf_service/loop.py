@@ -35,6 +35,7 @@ from aapf_service.errors import AapfError, GoalError
 from aapf_service.goals import AcceptedGoal, GoalValidator
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import Configuration, RobotModel
+from aapf_service.obstacles import ObstacleArrays
 from aapf_service.perception import ObstacleStore
 from aapf_service.planner import FieldEvaluation, FieldPlanner, Goal
 from aapf_service.protocol import (
@@ -54,6 +55,9 @@ MAX_PERIODS_PER_TICK = 10
 """After missed ticks, the commanded state advances by the periods that passed, at most this."""
 REJECTION_DISPLAY_TIME = 2.0
 """How long the last rejection stays in the status message when nothing else is wrong [s]."""
+RESYNC_WINDOW = 0.25
+"""How far back commanded positions count as the path the robot may still be on [s]: a robot
+(or its bridge) paused by its host for tens of milliseconds is late, not diverged."""
 IK_RETRY_INTERVAL = 1.0
 """Whole-arm AAPF: least time between two IK solves after obstacle changes [s]."""
 IK_EXTRA_SEEDS = 4
@@ -95,7 +99,13 @@ class PlannerLoop:
         self.smoother = MotionSmoother(
             config.limits, loop.period, self.robot.lower_limits, self.robot.upper_limits
         )
-        self.obstacles = ObstacleStore(config.fields.repulsive_gain, loop.required_sources)
+        self.obstacles = ObstacleStore(
+            config.fields.repulsive_gain, loop.required_sources, config.culling
+        )
+        self.near_obstacles = self.obstacles.arrays
+        """The obstacles near the arm this tick (what the fields, the layer and the shield see)."""
+        self._omitted_clearance = math.inf
+        """Every obstacle left out of ``near_obstacles`` is at least this far from the arm [m]."""
         self.clearance = ClearanceLayer(self.robot, config.clearance, config.limits)
         self.shield = StopShield(self.clearance.pairs, config.limits, loop.period)
         self.validator = GoalValidator(
@@ -131,6 +141,10 @@ class PlannerLoop:
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
         self._checked_seq = -1
+        self._recent_commands: deque[FloatArray] = deque(
+            maxlen=max(1, round(RESYNC_WINDOW / loop.period))
+        )
+        """Positions commanded over the last ``RESYNC_WINDOW`` [rad]."""
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_joint_state(self, message: JointState, now: float) -> None:
@@ -141,6 +155,20 @@ class PlannerLoop:
     def on_obstacles(self, source: str, message: ObstacleSet, now: float) -> None:
         """An obstacle set of ``source`` arrived at ``now``."""
         self.obstacles.update(source, message, now)
+
+    def on_packed_obstacles(
+        self, source: str, arrays: ObstacleArrays, ttl: float, now: float
+    ) -> None:
+        """An obstacle set of ``source``, already packed (``perception.pack_set``), arrived."""
+        self.obstacles.update_packed(source, arrays, ttl, now)
+
+    def _select_obstacles(self) -> None:
+        """The obstacles near the commanded configuration, for this tick."""
+        position = self.smoother.state().position
+        config = self.robot.configuration(position, jacobians=False)
+        self.near_obstacles, self._omitted_clearance = self.obstacles.near(
+            config.point_positions, self.robot.radii
+        )
 
     def on_goal(self, message: GoalRequest | GoalCancel, now: float) -> None:
         """A goal or a cancel arrived; accepted or rejected, never ignored."""
@@ -330,6 +358,7 @@ class PlannerLoop:
 
         measured = np.array(self.joint_state.position)
         self._resync(measured, np.array(self.joint_state.velocity))
+        self._select_obstacles()
         if self.state in ("waiting_for_robot", "halted"):
             self._set_state("moving" if self.goal else "idle", "")
         if self.state == "fault" and self.goal is None:
@@ -342,8 +371,9 @@ class PlannerLoop:
 
         planner = self.planner
         goal = self.goal.goal
+        if planner.obstacles is not self.near_obstacles:
+            planner.set_obstacles(self.near_obstacles)
         if self._planner_obstacles_version != self.obstacles.version:
-            planner.set_obstacles(self.obstacles.arrays)
             self._planner_obstacles_version = self.obstacles.version
             self._refresh_goal_configuration(now)
             goal = self.goal.goal
@@ -354,7 +384,7 @@ class PlannerLoop:
         planning = self.smoother.state().position if loop.plan_from == "command" else measured
         step = planner.step(planning)
         evaluation = step.evaluation
-        result = self.clearance.filter(step.config, step.velocity, self.obstacles.arrays)
+        result = self.clearance.filter(step.config, step.velocity, self.near_obstacles)
         self.last_clearance = result
         clear = self.clearance.pairs.clear(result.clearance)
         if self.state == "converged":
@@ -401,6 +431,7 @@ class PlannerLoop:
         if state is None:
             return None
         self._command_seq += 1
+        self._recent_commands.append(np.array(state.position))
         return JointCommand(
             stamp=now,
             seq=self._command_seq,
@@ -432,7 +463,13 @@ class PlannerLoop:
         reuse = result is not None and np.array_equal(result.q, current.position)
         distances = result.distances if reuse and result is not None else None
         decision = self.shield.choose(
-            current, candidate, self.obstacles.arrays, distances, self._periods
+            current,
+            candidate,
+            self.near_obstacles,
+            distances,
+            self._periods,
+            self._omitted_clearance,
+            lambda: self.obstacles.arrays,
         )
         if decision.intervened:
             self.smoother.set_state(decision.state)
@@ -440,13 +477,13 @@ class PlannerLoop:
 
     def _hold(self) -> SmoothedState:
         """Hold still, except to keep the clearances (an obstacle coming at an idle arm)."""
-        if len(self.obstacles.arrays) == 0:  # nothing can come at it: a plain stop
+        if len(self.near_obstacles) == 0:  # nothing can come at it: a plain stop
             stopped = self._stop()
             assert stopped is not None  # seeded by _resync before any hold
             return stopped
         config = self.robot.configuration(self.smoother.state().position)
         result = self.clearance.filter(
-            config, np.zeros(len(self.robot.joint_names)), self.obstacles.arrays
+            config, np.zeros(len(self.robot.joint_names)), self.near_obstacles
         )
         self.last_clearance = result
         return self._track(result.velocity, result)
@@ -461,6 +498,7 @@ class PlannerLoop:
     def _reset_smoother(self, position: FloatArray, velocity: FloatArray | None) -> None:
         self.smoother.reset(position, velocity)
         self.shield.reset()
+        self._recent_commands.clear()
 
     def _resync(self, measured: FloatArray, velocity: FloatArray) -> None:
         """Seed Ruckig from the measured state when motion (re)starts or when they diverge."""
@@ -474,9 +512,13 @@ class PlannerLoop:
         if seq == self._checked_seq:
             return
         self._checked_seq = seq
-        commanded = self.smoother.state().position
-        if float(np.max(np.abs(commanded - measured))) > self.config.loop.resync_threshold:
-            log.warning("commanded and measured positions diverged: re-seeding from measured")
+        commanded = [self.smoother.state().position, *self._recent_commands]
+        divergence = min(float(np.max(np.abs(c - measured))) for c in commanded)
+        if divergence > self.config.loop.resync_threshold:
+            log.warning(
+                "measured positions %.3f rad from every recent command: re-seeding from measured",
+                divergence,
+            )
             self._reset_smoother(measured, velocity)
 
     def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:

@@ -92,3 +92,32 @@ class ObstacleArrays:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def take(self, indices: npt.NDArray[np.int64]) -> ObstacleArrays:
+        """The obstacles at ``indices``, in that order."""
+        return ObstacleArrays(
+            ids=tuple(self.ids[int(k)] for k in indices),
+            centers=self.centers[indices],
+            radii=self.radii[indices],
+            influences=self.influences[indices],
+            gains=self.gains[indices],
+            adaptive=self.adaptive[indices],
+            velocities=self.velocities[indices],
+        )
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[ObstacleArrays]) -> ObstacleArrays:
+        """The obstacles of ``parts``, one after the other."""
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return cls.pack((), 0.0)
+        return cls(
+            ids=tuple(i for part in parts for i in part.ids),
+            centers=np.concatenate([p.centers for p in parts]).reshape(-1, 3),
+            radii=np.concatenate([p.radii for p in parts]),
+            influences=np.concatenate([p.influences for p in parts]),
+            gains=np.concatenate([p.gains for p in parts]),
+            adaptive=np.concatenate([p.adaptive for p in parts]),
+            velocities=np.concatenate([p.velocities for p in parts]).reshape(-1, 3),
+        )

@@ -2,7 +2,10 @@
 
 Several sources are merged into one obstacle set for the planner. Obstacle ids are prefixed with
 their source (``camera/box_3``). A set not refreshed within its ``ttl`` expires; a source listed
-as required must have a fresh set (an empty one counts) for the arm to move.
+as required must have a fresh set (an empty one counts) for the arm to move. Each source's set is
+packed once when it arrives (:func:`pack_set`, off the tick's thread in the service); the tick
+works on the obstacles near the arm (:mod:`aapf_service.culling`), the merged set is built only
+when something needs all of it (a goal's checks, the status).
 """
 
 from __future__ import annotations
@@ -10,58 +13,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.culling import CullParams, NearbyObstacles, SourceObstacles
 from aapf_service.obstacles import Obstacle, ObstacleArrays
 from aapf_service.protocol import ObstacleSet
 
-
-@dataclass(frozen=True)
-class _Entry:
-    received: float
-    message: ObstacleSet
+FloatArray = npt.NDArray[np.float64]
 
 
-class ObstacleStore:
-    """The latest obstacle set of every source, merged and packed when it changes."""
-
-    def __init__(self, default_gain: float, required_sources: Sequence[str] = ()) -> None:
-        self.default_gain = default_gain
-        self.required_sources = tuple(required_sources)
-        self._entries: dict[str, _Entry] = {}
-        self._packed = ObstacleArrays.pack((), default_gain)
-        self.version = 0
-        """Incremented whenever the merged set changes."""
-
-    def update(self, source: str, message: ObstacleSet, now: float) -> None:
-        """Replace ``source``'s set with ``message``, received at ``now`` [s]."""
-        previous = self._entries.get(source)
-        self._entries[source] = _Entry(now, message)
-        if previous is None or previous.message.spheres != message.spheres:
-            self._repack()
-
-    def expire(self, now: float) -> list[str]:
-        """Drop the sets whose ttl ran out at ``now`` [s]; returns their sources."""
-        expired = [s for s, e in self._entries.items() if now - e.received > e.message.ttl]
-        for source in expired:
-            del self._entries[source]
-        if expired:
-            self._repack()
-        return expired
-
-    def missing_required(self) -> list[str]:
-        """Required sources without a fresh set (call :meth:`expire` first)."""
-        return [s for s in self.required_sources if s not in self._entries]
-
-    @property
-    def arrays(self) -> ObstacleArrays:
-        """The merged obstacles, packed for the fields."""
-        return self._packed
-
-    @property
-    def sources(self) -> tuple[str, ...]:
-        return tuple(sorted(self._entries))
-
-    def _repack(self) -> None:
-        obstacles = [
+def pack_set(source: str, message: ObstacleSet, default_gain: float) -> ObstacleArrays:
+    """A source's obstacle message packed for the fields, ids prefixed with the source."""
+    return ObstacleArrays.pack(
+        [
             Obstacle(
                 id=f"{source}/{s.id}",
                 center=s.center,
@@ -71,8 +36,93 @@ class ObstacleStore:
                 adaptive=s.adaptive,
                 velocity=s.velocity,
             )
-            for source, entry in sorted(self._entries.items())
-            for s in entry.message.spheres
-        ]
-        self._packed = ObstacleArrays.pack(obstacles, self.default_gain)
+            for s in message.spheres
+        ],
+        default_gain,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Entry:
+    received: float
+    ttl: float
+    source: SourceObstacles
+
+
+def _same(a: ObstacleArrays, b: ObstacleArrays) -> bool:
+    return (
+        a.ids == b.ids
+        and np.array_equal(a.centers, b.centers)
+        and np.array_equal(a.radii, b.radii)
+        and np.array_equal(a.influences, b.influences)
+        and np.array_equal(a.gains, b.gains)
+        and np.array_equal(a.adaptive, b.adaptive)
+        and np.array_equal(a.velocities, b.velocities)
+    )
+
+
+class ObstacleStore:
+    """The latest obstacle set of every source, packed per source when it arrives."""
+
+    def __init__(
+        self,
+        default_gain: float,
+        required_sources: Sequence[str] = (),
+        cull: CullParams | None = None,
+    ) -> None:
+        self.default_gain = default_gain
+        self.required_sources = tuple(required_sources)
+        self._entries: dict[str, _Entry] = {}
+        self._merged: tuple[int, ObstacleArrays] | None = None
+        self._near = NearbyObstacles(cull)
+        self.version = 0
+        """Incremented whenever the merged set changes."""
+
+    def update(self, source: str, message: ObstacleSet, now: float) -> None:
+        """Replace ``source``'s set with ``message``, received at ``now`` [s]."""
+        self.update_packed(source, pack_set(source, message, self.default_gain), message.ttl, now)
+
+    def update_packed(self, source: str, arrays: ObstacleArrays, ttl: float, now: float) -> None:
+        """Replace ``source``'s set with ``arrays`` (from :func:`pack_set`), ttl [s]."""
+        previous = self._entries.get(source)
+        if previous is not None and _same(previous.source.arrays, arrays):
+            self._entries[source] = _Entry(now, ttl, previous.source)  # refreshed, unchanged
+            return
         self.version += 1
+        self._entries[source] = _Entry(now, ttl, SourceObstacles(arrays, self.version))
+
+    def expire(self, now: float) -> list[str]:
+        """Drop the sets whose ttl ran out at ``now`` [s]; returns their sources."""
+        expired = [s for s, e in self._entries.items() if now - e.received > e.ttl]
+        for source in expired:
+            del self._entries[source]
+        if expired:
+            self.version += 1
+        return expired
+
+    def missing_required(self) -> list[str]:
+        """Required sources without a fresh set (call :meth:`expire` first)."""
+        return [s for s in self.required_sources if s not in self._entries]
+
+    @property
+    def arrays(self) -> ObstacleArrays:
+        """Every source's obstacles, merged (built when first asked after a change)."""
+        if self._merged is None or self._merged[0] != self.version:
+            parts = [self._entries[s].source.arrays for s in sorted(self._entries)]
+            self._merged = (self.version, ObstacleArrays.concatenate(parts))
+        return self._merged[1]
+
+    def count(self) -> int:
+        """How many obstacles all sources hold."""
+        return sum(len(e.source.arrays) for e in self._entries.values())
+
+    def near(self, positions: FloatArray, radii: FloatArray) -> tuple[ObstacleArrays, float]:
+        """The obstacles near control spheres at ``positions`` (N, 3) with ``radii``, and a
+        lower bound of every other one's distance to them [m] (see
+        :class:`~aapf_service.culling.NearbyObstacles`)."""
+        sources = {name: entry.source for name, entry in self._entries.items()}
+        return self._near.select(sources, positions, radii)
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        return tuple(sorted(self._entries))

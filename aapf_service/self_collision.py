@@ -230,11 +230,33 @@ class NearPairs:
         self._piece_radius = np.array([p.radius for p in pieces], dtype=np.float64)
         self._piece_placement = np.array([p.placement for p in pieces], dtype=np.float64)
         self._request = coal.DistanceRequest()
+        self._all = np.arange(len(self._first))
+        self._subsets: dict[tuple[int, ...], IntArray] = {}
+        self._functors = [
+            coal.ComputeDistance(pieces[i].shape, pieces[j].shape)
+            for i, j in zip(self._first, self._second, strict=True)
+        ]
         joint_of = {p.body: p.joint for p in pieces}
         self.joints = np.array(
             [(joint_of[a], joint_of[b]) for a, b in self.body_pairs], dtype=np.int64
         ).reshape(-1, 2)
         self.levers = self._levers(model, pieces)
+        # Every body's bounding sphere in its joint's frame (for motion bounds).
+        body_center: dict[str, FloatArray] = {}
+        body_radius: dict[str, float] = {}
+        for body in {p.body for p in pieces}:
+            own = [p for p in pieces if p.body == body]
+            lows = np.min([p.center - p.radius for p in own], axis=0)
+            highs = np.max([p.center + p.radius for p in own], axis=0)
+            centre = (lows + highs) / 2.0
+            body_center[body] = centre
+            body_radius[body] = max(
+                float(np.linalg.norm(p.center - centre)) + p.radius for p in own
+            )
+        self._second_center = np.array(
+            [body_center[b] for _, b in self.body_pairs], dtype=np.float64
+        ).reshape(-1, 3)
+        self._second_radius = np.array([body_radius[b] for _, b in self.body_pairs])
 
     def __len__(self) -> int:
         return len(self.body_pairs)
@@ -256,6 +278,41 @@ class NearPairs:
                 levers[k, column] = sum(step[column + 2 : int(joint_b) + 1]) + reach[second]
         return levers
 
+    def motion_bound(
+        self, reference: FloatArray, joint_placements: FloatArray, pairs: IntArray
+    ) -> FloatArray:
+        """How far any point of each pair's second body moved relative to its first body,
+        from the joints at ``reference`` (njoints, 4, 4) to each of ``joint_placements``
+        (K, njoints, 4, 4), shape (K, P) [m]; a pair's distance changed by at most that.
+
+        With the second body's pose in the first's frame ``(R, t)`` and its bounding sphere
+        ``(c, r)``: a point moves by at most ``|R c + t - (R0 c + t0)| + r |R - R0|``, and
+        ``|R - R0| = 2 sin(theta / 2) = sqrt(3 - trace(R0^T R))`` for the rotation between.
+        """
+        first, second = self.joints[pairs, 0], self.joints[pairs, 1]
+        centre, radius = self._second_center[pairs], self._second_radius[pairs]
+
+        def relative(placements: FloatArray) -> tuple[FloatArray, FloatArray]:
+            pose_a, pose_b = placements[..., first, :, :], placements[..., second, :, :]
+            rotation_a, rotation_b = pose_a[..., :3, :3], pose_b[..., :3, :3]
+            offset = (
+                np.einsum("...pij,pj->...pi", rotation_b, centre)
+                + pose_b[..., :3, 3]
+                - pose_a[..., :3, 3]
+            )
+            rotation = np.einsum("...pji,...pjk->...pik", rotation_a, rotation_b)
+            moved = np.einsum("...pji,...pj->...pi", rotation_a, offset)
+            return rotation, moved
+
+        rotation_0, centre_0 = relative(reference)
+        rotation, moved = relative(joint_placements)
+        trace = np.einsum("pji,kpji->kp", rotation_0, rotation)
+        turn = np.sqrt(np.maximum(3.0 - trace, 0.0))
+        return np.asarray(
+            np.linalg.norm(moved - centre_0[None], axis=2) + radius[None] * turn,
+            dtype=np.float64,
+        )
+
     def measure(
         self, joint_placements: FloatArray, cutoff: float, only: IntArray | None = None
     ) -> NearDistances:
@@ -274,10 +331,14 @@ class NearPairs:
         rotations = joint_placements[self._piece_joint, :3, :3]
         translations = joint_placements[self._piece_joint, :3, 3]
         centres = np.einsum("kij,kj->ki", rotations, self._piece_center) + translations
-        first, second, owner = self._first, self._second, self._owner
-        if only is not None:
-            keep = np.isin(owner, only)
-            first, second, owner = first[keep], second[keep], owner[keep]
+        if only is None:
+            index = self._all
+        else:
+            key = tuple(int(k) for k in only)
+            if key not in self._subsets:
+                self._subsets[key] = np.flatnonzero(np.isin(self._owner, only))
+            index = self._subsets[key]
+        first, second, owner = self._first[index], self._second[index], self._owner[index]
         gaps = (
             np.linalg.norm(centres[first] - centres[second], axis=1)
             - self._piece_radius[first]
@@ -286,23 +347,22 @@ class NearPairs:
         far = gaps >= cutoff
         np.minimum.at(distance, owner[far], gaps[far])
         close = np.flatnonzero(~far)
-        involved = np.unique(np.concatenate((first[close], second[close])))
-        placements = joint_placements[self._piece_joint[involved]] @ self._piece_placement[involved]
-        transforms = {
-            int(piece): coal.Transform3s(placement[:3, :3], placement[:3, 3])
-            for piece, placement in zip(involved, placements, strict=True)
-        }
+        # Nearest bounding spheres first; a piece pair whose bounding distance is already no
+        # less than its body pair's measured distance cannot lower it (branch and bound).
+        close = close[np.argsort(gaps[close])]
+        transforms: dict[int, coal.Transform3s] = {}
         for k in close:
             i, j, pair = int(first[k]), int(second[k]), int(owner[k])
+            if gaps[k] >= distance[pair]:
+                continue
+            for piece in (i, j):
+                if piece not in transforms:
+                    placement = (
+                        joint_placements[self._piece_joint[piece]] @ self._piece_placement[piece]
+                    )
+                    transforms[piece] = coal.Transform3s(placement[:3, :3], placement[:3, 3])
             result = coal.DistanceResult()
-            d = coal.distance(
-                self.pieces[i].shape,
-                transforms[i],
-                self.pieces[j].shape,
-                transforms[j],
-                self._request,
-                result,
-            )
+            d = self._functors[int(index[k])](transforms[i], transforms[j], self._request, result)
             if d < distance[pair]:
                 distance[pair] = d
                 measured[pair] = True

@@ -19,6 +19,8 @@ that, the one that violates least is taken.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,21 @@ IntArray = npt.NDArray[np.int64]
 N_JOINTS = 6
 TOLERANCE = 1e-6
 """Violations below this [m] are round-off."""
+
+
+@dataclass(frozen=True, eq=False)
+class NearReference:
+    """Where the near body pairs were last measured.
+
+    Attributes:
+        q: The joint positions [rad].
+        placements: The joints' placements there, shape (njoints, 4, 4).
+        distances: The pairs' distances there (lower bounds) [m].
+    """
+
+    q: FloatArray
+    placements: FloatArray
+    distances: FloatArray
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,12 +111,14 @@ class StopShield:
         start: float,
         obstacles: ObstacleArrays,
         allowance: PairDistances,
+        near_reference: NearReference | None = None,
     ) -> tuple[float, int]:
         """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
         ticks checked.
 
         ``allowance`` is how far each pair was already inside its safety distance (see
-        :meth:`allowance`): that much is not counted again.
+        :meth:`allowance`): that much is not counted again. ``near_reference``: where the near
+        body pairs were last measured (else they are measured at the stop's start).
 
         Three stages, each exact for what it lets pass: the joint excursions of the stop bound
         how far each sphere can move (``lever_bounds``); where that bound leaves a pair in
@@ -109,18 +128,18 @@ class StopShield:
         """
         arm = self.clearance
         p = arm.params
-        first = np.array(trajectory.at_time(start)[0], dtype=np.float64)
-        extrema = trajectory.position_extrema
-        excursion = np.array(
-            [
-                max(first[i] - extrema[i].min, extrema[i].max - first[i], 0.0)
-                for i in range(N_JOINTS)
-            ]
-        )
+        # The commanded positions are the stop's ticks: their spread is the excursion (Ruckig's
+        # position_extrema can include 0 rad on some joints, which is safe but far too loose).
+        samples = self._sample(trajectory, start)
+        first = samples[0]
+        excursion = np.max(np.abs(samples - first[None]), axis=0)
         at_start = self.robot.configuration(first, jacobians=False)
         start_positions = at_start.point_positions
-        # Near body pairs: a lower bound beyond twice their safety distance is enough here.
-        start_distances = arm.distances(at_start, obstacles, 2.0 * p.self_safety_distance)
+        start_distances = arm.distances(at_start, obstacles, near=False)
+        if near_reference is None and arm.near is not None:
+            measured = arm.near_distances(at_start.joint_placements)
+            assert measured is not None
+            near_reference = NearReference(first, at_start.joint_placements, measured.distance)
         # Margin left to each pair once both spheres moved as far as they can [m].
         obstacle_slack = start_distances.obstacles - p.safety_distance + allowance.obstacles
         self_slack = start_distances.self - p.self_safety_distance + allowance.self
@@ -135,13 +154,14 @@ class StopShield:
 
         obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
         near_pairs = np.zeros(0, dtype=np.int64)
-        if arm.near is not None:
-            near_slack = start_distances.near - p.self_safety_distance + allowance.near
-            near_pairs = np.flatnonzero(near_slack - arm.near.levers @ excursion < 0.0)
+        if arm.near is not None and near_reference is not None:
+            near_slack = near_reference.distances - p.self_safety_distance + allowance.near
+            reach = excursion + np.abs(first - near_reference.q)
+            near_pairs = np.flatnonzero(near_slack - arm.near.levers @ reach < 0.0)
         if obstacle_pairs.size == 0 and self_pairs.size == 0 and near_pairs.size == 0:
             return 0.0, 0
-        samples = self._sample(trajectory, start)
-        positions = self.robot.point_positions_batch(samples)  # (K, N, 3)
+        placements = self.robot.joint_placements_batch(samples)
+        positions = self.robot.point_positions_at(placements)  # (K, N, 3)
         moved = np.linalg.norm(positions - start_positions[None], axis=2).max(axis=0)
         obstacle_pairs, self_pairs = doubtful(
             np.concatenate((moved, np.zeros(len(self.robot.base_radii))))
@@ -170,42 +190,56 @@ class StopShield:
             depth = p.self_safety_distance - distance - allowance.self[self_pairs][None]
             worst = max(worst, float(depth.max()))
         if near_pairs.size:
+            assert near_reference is not None
             worst = max(
-                worst, self._near_violation(samples, start_distances, allowance, near_pairs)
+                worst, self._near_violation(placements, near_reference, allowance, near_pairs)
             )
         return (worst if worst > TOLERANCE else 0.0), len(samples)
 
     def _near_violation(
         self,
-        samples: FloatArray,
-        start: PairDistances,
+        placements: FloatArray,
+        reference: NearReference,
         allowance: PairDistances,
         pairs: IntArray,
     ) -> float:
-        """Deepest incursion of the near body ``pairs`` along the sampled stop [m].
+        """Deepest incursion of the near body ``pairs`` along the stop's ticks [m] (joint
+        placements (K, njoints, 4, 4)).
 
-        Conservative advancement: a pair's distance changes by at most ``levers @ |dq|``
-        from the last configuration where it was measured, so a tick is measured only when
-        that bound could bring a pair within its safety distance.
+        Conservative advancement: a pair's distance changes by at most how far its second
+        body moved relative to its first (``NearPairs.motion_bound``) since it was measured,
+        so a tick is measured only when that bound could bring a pair within its safety
+        distance; then the bounds start again from there.
         """
         near = self.clearance.near
         assert near is not None
         safety = self.clearance.params.self_safety_distance
-        levers = near.levers[pairs]
+        influence = self.clearance.params.self_influence_distance
         allowed = safety - allowance.near[pairs]
-        reference_q, reference = samples[0], start.near[pairs]
-        placements: FloatArray | None = None
+        anchor, distances = reference.placements, reference.distances[pairs]
         worst = 0.0
-        for k in range(1, len(samples)):
-            moved = levers @ np.abs(samples[k] - reference_q)
-            if np.all(reference - moved >= allowed):
-                continue
-            if placements is None:
-                placements = self.robot.joint_placements_batch(samples)
-            measured = near.measure(placements[k], 2.0 * safety, only=pairs).distance[pairs]
+        k = 0
+        while k < len(placements):
+            bound = near.motion_bound(anchor, placements[k:], pairs)
+            doubtful = np.flatnonzero(np.any(distances[None] - bound < allowed[None], axis=1))
+            if doubtful.size == 0:
+                break
+            k += int(doubtful[0])
+            measured = near.measure(placements[k], influence, only=pairs).distance[pairs]
             worst = max(worst, float(np.max(allowed - measured)))
-            reference_q, reference = samples[k], measured
+            anchor, distances = placements[k], measured
+            k += 1
         return worst
+
+    def _reach(self, position: FloatArray, stops: list[Trajectory]) -> float:
+        """Bound of how far any control sphere gets from where it is at ``position`` along
+        any of ``stops`` [m] (lever bounds of the joint excursions)."""
+        excursion = np.zeros(N_JOINTS)
+        for stop in stops:
+            samples = self._sample(stop, 0.0)
+            excursion = np.maximum(excursion, np.max(np.abs(samples - position[None]), axis=0))
+        n = len(self.clearance.radii)
+        return float(np.max(self.robot.lever_bounds[:n] @ excursion))
 
     def allowance(self, distances: PairDistances) -> PairDistances:
         """How far each pair is inside its safety distance (0 when clear) [m]."""
@@ -223,20 +257,40 @@ class StopShield:
         obstacles: ObstacleArrays,
         current_distances: PairDistances | None = None,
         periods: int = 1,
+        omitted_clearance: float = math.inf,
+        everything: Callable[[], ObstacleArrays] | None = None,
     ) -> ShieldDecision:
         """The candidate if its stop keeps every clearance, else the verified stop's state
         ``periods`` periods on (the candidate is that far from ``current`` too).
 
         ``current_distances``: the pair distances at ``current`` when the caller has them.
+        ``obstacles`` may be the ones near the arm (:mod:`aapf_service.culling`): every other
+        one is at least ``omitted_clearance`` [m] from every control sphere at ``current``;
+        when a stop could move a sphere that far, the check takes ``everything()`` instead.
         """
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0)
+        candidate_stop = self.stop_trajectory(candidate)
+        if math.isfinite(omitted_clearance):
+            stops = [candidate_stop] + ([self._verified] if self._verified is not None else [])
+            if self._reach(current.position, stops) >= (
+                omitted_clearance - self.clearance.params.safety_distance
+            ):
+                if everything is None:
+                    raise PlannerError("shield", "the stop reaches obstacles it was not given")
+                obstacles, current_distances = everything(), None
+        config = self.robot.configuration(current.position, jacobians=False)
         if current_distances is None:
-            config = self.robot.configuration(current.position, jacobians=False)
             current_distances = self.clearance.distances(config, obstacles)
         allowance = self.allowance(current_distances)
-        candidate_stop = self.stop_trajectory(candidate)
-        candidate_violation, ticks = self.violation(candidate_stop, 0.0, obstacles, allowance)
+        near_reference = (
+            NearReference(current.position, config.joint_placements, current_distances.near)
+            if current_distances.near.size
+            else None
+        )
+        candidate_violation, ticks = self.violation(
+            candidate_stop, 0.0, obstacles, allowance, near_reference
+        )
         if candidate_violation == 0.0:
             self._verified, self._verified_time = candidate_stop, 0.0
             return ShieldDecision(candidate, False, 0.0, ticks)
@@ -244,7 +298,9 @@ class StopShield:
         elapsed = periods * self.period
         backup_time = self._verified_time + elapsed if self._verified is not None else elapsed
         backup_time = min(backup_time, backup.duration)
-        backup_violation, more = self.violation(backup, backup_time, obstacles, allowance)
+        backup_violation, more = self.violation(
+            backup, backup_time, obstacles, allowance, near_reference
+        )
         ticks += more
         if backup_violation <= candidate_violation:
             position, velocity, acceleration = backup.at_time(backup_time)

@@ -237,6 +237,36 @@ def test_commanded_state_is_reseeded_when_the_robot_diverges(bench):
     np.testing.assert_allclose(output.command.position, bench.q, atol=1e-9)
 
 
+def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
+    """The robot applies each command 12 ticks (96 ms) late, as after a host pause: it is on
+    the commanded path, so the command stream stays continuous (no re-seeding)."""
+
+    class LateBench(Bench):
+        def run(self, seconds, until=None):
+            for _ in range(round(seconds / self.period)):
+                self.seq += 1
+                state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
+                self.loop.on_joint_state(state, self.t)
+                output = self.loop.tick(self.t)
+                self.outputs.append((self.t, output))
+                self.t += self.period
+                late = [o for _, o in self.outputs[-13:-12] if o.command is not None]
+                if late:
+                    self.q = np.array(late[0].command.position)
+                    self.v = np.array(late[0].command.velocity)
+            return self.outputs[-1][1]
+
+    bench = LateBench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    with caplog.at_level("WARNING", logger="aapf_service"):
+        bench.run(3.0)
+    moved = bench.commands()
+    assert np.max(np.abs(moved[-1].position - moved[0].position)) > 0.3
+    assert "re-seeding" not in caplog.text
+    check_limits(moved, bench.period, bench.config.limits)
+
+
 def test_cancel_without_a_robot_keeps_waiting(dense_robot):
     bench = Bench(dense_robot)
     bench.robot_alive = False

@@ -1,0 +1,113 @@
+"""The obstacle cull: what it leaves out is provably far from the arm, whatever the motion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aapf_service.bench.scenes import surface_cloud
+from aapf_service.culling import CullParams, NearbyObstacles, SourceObstacles
+from aapf_service.errors import ConfigError
+from aapf_service.fields import surface_distance_matrix
+from aapf_service.perception import pack_set
+from aapf_service.protocol import ObstacleSet, Sphere
+
+
+def cloud_source(count: int, seed: int, version: int = 1) -> SourceObstacles:
+    message = ObstacleSet(0.0, 1.0, surface_cloud(count, seed))
+    return SourceObstacles(pack_set("camera", message, 1e-4), version)
+
+
+def test_left_out_obstacles_are_beyond_the_bound_while_the_arm_moves(dense_robot):
+    """Random configurations and motions smaller than the rebuild distance: every obstacle
+    left out is at least ``omitted_clearance`` from every control sphere, and beyond its own
+    influence plus what is left of the skin; both small and tree-screened sources."""
+    rng = np.random.default_rng(2)
+    params = CullParams(skin=0.2, rebuild_distance=0.05)
+    checked = kept_some = 0
+    for trial in range(12):
+        cull = NearbyObstacles(params)
+        sources = {"camera": cloud_source(3000, trial), "small": cloud_source(40, 100 + trial)}
+        q = rng.uniform(-np.pi, np.pi, 6)
+        q[1] = rng.uniform(-2.5, -0.6)  # mostly above the floor
+        for _ in range(4):
+            q = q + rng.normal(0.0, 0.01, 6)
+            positions = dense_robot.configuration(q, jacobians=False).point_positions
+            near, omitted = cull.select(sources, positions, dense_robot.radii)
+            kept = set(near.ids)
+            kept_some += len(kept) > 0
+            for source in sources.values():
+                arrays = source.arrays
+                left = np.array([k for k, i in enumerate(arrays.ids) if i not in kept], dtype=int)
+                if not left.size:
+                    continue
+                distance = surface_distance_matrix(
+                    positions, dense_robot.radii, arrays.centers[left], arrays.radii[left]
+                ).min(axis=0)
+                assert np.all(distance >= omitted - 1e-9)
+                assert omitted >= params.skin - params.rebuild_distance - 1e-9
+                checked += left.size
+    assert checked > 10_000 and kept_some > 20
+
+
+def test_the_same_selection_is_returned_until_something_changes(dense_robot):
+    cull = NearbyObstacles()
+    sources = {"camera": cloud_source(2000, 0)}
+    positions = dense_robot.configuration(np.zeros(6), jacobians=False).point_positions
+    first, _ = cull.select(sources, positions, dense_robot.radii)
+    again, _ = cull.select(sources, positions + 0.001, dense_robot.radii)
+    assert again is first
+    sources["camera"] = cloud_source(2000, 1, version=2)
+    changed, _ = cull.select(sources, positions, dense_robot.radii)
+    assert changed is not first
+    moved, _ = cull.select(sources, positions + 0.2, dense_robot.radii)
+    assert moved is not changed and cull.rebuilds == 2
+
+
+def test_moving_spheres_are_always_kept(dense_robot):
+    far = Sphere("ball", (5.0, 5.0, 5.0), 0.05, 0.05, velocity=(-1.0, -1.0, -1.0))
+    still = Sphere("rock", (5.0, -5.0, 5.0), 0.05, 0.05)
+    message = ObstacleSet(0.0, 1.0, (far, still))
+    sources = {"camera": SourceObstacles(pack_set("camera", message, 1e-4), 1)}
+    positions = dense_robot.configuration(np.zeros(6), jacobians=False).point_positions
+    near, omitted = NearbyObstacles().select(sources, positions, dense_robot.radii)
+    assert near.ids == ("camera/ball",)
+    assert omitted == pytest.approx(CullParams().skin)
+
+
+def test_cull_parameters_are_checked():
+    with pytest.raises(ConfigError):
+        CullParams(skin=0.05)
+    with pytest.raises(ConfigError):
+        CullParams(skin=0.3, rebuild_distance=0.3)
+
+
+def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(dense_robot):
+    """Moving at 1 rad/s, the stop reaches further than a selection bound of 2 cm: the shield
+    asks for every obstacle, and one in the way makes it intervene."""
+    from aapf_service.clearance import ArmClearance, ClearanceParams
+    from aapf_service.obstacles import Obstacle, ObstacleArrays
+    from aapf_service.shield import StopShield
+    from aapf_service.smoothing import MotionLimits, SmoothedState
+
+    shield = StopShield(ArmClearance(dense_robot, ClearanceParams()), MotionLimits(), 0.008)
+    q = np.array([0.0, -1.2, 1.0, -1.4, -1.57, 0.0])
+    velocity = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    current = SmoothedState(q, velocity, np.zeros(6))
+    candidate = SmoothedState(q + velocity * 0.008, velocity, np.zeros(6))
+    stop = shield.stop_trajectory(candidate)
+    ahead = np.array(stop.at_time(stop.duration)[0])
+    tip = dense_robot.configuration(ahead, jacobians=False).grasp_position
+    blocker = ObstacleArrays.pack((Obstacle("wall", tuple(tip), 0.05, 0.02),), 1e-4)
+    asked = []
+
+    def everything() -> ObstacleArrays:
+        asked.append(True)
+        return blocker
+
+    empty = ObstacleArrays.pack((), 1e-4)
+    decision = shield.choose(current, candidate, empty, None, 1, 0.02, everything)
+    assert asked and decision.intervened
+    shield.reset()
+    unchecked = shield.choose(current, candidate, empty, None, 1, np.inf, everything)
+    assert len(asked) == 1 and not unchecked.intervened

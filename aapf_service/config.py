@@ -50,6 +50,10 @@ class LoopParams:
             the same whatever the timing of the measurements (the measured state seeds the
             motion, and re-seeds it when the two diverge by ``resync_threshold``);
             ``"measured"``: on the newest measured state.
+        trigger: ``"state"``: a tick runs as soon as a joint state arrives (phase-locked to the
+            robot's clock, states faster than ``rate`` are decimated), and after one period
+            without any (the watchdog: the loop still ticks, and halts on a stale stream);
+            ``"clock"``: on absolute deadlines of the loop's own clock.
     """
 
     rate: float = 125.0
@@ -65,6 +69,7 @@ class LoopParams:
     required_sources: tuple[str, ...] = ()
     goal_reach_margin: float = 1.02
     plan_from: Literal["command", "measured"] = "command"
+    trigger: Literal["state", "clock"] = "state"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
@@ -88,6 +93,8 @@ class LoopParams:
             raise ConfigError("loop.fault_timeout", self.fault_timeout, "> loop.state_timeout")
         if not (1.0 <= self.goal_reach_margin <= 1.5):
             raise ConfigError("loop.goal_reach_margin", self.goal_reach_margin, "[1, 1.5]")
+        if self.trigger not in ("state", "clock"):
+            raise ConfigError("loop.trigger", self.trigger, '"state" or "clock"')
         if self.plan_from not in ("command", "measured"):
             raise ConfigError("loop.plan_from", self.plan_from, '"command" or "measured"')
 

@@ -6,7 +6,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
 from aapf_service.errors import GoalError
 from aapf_service.kinematics import RobotModel
@@ -52,10 +51,10 @@ def sampled_reach(robot: RobotModel, samples: int = 2048, seed: int = 0) -> Reac
     for q in rng.uniform(robot.lower_limits, robot.upper_limits, size=(samples, 6)):
         config = robot.configuration(q, jacobians=False)
         grasp_radius = max(grasp_radius, float(np.linalg.norm(config.grasp_position - centre)))
-        wrist_position = pin.updateFramePlacement(model, robot.data, wrist).translation
+        wrist_position = config.frame_position(wrist)
         wrist_radius = max(wrist_radius, float(np.linalg.norm(wrist_position - centre)))
     config = robot.configuration(np.zeros(6), jacobians=False)
-    wrist_position = pin.updateFramePlacement(model, robot.data, wrist).translation
+    wrist_position = config.frame_position(wrist)
     offset = float((config.grasp_position - wrist_position) @ config.grasp_rotation[:, 2])
     return Reach(centre, grasp_radius, wrist_radius, offset)
 

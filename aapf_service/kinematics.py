@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import math
 import sys
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -44,6 +45,8 @@ from aapf_service.self_collision import NearPairs, near_pairs_for
 
 FloatArray = npt.NDArray[np.float64]
 
+RECENT_CONFIGURATIONS = 4
+"""How many computed configurations a robot model remembers (see ``configuration``)."""
 URDF_RELATIVE_PATH = Path("ur_description") / "urdf" / "ur5_robot.urdf"
 GRASP_FRAME = "grasp"
 """Name of the operational frame added at the grasp point (TCP)."""
@@ -226,6 +229,7 @@ class RobotModel:
         self.radii: FloatArray = np.array([p.radius for p in self.control_points])
         """Control point radii [m], in the order of ``control_points``."""
         self._axes = self._joint_axes()
+        self._recent: deque[Configuration] = deque(maxlen=RECENT_CONFIGURATIONS)
         self.self_pairs = self._self_collision_pairs()
         self.near_pairs: NearPairs | None = (
             near_pairs_for(str(path), str(example_robot_data_dir().parent.parent), self.params.tool)
@@ -422,8 +426,19 @@ class RobotModel:
         return min(attached)[1]
 
     def configuration(self, q: npt.ArrayLike, jacobians: bool = True) -> Configuration:
-        """Forward kinematics (and Jacobians when asked) at joint positions ``q`` [rad]."""
-        return Configuration(self, q, jacobians)
+        """Forward kinematics (and Jacobians when asked) at joint positions ``q`` [rad].
+
+        The last few are remembered: one tick asks for the commanded configuration from
+        several places (the obstacle selection, the fields, the shield), and a configuration
+        never changes once computed."""
+        key = np.asarray(q, dtype=np.float64).tobytes()
+        for known in self._recent:
+            if known.key == key and (known.point_jacobians is not None or not jacobians):
+                return known
+        config = Configuration(self, q, jacobians)
+        config.key = key
+        self._recent.appendleft(config)
+        return config
 
     def clip_to_limits(self, q: FloatArray, margin: float = 0.0) -> FloatArray:
         """``q`` [rad] clipped into the joint limits shrunk by ``margin`` [rad]."""
@@ -455,6 +470,7 @@ class Configuration:
         "grasp_rotation",
         "joint_jacobian",
         "joint_placements",
+        "key",
         "point_jacobians",
         "point_positions",
         "q",
@@ -466,6 +482,7 @@ class Configuration:
         if q_array.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q_array)):
             raise ConfigError("q", q, f"{len(JOINT_NAMES)} finite joint positions [rad]")
         self.robot = robot
+        self.key = b""
         self.q: FloatArray = q_array
         model, data = robot.model, robot.data
         if jacobians:
@@ -500,6 +517,12 @@ class Configuration:
             self.point_jacobians = np.where(robot.point_support[:, None, :], moved, 0.0)
             frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
             self.grasp_jacobian = pin.getFrameJacobian(model, data, robot.grasp_frame_id, frame)
+
+    def frame_position(self, frame_id: int) -> FloatArray:
+        """Position of a Pinocchio frame of the model in the world frame [m]."""
+        frame = self.robot.model.frames[frame_id]
+        joint = self.joint_placements[frame.parentJoint]
+        return np.asarray(joint[:3, :3] @ frame.placement.translation + joint[:3, 3])
 
     def obstacle_distances(self, obstacles: ObstacleArrays) -> FloatArray:
         """Surface distances of every (control point, obstacle) pair, shape (N, M) [m]; computed

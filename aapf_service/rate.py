@@ -28,6 +28,41 @@ class TimingSummary:
     overruns: int
 
 
+class TickStatistics:
+    """Compute time and slack of the recent ticks, and the overruns since the start.
+
+    Args:
+        period: [s].
+        window: How many recent ticks the statistics cover.
+    """
+
+    def __init__(self, period: float, window: int = 125) -> None:
+        self.period = period
+        self.overruns = 0
+        self._compute: deque[float] = deque(maxlen=window)
+        self._slack: deque[float] = deque(maxlen=window)
+
+    def record(self, compute: float, slack: float) -> None:
+        """A tick computed for ``compute`` [s] and had ``slack`` [s] left (< 0: overrun)."""
+        self._compute.append(compute)
+        self._slack.append(slack)
+        if slack < 0.0:
+            self.overruns += 1
+
+    def summary(self) -> TimingSummary:
+        """Statistics over the recent ticks."""
+        if not self._compute:
+            return TimingSummary(0.0, 0.0, 0.0, self.period, self.overruns)
+        compute = np.array(self._compute)
+        return TimingSummary(
+            compute_p50=float(np.percentile(compute, 50)),
+            compute_p99=float(np.percentile(compute, 99)),
+            compute_max=float(compute.max()),
+            slack_min=float(min(self._slack)),
+            overruns=self.overruns,
+        )
+
+
 class Rate:
     """Sleeps until absolute deadlines ``start + k * period``.
 
@@ -53,10 +88,13 @@ class Rate:
         self._start = clock()
         self._tick = 0
         self._tick_start = self._start
-        self.overruns = 0
         self.skipped = 0
-        self._compute: deque[float] = deque(maxlen=window)
-        self._slack: deque[float] = deque(maxlen=window)
+        self.stats = TickStatistics(period, window)
+
+    @property
+    def overruns(self) -> int:
+        """Ticks that ended after their deadline."""
+        return self.stats.overruns
 
     @property
     def deadline(self) -> float:
@@ -74,15 +112,13 @@ class Rate:
             The slack: time that was left before the deadline [s]; negative on an overrun.
         """
         now = self._clock()
-        self._compute.append(now - self._tick_start)
         deadline = self.deadline
         slack = deadline - now
-        self._slack.append(slack)
+        self.stats.record(now - self._tick_start, slack)
         if slack >= 0.0:
             self._sleep(slack)
             self._tick += 1
         else:
-            self.overruns += 1
             following = math.ceil((now - self._start) / self.period)
             self.skipped += following - (self._tick + 1)
             self._tick = following
@@ -94,13 +130,4 @@ class Rate:
 
     def summary(self) -> TimingSummary:
         """Statistics over the recent ticks."""
-        if not self._compute:
-            return TimingSummary(0.0, 0.0, 0.0, self.period, self.overruns)
-        compute = np.array(self._compute)
-        return TimingSummary(
-            compute_p50=float(np.percentile(compute, 50)),
-            compute_p99=float(np.percentile(compute, 99)),
-            compute_max=float(compute.max()),
-            slack_min=float(min(self._slack)),
-            overruns=self.overruns,
-        )
+        return self.stats.summary()

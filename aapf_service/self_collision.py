@@ -284,6 +284,7 @@ class NearPairs:
         """How far any point of each pair's second body moved relative to its first body,
         from the joints at ``reference`` (njoints, 4, 4) to each of ``joint_placements``
         (K, njoints, 4, 4), shape (K, P) [m]; a pair's distance changed by at most that.
+        With A references (A, njoints, 4, 4): shape (A, K, P).
 
         With the second body's pose in the first's frame ``(R, t)`` and its bounding sphere
         ``(c, r)``: a point moves by at most ``|R c + t - (R0 c + t0)| + r |R - R0|``, and
@@ -304,14 +305,13 @@ class NearPairs:
             moved = np.einsum("...pji,...pj->...pi", rotation_a, offset)
             return rotation, moved
 
-        rotation_0, centre_0 = relative(reference)
+        single = reference.ndim == 3
+        rotation_0, centre_0 = relative(reference[None] if single else reference)
         rotation, moved = relative(joint_placements)
-        trace = np.einsum("pji,kpji->kp", rotation_0, rotation)
+        trace = np.einsum("apji,kpji->akp", rotation_0, rotation)
         turn = np.sqrt(np.maximum(3.0 - trace, 0.0))
-        return np.asarray(
-            np.linalg.norm(moved - centre_0[None], axis=2) + radius[None] * turn,
-            dtype=np.float64,
-        )
+        bound = np.linalg.norm(moved[None] - centre_0[:, None], axis=3) + radius * turn
+        return np.asarray(bound[0] if single else bound, dtype=np.float64)
 
     def measure(
         self, joint_placements: FloatArray, cutoff: float, only: IntArray | None = None
@@ -379,17 +379,18 @@ class NearPairs:
         world-frame joint Jacobian (Pinocchio's ``data.J``: the velocity of the point at the
         world origin, then the angular velocity, per joint)."""
         linear, angular = joint_jacobian[:3], joint_jacobian[3:]
-        out = np.zeros((len(pairs), joint_jacobian.shape[1]))
-        for row, k in enumerate(pairs):
-            n = near.normal[k]
-            joint_a, joint_b = (int(v) for v in self.joints[k])
-            for point, joint, sign in (
-                (near.point_a[k], joint_a, 1.0),
-                (near.point_b[k], joint_b, -1.0),
-            ):
-                columns = slice(0, joint)  # the joints up to and including this one move it
-                velocity = linear[:, columns] + np.cross(angular[:, columns].T, point).T
-                out[row, columns] += sign * (n @ velocity)
+        columns = np.arange(joint_jacobian.shape[1])
+        normal = near.normal[pairs]
+
+        def moved(points: FloatArray, joints: IntArray) -> FloatArray:
+            """n^T (v + w x p) per joint column, zero for the joints that do not move p."""
+            # n . (w x p) = w . (p x n)
+            lever = np.cross(points, normal)
+            per_joint = normal @ linear + lever @ angular
+            return np.where(columns[None] < joints[:, None], per_joint, 0.0)
+
+        out = moved(near.point_a[pairs], self.joints[pairs, 0])
+        out -= moved(near.point_b[pairs], self.joints[pairs, 1])
         return out
 
 

@@ -1,10 +1,15 @@
-"""The planner service: the fixed-rate loop wired to Zenoh.
+"""The planner service: the loop wired to Zenoh.
 
-Inputs are read as latest values at the start of each tick: joint states through a
-``RingChannel(1)`` (only the newest matters), goals and obstacle sets through bounded FIFO
-channels drained every tick (each carries its own meaning and must not be lost). Zenoh callbacks
-do nothing but queue; the config queryable replies with a payload encoded once at start-up.
-Decoding, kinematics and publishing happen in the loop.
+The loop ticks when a joint state arrives (``loop.trigger = "state"``, the default: the command
+answers the state it was computed from within the tick's compute time) or on its own clock
+(``"clock"``). Inputs are latest values: the joint state is a one-slot mailbox
+(:class:`~aapf_service.inbox.LatestSample`); obstacle sets are kept per source, newest only,
+and decoded and packed on a worker thread (:class:`~aapf_service.inbox.ObstacleInbox`), so a
+busy perception source costs a tick at most one set; goals go through a bounded FIFO channel
+(each carries its own meaning and must not be lost). Zenoh callbacks only store bytes; the
+config queryable replies with a payload encoded once at start-up. The tick never raises (a
+failure in it is a ``fault`` and a smooth stop); a failure around it (encoding, publishing) is
+logged and the loop goes on; the smooth stop at shutdown always runs.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import numpy as np
 import zenoh
 
 from aapf_service.config import ServiceConfig
+from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox
 from aapf_service.loop import PlannerLoop, TickOutput
 from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
@@ -26,17 +32,19 @@ from aapf_service.protocol import (
     Status,
     decode_goal,
     decode_joint_state,
-    decode_obstacles,
     encode_joint_command,
     encode_map,
     encode_status,
 )
-from aapf_service.rate import Rate
+from aapf_service.rate import Rate, TickStatistics
 
 log = logging.getLogger("aapf_service")
 
 MAX_QUEUED_MESSAGES = 256
-"""Bound of the goal and obstacle queues; older messages beyond it are dropped by Zenoh."""
+"""Bound of the goal queue; older messages beyond it are dropped by Zenoh."""
+DECIMATION = 0.75
+"""State-triggered loop: a state arriving sooner than this many periods after the last tick
+waits for the next one (a 500 Hz robot drives a 125 Hz loop at 125 Hz)."""
 SHUTDOWN_STOP_TIME = 3.0
 """Longest smooth stop on shutdown [s]."""
 
@@ -56,9 +64,15 @@ class PlannerService:
         self._clock = clock
         self._session = session
         keys = self.keys
-        self._states = session.declare_subscriber(keys.joint_states, zenoh.handlers.RingChannel(1))
+        self._state_mailbox = LatestSample()
+        self._states = session.declare_subscriber(
+            keys.joint_states,
+            lambda sample: self._state_mailbox.put(str(sample.key_expr), sample.payload.to_bytes()),
+        )
+        self._inbox = ObstacleInbox(keys.source_of, config.fields.repulsive_gain, clock)
         self._obstacles = session.declare_subscriber(
-            keys.obstacles_all, zenoh.handlers.RingChannel(MAX_QUEUED_MESSAGES)
+            keys.obstacles_all,
+            lambda sample: self._inbox.put(str(sample.key_expr), sample.payload.to_bytes()),
         )
         self._goals = session.declare_subscriber(
             keys.goal, zenoh.handlers.RingChannel(MAX_QUEUED_MESSAGES)
@@ -76,24 +90,27 @@ class PlannerService:
             config_key, lambda query: query.reply(config_key, config_payload)
         )
         self._token = session.liveliness().declare_token(keys.alive_planner)
-        self.rate: Rate | None = None
+        self.timing: TickStatistics | None = None
+        self._next_status = -math.inf
 
     # -- inputs -----------------------------------------------------------------------------------
     def _read_inputs(self, now: float) -> None:
         loop = self.loop
-        keys = self.keys
-
-        def on_state(key: str, payload: bytes) -> None:
-            loop.on_joint_state(decode_joint_state(key, payload), now)
-
-        def on_obstacles(key: str, payload: bytes) -> None:
-            loop.on_obstacles(keys.source_of(key), decode_obstacles(key, payload), now)
+        state = self._state_mailbox.take()
+        if state is not None:
+            try:
+                loop.on_joint_state(decode_joint_state(*state), now)
+            except ProtocolError as error:
+                loop.reject(error, now)
+        for entry in self._inbox.take():
+            if isinstance(entry, DecodedSet):
+                loop.on_packed_obstacles(entry.source, entry.arrays, entry.ttl, entry.received)
+            else:
+                loop.reject(entry.error, now)
 
         def on_goal(key: str, payload: bytes) -> None:
             loop.on_goal(decode_goal(key, payload), now)
 
-        self._drain(self._states, on_state, 1, now)  # a RingChannel(1): the newest state
-        self._drain(self._obstacles, on_obstacles, MAX_QUEUED_MESSAGES, now)
         self._drain(self._goals, on_goal, MAX_QUEUED_MESSAGES, now)
 
     def _drain(
@@ -117,7 +134,7 @@ class PlannerService:
     def _status_message(self, now: float, output: TickOutput) -> Status:
         loop = self.loop
         evaluation = loop.last_evaluation if loop.goal is not None else None
-        timing = self.rate.summary() if self.rate is not None else None
+        timing = self.timing.summary() if self.timing is not None else None
         nan = math.nan
         return Status(
             stamp=now,
@@ -141,7 +158,9 @@ class PlannerService:
             **self._clearance_fields(output),
             extra={
                 "obstacle_sources": list(loop.obstacles.sources),
-                "obstacles": len(loop.obstacles.arrays),
+                "obstacles": loop.obstacles.count(),
+                "near_obstacles": len(loop.near_obstacles),
+                "trigger": self.config.loop.trigger,
                 "last_rejection": loop.last_rejection,
             },
         )
@@ -164,24 +183,61 @@ class PlannerService:
     # -- running ----------------------------------------------------------------------------------
     def run(self, stop: Stoppable, max_ticks: int | None = None) -> None:
         """Tick until ``stop`` is set (or ``max_ticks``), then stop the arm smoothly."""
-        period = self.config.loop.period
-        status_period = 1.0 / self.config.loop.status_rate
-        self.rate = Rate(period, self._clock)
-        next_status = -math.inf
+        loop = self.config.loop
+        log.info(
+            "planner running at %.1f Hz (%s-triggered) on namespace %s",
+            loop.rate,
+            loop.trigger,
+            self.keys.ns,
+        )
+        try:
+            if loop.trigger == "state":
+                self._run_on_states(stop, max_ticks)
+            else:
+                self._run_on_clock(stop, max_ticks)
+        finally:
+            self.shutdown()
+
+    def _run_on_clock(self, stop: Stoppable, max_ticks: int | None) -> None:
+        rate = Rate(self.config.loop.period, self._clock)
+        self.timing = rate.stats
         ticks = 0
-        log.info("planner running at %.1f Hz on namespace %s", self.config.loop.rate, self.keys.ns)
         while not stop.is_set() and (max_ticks is None or ticks < max_ticks):
+            self._cycle(self._clock())
+            ticks += 1
+            rate.sleep()
+
+    def _run_on_states(self, stop: Stoppable, max_ticks: int | None) -> None:
+        """Tick when a joint state arrives; after a period without one, tick anyway."""
+        period = self.config.loop.period
+        self.timing = TickStatistics(period)
+        ticks = 0
+        last = -math.inf
+        while not stop.is_set() and (max_ticks is None or ticks < max_ticks):
+            arrived = self._state_mailbox.wait(period)
             now = self._clock()
+            if arrived and now - last < DECIMATION * period:
+                # States come faster than the loop's rate: the newest waits for the next tick.
+                time.sleep(max(0.0, last + DECIMATION * period - now))
+                continue
+            last = now
+            self._cycle(now)
+            compute = self._clock() - now
+            self.timing.record(compute, period - compute)
+            ticks += 1
+
+    def _cycle(self, now: float) -> None:
+        """Decode, tick, encode, publish. Only the tick decides; nothing here may end the loop."""
+        try:
             self._read_inputs(now)
             output = self.loop.tick(now)
             if output.command is not None:
                 self._commands.put(encode_joint_command(output.command))
-            if output.state_changed or now >= next_status:
+            if output.state_changed or now >= self._next_status:
                 self._status.put(encode_status(self._status_message(now, output)))
-                next_status = now + status_period
-            ticks += 1
-            self.rate.sleep()
-        self.shutdown()
+                self._next_status = now + 1.0 / self.config.loop.status_rate
+        except Exception:  # the tick itself never raises; this is the wiring around it
+            log.exception("planner cycle failed outside the tick; continuing")
 
     def shutdown(self) -> None:
         """Bring the commanded motion to a smooth stop, say so, and leave the network."""
@@ -200,4 +256,5 @@ class PlannerService:
                 break
             rate.sleep()
         self._token.undeclare()
+        self._inbox.close()
         log.info("planner stopped")

@@ -35,6 +35,8 @@ from aapf_service.smoothing import MotionLimits, SmoothedState, load_state, velo
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 N_JOINTS = 6
+NEAR_ANCHORS = 8
+"""Measured configurations of the near body pairs the shield remembers."""
 TOLERANCE = 1e-6
 """Violations below this [m] are round-off."""
 
@@ -84,6 +86,11 @@ class StopShield:
         self._verified: Trajectory | None = None
         self._verified_time = 0.0
         self.interventions = 0
+        pairs = len(clearance.near) if clearance.near is not None else 0
+        joints = self.robot.model.njoints
+        self._anchor_placements = np.zeros((NEAR_ANCHORS, joints, 4, 4))
+        self._anchor_distances = np.full((NEAR_ANCHORS, pairs), -np.inf)
+        self._anchor_count = 0
 
     def reset(self) -> None:
         """Forget the verified stop (the smoother was re-seeded from a measurement)."""
@@ -206,30 +213,42 @@ class StopShield:
         """Deepest incursion of the near body ``pairs`` along the stop's ticks [m] (joint
         placements (K, njoints, 4, 4)).
 
-        Conservative advancement: a pair's distance changes by at most how far its second
-        body moved relative to its first (``NearPairs.motion_bound``) since it was measured,
-        so a tick is measured only when that bound could bring a pair within its safety
-        distance; then the bounds start again from there.
+        Conservative advancement over remembered measurements: a pair's distance differs from
+        its distance at any configuration where it was measured (an *anchor*) by at most how
+        far its second body moved relative to its first (``NearPairs.motion_bound``). The
+        arm's own geometry does not change, so anchors stay true: the current configuration
+        and the last ``NEAR_ANCHORS`` measured ticks. A tick no anchor vouches for is measured
+        and becomes one. A stop much like the previous tick's needs no new measurement.
         """
         near = self.clearance.near
         assert near is not None
         safety = self.clearance.params.self_safety_distance
         influence = self.clearance.params.self_influence_distance
         allowed = safety - allowance.near[pairs]
-        anchor, distances = reference.placements, reference.distances[pairs]
+        self._remember(reference.placements, reference.distances)
+        count = min(self._anchor_count, NEAR_ANCHORS)
+        bound = near.motion_bound(self._anchor_placements[:count], placements, pairs)
+        known = self._anchor_distances[:count][:, pairs]
+        covered = np.any(known[:, None, :] - bound >= allowed[None, None, :], axis=0)
         worst = 0.0
-        k = 0
-        while k < len(placements):
-            bound = near.motion_bound(anchor, placements[k:], pairs)
-            doubtful = np.flatnonzero(np.any(distances[None] - bound < allowed[None], axis=1))
-            if doubtful.size == 0:
-                break
-            k += int(doubtful[0])
-            measured = near.measure(placements[k], influence, only=pairs).distance[pairs]
-            worst = max(worst, float(np.max(allowed - measured)))
-            anchor, distances = placements[k], measured
-            k += 1
-        return worst
+        while True:
+            open_ticks = np.flatnonzero(~np.all(covered, axis=1))
+            if open_ticks.size == 0:
+                return worst
+            k = int(open_ticks[0])
+            measured = near.measure(placements[k], influence, only=pairs).distance
+            worst = max(worst, float(np.max(allowed - measured[pairs])))
+            self._remember(placements[k], measured)
+            fresh = near.motion_bound(placements[k], placements, pairs)
+            covered |= measured[pairs][None] - fresh >= allowed[None]
+            covered[k] = True
+
+    def _remember(self, placements: FloatArray, distances: FloatArray) -> None:
+        """Keep a measurement of the near pairs as an anchor (pairs not measured: none)."""
+        slot = self._anchor_count % NEAR_ANCHORS
+        self._anchor_placements[slot] = placements
+        self._anchor_distances[slot] = np.where(np.isinf(distances), -np.inf, distances)
+        self._anchor_count += 1
 
     def _reach(self, position: FloatArray, stops: list[Trajectory]) -> float:
         """Bound of how far any control sphere gets from where it is at ``position`` along

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
 from aapf_service.fields import surface_distance_matrix
 from aapf_service.kinematics import RobotModel
@@ -73,11 +72,8 @@ class ArmProbe:
 
     def chain(self, q: FloatArray) -> FloatArray:
         """The chain's frame origins at ``q`` [m], shape (7, 3) (:data:`CHAIN_FRAMES`)."""
-        robot = self.robot
-        robot.configuration(q, jacobians=False)  # forward kinematics into robot.data
-        return np.array(
-            [pin.updateFramePlacement(robot.model, robot.data, f).translation for f in self._frames]
-        )
+        config = self.robot.configuration(q, jacobians=False)
+        return np.array([config.frame_position(f) for f in self._frames])
 
     def clearance(self, positions: FloatArray, obstacles: ObstacleArrays) -> float:
         """Smallest surface distance between the arm's spheres and the obstacles [m]."""

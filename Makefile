@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format experiment soak clean
+.PHONY: demo test lint format experiment bench soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ demo: $(STAMP)
 # The paper's experiment, offline (figures and tables in results/paper).
 experiment: $(STAMP)
 	$(BIN)/python -m aapf_service.experiments paper --out results/paper
+
+# The benchmarks (not tests): results/bench/*.json and plots; docs/performance.md quotes them.
+bench: $(STAMP)
+	$(BIN)/python -m aapf_service.bench --out results/bench
 
 # The end-to-end tests ten times in a row (they must never flake).
 soak: $(STAMP)

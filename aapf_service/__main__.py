@@ -13,9 +13,15 @@ from aapf_service.processes import stop_on_signals
 from aapf_service.service import PlannerService
 from aapf_service.session import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_options_from_args
 
+SWITCH_INTERVAL = 0.0005
+"""Interpreter thread switch interval of the service process [s]."""
+
 
 def main(config: ServiceConfig) -> int:
     """Run the planner service until SIGINT or SIGTERM; the arm is stopped smoothly on exit."""
+    # The obstacle decoder is a Python thread: hand the interpreter back to the tick's thread
+    # within half a millisecond (the default is 5 ms, a whole period at 200 Hz).
+    sys.setswitchinterval(SWITCH_INTERVAL)
     zenoh_options = config.zenoh.with_defaults(listen=[DEFAULT_ENDPOINT])
     session = zenoh_options.open()
     stop = stop_on_signals()

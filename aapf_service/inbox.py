@@ -7,7 +7,10 @@ message of each source (a per-source latest value: an older set is superseded, n
 worker thread decodes, validates and packs them (:func:`~aapf_service.perception.pack_set`);
 the tick takes what is ready, at most one set per source, already packed. So the work any input
 adds to a tick is bounded by the number of sources, and a malformed message is still rejected
-with its reason (the last good set of its source stays).
+with its reason (the last good set of its source stays). A set whose spheres are those of the
+source's last good set (a fixed scene published again) is only re-stamped, not validated and
+packed again. Decoding is Python and holds the interpreter lock: the worker pauses as long as
+it worked (at most ``DECODER_DUTY`` of the time), so the tick's thread is never starved.
 """
 
 from __future__ import annotations
@@ -20,9 +23,17 @@ from dataclasses import dataclass
 
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.perception import pack_set
-from aapf_service.protocol import ProtocolError, decode_obstacles
+from aapf_service.protocol import (
+    ProtocolError,
+    obstacle_header,
+    obstacles_from_body,
+    unpack_message,
+)
 
 log = logging.getLogger("aapf_service")
+
+DECODER_DUTY = 0.5
+"""Largest share of the time the decoder thread may work (it holds the interpreter lock)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,6 +89,8 @@ class ObstacleInbox:
         """Raw messages replaced by a newer one of their source before they were decoded."""
         self.decoded = 0
         """Messages decoded (good or rejected)."""
+        self._last: dict[str, tuple[object, ObstacleArrays]] = {}
+        """Per source, the spheres of its last good set as received, and their packing."""
         self._thread = threading.Thread(target=self._run, name="obstacle-decoder", daemon=True)
         self._thread.start()
 
@@ -109,10 +122,13 @@ class ObstacleInbox:
             with self._lock:
                 raw, self._raw = self._raw, {}
             for key, payload, received in raw.values():
+                started = time.perf_counter()
                 entry = self._decode(key, payload, received)
                 with self._lock:
                     self._ready[entry.source] = entry
                 self.decoded += 1
+                worked = time.perf_counter() - started
+                time.sleep(worked * (1.0 - DECODER_DUTY) / DECODER_DUTY)
 
     def _decode(self, key: str, payload: bytes, received: float) -> DecodedSet | RejectedSet:
         try:
@@ -120,10 +136,16 @@ class ObstacleInbox:
         except ProtocolError as error:
             return RejectedSet(key, error, received)
         try:
-            message = decode_obstacles(key, payload)
-            return DecodedSet(
-                source, pack_set(source, message, self._default_gain), message.ttl, received
-            )
+            body = unpack_message(key, payload)
+            spheres = body.get("spheres")
+            last = self._last.get(source)
+            if last is not None and spheres == last[0]:
+                _, ttl = obstacle_header(key, body)
+                return DecodedSet(source, last[1], ttl, received)
+            message = obstacles_from_body(key, body)
+            arrays = pack_set(source, message, self._default_gain)
+            self._last[source] = (spheres, arrays)
+            return DecodedSet(source, arrays, message.ttl, received)
         except ProtocolError as error:
             return RejectedSet(source, error, received)
         except Exception as error:  # a bug here must not kill the decoder: say what it was

@@ -501,11 +501,16 @@ class PlannerLoop:
         self._recent_commands.clear()
 
     def _resync(self, measured: FloatArray, velocity: FloatArray) -> None:
-        """Seed Ruckig from the measured state when motion (re)starts or when they diverge."""
-        if not self.smoother.seeded or self._reseed:
+        """Seed Ruckig from the measured state at the start, and whenever the robot is not
+        on the commanded path (also after the state stream was stale: a robot that was only
+        silent is where it was commanded, and the command stream goes on unbroken)."""
+        if not self.smoother.seeded:
             self._reseed = False
             self._reset_smoother(measured, velocity)
             return
+        if self._reseed:
+            self._reseed = False
+            self._checked_seq = -1  # check this measurement whatever its sequence number
         # Only a new measurement says anything about divergence: a robot that stopped
         # reporting leaves a frozen state behind, which the state timeout deals with.
         seq = self.joint_state.seq if self.joint_state is not None else -1

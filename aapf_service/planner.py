@@ -88,6 +88,7 @@ class FieldParams:
     adaptive_length_scale: float = 1.0
     min_distance: float = 1e-3
     configuration_gain: float = 1.0
+    configuration_distance: float = math.inf
 
     def __post_init__(self) -> None:
         _check_positive("fields.attractive_gain", self.attractive_gain, "N/m")
@@ -101,6 +102,10 @@ class FieldParams:
         _check_positive(
             "fields.configuration_gain", self.configuration_gain, "N m/rad", allow_zero=True
         )
+        if not self.configuration_distance > 0.0:
+            raise ConfigError(
+                "fields.configuration_distance", self.configuration_distance, "> 0 rad (inf: off)"
+            )
 
 
 @dataclass(frozen=True)
@@ -473,8 +478,12 @@ class FieldPlanner:
         configuration_torque = np.zeros(len(config.q))
         if goal.configuration is not None and self._goal_points is not None:
             offset = config.q - goal.configuration
-            configuration_potential = 0.5 * f.configuration_gain * float(offset @ offset)
-            configuration_torque = -f.configuration_gain * offset
+            configuration_potential = parabolic_conic_potential(
+                offset, f.configuration_gain, f.configuration_distance
+            )
+            configuration_torque = parabolic_conic_force(
+                offset, f.configuration_gain, f.configuration_distance
+            )
 
         torque = attractive_torque = orientation_torque = repulsive_torque = None
         if config.grasp_jacobian is not None and config.point_jacobians is not None:

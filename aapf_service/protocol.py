@@ -550,10 +550,28 @@ def decode_joint_command(topic: str, payload: bytes) -> JointCommand:
 
 
 def decode_obstacles(topic: str, payload: bytes) -> ObstacleSet:
-    r = _Reader.decode(topic, payload)
+    return obstacles_from_body(topic, unpack_message(topic, payload))
+
+
+def unpack_message(topic: str, payload: bytes) -> dict[str, Any]:
+    """A message's map, after the checks every message passes (size, msgpack, map,
+    version); its fields are not validated yet."""
+    return _Reader.decode(topic, payload).body
+
+
+def obstacle_header(topic: str, body: dict[str, Any]) -> tuple[float, float]:
+    """``(stamp, ttl)`` of an unpacked obstacle message, validated."""
+    r = _Reader(topic, body)
     ttl = r.number("ttl", default=1.0)
     if ttl <= 0.0:
         raise r.error("ttl", f"must be > 0 s, got {ttl}")
+    return r.number("stamp"), ttl
+
+
+def obstacles_from_body(topic: str, body: dict[str, Any]) -> ObstacleSet:
+    """An unpacked obstacle message, validated field by field."""
+    r = _Reader(topic, body)
+    _, ttl = obstacle_header(topic, body)
     raw = r.body.get("spheres")
     if not isinstance(raw, list):
         raise r.error("spheres", "expected a list" if "spheres" in r.body else "missing")

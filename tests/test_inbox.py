@@ -86,3 +86,20 @@ def test_latest_sample_wakes_a_waiting_loop_and_keeps_only_the_newest():
     assert woke == [True]
     assert box.take() == ("a", b"2") and box.superseded == 1
     assert not box.wait(0.0)
+
+
+def test_a_fixed_scene_published_again_is_not_decoded_again(inbox):
+    key = f"{KEYS.obstacles_prefix}camera"
+    inbox.put(key, message(64))
+    (first,) = wait_for(inbox, 1)
+    again = encode_obstacles(
+        ObstacleSet(
+            5.0, 2.5, tuple(Sphere(f"s{k}", (0.5, 0.01 * k, 0.3), 0.02, 0.05) for k in range(64))
+        )
+    )
+    inbox.put(key, again)
+    (second,) = wait_for(inbox, 2)
+    assert second.arrays is first.arrays and second.ttl == 2.5
+    inbox.put(key, message(64, x=0.6))
+    (third,) = wait_for(inbox, 3)
+    assert third.arrays is not first.arrays and third.arrays.centers[0, 0] == pytest.approx(0.6)

@@ -267,6 +267,39 @@ def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
     check_limits(moved, bench.period, bench.config.limits)
 
 
+def test_a_robot_that_was_only_silent_resumes_on_an_unbroken_command_stream(dense_robot):
+    """The robot keeps following but reports nothing for 0.2 s (a paused bridge): halted, a
+    smooth stop, then on its return the motion goes on from the commanded state, within the
+    jerk limit across the gap."""
+
+    class SilentBench(Bench):
+        silent = False
+
+        def run(self, seconds, until=None):
+            for _ in range(round(seconds / self.period)):
+                if not self.silent:
+                    self.seq += 1
+                    state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
+                    self.loop.on_joint_state(state, self.t)
+                output = self.loop.tick(self.t)
+                self.outputs.append((self.t, output))
+                if output.command is not None:
+                    self.q = np.array(output.command.position)
+                    self.v = np.array(output.command.velocity)
+                self.t += self.period
+            return self.outputs[-1][1]
+
+    bench = SilentBench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(1.0)
+    bench.silent = True
+    assert bench.run(0.2).state == "halted"
+    bench.silent = False
+    assert bench.run(0.5).state == "moving"
+    check_limits(bench.commands(), bench.period, bench.config.limits)
+
+
 def test_cancel_without_a_robot_keeps_waiting(dense_robot):
     bench = Bench(dense_robot)
     bench.robot_alive = False

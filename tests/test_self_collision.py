@@ -126,3 +126,23 @@ def test_folding_the_elbow_onto_the_shoulder_stops_outside_the_safety_distance(d
     assert worst >= safety - 1e-4
     assert commanded[-1][2] - START[2] > 2.0  # it did fold most of the way
     assert worst < 0.03  # and came close: the constraint was reached
+
+
+def test_motion_bounds_bound_how_far_a_pair_distance_changes(dense_robot):
+    """Over random motions, the change of every pair's distance is within its motion bound,
+    which is tighter than the lever bound."""
+    near = dense_robot.near_pairs
+    pairs = np.arange(len(near))
+    rng = np.random.default_rng(11)
+    tighter = 0
+    for q in rng.uniform(-np.pi, np.pi, (40, 6)):
+        dq = rng.normal(0.0, 0.05, (3, 6))
+        reference = dense_robot.joint_placements_batch(q)[0]
+        moved = dense_robot.joint_placements_batch(q + dq)
+        bound = near.motion_bound(reference, moved, pairs)
+        d0 = near.measure(reference, cutoff=np.inf).distance
+        for k in range(3):
+            d1 = near.measure(moved[k], cutoff=np.inf).distance
+            assert np.all(np.abs(d1 - d0) <= bound[k] + 1e-6)
+            tighter += int(np.sum(bound[k] < near.levers @ np.abs(dq[k])))
+    assert tighter > 0.9 * 40 * 3 * len(near)

@@ -11,11 +11,14 @@ from aapf_service.protocol import Sphere
 FloatArray = npt.NDArray[np.float64]
 
 SURFACES: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
-    ((-1.2, -1.2, -0.06), (1.2, 1.2, -0.06)),  # the floor, 6 cm under the base
-    ((-1.0, -1.2, -0.06), (-1.0, 1.2, 1.6)),  # a wall behind the robot
-    ((-1.0, 1.1, -0.06), (1.2, 1.1, 1.6)),  # a wall to its left
-    ((0.95, -1.2, -0.06), (0.95, 1.2, 1.6)),  # a wall in front, beyond the printer
-    ((-1.0, -1.2, 1.6), (1.2, 1.2, 1.6)),  # the ceiling
+    ((-1.3, -1.2, -0.06), (1.2, 1.2, -0.06)),  # the floor, 6 cm under the base
+    (
+        (-1.3, -1.2, -0.06),
+        (-1.3, 1.2, 1.6),
+    ),  # a wall beyond the printer (its goal is at x = -0.9 m)
+    ((-1.3, 1.1, -0.06), (1.2, 1.1, 1.6)),  # a wall to the left
+    ((0.95, -1.2, -0.06), (0.95, 1.2, 1.6)),  # a wall in front of the robot
+    ((-1.3, -1.2, 1.6), (1.2, 1.2, 1.6)),  # the ceiling
 )
 """Axis-aligned rectangles (two opposite corners) of a cell around the arm [m]."""
 

@@ -1,0 +1,240 @@
+"""Benchmarks over Zenoh on loopback: the planner service as its own process, a robot stand-in
+in this one that stamps every joint state it publishes and every command it receives.
+
+Latency is measured from a joint state being published to the first command computed from it
+(its ``state_seq``) being received, on one clock (both ends are in this process).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from aapf_service.bench.inprocess import percentiles
+from aapf_service.bench.scenes import surface_cloud
+from aapf_service.demo import goal_of
+from aapf_service.kinematics import HOME
+from aapf_service.protocol import (
+    GoalRequest,
+    Keys,
+    ObstacleSet,
+    Sphere,
+    decode_joint_command,
+    decode_status,
+    encode_goal,
+    encode_joint_state,
+    encode_obstacles,
+)
+from aapf_service.protocol import JointState as JointStateMessage
+from aapf_service.session import ZenohOptions
+
+FREE_GOAL = GoalRequest("free", (0.4, 0.2, 0.3), rpy=(np.pi, 0.0, 0.0))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def planner_process(
+    port: int, overrides: list[str], log: Path
+) -> Iterator[subprocess.Popen[bytes]]:
+    """The planner service listening on ``tcp/127.0.0.1:port``; stopped on exit."""
+    command = [sys.executable, "-m", "aapf_service", "--listen", f"tcp/127.0.0.1:{port}"]
+    for item in overrides:
+        command += ["--set", item]
+    with log.open("wb") as out:
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            yield process
+        finally:
+            process.terminate()
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def open_client(port: int) -> zenoh.Session:
+    return ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)).open()
+
+
+@dataclass
+class StampingRobot:
+    """Publishes joint states at ``rate`` (commanded positions become the state) and records
+    when each state was published and when each command arrived."""
+
+    session: zenoh.Session
+    keys: Keys
+    rate: float
+    position: list[float] = field(default_factory=lambda: list(HOME))
+    published: dict[int, float] = field(default_factory=dict)
+    received: list[tuple[float, int]] = field(default_factory=list)
+    lateness: list[float] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    def start(self) -> StampingRobot:
+        self._token = self.session.liveliness().declare_token(self.keys.alive_robot)
+        self._publisher = self.session.declare_publisher(self.keys.joint_states, express=True)
+        self._lock = threading.Lock()
+        self._latest: list[float] | None = None
+        self._subscriber = self.session.declare_subscriber(self.keys.joint_command, self._on)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        command = decode_joint_command(str(sample.key_expr), sample.payload.to_bytes())
+        self.received.append((now, command.state_seq))
+        with self._lock:
+            self._latest = list(command.position)
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate
+        seq = 0
+        deadline = time.perf_counter()
+        while not self._stop.is_set():
+            with self._lock:
+                if self._latest is not None:
+                    self.position = self._latest
+            seq += 1
+            state = JointStateMessage(time.monotonic(), seq, tuple(self.position), (0.0,) * 6)
+            payload = encode_joint_state(state)
+            self.published[seq] = time.perf_counter()
+            self._publisher.put(payload)
+            deadline += period
+            wait = deadline - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                self.lateness.append(-wait)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._subscriber.undeclare()
+        self._publisher.undeclare()
+        self._token.undeclare()
+
+    def latencies(self) -> list[float]:
+        """State published -> first command computed from it received [s]."""
+        first: dict[int, float] = {}
+        for arrived, seq in self.received:
+            first.setdefault(seq, arrived)
+        return [first[s] - self.published[s] for s in first if s in self.published]
+
+
+@dataclass
+class StatusLog:
+    statuses: list[dict[str, Any]] = field(default_factory=list)
+
+    def on(self, sample: zenoh.Sample) -> None:
+        self.statuses.append(decode_status(str(sample.key_expr), sample.payload.to_bytes()))
+
+
+def _run_goal(
+    port: int, rate: float, trigger: str, seconds: float, sources: int = 0, source_rate: float = 0
+) -> dict[str, Any]:
+    keys = Keys("ur5")
+    overrides = [f"loop.rate={rate}", f"loop.trigger={trigger}", "loop.status_rate=20"]
+    log = Path("results/bench") / f"planner_{trigger}_{int(rate)}.log"
+    with planner_process(port, overrides, log):
+        session = open_client(port)
+        status = StatusLog()
+        subscriber = session.declare_subscriber(keys.status, status.on)
+        robot = StampingRobot(session, keys, rate).start()
+        publishers = [
+            session.declare_publisher(f"{keys.obstacles_prefix}cam{k}") for k in range(sources)
+        ]
+        clouds = [surface_cloud(512, seed=k) for k in range(sources)]
+        try:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and not any(
+                s["state"] == "idle" for s in status.statuses
+            ):
+                time.sleep(0.05)
+            session.put(keys.goal, encode_goal(FREE_GOAL))
+            started = time.monotonic()
+            next_publish = started
+            reached = None
+            while time.monotonic() - started < seconds:
+                if sources and time.monotonic() >= next_publish:
+                    for publisher, cloud in zip(publishers, clouds, strict=True):
+                        publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, cloud)))
+                    next_publish += 1.0 / source_rate
+                if reached is None and any(
+                    s["state"] == "converged" and s.get("goal_id") == "free"
+                    for s in status.statuses[-5:]
+                ):
+                    reached = time.monotonic() - started
+                time.sleep(0.001)
+        finally:
+            robot.stop()
+            subscriber.undeclare()
+            for publisher in publishers:
+                publisher.undeclare()
+            session.close()
+    latencies = robot.latencies()
+    statuses = status.statuses
+    last = statuses[-1] if statuses else {}
+    span = (statuses[-1]["stamp"] - statuses[0]["stamp"]) if len(statuses) > 1 else 0.0
+    return {
+        "rate_hz": rate,
+        "trigger": trigger,
+        "latency": percentiles(latencies) if latencies else {},
+        "latency_ms": [v * 1e3 for v in latencies],
+        "status_rate_hz": (len(statuses) - 1) / span if span > 0 else 0.0,
+        "overruns": last.get("overruns"),
+        "compute_p99_ms": 1e3 * last.get("compute_p99", float("nan")),
+        "reached_s": reached,
+        "robot_lateness_p99_ms": float(np.percentile(robot.lateness, 99)) * 1e3
+        if robot.lateness
+        else 0.0,
+    }
+
+
+def latency(seconds: float) -> dict[str, Any]:
+    """End-to-end latency at 125 and 500 Hz, the loop on its own clock and on the robot's."""
+    runs = []
+    for rate in (125.0, 500.0):
+        for trigger in ("clock", "state"):
+            run = _run_goal(free_port(), rate, trigger, seconds)
+            run.pop("latency_ms")
+            runs.append(run)
+    return {"name": "latency", "rows": runs}
+
+
+def input_load(quick: bool) -> dict[str, Any]:
+    """1, 5 and 20 perception sources of 512 spheres at 30 and 100 Hz while moving to a goal."""
+    rows = []
+    cases = [(5, 100.0)] if quick else [(n, r) for n in (1, 5, 20) for r in (30.0, 100.0)]
+    for sources, source_rate in cases:
+        run = _run_goal(free_port(), 500.0, "state", 8.0 if quick else 15.0, sources, source_rate)
+        run.pop("latency_ms")
+        rows.append({"sources": sources, "source_rate_hz": source_rate, **run})
+    return {"name": "input_load", "rows": rows}
+
+
+def soak(seconds: float) -> dict[str, Any]:
+    """500 Hz for ``seconds``, a free-space goal and one perception source of 512 spheres at
+    30 Hz: latency, overruns and the robot stand-in's own lateness."""
+    run = _run_goal(free_port(), 500.0, "state", seconds, 1, 30.0)
+    return {"name": "soak", **run}
+
+
+__all__ = ["Sphere", "goal_of", "input_load", "latency", "soak"]

@@ -1,0 +1,26 @@
+"""The benchmarks run (quick variants) and give sane numbers; their figures are not asserted
+(timing on a shared machine is not a test)."""
+
+from __future__ import annotations
+
+import json
+
+from aapf_service.bench.__main__ import cli
+
+
+def test_quick_tick_benchmark_completes_with_sane_numbers(tmp_path, capsys):
+    assert cli(["printer_ticks", "--quick", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "printer_ticks.json").read_text())
+    assert result["ticks"] == 1000
+    assert 0.0 < result["p50_ms"] <= result["p99_ms"] <= result["max_ms"] < 10_000.0
+    assert result["outcomes"] and set(result["outcomes"]) <= {"converged", "stalled"}
+    assert result["machine"]["cpus"] >= 1
+    assert "printer_ticks" in capsys.readouterr().out
+
+
+def test_unknown_benchmark_is_an_error(tmp_path, capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        cli(["nonsense", "--out", str(tmp_path)])
+    assert "unknown benchmark" in capsys.readouterr().err

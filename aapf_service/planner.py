@@ -77,6 +77,10 @@ class FieldParams:
             acts mostly where the grasp frame's task leaves the arm free: which way the elbow
             and the wrist fold (from a singular start, the task alone picks a branch at
             random). 0: off.
+        configuration_distance: Beyond this joint-space distance from the goal configuration
+            the joint attraction's potential is conic (its torque no larger than
+            ``k_q d_q``) [rad]; inf (the default): parabolic everywhere. Saturating it at 0.3
+            to 0.6 rad let the shelf slot stall (docs/safety.md).
     """
 
     attractive_gain: float = 500.0

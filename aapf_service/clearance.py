@@ -59,6 +59,15 @@ class ClearanceParams:
         self_collision: Whether pairs of non-adjacent bodies are constrained too.
         self_safety_distance: ``d_s`` between two spheres of the arm [m].
         self_influence_distance: ``d_i`` between two spheres of the arm [m].
+        near_safety_distance: ``d_s`` between two bodies two or three joints apart (their
+            convex mesh pieces, which lie on the meshes) [m]: larger than between spheres,
+            which carry their own air, so that the robot's tracking error does not close it.
+        near_influence_distance: ``d_i`` between two bodies two or three joints apart (their
+            convex mesh pieces) [m]. The UR5's design leaves 1.3 to 1.6 cm between some of
+            them in every pose (forearm/wrist 2, wrist 1/wrist 3, base/upper arm): a larger
+            influence kept dampers on those pairs all the time, whose linearised rows slowed
+            the wrist enough to stall free-space goals. Inside it the damper acts; the shield
+            keeps ``self_safety_distance`` whatever it is.
         max_separation_speed: Largest separation speed asked of a pair inside ``d_s`` [m/s].
         prediction_horizon: An obstacle moving toward a sphere counts as closer by its approach
             over this time [s], so the arm starts moving away before it arrives (speed and
@@ -76,6 +85,8 @@ class ClearanceParams:
     self_collision: bool = True
     self_safety_distance: float = 0.005
     self_influence_distance: float = 0.05
+    near_safety_distance: float = 0.01
+    near_influence_distance: float = 0.012
     max_separation_speed: float = 0.1
     prediction_horizon: float = 0.4
     joint_limit_distance: float = 0.2
@@ -103,6 +114,12 @@ class ClearanceParams:
                 self.influence_distance,
                 "in (clearance.safety_distance, 1] m",
             )
+        if not (0.0 <= self.near_safety_distance < self.near_influence_distance <= 1.0):
+            raise ConfigError(
+                "clearance.near_influence_distance",
+                self.near_influence_distance,
+                "in (clearance.near_safety_distance, 1] m",
+            )
         if not (self.self_safety_distance < self.self_influence_distance <= 1.0):
             raise ConfigError(
                 "clearance.self_influence_distance",
@@ -119,13 +136,16 @@ class PairClearance:
         min_obstacle: Smallest control sphere-obstacle distance [m] (inf without obstacles).
         closest_obstacle: ``(control point, obstacle id)`` of that pair, or ``None``.
         min_self: Smallest distance between spheres of non-adjacent bodies [m] (inf: none).
-        closest_self: ``(sphere, sphere)`` of that pair, or ``None``.
+        closest_self: ``(sphere, sphere)`` of that pair, or ``None`` (or ``(body, body)``
+            when the closest is a near pair).
+        min_near: Smallest distance between bodies two or three joints apart [m].
     """
 
     min_obstacle: float
     closest_obstacle: tuple[str, str] | None
     min_self: float
     closest_self: tuple[str, str] | None
+    min_near: float = math.inf
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,12 +231,12 @@ class ArmClearance:
         self, joint_placements: FloatArray, cutoff: float | None = None
     ) -> NearDistances | None:
         """The near body pairs' distances with the joints at ``joint_placements``, measured
-        within ``cutoff`` (default: the self influence distance); ``None`` without
+        within ``cutoff`` (default: their influence distance); ``None`` without
         self-collision."""
         if self.near is None:
             return None
         if cutoff is None:
-            cutoff = self.params.self_influence_distance
+            cutoff = self.params.near_influence_distance
         return self.near.measure(joint_placements, cutoff)
 
     def summarize(self, distances: PairDistances, obstacles: ObstacleArrays) -> PairClearance:
@@ -233,12 +253,14 @@ class ArmClearance:
             min_self = float(distances.self[k])
             a, b = self.self_pairs[k]
             closest_self = (self.names[a], self.names[b])
+        min_near = math.inf
         if distances.near.size and self.near is not None:
             k = int(np.argmin(distances.near))
-            if distances.near[k] < min_self:
-                min_self = float(distances.near[k])
+            min_near = float(distances.near[k])
+            if min_near < min_self:
+                min_self = min_near
                 closest_self = self.near.body_pairs[k]
-        return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self)
+        return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self, min_near)
 
     def measure(self, config: Configuration, obstacles: ObstacleArrays) -> PairClearance:
         """The closest obstacle pair and the closest self pair at ``config``."""
@@ -270,6 +292,7 @@ class ArmClearance:
         p = self.params
         return clearance.min_obstacle > p.safety_distance and (
             clearance.min_self > p.self_safety_distance
+            and clearance.min_near > p.near_safety_distance
         )
 
     def damper_rows(
@@ -318,13 +341,13 @@ class ArmClearance:
             )
         detail = distances.near_detail
         if detail is not None and self.near is not None:
-            close = np.flatnonzero(detail.measured & (detail.distance < p.self_influence_distance))
+            close = np.flatnonzero(detail.measured & (detail.distance < p.near_influence_distance))
             if close.size:
                 assert config.joint_jacobian is not None
                 rows.append(-self.near.rows(detail, close, config.joint_jacobian))
                 bounds.append(
                     self._allowed(
-                        detail.distance[close], p.self_safety_distance, p.self_influence_distance
+                        detail.distance[close], p.near_safety_distance, p.near_influence_distance
                     )
                 )
         if not rows:

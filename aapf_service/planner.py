@@ -91,7 +91,7 @@ class FieldParams:
     adaptive_exponent: float = 2.0
     adaptive_length_scale: float = 1.0
     min_distance: float = 1e-3
-    configuration_gain: float = 1.0
+    configuration_gain: float = 0.0
     configuration_distance: float = math.inf
 
     def __post_init__(self) -> None:

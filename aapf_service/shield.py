@@ -162,7 +162,7 @@ class StopShield:
         obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
         near_pairs = np.zeros(0, dtype=np.int64)
         if arm.near is not None and near_reference is not None:
-            near_slack = near_reference.distances - p.self_safety_distance + allowance.near
+            near_slack = near_reference.distances - p.near_safety_distance + allowance.near
             reach = excursion + np.abs(first - near_reference.q)
             near_pairs = np.flatnonzero(near_slack - arm.near.levers @ reach < 0.0)
         if obstacle_pairs.size == 0 and self_pairs.size == 0 and near_pairs.size == 0:
@@ -222,7 +222,7 @@ class StopShield:
         """
         near = self.clearance.near
         assert near is not None
-        safety = self.clearance.params.self_safety_distance
+        safety = self.clearance.params.near_safety_distance
         influence = self.clearance.params.self_influence_distance
         allowed = safety - allowance.near[pairs]
         self._remember(reference.placements, reference.distances)
@@ -266,7 +266,7 @@ class StopShield:
         return PairDistances(
             np.maximum(p.safety_distance - distances.obstacles, 0.0),
             np.maximum(p.self_safety_distance - distances.self, 0.0),
-            np.maximum(p.self_safety_distance - distances.near, 0.0),
+            np.maximum(p.near_safety_distance - distances.near, 0.0),
         )
 
     def choose(

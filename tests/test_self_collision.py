@@ -121,7 +121,7 @@ def test_folding_the_elbow_onto_the_shoulder_stops_outside_the_safety_distance(d
         config = dense_robot.configuration(loop.smoother.state().position)
         result = loop.clearance.filter(config, fold, empty)
         commanded.append(loop._track(result.velocity, result).position)
-    safety = loop.clearance.params.self_safety_distance
+    safety = loop.clearance.params.near_safety_distance
     worst = min(mesh_pair_distances(judge, q)[("shoulder", "forearm")] for q in commanded[::5])
     assert worst >= safety - 1e-4
     assert commanded[-1][2] - START[2] > 2.0  # it did fold most of the way

@@ -37,6 +37,11 @@ IntArray = npt.NDArray[np.int64]
 N_JOINTS = 6
 NEAR_ANCHORS = 8
 """Measured configurations of the near body pairs the shield remembers."""
+NEAR_MEASUREMENTS = 64
+"""Most near-pair measurements one stop may need; a stop that needs more is not verified and
+does not go out (the bound on a tick's cost where the arm works close to itself)."""
+UNVERIFIED = 1e-3
+"""The violation counted for a stop that could not be verified within its budget [m]."""
 TOLERANCE = 1e-6
 """Violations below this [m] are round-off."""
 
@@ -119,13 +124,16 @@ class StopShield:
         obstacles: ObstacleArrays,
         allowance: PairDistances,
         near_reference: NearReference | None = None,
+        near: bool = True,
     ) -> tuple[float, int]:
         """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
         ticks checked.
 
         ``allowance`` is how far each pair was already inside its safety distance (see
         :meth:`allowance`): that much is not counted again. ``near_reference``: where the near
-        body pairs were last measured (else they are measured at the stop's start).
+        body pairs were last measured (else they are measured at the stop's start). ``near``:
+        check the near body pairs (a stop verified before needs no new check of them: the
+        arm's own geometry does not change).
 
         Three stages, each exact for what it lets pass: the joint excursions of the stop bound
         how far each sphere can move (``lever_bounds``); where that bound leaves a pair in
@@ -143,7 +151,7 @@ class StopShield:
         at_start = self.robot.configuration(first, jacobians=False)
         start_positions = at_start.point_positions
         start_distances = arm.distances(at_start, obstacles, near=False)
-        if near_reference is None and arm.near is not None:
+        if near and near_reference is None and arm.near is not None:
             measured = arm.near_distances(at_start.joint_placements)
             assert measured is not None
             near_reference = NearReference(first, at_start.joint_placements, measured.distance)
@@ -161,7 +169,7 @@ class StopShield:
 
         obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
         near_pairs = np.zeros(0, dtype=np.int64)
-        if arm.near is not None and near_reference is not None:
+        if near and arm.near is not None and near_reference is not None:
             near_slack = near_reference.distances - p.near_safety_distance + allowance.near
             reach = excursion + np.abs(first - near_reference.q)
             near_pairs = np.flatnonzero(near_slack - arm.near.levers @ reach < 0.0)
@@ -231,7 +239,7 @@ class StopShield:
         known = self._anchor_distances[:count][:, pairs]
         covered = np.any(known[:, None, :] - bound >= allowed[None, None, :], axis=0)
         worst = 0.0
-        while True:
+        for _ in range(NEAR_MEASUREMENTS):
             open_ticks = np.flatnonzero(~np.all(covered, axis=1))
             if open_ticks.size == 0:
                 return worst
@@ -242,6 +250,10 @@ class StopShield:
             fresh = near.motion_bound(placements[k], placements, pairs)
             covered |= measured[pairs][None] - fresh >= allowed[None]
             covered[k] = True
+        if np.all(covered):
+            return worst
+        # Not verified within the budget: this stop does not go out (the verified one does).
+        return max(worst, UNVERIFIED)
 
     def _remember(self, placements: FloatArray, distances: FloatArray) -> None:
         """Keep a measurement of the near pairs as an anchor (pairs not measured: none)."""
@@ -318,7 +330,7 @@ class StopShield:
         backup_time = self._verified_time + elapsed if self._verified is not None else elapsed
         backup_time = min(backup_time, backup.duration)
         backup_violation, more = self.violation(
-            backup, backup_time, obstacles, allowance, near_reference
+            backup, backup_time, obstacles, allowance, near_reference, near=self._verified is None
         )
         ticks += more
         if backup_violation <= candidate_violation:

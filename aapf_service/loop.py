@@ -141,10 +141,10 @@ class PlannerLoop:
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
         self._checked_seq = -1
-        self._recent_commands: deque[FloatArray] = deque(
-            maxlen=max(1, round(RESYNC_WINDOW / loop.period))
-        )
-        """Positions commanded over the last ``RESYNC_WINDOW`` [rad]."""
+        self._recent_commands = np.zeros((max(1, round(RESYNC_WINDOW / loop.period)), 6))
+        """Positions commanded over the last ``RESYNC_WINDOW`` [rad] (a ring, filled up to
+        ``_recent_count``)."""
+        self._recent_count = 0
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_joint_state(self, message: JointState, now: float) -> None:
@@ -431,7 +431,8 @@ class PlannerLoop:
         if state is None:
             return None
         self._command_seq += 1
-        self._recent_commands.append(np.array(state.position))
+        self._recent_commands[self._recent_count % len(self._recent_commands)] = state.position
+        self._recent_count += 1
         return JointCommand(
             stamp=now,
             seq=self._command_seq,
@@ -498,7 +499,7 @@ class PlannerLoop:
     def _reset_smoother(self, position: FloatArray, velocity: FloatArray | None) -> None:
         self.smoother.reset(position, velocity)
         self.shield.reset()
-        self._recent_commands.clear()
+        self._recent_count = 0
 
     def _resync(self, measured: FloatArray, velocity: FloatArray) -> None:
         """Seed Ruckig from the measured state at the start, and whenever the robot is not
@@ -517,8 +518,10 @@ class PlannerLoop:
         if seq == self._checked_seq:
             return
         self._checked_seq = seq
-        commanded = [self.smoother.state().position, *self._recent_commands]
-        divergence = min(float(np.max(np.abs(c - measured))) for c in commanded)
+        recent = self._recent_commands[: min(self._recent_count, len(self._recent_commands))]
+        divergence = float(np.max(np.abs(self.smoother.state().position - measured)))
+        if len(recent):
+            divergence = min(divergence, float(np.min(np.max(np.abs(recent - measured), axis=1))))
         if divergence > self.config.loop.resync_threshold:
             log.warning(
                 "measured positions %.3f rad from every recent command: re-seeding from measured",

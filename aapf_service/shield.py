@@ -91,6 +91,7 @@ class StopShield:
         self._verified: Trajectory | None = None
         self._verified_time = 0.0
         self.interventions = 0
+        self._sampled: dict[tuple[int, float], FloatArray] = {}
         pairs = len(clearance.near) if clearance.near is not None else 0
         joints = self.robot.model.njoints
         self._anchor_placements = np.zeros((NEAR_ANCHORS, joints, 4, 4))
@@ -111,7 +112,15 @@ class StopShield:
         return trajectory
 
     def _sample(self, trajectory: Trajectory, start: float) -> FloatArray:
-        """Positions of ``trajectory`` at ``start + k period`` until it ends, then its end."""
+        """Positions of ``trajectory`` at ``start + k period`` until it ends, then its end
+        (remembered during one :meth:`choose`: the reach check and the check itself both
+        sample the candidate's stop)."""
+        key = (id(trajectory), start)
+        if key not in self._sampled:
+            self._sampled[key] = self._sample_now(trajectory, start)
+        return self._sampled[key]
+
+    def _sample_now(self, trajectory: Trajectory, start: float) -> FloatArray:
         times = np.arange(start, trajectory.duration, self.period)
         positions = [trajectory.at_time(float(t))[0] for t in times]
         positions.append(trajectory.at_time(trajectory.duration)[0])
@@ -301,6 +310,7 @@ class StopShield:
         """
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0)
+        self._sampled.clear()
         candidate_stop = self.stop_trajectory(candidate)
         if math.isfinite(omitted_clearance):
             stops = [candidate_stop] + ([self._verified] if self._verified is not None else [])

@@ -4,6 +4,7 @@ as the next joint state (the robot follows exactly), timed with ``time.perf_coun
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,6 +68,27 @@ class EchoBench:
         self.t += period
         return output, elapsed
 
+    def back_and_forth(self, robot: RobotModel, count: int) -> Iterator[tuple[float, str]]:
+        """``count`` ticks of approaches to the printer goal and back to the start pose, each
+        held for 25 ticks once it ended: per tick its duration [s] and, on the tick a goal is
+        left, how it ended (else ``""``)."""
+        home = robot.configuration(tuple(self.q), jacobians=False).grasp_position
+        goals = [
+            goal_of("printer", robot),
+            GoalRequest("home", (float(home[0]), float(home[1]), float(home[2]))),
+        ]
+        which, settled = 0, 0
+        self.loop.on_goal(goals[which], self.t)
+        for _ in range(count):
+            output, elapsed = self.tick()
+            ended = ""
+            if output.state in ("converged", "stalled", "fault"):
+                settled += 1
+                if settled > 25:
+                    ended, which, settled = output.state, 1 - which, 0
+                    self.loop.on_goal(goals[which], self.t)
+            yield elapsed, ended
+
 
 def printer_ticks(count: int, config: ServiceConfig | None = None) -> dict[str, object]:
     """Tick cost over ``count`` ticks of back-and-forth approaches to the printer goal (the
@@ -74,28 +96,14 @@ def printer_ticks(count: int, config: ServiceConfig | None = None) -> dict[str, 
     config = config if config is not None else ServiceConfig()
     robot = RobotModel(config.model)
     bench = EchoBench.printer(config, robot)
-    home = robot.configuration(tuple(bench.q), jacobians=False).grasp_position
-    goals = [
-        goal_of("printer", robot),
-        GoalRequest("home", (float(home[0]), float(home[1]), float(home[2]))),
-    ]
-    times: list[float] = []
-    outcomes: list[str] = []
     for _ in range(5):
         bench.tick()  # seed
-    which = 0
-    bench.loop.on_goal(goals[which], bench.t)
-    settled = 0
-    while len(times) < count:
-        output, elapsed = bench.tick()
+    times: list[float] = []
+    outcomes: list[str] = []
+    for elapsed, ended in bench.back_and_forth(robot, count):
         times.append(elapsed)
-        if output.state in ("converged", "stalled", "fault"):
-            settled += 1
-            if settled > 25:  # a moment at the goal, then the next one
-                outcomes.append(output.state)
-                which = 1 - which
-                bench.loop.on_goal(goals[which], bench.t)
-                settled = 0
+        if ended:
+            outcomes.append(ended)
     return {"name": "printer_ticks", **percentiles(times), "outcomes": outcomes}
 
 
@@ -149,23 +157,8 @@ def memory_growth(ticks: int, config: ServiceConfig | None = None) -> dict[str, 
     config = config if config is not None else ServiceConfig()
     robot = RobotModel(config.model)
     bench = EchoBench.printer(config, robot)
-    home = robot.configuration(tuple(bench.q), jacobians=False).grasp_position
-    goals = [
-        goal_of("printer", robot),
-        GoalRequest("home", (float(home[0]), float(home[1]), float(home[2]))),
-    ]
-    which = 0
-    bench.loop.on_goal(goals[which], bench.t)
     samples = [(0, resident_mib())]
-    settled = 0
-    for k in range(1, ticks + 1):
-        output, _ = bench.tick()
-        if output.state in ("converged", "stalled", "fault"):
-            settled += 1
-            if settled > 25:
-                which = 1 - which
-                bench.loop.on_goal(goals[which], bench.t)
-                settled = 0
+    for k, _ in enumerate(bench.back_and_forth(robot, ticks), start=1):
         if k % max(1, ticks // 10) == 0:
             samples.append((k, resident_mib()))
     return {

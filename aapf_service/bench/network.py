@@ -7,13 +7,8 @@ Latency is measured from a joint state being published to the first command comp
 
 from __future__ import annotations
 
-import contextlib
-import socket
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,13 +18,12 @@ import zenoh
 
 from aapf_service.bench.inprocess import percentiles
 from aapf_service.bench.scenes import surface_cloud
-from aapf_service.demo import goal_of
 from aapf_service.kinematics import HOME
+from aapf_service.processes import child_process, free_port
 from aapf_service.protocol import (
     GoalRequest,
     Keys,
     ObstacleSet,
-    Sphere,
     decode_joint_command,
     decode_status,
     encode_goal,
@@ -42,31 +36,12 @@ from aapf_service.session import ZenohOptions
 FREE_GOAL = GoalRequest("free", (0.4, 0.2, 0.3), rpy=(np.pi, 0.0, 0.0))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.contextmanager
-def planner_process(
-    port: int, overrides: list[str], log: Path
-) -> Iterator[subprocess.Popen[bytes]]:
-    """The planner service listening on ``tcp/127.0.0.1:port``; stopped on exit."""
-    command = [sys.executable, "-m", "aapf_service", "--listen", f"tcp/127.0.0.1:{port}"]
+def planner_command(port: int, overrides: list[str]) -> list[str]:
+    """Arguments of the planner service listening on ``tcp/127.0.0.1:port``."""
+    command = ["-m", "aapf_service", "--listen", f"tcp/127.0.0.1:{port}"]
     for item in overrides:
         command += ["--set", item]
-    with log.open("wb") as out:
-        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
-        try:
-            yield process
-        finally:
-            process.terminate()
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+    return command
 
 
 def open_client(port: int) -> zenoh.Session:
@@ -153,7 +128,7 @@ def _run_goal(
     keys = Keys("ur5")
     overrides = [f"loop.rate={rate}", f"loop.trigger={trigger}", "loop.status_rate=20"]
     log = Path("results/bench") / f"planner_{trigger}_{int(rate)}.log"
-    with planner_process(port, overrides, log):
+    with child_process(planner_command(port, overrides), log):
         session = open_client(port)
         status = StatusLog()
         subscriber = session.declare_subscriber(keys.status, status.on)
@@ -235,6 +210,3 @@ def soak(seconds: float) -> dict[str, Any]:
     30 Hz: latency, overruns and the robot stand-in's own lateness."""
     run = _run_goal(free_port(), 500.0, "state", seconds, 1, 30.0)
     return {"name": "soak", **run}
-
-
-__all__ = ["Sphere", "goal_of", "input_load", "latency", "soak"]

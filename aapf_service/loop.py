@@ -39,6 +39,7 @@ from aapf_service.obstacles import ObstacleArrays
 from aapf_service.perception import ObstacleStore
 from aapf_service.planner import FieldEvaluation, FieldPlanner, Goal
 from aapf_service.protocol import (
+    CommandStop,
     GoalCancel,
     GoalRequest,
     JointCommand,
@@ -145,6 +146,9 @@ class PlannerLoop:
         """Positions commanded over the last ``RESYNC_WINDOW`` [rad] (a ring, filled up to
         ``_recent_count``)."""
         self._recent_count = 0
+        self._stop_origin: tuple[SmoothedState, float] | None = None
+        """This tick's verified stop, when the shield chose the command: its origin state and
+        how far into it the command lies [s] (else the stop starts at the command)."""
 
     # -- inputs -----------------------------------------------------------------------------------
     def on_joint_state(self, message: JointState, now: float) -> None:
@@ -298,6 +302,7 @@ class PlannerLoop:
         elapsed = (now - self._last_tick) / self.config.loop.period
         self._periods = round(min(max(elapsed, 1.0), MAX_PERIODS_PER_TICK))
         self._last_tick = now
+        self._stop_origin = None
         try:
             self.obstacles.expire(now)
             command_state, evaluation = self._decide(now)
@@ -424,6 +429,7 @@ class PlannerLoop:
         """One tick of a smooth stop whatever the state (shutting down); ``None`` if unseeded."""
         if not self.smoother.seeded:
             return None
+        self._stop_origin = None
         return self._command(self.smoother.stop(), now)
 
     # -- helpers ----------------------------------------------------------------------------------
@@ -433,6 +439,17 @@ class PlannerLoop:
         self._command_seq += 1
         self._recent_commands[self._recent_count % len(self._recent_commands)] = state.position
         self._recent_count += 1
+        origin, elapsed = self._stop_origin if self._stop_origin is not None else (state, 0.0)
+        limits = self.config.limits
+        stop = CommandStop(
+            position=tuple(float(v) for v in origin.position),
+            velocity=tuple(float(v) for v in origin.velocity),
+            acceleration=tuple(float(v) for v in origin.acceleration),
+            elapsed=elapsed,
+            max_velocity=limits.max_velocity,
+            max_acceleration=limits.max_acceleration,
+            max_jerk=limits.max_jerk,
+        )
         return JointCommand(
             stamp=now,
             seq=self._command_seq,
@@ -440,6 +457,7 @@ class PlannerLoop:
             position=tuple(float(v) for v in state.position),
             velocity=tuple(float(v) for v in state.velocity),
             acceleration=tuple(float(v) for v in state.acceleration),
+            stop=stop,
         )
 
     def _set_state(self, state: str, message: str) -> None:
@@ -474,6 +492,7 @@ class PlannerLoop:
         )
         if decision.intervened:
             self.smoother.set_state(decision.state)
+        self._stop_origin = (decision.stop_origin, decision.stop_elapsed)
         return decision.state
 
     def _hold(self) -> SmoothedState:

@@ -151,6 +151,8 @@ class JointCommand:
         position: Commanded joint positions [rad].
         velocity: Commanded joint velocities [rad/s].
         acceleration: Commanded joint accelerations [rad/s^2].
+        stop: How the robot side stops if no further command comes (``None``: from its
+            measured state, with its own limits).
     """
 
     stamp: float
@@ -159,6 +161,35 @@ class JointCommand:
     position: tuple[float, ...]
     velocity: tuple[float, ...]
     acceleration: tuple[float, ...]
+    stop: CommandStop | None = None
+
+
+@dataclass(frozen=True)
+class CommandStop:
+    """The stop that goes with a joint command: the planner checked it against every obstacle
+    and the arm itself before the command went out (``docs/safety.md``).
+
+    It is Ruckig's jerk-limited stop (velocity interface, target velocity and acceleration
+    zero, these limits) planned from the origin state; the command lies ``elapsed`` into it.
+    A robot side that gets no new command follows it on from the command's due time.
+
+    Attributes:
+        position: Origin joint positions [rad].
+        velocity: Origin joint velocities [rad/s].
+        acceleration: Origin joint accelerations [rad/s^2].
+        elapsed: Time from the origin to the command along the stop [s], >= 0.
+        max_velocity: The stop's velocity limits [rad/s], > 0.
+        max_acceleration: Its acceleration limits [rad/s^2], > 0.
+        max_jerk: Its jerk limits [rad/s^3], > 0.
+    """
+
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+    acceleration: tuple[float, ...]
+    elapsed: float
+    max_velocity: tuple[float, ...]
+    max_acceleration: tuple[float, ...]
+    max_jerk: tuple[float, ...]
 
 
 @dataclass(frozen=True)
@@ -326,16 +357,26 @@ def encode_joint_state(message: JointState) -> bytes:
 
 
 def encode_joint_command(message: JointCommand) -> bytes:
-    return _pack(
-        {
-            "stamp": message.stamp,
-            "seq": message.seq,
-            "state_seq": message.state_seq,
-            "position": list(message.position),
-            "velocity": list(message.velocity),
-            "acceleration": list(message.acceleration),
+    body: dict[str, Any] = {
+        "stamp": message.stamp,
+        "seq": message.seq,
+        "state_seq": message.state_seq,
+        "position": list(message.position),
+        "velocity": list(message.velocity),
+        "acceleration": list(message.acceleration),
+    }
+    stop = message.stop
+    if stop is not None:
+        body["stop"] = {
+            "position": list(stop.position),
+            "velocity": list(stop.velocity),
+            "acceleration": list(stop.acceleration),
+            "elapsed": stop.elapsed,
+            "max_velocity": list(stop.max_velocity),
+            "max_acceleration": list(stop.max_acceleration),
+            "max_jerk": list(stop.max_jerk),
         }
-    )
+    return _pack(body)
 
 
 def encode_obstacles(message: ObstacleSet) -> bytes:
@@ -437,9 +478,11 @@ def encode_map(body: Mapping[str, Any]) -> bytes:
 class _Reader:
     """Typed access to a decoded map, raising :class:`ProtocolError` naming the field."""
 
-    def __init__(self, topic: str, body: dict[str, Any]) -> None:
+    def __init__(self, topic: str, body: dict[str, Any], prefix: str = "") -> None:
         self.topic = topic
         self.body = body
+        self.prefix = prefix
+        """Put before every field name in errors (the map is nested in another)."""
 
     @classmethod
     def decode(cls, topic: str, payload: bytes) -> _Reader:
@@ -460,7 +503,7 @@ class _Reader:
         return cls(topic, body)
 
     def error(self, name: str, reason: str) -> ProtocolError:
-        return ProtocolError(self.topic, name, reason)
+        return ProtocolError(self.topic, self.prefix + name, reason)
 
     def has(self, name: str) -> bool:
         return name in self.body
@@ -546,6 +589,34 @@ def decode_joint_command(topic: str, payload: bytes) -> JointCommand:
         position=r.vector("position", n),
         velocity=r.vector("velocity", n),
         acceleration=r.vector("acceleration", n),
+        stop=_command_stop(r) if r.has("stop") else None,
+    )
+
+
+def _command_stop(r: _Reader) -> CommandStop:
+    body = r.body["stop"]
+    if not isinstance(body, dict):
+        raise r.error("stop", f"expected a map, got {type(body).__name__}")
+    sub = _Reader(r.topic, body, prefix="stop.")
+    n = len(JOINT_NAMES)
+    elapsed = sub.number("elapsed")
+    if elapsed < 0.0:
+        raise sub.error("elapsed", f"must be >= 0 s, got {elapsed}")
+
+    def limit(name: str) -> tuple[float, ...]:
+        values = sub.vector(name, n)
+        if min(values) <= 0.0:
+            raise sub.error(name, f"must all be > 0, got {values}")
+        return values
+
+    return CommandStop(
+        position=sub.vector("position", n),
+        velocity=sub.vector("velocity", n),
+        acceleration=sub.vector("acceleration", n),
+        elapsed=elapsed,
+        max_velocity=limit("max_velocity"),
+        max_acceleration=limit("max_acceleration"),
+        max_jerk=limit("max_jerk"),
     )
 
 

@@ -25,12 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from ruckig import Result, Ruckig, Trajectory
+from ruckig import Trajectory
 
 from aapf_service.clearance import ArmClearance, PairDistances
 from aapf_service.errors import PlannerError
 from aapf_service.obstacles import ObstacleArrays
-from aapf_service.smoothing import MotionLimits, SmoothedState, load_state, velocity_input
+from aapf_service.smoothing import MotionLimits, SmoothedState, StopPlanner, state_at
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -70,12 +70,17 @@ class ShieldDecision:
         intervened: The candidate was replaced by the verified stop.
         violation: How far the chosen stop goes below a safety distance [m] (0: none).
         checked_ticks: Stop ticks checked pair by pair (0: the excursion bound sufficed).
+        stop_origin: Where the stop that goes with ``state`` starts: ``state`` itself, or,
+            when the shield intervened, the state the verified stop was planned from.
+        stop_elapsed: How far into that stop ``state`` lies [s] (0 unless it intervened).
     """
 
     state: SmoothedState
     intervened: bool
     violation: float
     checked_ticks: int
+    stop_origin: SmoothedState
+    stop_elapsed: float = 0.0
 
 
 class StopShield:
@@ -85,10 +90,9 @@ class StopShield:
         self.clearance = clearance
         self.robot = clearance.robot
         self.period = period
-        self._ruckig = Ruckig(N_JOINTS)
-        self._input = velocity_input(limits)
-        self._input.target_velocity = [0.0] * N_JOINTS
+        self._stops = StopPlanner(limits)
         self._verified: Trajectory | None = None
+        self._verified_origin: SmoothedState | None = None
         self._verified_time = 0.0
         self.interventions = 0
         self._sampled: dict[tuple[int, float], FloatArray] = {}
@@ -100,16 +104,11 @@ class StopShield:
 
     def reset(self) -> None:
         """Forget the verified stop (the smoother was re-seeded from a measurement)."""
-        self._verified = None
+        self._verified, self._verified_origin = None, None
 
     def stop_trajectory(self, state: SmoothedState) -> Trajectory:
-        """The jerk-limited stop from ``state`` (Ruckig, velocity interface, target zero)."""
-        load_state(self._input, state)
-        trajectory = Trajectory(N_JOINTS)
-        result = self._ruckig.calculate(self._input, trajectory)
-        if result not in (Result.Working, Result.Finished):
-            raise PlannerError("stop trajectory", f"Ruckig could not plan a stop: {result}")
-        return trajectory
+        """The jerk-limited stop from ``state`` (:class:`StopPlanner`)."""
+        return self._stops.plan(state)
 
     def _sample(self, trajectory: Trajectory, start: float) -> FloatArray:
         """Positions of ``trajectory`` at ``start + k period`` until it ends, then its end
@@ -309,7 +308,7 @@ class StopShield:
         when a stop could move a sphere that far, the check takes ``everything()`` instead.
         """
         if not self.clearance.params.enabled:
-            return ShieldDecision(candidate, False, 0.0, 0)
+            return ShieldDecision(candidate, False, 0.0, 0, candidate)
         self._sampled.clear()
         candidate_stop = self.stop_trajectory(candidate)
         if math.isfinite(omitted_clearance):
@@ -333,9 +332,12 @@ class StopShield:
             candidate_stop, 0.0, obstacles, allowance, near_reference
         )
         if candidate_violation == 0.0:
-            self._verified, self._verified_time = candidate_stop, 0.0
-            return ShieldDecision(candidate, False, 0.0, ticks)
-        backup = self._verified if self._verified is not None else self.stop_trajectory(current)
+            self._verify(candidate_stop, candidate, 0.0)
+            return ShieldDecision(candidate, False, 0.0, ticks, candidate)
+        if self._verified is not None and self._verified_origin is not None:
+            backup, backup_origin = self._verified, self._verified_origin
+        else:
+            backup, backup_origin = self.stop_trajectory(current), current
         elapsed = periods * self.period
         backup_time = self._verified_time + elapsed if self._verified is not None else elapsed
         backup_time = min(backup_time, backup.duration)
@@ -344,12 +346,13 @@ class StopShield:
         )
         ticks += more
         if backup_violation <= candidate_violation:
-            position, velocity, acceleration = backup.at_time(backup_time)
-            state = SmoothedState(np.array(position), np.array(velocity), np.array(acceleration))
-            if backup_time >= backup.duration:
-                state = SmoothedState(np.array(position), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
-            self._verified, self._verified_time = backup, backup_time
+            state = state_at(backup, backup_time)
+            self._verify(backup, backup_origin, backup_time)
             self.interventions += 1
-            return ShieldDecision(state, True, backup_violation, ticks)
-        self._verified, self._verified_time = candidate_stop, 0.0
-        return ShieldDecision(candidate, False, candidate_violation, ticks)
+            return ShieldDecision(state, True, backup_violation, ticks, backup_origin, backup_time)
+        self._verify(candidate_stop, candidate, 0.0)
+        return ShieldDecision(candidate, False, candidate_violation, ticks, candidate)
+
+    def _verify(self, stop: Trajectory, origin: SmoothedState, time: float) -> None:
+        """``stop`` (planned from ``origin``), ``time`` [s] in, is the stop verified last."""
+        self._verified, self._verified_origin, self._verified_time = stop, origin, time

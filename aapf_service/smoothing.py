@@ -14,7 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    Trajectory,
+)
 
 from aapf_service import JOINT_NAMES
 from aapf_service.errors import ConfigError, PlannerError
@@ -80,6 +87,39 @@ def load_state(parameters: InputParameter, state: SmoothedState) -> None:
     parameters.current_position = [float(v) for v in state.position]
     parameters.current_velocity = [float(v) for v in state.velocity]
     parameters.current_acceleration = [float(v) for v in state.acceleration]
+
+
+class StopPlanner:
+    """The jerk-limited stop from a state: Ruckig's velocity interface, target velocity zero.
+
+    The planner's shield verifies this stop before a command goes out, and the robot side
+    follows the same one when commands stop coming (``JointCommand.stop``): both compute it
+    with this class from the same numbers, so the arm stops on the path that was checked.
+    """
+
+    def __init__(self, limits: MotionLimits) -> None:
+        self.limits = limits
+        self._ruckig = Ruckig(N_JOINTS)
+        self._input = velocity_input(limits)
+        self._input.target_velocity = [0.0] * N_JOINTS
+
+    def plan(self, state: SmoothedState) -> Trajectory:
+        """The stop from ``state``; ``trajectory.at_time(t)`` is the state ``t`` [s] in."""
+        load_state(self._input, state)
+        trajectory = Trajectory(N_JOINTS)
+        result = self._ruckig.calculate(self._input, trajectory)
+        if result not in (Result.Working, Result.Finished):
+            raise PlannerError("stop trajectory", f"Ruckig could not plan a stop: {result}")
+        return trajectory
+
+
+def state_at(trajectory: Trajectory, time: float) -> SmoothedState:
+    """The state of ``trajectory`` at ``time`` [s], at rest from its end on."""
+    if time >= trajectory.duration:
+        position = trajectory.at_time(trajectory.duration)[0]
+        return SmoothedState(np.array(position), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
+    position, velocity, acceleration = trajectory.at_time(max(time, 0.0))
+    return SmoothedState(np.array(position), np.array(velocity), np.array(acceleration))
 
 
 class MotionSmoother:

@@ -1,10 +1,14 @@
 """The robot side of the wire contract, shared by the simulated and the real robot.
 
 At the robot rate the node publishes ``{ns}/joint_states``, takes the newest
-``{ns}/joint_command`` (a ``RingChannel(1)``: only the latest matters), and applies it if it is
-fresh. A command older than ``command_timeout`` (from its arrival) is not applied: the node
-brings the arm to a smooth stop on its own, jerk-limited from the last commanded state, and
-holds. It declares ``{ns}/alive/robot``.
+``{ns}/joint_command`` (a ``RingChannel(1)``: only the latest matters), and applies it when it
+is due. When the next command is late, the arm follows the stop that came with the last one
+(``JointCommand.stop``: the stop the planner verified against every obstacle and the arm
+itself) from that command's due time on, so a planner that pauses or dies leaves the arm on a
+checked path; a command that comes again takes over. Without such a stop, or when the arm is
+not where the stop says (it did not track), the node stops the arm from its measured state
+with its own limits once no command came for ``command_timeout``. Then it holds. It declares
+``{ns}/alive/robot``.
 """
 
 from __future__ import annotations
@@ -17,10 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
+from ruckig import Trajectory
 
 from aapf_service.errors import ConfigError
 from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
+    CommandStop,
     JointState,
     Keys,
     ProtocolError,
@@ -28,7 +34,13 @@ from aapf_service.protocol import (
     encode_joint_state,
 )
 from aapf_service.rate import Rate
-from aapf_service.smoothing import MotionLimits, MotionSmoother
+from aapf_service.smoothing import (
+    MotionLimits,
+    MotionSmoother,
+    SmoothedState,
+    StopPlanner,
+    state_at,
+)
 from robot_bridge.backend import RobotBackend
 
 log = logging.getLogger("robot_bridge")
@@ -46,7 +58,9 @@ class NodeParams:
             its stamp (on the planner's clock, mapped to the robot's by the smallest arrival
             delay seen), so that jitter in their arrival does not jerk the arm.
         command_timeout: A command older than this (since it arrived) is not applied [s].
-        stop_limits: Limits of the node's own smooth stop.
+        stop_limits: Limits of the node's own smooth stop (from the measured state).
+        stop_tracking_tolerance: The command's stop is followed while the measured positions
+            stay this close to it [rad]; further, the node stops from the measured state.
         max_catch_up: A simulator that fell behind wall-clock time (its process was paused)
             steps up to this much robot time in one cycle [s]: a real arm keeps moving while
             our process pauses, so dropping that time would leave the simulated arm behind its
@@ -57,6 +71,7 @@ class NodeParams:
     command_period: float = 0.008
     command_timeout: float = 0.1
     stop_limits: MotionLimits = field(default_factory=MotionLimits)
+    stop_tracking_tolerance: float = 0.05
     max_catch_up: float = 0.25
 
     def __post_init__(self) -> None:
@@ -66,8 +81,34 @@ class NodeParams:
             raise ConfigError("robot.command_period", self.command_period, "a period in (0, 1] s")
         if not (math.isfinite(self.command_timeout) and self.command_timeout > 0.0):
             raise ConfigError("robot.command_timeout", self.command_timeout, "> 0 s")
+        if not (math.isfinite(self.stop_tracking_tolerance) and self.stop_tracking_tolerance > 0.0):
+            raise ConfigError(
+                "robot.stop_tracking_tolerance", self.stop_tracking_tolerance, "> 0 rad"
+            )
         if not (math.isfinite(self.max_catch_up) and self.max_catch_up > 0.0):
             raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
+
+
+class _CommandStop:
+    """The stop that came with the last command, planned when first needed."""
+
+    def __init__(self, stop: CommandStop) -> None:
+        self.spec = stop
+        self._trajectory: Trajectory | None = None
+
+    def at(self, time_after_command: float) -> SmoothedState:
+        """The stop's state ``time_after_command`` [s] after the command's own state."""
+        if self._trajectory is None:
+            spec = self.spec
+            planner = StopPlanner(
+                MotionLimits(spec.max_velocity, spec.max_acceleration, spec.max_jerk)
+            )
+            self._trajectory = planner.plan(
+                SmoothedState(
+                    np.array(spec.position), np.array(spec.velocity), np.array(spec.acceleration)
+                )
+            )
+        return state_at(self._trajectory, self.spec.elapsed + time_after_command)
 
 
 class RobotNode:
@@ -94,8 +135,13 @@ class RobotNode:
         self._token = session.liveliness().declare_token(keys.alive_robot)
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
-        self._stopping = False
+        """Arrival time [s], position [rad] and velocity [rad/s] of the newest command."""
+        self._command_stop: _CommandStop | None = None
+        self.mode = "waiting"
+        """``waiting`` (no command yet), ``following`` (commands), ``command_stop`` (the last
+        command's stop), ``own_stop`` (stopping from the measured state)."""
         self._new_command = False
+        self._told_stale = False
         self._offset: float | None = None
         self._due = 0.0
         self.rejected = 0
@@ -115,6 +161,7 @@ class RobotNode:
             log.warning("rejected: %s", error)
             return
         self._last_command = (now, np.array(command.position), np.array(command.velocity))
+        self._command_stop = _CommandStop(command.stop) if command.stop is not None else None
         self._new_command = True
         # A command is due one period after the planner's tick that made it (its stamp, on the
         # planner's clock). The offset between the clocks is the smallest arrival delay seen,
@@ -127,6 +174,27 @@ class RobotNode:
             self._offset = min(self._offset + OFFSET_CREEP * period, delay)
         self._due = command.stamp + self._offset + period
 
+    def _follow_command_stop(self, now: float, position: np.ndarray) -> bool:
+        """Between commands, past the last one's due time: command its stop one period on.
+        ``False`` if there is none or the arm is not on it."""
+        stop = self._command_stop
+        if stop is None:
+            return False
+        period = 1.0 / self.params.rate
+        expected = stop.at(max(now - self._due, 0.0)).position
+        off = float(np.max(np.abs(expected - position)))
+        if off > self.params.stop_tracking_tolerance:
+            log.warning(
+                "arm %.3f rad off the command's stop (tolerance %.3f): stopping from measured",
+                off,
+                self.params.stop_tracking_tolerance,
+            )
+            return False
+        target = stop.at(now + period - self._due)
+        self.backend.command(target.position, target.velocity, period)
+        self.mode = "command_stop"
+        return True
+
     def cycle(self) -> None:
         """One control cycle: publish the state, apply or stop, let one period pass."""
         now = self._clock()
@@ -136,31 +204,43 @@ class RobotNode:
             encode_joint_state(JointState(now, self.seq, tuple(position), tuple(velocity)))
         )
         self._take_command(now)
+        period = 1.0 / self.params.rate
         fresh = (
             self._last_command is not None
             and now - self._last_command[0] <= self.params.command_timeout
         )
-        if fresh:
+        if self._new_command:
             assert self._last_command is not None
-            if self._new_command or self._stopping:
-                # Each command once: between commands the backend follows the last one on.
-                _, target, target_velocity = self._last_command
-                self.backend.command(target, target_velocity, self._due - now)
-            self._stopping = False
+            if self._told_stale:
+                log.info("fresh joint commands: following them again")
+            self._told_stale = False
+            _, target, target_velocity = self._last_command
+            self.backend.command(target, target_velocity, self._due - now)
+            self.mode = "following"
+        elif self.mode == "following" and now + period <= self._due:
+            pass  # the backend is still on its way to the last command
+        elif self.mode in ("following", "command_stop") and self._follow_command_stop(
+            now, position
+        ):
+            if not fresh and not self._told_stale:
+                self._told_stale = True
+                log.warning("no fresh joint command: following the planner's stop to rest")
+        elif self.mode == "following" and fresh and self._command_stop is None:
+            pass  # no stop came with the commands: follow the last one on until the timeout
         else:
-            if not self._stopping:
+            if self.mode != "own_stop":
                 # Stop from where the arm is and how it moves now: no jump back to the last
                 # command, which it has followed on since.
                 self._stopper.reset(position, velocity)
-                self._stopping = True
-                if self._last_command is not None:
+                if self.mode != "waiting":
+                    self._told_stale = True
                     log.warning("no fresh joint command: stopping smoothly and holding")
+                self.mode = "own_stop"
             state = self._stopper.stop()
-            self.backend.command(state.position, state.velocity, 1.0 / self.params.rate)
+            self.backend.command(state.position, state.velocity, period)
         # Robot time keeps up with wall-clock time: after a late cycle a simulator steps the
         # time that really passed (bounded), so the commands, which come in real time, are
         # not followed by an arm running slow motion.
-        period = 1.0 / self.params.rate
         if self._start is None:
             self._start = now
         behind = (now - self._start + period) - self._robot_time

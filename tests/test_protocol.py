@@ -9,6 +9,7 @@ import pytest
 
 from aapf_service.protocol import (
     MAX_PAYLOAD_BYTES,
+    CommandStop,
     GoalCancel,
     GoalRequest,
     JointCommand,
@@ -66,6 +67,11 @@ def test_round_trips():
     assert decode_joint_state("t", encode_joint_state(STATE)) == STATE
     command = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6)
     assert decode_joint_command("t", encode_joint_command(command)) == command
+    stop = CommandStop(
+        (0.4,) * 6, (0.5,) * 6, (0.6,) * 6, 0.024, (1.0,) * 6, (2.0,) * 6, (15.0,) * 6
+    )
+    with_stop = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6, stop)
+    assert decode_joint_command("t", encode_joint_command(with_stop)) == with_stop
     obstacles = ObstacleSet(
         3.0,
         0.5,
@@ -134,6 +140,41 @@ def test_malformed_joint_states_are_rejected(payload, field):
         decode_joint_state("ur5/joint_states", payload)
     assert error.value.field == field
     assert error.value.topic == "ur5/joint_states"
+
+
+def command_body(**stop_changes) -> dict:
+    stop = {
+        "position": [0.0] * 6,
+        "velocity": [0.0] * 6,
+        "acceleration": [0.0] * 6,
+        "elapsed": 0.0,
+        "max_velocity": [1.0] * 6,
+        "max_acceleration": [2.0] * 6,
+        "max_jerk": [15.0] * 6,
+    }
+    stop.update(stop_changes)
+    body = {"v": 1, "stamp": 1.0, "seq": 3, "state_seq": 2, "stop": stop}
+    body.update({name: [0.0] * 6 for name in ("position", "velocity", "acceleration")})
+    return body
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({**command_body(), "stop": [1, 2]}, "stop"),
+        (command_body(elapsed=-0.1), "stop.elapsed"),
+        (command_body(elapsed=math.inf), "stop.elapsed"),
+        (command_body(position=[0.0] * 5), "stop.position"),
+        (command_body(velocity=[math.nan] * 6), "stop.velocity"),
+        (command_body(max_jerk=[15.0] * 5 + [0.0]), "stop.max_jerk"),
+        (command_body(max_velocity=[-1.0] * 6), "stop.max_velocity"),
+        ({**command_body(), "stop": {"elapsed": 0.0}}, "stop.position"),
+    ],
+)
+def test_malformed_command_stops_are_rejected(body, field):
+    with pytest.raises(ProtocolError) as error:
+        decode_joint_command("ur5/joint_command", pack(body))
+    assert error.value.field == field
 
 
 def test_oversized_payload_is_rejected_before_decoding():

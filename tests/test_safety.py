@@ -19,6 +19,7 @@ from aapf_service.errors import PlannerError
 from aapf_service.loop import PlannerLoop
 from aapf_service.planner import FieldParams
 from aapf_service.protocol import GoalRequest, ObstacleSet, Sphere
+from aapf_service.smoothing import SmoothedState, StopPlanner, state_at
 
 TOOL_DOWN = (np.pi, 0.0, 0.0)
 
@@ -84,6 +85,38 @@ def test_no_commanded_position_comes_closer_than_the_safety_distance_whatever_th
     assert worst_self >= p.self_safety_distance - 1e-5
     bound = [o.clearance.binding for _, o in bench.outputs if o.clearance is not None]
     assert max(bound) > 0, "no damper ever bound: the scene never tested the layer"
+    assert_stops_keep_the_clearance(bench)
+
+
+def assert_stops_keep_the_clearance(bench: Bench) -> None:
+    """Every command carries its stop (the robot side's, should nothing follow): the stop
+    passes through the command, and along it every clearance holds, on the shield's ticks."""
+    loop = bench.loop
+    arm, robot, p = loop.clearance.pairs, loop.robot, loop.config.clearance
+    planner = StopPlanner(loop.config.limits)
+    obstacles = loop.obstacles.arrays
+    intervened = 0
+    sent = [o.command for _, o in bench.outputs if o.command is not None]
+    for k, command in enumerate(sent):
+        stop = command.stop
+        assert stop is not None
+        origin = SmoothedState(
+            np.array(stop.position), np.array(stop.velocity), np.array(stop.acceleration)
+        )
+        trajectory = planner.plan(origin)
+        at = state_at(trajectory, stop.elapsed)
+        assert np.allclose(at.position, command.position, atol=1e-9)
+        assert np.allclose(at.velocity, command.velocity, atol=1e-9)
+        intervened += stop.elapsed > 0.0
+        if k % 10 and stop.elapsed == 0.0:
+            continue  # a sample of the stops (all of those after an intervention)
+        times = np.arange(stop.elapsed, trajectory.duration + 0.008, 0.008)
+        for t in times:
+            q = state_at(trajectory, float(t)).position
+            measured = arm.measure(robot.configuration(q, jacobians=False), obstacles)
+            assert measured.min_obstacle >= p.safety_distance - 1e-5
+            assert measured.min_self >= p.self_safety_distance - 1e-5
+    assert intervened > 0, "the shield never intervened: the stops' origins went untested"
 
 
 def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):

@@ -10,10 +10,22 @@ import pytest
 import zenoh
 from support import endpoint, free_port
 
-from aapf_service.protocol import JointCommand, Keys, decode_joint_state, encode_joint_command
+from aapf_service.protocol import (
+    CommandStop,
+    JointCommand,
+    Keys,
+    decode_joint_state,
+    encode_joint_command,
+)
 from aapf_service.scene import Body, load_scene
 from aapf_service.session import ZenohOptions
-from aapf_service.smoothing import MotionLimits, MotionSmoother
+from aapf_service.smoothing import (
+    MotionLimits,
+    MotionSmoother,
+    SmoothedState,
+    StopPlanner,
+    state_at,
+)
 from robot_bridge.node import NodeParams, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
 
@@ -180,3 +192,117 @@ def test_jitter_in_command_arrival_does_not_jerk_the_arm(sim, rng):
         assert 0.85 < peak <= 1.03 * 0.9, peak
     finally:
         session.close()
+
+
+def command_with_stop(
+    stamp: float, seq: int, state: SmoothedState, origin: SmoothedState, elapsed: float
+) -> JointCommand:
+    limits = MotionLimits()
+    return JointCommand(
+        stamp,
+        seq,
+        -1,
+        tuple(state.position),
+        tuple(state.velocity),
+        tuple(state.acceleration),
+        CommandStop(
+            tuple(origin.position),
+            tuple(origin.velocity),
+            tuple(origin.acceleration),
+            elapsed,
+            limits.max_velocity,
+            limits.max_acceleration,
+            limits.max_jerk,
+        ),
+    )
+
+
+def drive_then_go_silent(sim, ns: str, last: int, make) -> tuple[list[np.ndarray], RobotNode]:
+    """Send ``make(seq, smoother_state, clock)`` commands for ``last`` cycles while the elbow
+    speeds up, then nothing; the arm's positions on every cycle after the last command."""
+    keys = Keys(ns)
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        commands = session.declare_publisher(keys.joint_command)
+        node, clock = node_on_robot_time(sim, session, keys)
+        smoother = MotionSmoother(MotionLimits(), 0.008, -np.full(6, 6.0), np.full(6, 6.0))
+        smoother.reset(START)
+        for seq in range(last):
+            state = smoother.track(np.array([0.0, 0.0, 0.8, 0.0, 0.0, 0.0]))
+            commands.put(encode_joint_command(make(seq, state, clock[0])))
+            time.sleep(0.002)
+            node.cycle()
+            clock[0] += 0.008
+        after = []
+        for _ in range(150):
+            node.cycle()
+            clock[0] += 0.008
+            after.append(sim.read()[0])
+        return after, node
+    finally:
+        session.close()
+
+
+def test_without_commands_the_node_follows_the_stop_that_came_with_the_last_one(sim):
+    """The planner verified the stop from its last command: a robot side that hears nothing
+    more brings the arm to rest along that stop (not from wherever it drifted by the time a
+    timeout fires; that old behaviour ended 0.077 rad off this stop)."""
+    sent: list[SmoothedState] = []
+
+    def make(seq: int, state: SmoothedState, stamp: float) -> JointCommand:
+        sent.append(state)
+        return command_with_stop(stamp, seq, state, state, 0.0)
+
+    after, node = drive_then_go_silent(sim, "stop_follow", 100, make)
+    assert node.mode == "command_stop"
+    stop = StopPlanner(MotionLimits()).plan(sent[-1])
+    # The last command is due one period after it was sent, i.e. at the first silent cycle;
+    # the arm at cycle k is where the stop is k periods later (up to the sim's tracking).
+    expected = np.array([state_at(stop, 0.008 * k).position for k in range(1, 151)])
+    deviation = np.max(np.abs(np.array(after) - expected), axis=1)
+    assert np.max(deviation) < 5e-3, np.max(deviation)
+    # The stop is a real one: from 0.8 rad/s the elbow travels some 0.2 rad before it rests.
+    assert expected[-1][2] - sent[-1].position[2] > 0.15
+    assert np.max(np.abs(after[-1] - after[-20])) < 1e-3  # at rest, holding
+
+
+def test_the_stop_of_an_intervened_command_starts_at_its_origin(sim):
+    """A command the shield replaced by a state ``elapsed`` into an earlier verified stop
+    carries that stop's origin: the node goes on along the same stop."""
+    origins: list[tuple[SmoothedState, float]] = []
+    planner = StopPlanner(MotionLimits())
+
+    def make(seq: int, state: SmoothedState, stamp: float) -> JointCommand:
+        if seq < 80:
+            origins.append((state, 0.0))
+            return command_with_stop(stamp, seq, state, state, 0.0)
+        origin = origins[79][0]  # from seq 80 on, the commands are the stop from seq 79's state
+        elapsed = 0.008 * (seq - 79)
+        on_stop = state_at(planner.plan(origin), elapsed)
+        origins.append((origin, elapsed))
+        return command_with_stop(stamp, seq, on_stop, origin, elapsed)
+
+    after, node = drive_then_go_silent(sim, "stop_origin", 90, make)
+    assert node.mode == "command_stop"
+    stop = planner.plan(origins[79][0])
+    expected = np.array([state_at(stop, 0.008 * (10 + k)).position for k in range(1, 151)])
+    assert np.max(np.abs(np.array(after) - expected)) < 5e-3
+
+
+def test_an_arm_off_the_commands_stop_is_stopped_from_where_it_is(sim):
+    """A stop that does not start where the arm is (the arm did not track, or the message is
+    inconsistent) is not followed: the node stops from the measured state, without a jump."""
+
+    def make(seq: int, state: SmoothedState, stamp: float) -> JointCommand:
+        elsewhere = SmoothedState(
+            state.position + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0]),
+            state.velocity,
+            state.acceleration,
+        )
+        return command_with_stop(stamp, seq, state, elsewhere, 0.0)
+
+    after, node = drive_then_go_silent(sim, "stop_off", 100, make)
+    assert node.mode == "own_stop"
+    steps = np.max(np.abs(np.diff(np.array(after), axis=0)), axis=1)
+    assert np.max(steps) < 0.008 * 1.05  # never faster than the commanded speed: no jump
+    assert abs(after[-1][1] - START[1]) < 1e-2  # the shoulder stayed where it was

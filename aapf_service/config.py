@@ -21,6 +21,7 @@ from typing import Any, Literal
 from aapf_service.clearance import ClearanceParams
 from aapf_service.culling import CullParams
 from aapf_service.errors import ConfigError
+from aapf_service.escape import EscapeParams
 from aapf_service.kinematics import ModelParams
 from aapf_service.planner import PROJECT_METHOD, FieldParams, MethodParams, StepParams
 from aapf_service.session import ZenohOptions
@@ -116,6 +117,7 @@ class ServiceConfig:
     step: StepParams = field(default_factory=StepParams)
     clearance: ClearanceParams = field(default_factory=ClearanceParams)
     culling: CullParams = field(default_factory=CullParams)
+    escape: EscapeParams = field(default_factory=EscapeParams)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:

@@ -1,8 +1,11 @@
 """The planner loop's logic, one tick at a time, with no network (the service wires Zenoh to it).
 
-Each tick reads the latest inputs, decides the state, runs the fields on the last commanded
-state (``loop.plan_from``), passes their joint velocity through the clearance layer, turns it
-into a smooth command with Ruckig and lets the shield check it (``docs/safety.md``). States:
+One way: ``tick(inputs, now) -> output``. The inputs are what arrived since the last tick,
+already decoded (:class:`TickInputs`); the tick applies them, decides the state, runs the
+fields on the last commanded state (``loop.plan_from``), passes their joint velocity through
+the clearance layer, turns it into a smooth command with Ruckig and lets the shield check it
+(``docs/safety.md``); the output carries the command, with the stop that goes with it, and a
+status snapshot (:class:`TickOutput`). States (:class:`~aapf_service.protocol.PlannerState`):
 
 - ``waiting_for_robot``: no joint state yet; nothing is commanded.
 - ``idle``: no goal; the arm holds (a smooth stop first if it was moving).
@@ -25,6 +28,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -32,7 +36,9 @@ import numpy.typing as npt
 from aapf_service.clearance import ClearanceLayer, ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
+from aapf_service.escape import Escape
 from aapf_service.goals import AcceptedGoal, GoalValidator
+from aapf_service.inbox import DecodedSet
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.obstacles import ObstacleArrays
@@ -45,6 +51,7 @@ from aapf_service.protocol import (
     JointCommand,
     JointState,
     ObstacleSet,
+    PlannerState,
 )
 from aapf_service.shield import StopShield
 from aapf_service.smoothing import MotionSmoother, SmoothedState
@@ -70,24 +77,88 @@ def _join(note: str, more: str) -> str:
 
 
 @dataclass(frozen=True, eq=False)
+class TickInputs:
+    """What arrived since the previous tick, decoded (the service decodes; the tick decides).
+
+    Attributes:
+        joint_state: The newest joint state, if a new one arrived.
+        obstacles: The newest set of each source that sent one, packed.
+        goals: Goals and cancels, in arrival order (each one counts).
+        rejections: Messages that failed to decode, with why.
+    """
+
+    joint_state: JointState | None = None
+    obstacles: tuple[DecodedSet, ...] = ()
+    goals: tuple[GoalRequest | GoalCancel, ...] = ()
+    rejections: tuple[AapfError, ...] = ()
+
+
+NO_INPUTS: Final = TickInputs()
+"""A tick with nothing new."""
+
+
+@dataclass(frozen=True, eq=False)
+class StatusSnapshot:
+    """The planner as the status topic reports it, after a tick.
+
+    Attributes:
+        state: See the module's documentation.
+        message: Why the state is what it is, when it is not plainly fine (or the last
+            rejection, for a while).
+        goal_id: The active goal, else the last one (``""``: none yet).
+        evaluation: The fields at the last evaluation of the active goal (``None``: no goal).
+        clearance: What the clearance layer did this tick, when it ran.
+        rejected: Malformed or refused messages since the start.
+        last_rejection: Why the last one was refused.
+        shield_interventions: Commands the shield replaced since the start.
+        obstacle_sources: The perception sources with a live set.
+        obstacles: Spheres in those sets.
+        near_obstacles: Of those, the ones near the arm this tick (culling).
+        escape: ``""``, or where the goal's escape from a local minimum stands
+            (``"retrace"``, ``"reapproach"``; ``aapf_service.escape``).
+    """
+
+    state: PlannerState
+    message: str
+    goal_id: str
+    evaluation: FieldEvaluation | None
+    clearance: ClearanceResult | None
+    rejected: int
+    last_rejection: str
+    shield_interventions: int
+    obstacle_sources: tuple[str, ...]
+    obstacles: int
+    near_obstacles: int
+    escape: str = ""
+
+
+@dataclass(frozen=True, eq=False)
 class TickOutput:
     """What one tick produced.
 
     Attributes:
         command: The joint command to publish, or ``None`` (no robot state yet).
-        state: The planner state (see the module's documentation).
         state_changed: The state differs from the previous tick's.
-        message: Why the state is what it is, when it is not plainly fine.
-        evaluation: The fields at the planning state, when they were evaluated.
-        clearance: What the clearance layer did, when it ran.
+        status: The status after the tick.
+        evaluation: The fields at the planning state, when this tick evaluated them.
     """
 
     command: JointCommand | None
-    state: str
     state_changed: bool
-    message: str
+    status: StatusSnapshot
     evaluation: FieldEvaluation | None
-    clearance: ClearanceResult | None = None
+
+    @property
+    def state(self) -> PlannerState:
+        return self.status.state
+
+    @property
+    def message(self) -> str:
+        return self.status.message
+
+    @property
+    def clearance(self) -> ClearanceResult | None:
+        return self.status.clearance
 
 
 class PlannerLoop:
@@ -116,7 +187,7 @@ class PlannerLoop:
             loop.orientation_tolerance,
             loop.goal_reach_margin,
         )
-        self.state = "waiting_for_robot"
+        self.state: PlannerState = PlannerState.WAITING_FOR_ROBOT
         self.message = "no joint state received yet"
         self.goal: AcceptedGoal | None = None
         self.last_goal_id = ""
@@ -146,6 +217,8 @@ class PlannerLoop:
         """Positions commanded over the last ``RESYNC_WINDOW`` [rad] (a ring, filled up to
         ``_recent_count``)."""
         self._recent_count = 0
+        self._escape = Escape(config.escape)
+        """This goal's escape from a local minimum (it records the first approach's path)."""
         self._stop_origin: tuple[SmoothedState, float] | None = None
         """This tick's verified stop, when the shield chose the command: its origin state and
         how far into it the command lies [s] (else the stop starts at the command)."""
@@ -185,8 +258,14 @@ class PlannerLoop:
                 return
             log.info("goal %s cancelled", message.id)
             self._drop_goal()
-            without_robot = self.state in ("waiting_for_robot", "halted", "fault")
-            self._set_state(self.state if without_robot else "idle", f"goal {message.id} cancelled")
+            without_robot = self.state in (
+                PlannerState.WAITING_FOR_ROBOT,
+                PlannerState.HALTED,
+                PlannerState.FAULT,
+            )
+            self._set_state(
+                self.state if without_robot else PlannerState.IDLE, f"goal {message.id} cancelled"
+            )
             return
         try:
             accepted = self.validator.accept(message)
@@ -207,9 +286,16 @@ class PlannerLoop:
         self.planner.set_goal(accepted.goal)
         self._planner_obstacles_version = -1
         self._progress.clear()
+        self._escape.reset()
         note = f": {accepted.note}" if accepted.note else ""
-        if self.state in ("idle", "converged", "stalled", "fault", "moving"):
-            self._set_state("moving", f"goal {accepted.id} accepted{note}")
+        if self.state in (
+            PlannerState.IDLE,
+            PlannerState.CONVERGED,
+            PlannerState.STALLED,
+            PlannerState.FAULT,
+            PlannerState.MOVING,
+        ):
+            self._set_state(PlannerState.MOVING, f"goal {accepted.id} accepted{note}")
 
     def reject(self, error: AapfError, now: float) -> None:
         """Count and report a malformed or refused message; nothing else changes."""
@@ -294,9 +380,9 @@ class PlannerLoop:
         )
 
     # -- the tick ---------------------------------------------------------------------------------
-    def tick(self, now: float) -> TickOutput:
-        """One planner tick at ``now`` [s, loop clock]. Never raises: an exception inside is a
-        ``fault`` with its reason and a smooth stop."""
+    def tick(self, inputs: TickInputs, now: float) -> TickOutput:
+        """One planner tick at ``now`` [s, loop clock]: take ``inputs``, decide, command.
+        Never raises: an exception inside is a ``fault`` with its reason and a smooth stop."""
         previous = self.state
         self.last_clearance = None
         elapsed = (now - self._last_tick) / self.config.loop.period
@@ -304,26 +390,54 @@ class PlannerLoop:
         self._last_tick = now
         self._stop_origin = None
         try:
+            self._take(inputs, now)
             self.obstacles.expire(now)
             command_state, evaluation = self._decide(now)
         except Exception as error:  # any failure of a tick must stop the arm, not the process
             command_state, evaluation = self._fail(error), None
         command = self._command(command_state, now)
+        if command is not None and self.goal is not None:
+            self._escape.record(np.array(command.position))
+        self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
+        return TickOutput(command, self.state != previous, self.snapshot(now), evaluation)
+
+    def _take(self, inputs: TickInputs, now: float) -> None:
+        for error in inputs.rejections:
+            self.reject(error, now)
+        if inputs.joint_state is not None:
+            self.on_joint_state(inputs.joint_state, now)
+        for entry in inputs.obstacles:
+            self.on_packed_obstacles(entry.source, entry.arrays, entry.ttl, entry.received)
+        for goal in inputs.goals:
+            self.on_goal(goal, now)
+
+    def snapshot(self, now: float) -> StatusSnapshot:
+        """The status as it stands at ``now``."""
         message = self.message
         if not message and now - self.last_rejection_time < REJECTION_DISPLAY_TIME:
             message = f"rejected: {self.last_rejection}"
-        self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
-        return TickOutput(
-            command, self.state, self.state != previous, message, evaluation, self.last_clearance
+        return StatusSnapshot(
+            state=self.state,
+            message=message,
+            goal_id=self.goal.id if self.goal is not None else self.last_goal_id,
+            evaluation=self.last_evaluation if self.goal is not None else None,
+            clearance=self.last_clearance,
+            rejected=self.rejected,
+            last_rejection=self.last_rejection,
+            shield_interventions=self.shield.interventions,
+            obstacle_sources=tuple(self.obstacles.sources),
+            obstacles=self.obstacles.count(),
+            near_obstacles=len(self.near_obstacles),
+            escape=self._escape.phase,
         )
 
     def _fail(self, error: Exception) -> SmoothedState | None:
         """A tick failed: say why once, drop the goal, stop smoothly from the last command."""
         reason = f"internal error in a tick: {type(error).__name__}: {error}"
-        if self.state != "fault" or self.message != reason:
+        if self.state != PlannerState.FAULT or self.message != reason:
             log.exception("tick failed; stopping")
         self._drop_goal()
-        self._set_state("fault", f"{reason}: stopping; send a new goal")
+        self._set_state(PlannerState.FAULT, f"{reason}: stopping; send a new goal")
         # This stop does not go through the shield: its verified stop no longer continues
         # from the commanded state, so a later backup must start from the state itself.
         self.shield.reset()
@@ -346,32 +460,37 @@ class PlannerLoop:
         if age > loop.state_timeout:
             self._reseed = True
         if age > loop.fault_timeout:
-            if self.state != "fault":
+            if self.state != PlannerState.FAULT:
                 self._drop_goal()
                 self._set_state(
-                    "fault", f"no joint state for {age:.2f} s: goal dropped, send a new goal"
+                    PlannerState.FAULT,
+                    f"no joint state for {age:.2f} s: goal dropped, send a new goal",
                 )
             return self._stop(), None
         if age > loop.state_timeout:
-            if self.state != "fault":
-                self._set_state("halted", f"no joint state for {age:.3f} s: stopping")
+            if self.state != PlannerState.FAULT:
+                self._set_state(PlannerState.HALTED, f"no joint state for {age:.3f} s: stopping")
             return self._stop(), None
         missing = self.obstacles.missing_required()
         if missing:
-            self._set_state("halted", f"required perception source stale: {', '.join(missing)}")
+            self._set_state(
+                PlannerState.HALTED, f"required perception source stale: {', '.join(missing)}"
+            )
             return self._stop(), None
 
         measured = np.array(self.joint_state.position)
         self._resync(measured, np.array(self.joint_state.velocity))
         self._select_obstacles()
-        if self.state in ("waiting_for_robot", "halted"):
-            self._set_state("moving" if self.goal else "idle", "")
-        if self.state == "fault" and self.goal is None:
+        if self.state in (PlannerState.WAITING_FOR_ROBOT, PlannerState.HALTED):
+            self._set_state(PlannerState.MOVING if self.goal else PlannerState.IDLE, "")
+        if self.state == PlannerState.FAULT and self.goal is None:
             self.message = "robot is back after a fault: send a new goal"
             return self._stop(), None
         if self.goal is None or self.planner is None:
-            if self.state != "idle":
-                self._set_state("idle", self.message if self.state == "idle" else "")
+            if self.state != PlannerState.IDLE:
+                self._set_state(
+                    PlannerState.IDLE, self.message if self.state == PlannerState.IDLE else ""
+                )
             return self._hold(), None
 
         planner = self.planner
@@ -383,16 +502,21 @@ class PlannerLoop:
             self._refresh_goal_configuration(now)
             goal = self.goal.goal
             problem = self._goal_pose_problem(goal)
-            if problem and self.state != "stalled":
+            if problem and self.state != PlannerState.STALLED:
                 self._stalled_obstacles_version = self.obstacles.version
-                self._set_state("stalled", f"goal pose in collision with the obstacles: {problem}")
+                self._set_state(
+                    PlannerState.STALLED, f"goal pose in collision with the obstacles: {problem}"
+                )
         planning = self.smoother.state().position if loop.plan_from == "command" else measured
         step = planner.step(planning)
         evaluation = step.evaluation
-        result = self.clearance.filter(step.config, step.velocity, self.near_obstacles)
+        velocity = step.velocity
+        if self._escape.following:
+            velocity = self._escape_velocity(step.config, now)
+        result = self.clearance.filter(step.config, velocity, self.near_obstacles)
         self.last_clearance = result
         clear = self.clearance.pairs.clear(result.clearance)
-        if self.state == "converged":
+        if self.state == PlannerState.CONVERGED:
             drifted = (
                 not clear
                 or evaluation.position_error > 2 * goal.position_tolerance
@@ -406,24 +530,93 @@ class PlannerLoop:
                 # its bottom instead of freezing on the edge of the tolerance.
                 return self._track(result.velocity, result), evaluation
             reason = "closer than the safety distance" if not clear else "left the goal's tolerance"
-            self._set_state("moving", f"{reason}: moving back")
+            self._set_state(PlannerState.MOVING, f"{reason}: moving back")
             self._progress.clear()
         elif step.converged and clear:
-            self._set_state("converged", "")
+            self._set_state(PlannerState.CONVERGED, "")
             return self._track(result.velocity, result), evaluation
-        if self.state == "stalled":
+        if self.state == PlannerState.STALLED:
             if self.obstacles.version == self._stalled_obstacles_version:
                 return self._stop(), evaluation
-            self._set_state("moving", "obstacles changed: retrying")
+            self._set_state(PlannerState.MOVING, "obstacles changed: retrying")
             self._progress.clear()
         self._motion_ticks += 1
-        if self._is_stalled(self._motion_ticks * loop.period, evaluation):
+        if not self._escape.following and self._is_stalled(
+            self._motion_ticks * loop.period, evaluation
+        ):
+            reason = self._stall_reason(evaluation, step.config)
+            if self._start_escape(reason, step.config.q):
+                return self._stop(), evaluation
+            if self._escape.phase:
+                reason = f"{reason} (after an escape from a local minimum, {self._escape.note})"
             self._stalled_obstacles_version = self.obstacles.version
-            self._set_state("stalled", self._stall_reason(evaluation, step.config))
+            self._set_state(PlannerState.STALLED, reason)
             return self._stop(), evaluation
-        if self.state != "moving":
-            self._set_state("moving", "")
+        if self.state != PlannerState.MOVING:
+            self._set_state(PlannerState.MOVING, "")
         return self._track(result.velocity, result), evaluation
+
+    # -- the escape from a local minimum (escape.py) -----------------------------------------
+    def _start_escape(self, reason: str, position: FloatArray) -> bool:
+        """A stall: retrace and take the joint path if this goal may still escape."""
+        accepted, planner = self.goal, self.planner
+        if accepted is None or planner is None or accepted.goal.configuration is None:
+            return False  # nothing to approach again with: the stall is the answer
+        approach = self._pregrasp_configuration(accepted.goal, planner)
+        if not self._escape.begin(reason, position, approach):
+            return False
+        self._progress.clear()
+        self._set_state(
+            PlannerState.MOVING,
+            f"local minimum, {reason}: retracing the path back to where the approach "
+            "began, then a joint-space path to the goal's branch",
+        )
+        return True
+
+    def _pregrasp_configuration(self, goal: Goal, planner: FieldPlanner) -> FloatArray:
+        """The configuration of the pre-grasp pose nearest the goal configuration, if it keeps
+        every clearance; else the goal configuration."""
+        assert goal.configuration is not None
+        pregrasp = planner.pregrasp_position()
+        if pregrasp is None or goal.rotation is None:
+            return goal.configuration
+        solution = solve_grasp_pose(self.robot, pregrasp, goal.rotation, goal.configuration)
+        if not solution.reached(1e-6, 1e-6):
+            return goal.configuration
+        pairs = self.clearance.pairs
+        at_pregrasp = self.robot.configuration(solution.q, jacobians=False)
+        if not pairs.clear(pairs.measure(at_pregrasp, self.obstacles.arrays)):
+            return goal.configuration
+        return solution.q
+
+    def _escape_velocity(self, config: Configuration, now: float) -> FloatArray:
+        """While the escape follows a path: its joint velocity [rad/s]; at the end of the
+        paths the second approach begins (the fields with the joint attraction)."""
+        phase = self._escape.phase
+        velocity = self._escape.velocity(config.q, now)
+        if velocity is not None:
+            if self._escape.phase != phase:
+                self._set_state(
+                    PlannerState.MOVING,
+                    f"following a joint-space path to the goal's branch (after a local "
+                    f"minimum, {self._escape.note})",
+                )
+            return velocity
+        assert self.goal is not None
+        fields = replace(
+            self.config.fields, configuration_gain=self.config.escape.configuration_gain
+        )
+        planner = FieldPlanner(self.robot, fields, self.goal.method, self.config.step)
+        planner.set_goal(self.goal.goal)
+        planner.set_obstacles(self.near_obstacles)
+        self.planner = planner
+        self._progress.clear()
+        self._set_state(
+            PlannerState.MOVING,
+            f"approaching again with the joint attraction (after a local minimum, "
+            f"{self._escape.note})",
+        )
+        return np.zeros(len(config.q))
 
     def stop_tick(self, now: float) -> JointCommand | None:
         """One tick of a smooth stop whatever the state (shutting down); ``None`` if unseeded."""
@@ -460,7 +653,7 @@ class PlannerLoop:
             stop=stop,
         )
 
-    def _set_state(self, state: str, message: str) -> None:
+    def _set_state(self, state: PlannerState, message: str) -> None:
         if state != self.state or message != self.message:
             if state != self.state:
                 log.info("state %s -> %s%s", self.state, state, f": {message}" if message else "")
@@ -471,6 +664,7 @@ class PlannerLoop:
         self.goal = None
         self.planner = None
         self._progress.clear()
+        self._escape.reset()
 
     def _track(self, velocity: FloatArray, result: ClearanceResult | None = None) -> SmoothedState:
         """Ruckig toward ``velocity`` [rad/s], the result let through by the shield.

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, Final
 
 import msgpack
@@ -28,15 +29,21 @@ MAX_SPHERES: Final = 512
 MAX_ID_LENGTH: Final = 128
 DEFAULT_NAMESPACE: Final = "ur5"
 
-STATES: Final = (
-    "waiting_for_robot",
-    "idle",
-    "moving",
-    "converged",
-    "stalled",
-    "halted",
-    "fault",
-)
+
+class PlannerState(StrEnum):
+    """The planner's states, as the status topic names them (``aapf_service.loop`` says what
+    each means)."""
+
+    WAITING_FOR_ROBOT = "waiting_for_robot"
+    IDLE = "idle"
+    MOVING = "moving"
+    CONVERGED = "converged"
+    STALLED = "stalled"
+    HALTED = "halted"
+    FAULT = "fault"
+
+
+STATES: Final = tuple(state.value for state in PlannerState)
 """Planner states reported on the status topic."""
 METHODS: Final = ("aapf", "apf")
 
@@ -269,7 +276,7 @@ class Status:
 
     Attributes:
         stamp: Planner clock [s].
-        state: One of :data:`STATES`.
+        state: One of :class:`PlannerState`.
         goal_id: Current (or last) goal, ``""`` without one.
         position_error: Grasp point to goal [m] (nan without a goal).
         orientation_error: [rad] (nan without a goal orientation).

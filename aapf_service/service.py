@@ -23,9 +23,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from aapf_service.clearance import ClearanceResult
 from aapf_service.config import ServiceConfig
+from aapf_service.errors import AapfError
 from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox
-from aapf_service.loop import PlannerLoop, TickOutput
+from aapf_service.loop import PlannerLoop, StatusSnapshot, TickInputs
 from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
     ProtocolError,
@@ -94,52 +96,42 @@ class PlannerService:
         self._next_status = -math.inf
 
     # -- inputs -----------------------------------------------------------------------------------
-    def _read_inputs(self, now: float) -> None:
-        loop = self.loop
+    def _read_inputs(self) -> TickInputs:
+        """Everything that arrived since the last tick, decoded; failures become rejections."""
+        rejections: list[AapfError] = []
+        joint_state = None
         state = self._state_mailbox.take()
         if state is not None:
             try:
-                loop.on_joint_state(decode_joint_state(*state), now)
+                joint_state = decode_joint_state(*state)
             except ProtocolError as error:
-                loop.reject(error, now)
+                rejections.append(error)
+        obstacles = []
         for entry in self._inbox.take():
             if isinstance(entry, DecodedSet):
-                loop.on_packed_obstacles(entry.source, entry.arrays, entry.ttl, entry.received)
+                obstacles.append(entry)
             else:
-                loop.reject(entry.error, now)
-
-        def on_goal(key: str, payload: bytes) -> None:
-            loop.on_goal(decode_goal(key, payload), now)
-
-        self._drain(self._goals, on_goal, MAX_QUEUED_MESSAGES, now)
-
-    def _drain(
-        self,
-        subscriber: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]],
-        handle: Callable[[str, bytes], None],
-        limit: int,
-        now: float,
-    ) -> None:
-        """Hand up to ``limit`` queued samples to ``handle``; reject the malformed ones."""
-        for _ in range(limit):
-            sample = subscriber.try_recv()
+                rejections.append(entry.error)
+        goals = []
+        for _ in range(MAX_QUEUED_MESSAGES):
+            sample = self._goals.try_recv()
             if sample is None:
-                return
+                break
             try:
-                handle(str(sample.key_expr), sample.payload.to_bytes())
+                goals.append(decode_goal(str(sample.key_expr), sample.payload.to_bytes()))
             except ProtocolError as error:
-                self.loop.reject(error, now)
+                rejections.append(error)
+        return TickInputs(joint_state, tuple(obstacles), tuple(goals), tuple(rejections))
 
     # -- outputs ----------------------------------------------------------------------------------
-    def _status_message(self, now: float, output: TickOutput) -> Status:
-        loop = self.loop
-        evaluation = loop.last_evaluation if loop.goal is not None else None
+    def _status_message(self, now: float, status: StatusSnapshot) -> Status:
+        evaluation = status.evaluation
         timing = self.timing.summary() if self.timing is not None else None
         nan = math.nan
         return Status(
             stamp=now,
-            state=output.state,
-            goal_id=loop.goal.id if loop.goal is not None else loop.last_goal_id,
+            state=status.state.value,
+            goal_id=status.goal_id,
             position_error=evaluation.position_error if evaluation else nan,
             orientation_error=evaluation.orientation_error if evaluation else nan,
             attractive_force=float(np.linalg.norm(evaluation.attractive_force))
@@ -153,32 +145,19 @@ class PlannerService:
             compute_max=timing.compute_max if timing else 0.0,
             slack_min=timing.slack_min if timing else self.config.loop.period,
             overruns=timing.overruns if timing else 0,
-            rejected=loop.rejected,
-            message=output.message,
-            **self._clearance_fields(output),
+            rejected=status.rejected,
+            message=status.message,
+            shield_interventions=status.shield_interventions,
+            **_clearance_fields(status.clearance),
             extra={
-                "obstacle_sources": list(loop.obstacles.sources),
-                "obstacles": loop.obstacles.count(),
-                "near_obstacles": len(loop.near_obstacles),
+                "obstacle_sources": list(status.obstacle_sources),
+                "obstacles": status.obstacles,
+                "near_obstacles": status.near_obstacles,
                 "trigger": self.config.loop.trigger,
-                "last_rejection": loop.last_rejection,
+                "last_rejection": status.last_rejection,
+                "escape": status.escape,
             },
         )
-
-    def _clearance_fields(self, output: TickOutput) -> dict[str, Any]:
-        result = output.clearance
-        fields: dict[str, Any] = {"shield_interventions": self.loop.shield.interventions}
-        if result is None:
-            return fields
-        c = result.clearance
-        fields.update(
-            closest_pair=" / ".join(c.closest_obstacle) if c.closest_obstacle else "",
-            self_clearance=c.min_self,
-            closest_self_pair=" / ".join(c.closest_self) if c.closest_self else "",
-            constraints=result.constraints,
-            binding=result.binding,
-        )
-        return fields
 
     # -- running ----------------------------------------------------------------------------------
     def run(self, stop: Stoppable, max_ticks: int | None = None) -> None:
@@ -229,12 +208,11 @@ class PlannerService:
     def _cycle(self, now: float) -> None:
         """Decode, tick, encode, publish. Only the tick decides; nothing here may end the loop."""
         try:
-            self._read_inputs(now)
-            output = self.loop.tick(now)
+            output = self.loop.tick(self._read_inputs(), now)
             if output.command is not None:
                 self._commands.put(encode_joint_command(output.command))
             if output.state_changed or now >= self._next_status:
-                self._status.put(encode_status(self._status_message(now, output)))
+                self._status.put(encode_status(self._status_message(now, output.status)))
                 self._next_status = now + 1.0 / self.config.loop.status_rate
         except Exception:  # the tick itself never raises; this is the wiring around it
             log.exception("planner cycle failed outside the tick; continuing")
@@ -258,3 +236,17 @@ class PlannerService:
         self._token.undeclare()
         self._inbox.close()
         log.info("planner stopped")
+
+
+def _clearance_fields(result: ClearanceResult | None) -> dict[str, Any]:
+    """The status fields of the clearance layer's result (none when it did not run)."""
+    if result is None:
+        return {}
+    c = result.clearance
+    return {
+        "closest_pair": " / ".join(c.closest_obstacle) if c.closest_obstacle else "",
+        "self_clearance": c.min_self,
+        "closest_self_pair": " / ".join(c.closest_self) if c.closest_self else "",
+        "constraints": result.constraints,
+        "binding": result.binding,
+    }

@@ -317,23 +317,27 @@ def judge_on_meshes(cell: Cell, scene: str) -> None:
 
 
 @pytest.mark.parametrize("cell", [SHELF_SLOT], indirect=True)
-def test_a_slot_in_a_shelf_is_approached_without_contact(cell):
+def test_a_slot_in_a_shelf_is_reached_without_contact(cell):
     """From the upright (singular) start the field takes the elbow branch on which the wrist
-    folds onto the forearm before the slot; the near-pair check holds it there (it used to
-    converge through that self-contact, unjudged). Reaching it is the open issue on
-    generality; here the arm must touch nothing, the shelf or itself, whatever the outcome."""
+    folds onto the forearm before the slot, and stalls there; the escape retraces, takes the
+    joint path to the goal's branch and the fields finish. Nothing is touched on the way, the
+    shelf or the arm itself."""
     _, goal = send_scene_goal(cell, "shelf_slot")
     status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
-    assert status["state"] in ("converged", "stalled"), status
+    assert status["state"] == "converged", status
+    with cell.observer.lock:
+        escapes = {s.get("escape") for s in cell.observer.statuses}
+    assert {"retrace", "joint_path", "reapproach"} <= escapes, escapes
     time.sleep(1.0)
     judge_on_meshes(cell, "shelf_slot")
 
 
 @pytest.mark.parametrize("cell", [SIDE_WINDOW], indirect=True)
-def test_a_window_in_a_side_wall_is_never_touched(cell):
-    """The field method does not reach this goal yet (a local minimum, the open issue on
-    generality): here the arm must stay clear of the wall whatever the outcome."""
+def test_a_window_in_a_side_wall_is_reached_without_touching_it(cell):
+    """The fields alone stall 20 cm short (a local minimum); with the escape the arm reaches
+    the goal through the window, clear of the wall and of itself."""
     _, goal = send_scene_goal(cell, "side_window")
-    wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    assert status["state"] == "converged", status
     time.sleep(1.0)
     judge_on_meshes(cell, "side_window")

@@ -9,9 +9,19 @@ import pytest
 from test_rate_and_smoothing import check_limits
 
 from aapf_service.config import LoopParams, ServiceConfig
-from aapf_service.loop import PlannerLoop
+from aapf_service.inbox import DecodedSet
+from aapf_service.loop import NO_INPUTS, PlannerLoop, TickInputs
+from aapf_service.perception import pack_set
 from aapf_service.planner import PROJECT_METHOD
-from aapf_service.protocol import GoalCancel, GoalRequest, JointState, ObstacleSet, Sphere
+from aapf_service.protocol import (
+    GoalCancel,
+    GoalRequest,
+    JointState,
+    ObstacleSet,
+    PlannerState,
+    ProtocolError,
+    Sphere,
+)
 from aapf_service.smoothing import SmoothedState
 
 START = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
@@ -40,11 +50,11 @@ class Bench:
 
     def run(self, seconds: float, until=None):
         for _ in range(round(seconds / self.period)):
+            inputs = NO_INPUTS
             if self.robot_alive:
                 self.seq += 1
-                state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
-                self.loop.on_joint_state(state, self.t)
-            output = self.loop.tick(self.t)
+                inputs = TickInputs(JointState(self.t, self.seq, tuple(self.q), tuple(self.v)))
+            output = self.loop.tick(inputs, self.t)
             self.outputs.append((self.t, output))
             if output.command is not None and self.robot_alive:
                 self.q = np.array(output.command.position)
@@ -246,8 +256,7 @@ def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
             for _ in range(round(seconds / self.period)):
                 self.seq += 1
                 state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
-                self.loop.on_joint_state(state, self.t)
-                output = self.loop.tick(self.t)
+                output = self.loop.tick(TickInputs(state), self.t)
                 self.outputs.append((self.t, output))
                 self.t += self.period
                 late = [o for _, o in self.outputs[-13:-12] if o.command is not None]
@@ -277,11 +286,11 @@ def test_a_robot_that_was_only_silent_resumes_on_an_unbroken_command_stream(dens
 
         def run(self, seconds, until=None):
             for _ in range(round(seconds / self.period)):
+                inputs = NO_INPUTS
                 if not self.silent:
                     self.seq += 1
-                    state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
-                    self.loop.on_joint_state(state, self.t)
-                output = self.loop.tick(self.t)
+                    inputs = TickInputs(JointState(self.t, self.seq, tuple(self.q), tuple(self.v)))
+                output = self.loop.tick(inputs, self.t)
                 self.outputs.append((self.t, output))
                 if output.command is not None:
                     self.q = np.array(output.command.position)
@@ -328,3 +337,49 @@ def test_after_a_missed_tick_the_command_advances_by_the_time_that_passed(bench)
         np.abs(after.position - expected).max() < 0.1 * np.abs(before.velocity).max() * bench.period
     )
     check_limits([before, after], 2 * bench.period)
+
+
+def test_one_tick_takes_its_inputs_and_reports_everything_in_its_snapshot(dense_robot):
+    """The one-way tick: decoded messages and rejections in, command and status out; the
+    service reads nothing else of the loop."""
+    loop = PlannerLoop(ServiceConfig(), dense_robot)
+    first = loop.tick(NO_INPUTS, 0.0)
+    assert first.command is None and first.status.state == PlannerState.WAITING_FOR_ROBOT
+    wall = ObstacleSet(0.0, 10.0, (Sphere("w", (0.0, 0.6, 0.4), 0.05, 0.1),))
+    inputs = TickInputs(
+        joint_state=JointState(0.0, 1, tuple(START), (0.0,) * 6),
+        obstacles=(DecodedSet("cam", pack_set("cam", wall, 1e-4), 10.0, 0.0),),
+        goals=(FREE_GOAL, GoalCancel("nobody")),
+        rejections=(ProtocolError("ur5/goal", "position", "missing"),),
+    )
+    output = loop.tick(inputs, 0.008)
+    status = output.status
+    assert output.state_changed and status.state == PlannerState.MOVING
+    assert status.goal_id == "free" and status.evaluation is not None
+    assert status.obstacle_sources == ("cam",) and status.obstacles == 1
+    # the malformed message and the cancel of an unknown goal: two rejections, the last shown
+    assert status.rejected == 2 and "cancel of goal nobody" in status.last_rejection
+    assert output.command is not None and output.command.state_seq == 1
+    quiet = loop.tick(NO_INPUTS, 0.016)
+    assert not quiet.state_changed and quiet.status.rejected == 2
+
+
+def test_an_exception_while_taking_inputs_is_a_fault_with_a_stop(bench, monkeypatch):
+    """Anything unexpected in a tick, also while its inputs are applied, is a fault: the arm
+    stops smoothly from the last command and the loop goes on ticking."""
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(0.8)
+    assert np.abs(bench.commands()[-1].velocity).max() > 0.1
+
+    def broken(message):
+        raise ZeroDivisionError("injected")
+
+    monkeypatch.setattr(bench.loop.validator, "accept", broken)
+    output = bench.loop.tick(TickInputs(goals=(FREE_GOAL,)), bench.t)
+    bench.t += bench.period
+    assert output.state == PlannerState.FAULT and "ZeroDivisionError" in output.message
+    assert output.command is not None and output.command.stop is not None
+    bench.run(1.5)
+    assert bench.loop.state == PlannerState.FAULT
+    assert np.abs(bench.commands()[-1].velocity).max() < 1e-9

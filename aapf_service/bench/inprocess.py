@@ -15,7 +15,7 @@ from aapf_service.bench.scenes import surface_cloud
 from aapf_service.config import ServiceConfig
 from aapf_service.demo import goal_of
 from aapf_service.kinematics import RobotModel
-from aapf_service.loop import PlannerLoop, TickOutput
+from aapf_service.loop import PlannerLoop, TickInputs, TickOutput
 from aapf_service.protocol import GoalRequest, JointState, ObstacleSet, Sphere
 from aapf_service.scene import load_scene
 
@@ -58,10 +58,9 @@ class EchoBench:
         """One tick; returns its output and its duration [s]."""
         period = self.loop.config.loop.period
         self.seq += 1
-        state = JointState(self.t, self.seq, tuple(self.q), (0.0,) * 6)
-        self.loop.on_joint_state(state, self.t)
+        inputs = TickInputs(JointState(self.t, self.seq, tuple(self.q), (0.0,) * 6))
         start = time.perf_counter()
-        output = self.loop.tick(self.t)
+        output = self.loop.tick(inputs, self.t)
         elapsed = time.perf_counter() - start
         if output.command is not None:
             self.q = np.array(output.command.position)

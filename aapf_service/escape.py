@@ -1,0 +1,259 @@
+"""Escaping a local minimum: retrace the way the arm came, then approach again with the joint
+attraction.
+
+The fields stall where attraction and repulsion balance (or where the clearance layer holds the
+arm) away from the goal. On this arm the typical case is a branch choice: from the upright,
+singular start the grasp frame's task alone picks which way the elbow and the wrist fold, and a
+fold that meets the shelf or the window frame leaves the arm stuck 20 cm short. Whole-arm AAPF
+knows a collision-free goal configuration; a joint-space attraction to it picks the right fold,
+but, always on, it costs the goals that need none (docs/safety.md: the printer approach 19 %
+slower, a moving ball avoided less well). So it is the escape, not the default:
+
+1. **Retrace.** The positions commanded since the goal was accepted are a path the shield
+   verified against the obstacles of that time (:class:`PathRecorder`, one point every
+   ``record_step``). The arm follows it backwards to where the approach began
+   (:class:`PathFollower`), through the clearance layer and the shield like any other motion.
+2. **Joint path.** From there, straight through joint space to the configuration of the
+   pre-grasp pose (the goal configuration without a pre-grasp), solved near the goal
+   configuration, so that the arm arrives on the goal's branch.
+3. **Approach again** with the fields plus the joint attraction (``configuration_gain``)
+   toward the goal configuration.
+
+A path that gets no nearer its end for ``stuck_time`` (the clearance layer holds the arm) is
+left for the next step. If the second approach stalls, the goal ends ``stalled``. Each goal
+gets one escape (:class:`Escape`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.errors import ConfigError
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class EscapeParams:
+    """The local-minimum escape.
+
+    Attributes:
+        enabled: Escape a stall (needs whole-arm AAPF's goal configuration); False: a stall
+            ends the goal.
+        configuration_gain: ``k_q`` of the joint attraction on the second approach [N m/rad].
+        path_speed: Peak joint speed while retracing [rad/s].
+        path_gain: Retracing slows within ``path_speed / path_gain`` of the path's end [1/s].
+        lookahead: The retrace heads for the first recorded point this far ahead [rad].
+        arrival_tolerance: The retrace is done this close to its end (every joint) [rad].
+        stuck_time: A path that gets no nearer its end for this long is given up [s].
+        record_step: Spacing of the recorded path [rad] (largest joint change).
+        max_recorded: Most points recorded per goal (older ones are thinned out).
+    """
+
+    enabled: bool = True
+    configuration_gain: float = 1.0
+    path_speed: float = 0.5
+    path_gain: float = 2.0
+    lookahead: float = 0.1
+    arrival_tolerance: float = 0.02
+    stuck_time: float = 1.0
+    record_step: float = 0.02
+    max_recorded: int = 4096
+
+    def __post_init__(self) -> None:
+        for name, unit in (
+            ("configuration_gain", "N m/rad"),
+            ("path_speed", "rad/s"),
+            ("path_gain", "1/s"),
+            ("lookahead", "rad"),
+            ("arrival_tolerance", "rad"),
+            ("stuck_time", "s"),
+            ("record_step", "rad"),
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"escape.{name}", value, f"a finite value > 0 {unit}")
+        if not (isinstance(self.max_recorded, int) and self.max_recorded >= 2):
+            raise ConfigError("escape.max_recorded", self.max_recorded, "an integer >= 2")
+
+
+class PathRecorder:
+    """The commanded path since a goal was accepted: one point every ``record_step``."""
+
+    def __init__(self, params: EscapeParams) -> None:
+        self.params = params
+        self._points: list[FloatArray] = []
+
+    def clear(self) -> None:
+        self._points = []
+
+    def add(self, position: FloatArray) -> None:
+        """A commanded position [rad]; kept if it is ``record_step`` from the last one kept."""
+        points = self._points
+        if points and float(np.max(np.abs(position - points[-1]))) < self.params.record_step:
+            return
+        points.append(np.array(position, dtype=np.float64))
+        if len(points) > self.params.max_recorded:
+            # Thin out every other point but the first and the last: the path stays whole.
+            self._points = points[:-1:2] + [points[-1]]
+
+    def backwards(self, position: FloatArray) -> FloatArray | None:
+        """The recorded path from ``position`` back to its first point, shape (K, 6), or
+        ``None`` if it leads nowhere (the arm is still where it started)."""
+        if not self._points:
+            return None
+        path = np.array([position] + self._points[::-1])
+        if float(np.max(np.abs(path[-1] - position))) < self.params.arrival_tolerance:
+            return None
+        return path
+
+    def __len__(self) -> int:
+        return len(self._points)
+
+
+class PathFollower:
+    """Joint velocities along a joint-space path, toward its last point."""
+
+    def __init__(self, path: FloatArray, params: EscapeParams) -> None:
+        if path.ndim != 2 or len(path) < 2:
+            raise ConfigError("escape path", path.shape, "at least two configurations")
+        self.params = params
+        self.path = _densified(np.asarray(path, dtype=np.float64), params.lookahead / 4.0)
+        """The path with points at most a quarter of the lookahead apart (per joint)."""
+        self._index = 0
+        self._progress: list[tuple[float, float]] = []
+        """(time [s], length left [rad]) over the last ``stuck_time``."""
+        lengths = np.max(np.abs(np.diff(self.path, axis=0)), axis=1)
+        self._remaining = np.concatenate((np.cumsum(lengths[::-1])[::-1], [0.0]))
+        """Path length [rad, largest joint change per segment] from each point to the end."""
+
+    @property
+    def end(self) -> FloatArray:
+        return np.asarray(self.path[-1])
+
+    def done(self, position: FloatArray) -> bool:
+        """Whether ``position`` [rad] is at the path's end (every joint within tolerance)."""
+        return float(np.max(np.abs(position - self.end))) <= self.params.arrival_tolerance
+
+    def _advance(self, position: FloatArray) -> None:
+        """Move the current index to the path point nearest ``position``, at or after it (the
+        path may double back on itself: never jump behind the point already reached)."""
+        offsets = np.max(np.abs(self.path[self._index :] - position[None]), axis=1)
+        self._index += int(np.argmin(offsets))
+
+    def stuck(self, position: FloatArray, now: float) -> bool:
+        """Whether the arm got less than a quarter of the lookahead nearer the end over the
+        last ``stuck_time`` [s] (the clearance layer holds it)."""
+        self._advance(position)
+        left = float(self._remaining[self._index]) + float(
+            np.max(np.abs(self.path[self._index] - position))
+        )
+        self._progress.append((now, left))
+        window = self.params.stuck_time
+        while now - self._progress[0][0] > window:
+            self._progress.pop(0)
+        oldest_time, oldest_left = self._progress[0]
+        return now - oldest_time >= 0.95 * window and oldest_left - left < self.params.lookahead / 4
+
+    def velocity(self, position: FloatArray) -> FloatArray:
+        """Joint velocity [rad/s] from ``position`` along the path: toward the first point at
+        least ``lookahead`` ahead of the nearest one not yet passed, at ``path_speed``, slowing
+        near the end so that the arm arrives at rest."""
+        p = self.params
+        path = self.path
+        self._advance(position)
+        target = self._index
+        while target < len(path) - 1 and (
+            float(np.max(np.abs(path[target] - position))) < p.lookahead
+        ):
+            target += 1
+        direction = path[target] - position
+        largest = float(np.max(np.abs(direction)))
+        if largest < 1e-12:
+            return np.zeros_like(position)
+        left = largest + float(self._remaining[target])
+        speed = min(p.path_speed, p.path_gain * left)
+        return np.asarray(direction * (speed / largest), dtype=np.float64)
+
+
+def _densified(path: FloatArray, spacing: float) -> FloatArray:
+    """``path`` with points inserted so that no joint changes more than ``spacing`` [rad]
+    between two of them."""
+    points = [path[0]]
+    for start, end in itertools.pairwise(path):
+        count = max(1, math.ceil(float(np.max(np.abs(end - start))) / spacing))
+        for k in range(1, count + 1):
+            points.append(start + (end - start) * (k / count))
+    return np.array(points)
+
+
+class Escape:
+    """One goal's escape: where it stands, and the joint velocity while it follows a path.
+
+    Phases: ``""`` (none yet), ``"retrace"``, ``"joint_path"``, ``"reapproach"`` (the fields
+    again, with the joint attraction; the loop runs them)."""
+
+    def __init__(self, params: EscapeParams) -> None:
+        self.params = params
+        self.recorder = PathRecorder(params)
+        self.phase = ""
+        self.note = ""
+        """The stall the escape started from."""
+        self._follower: PathFollower | None = None
+        self._approach: FloatArray | None = None
+
+    def reset(self) -> None:
+        """A new goal (or none): nothing recorded, no escape used."""
+        self.recorder.clear()
+        self.phase, self.note = "", ""
+        self._follower = None
+        self._approach = None
+
+    @property
+    def following(self) -> bool:
+        """The escape, not the fields, moves the arm (retracing or on the joint path)."""
+        return self.phase in ("retrace", "joint_path")
+
+    def record(self, position: FloatArray) -> None:
+        """A commanded position of the first approach [rad]."""
+        if not self.phase:
+            self.recorder.add(position)
+
+    def begin(self, reason: str, position: FloatArray, approach: FloatArray) -> bool:
+        """A stall at ``position`` because of ``reason``: retrace, then head for ``approach``
+        (a configuration [rad]). False if this goal has had its escape or nothing to retrace."""
+        if not self.params.enabled or self.phase:
+            return False
+        path = self.recorder.backwards(position)
+        self.note = reason
+        self._approach = np.asarray(approach, dtype=np.float64)
+        if path is None:  # stalled where it began: straight to the approach configuration
+            self._start_joint_path(position)
+        else:
+            self._follower = PathFollower(path, self.params)
+            self.phase = "retrace"
+        return True
+
+    def _start_joint_path(self, position: FloatArray) -> None:
+        assert self._approach is not None
+        self._follower = PathFollower(np.array([position, self._approach]), self.params)
+        self.phase = "joint_path"
+
+    def velocity(self, position: FloatArray, now: float) -> FloatArray | None:
+        """The joint velocity [rad/s] along the current path, or ``None`` once the paths are
+        done (the second approach begins)."""
+        follower = self._follower
+        assert follower is not None and self.following
+        if not (follower.done(position) or follower.stuck(position, now)):
+            return follower.velocity(position)
+        if self.phase == "retrace":
+            self._start_joint_path(position)
+            return np.zeros_like(position)
+        self._follower = None
+        self.phase = "reapproach"
+        return None

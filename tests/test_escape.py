@@ -1,0 +1,150 @@
+"""The escape from a local minimum: the recorded path, its follower, the phases, and a goal the
+fields alone stall on (the side window), reached in process without a clearance violation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aapf_service.config import ServiceConfig
+from aapf_service.demo import goal_of
+from aapf_service.errors import ConfigError
+from aapf_service.escape import Escape, EscapeParams, PathFollower, PathRecorder
+from aapf_service.loop import PlannerLoop, TickInputs
+from aapf_service.protocol import JointState, ObstacleSet, Sphere
+from aapf_service.scene import load_scene
+
+PARAMS = EscapeParams()
+PERIOD = 0.008
+
+
+def random_walk(rng: np.random.Generator, steps: int, size: float = 0.01) -> np.ndarray:
+    return np.cumsum(rng.normal(0.0, size, (steps, 6)), axis=0)
+
+
+def follow(follower: PathFollower, start: np.ndarray, ticks: int) -> list[np.ndarray]:
+    """Integrate the follower's velocity like an arm that tracks it exactly."""
+    q, positions = start.copy(), [start.copy()]
+    for _ in range(ticks):
+        q = q + follower.velocity(q) * PERIOD
+        positions.append(q.copy())
+        if follower.done(q):
+            break
+    return positions
+
+
+def test_the_recorder_keeps_a_point_every_step_and_thins_out_keeping_both_ends(rng):
+    recorder = PathRecorder(EscapeParams(max_recorded=64))
+    walk = random_walk(rng, 4000)
+    for q in walk:
+        recorder.add(q)
+    assert 2 <= len(recorder) <= 64
+    path = recorder.backwards(walk[-1] + 0.5)
+    assert path is not None
+    np.testing.assert_allclose(path[-1], walk[0])  # back to where it began
+    np.testing.assert_allclose(path[0], walk[-1] + 0.5)
+    # unthinned, points are at least one record step apart
+    dense = PathRecorder(PARAMS)
+    for q in walk[:500]:
+        dense.add(q)
+    kept = dense.backwards(walk[499] + 1.0)
+    assert kept is not None
+    gaps = np.max(np.abs(np.diff(kept[1:], axis=0)), axis=1)
+    assert np.all(gaps >= PARAMS.record_step - 1e-12)
+    assert PathRecorder(PARAMS).backwards(walk[0]) is None  # nothing recorded
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_follower_goes_along_the_path_to_its_end_within_its_speed(seed):
+    rng = np.random.default_rng(seed)
+    path = np.cumsum(rng.normal(0.0, 0.08, (30, 6)), axis=0)
+    follower = PathFollower(path, PARAMS)
+    positions = np.array(follow(follower, path[0], 5000))
+    assert follower.done(positions[-1])
+    speeds = np.max(np.abs(np.diff(positions, axis=0)), axis=1) / PERIOD
+    assert np.max(speeds) <= PARAMS.path_speed + 1e-9
+    assert speeds[-1] < 0.1 * PARAMS.path_speed  # slowing down into the end
+    # never far from the path: every position is within the lookahead of a path point
+    dense = follower.path
+    nearest = [np.min(np.max(np.abs(dense - q[None]), axis=1)) for q in positions]
+    assert max(nearest) <= PARAMS.lookahead + 1e-9
+
+
+def test_a_follower_held_in_place_is_stuck_after_its_stuck_time():
+    follower = PathFollower(np.array([np.zeros(6), np.ones(6)]), PARAMS)
+    held = np.zeros(6)
+    times = np.arange(0.0, 2.0, PERIOD)
+    stuck = [follower.stuck(held, t) for t in times]
+    first = times[stuck.index(True)]
+    assert PARAMS.stuck_time * 0.9 <= first <= PARAMS.stuck_time * 1.1
+    moving = PathFollower(np.array([np.zeros(6), np.ones(6)]), PARAMS)
+    assert not any(moving.stuck(np.full(6, 0.5 * t), t) for t in times)
+
+
+def test_escape_phases_retrace_then_joint_path_then_the_fields(rng):
+    escape = Escape(PARAMS)
+    walk = random_walk(rng, 300)
+    for q in walk:
+        escape.record(q)
+    approach = walk[0] + 0.3
+    assert escape.begin("a stall", walk[-1], approach)
+    assert escape.phase == "retrace" and escape.following
+    assert not escape.begin("again", walk[-1], approach)  # one escape per goal
+    q, t, phases = walk[-1].copy(), 0.0, []
+    while escape.following and t < 60.0:
+        velocity = escape.velocity(q, t)
+        if velocity is None:
+            break
+        q, t = q + velocity * PERIOD, t + PERIOD
+        phases.append(escape.phase)
+    assert escape.phase == "reapproach"
+    assert phases.index("joint_path") > 0 and "retrace" in phases
+    assert np.max(np.abs(q - approach)) <= PARAMS.arrival_tolerance + 1e-9
+    escape.reset()
+    assert escape.phase == "" and len(escape.recorder) == 0
+
+
+def test_escape_parameters_are_checked():
+    with pytest.raises(ConfigError, match=r"escape\.path_speed"):
+        EscapeParams(path_speed=0.0)
+    with pytest.raises(ConfigError, match=r"escape\.max_recorded"):
+        EscapeParams(max_recorded=1)
+
+
+def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense_robot):
+    """The fields alone stall 20 cm short of the side window (the wrist folds the wrong way
+    from the singular start); the escape retraces, takes the joint path to the pre-grasp's
+    configuration and converges, every commanded position clear of the wall and of itself."""
+    config = ServiceConfig()
+    scene = load_scene("side_window")
+    loop = PlannerLoop(config, dense_robot)
+    spheres = tuple(
+        Sphere(o.id, o.center, o.radius, o.influence, o.gain, o.adaptive) for o in scene.obstacles
+    )
+    loop.on_obstacles("scene", ObstacleSet(0.0, 1e9, spheres), 0.0)
+    q, t = np.array(scene.scene.start), 0.0
+    phases, commanded, output = [], [], None
+    for k in range(round(60.0 / PERIOD)):
+        seq = k + 1
+        inputs = TickInputs(JointState(t, seq, tuple(q), (0.0,) * 6))
+        if k == 5:
+            inputs = TickInputs(inputs.joint_state, goals=(goal_of("side_window", dense_robot),))
+        output = loop.tick(inputs, t)
+        if output.command is not None:
+            q = np.array(output.command.position)
+            commanded.append(q)
+        phases.append(output.status.escape)
+        t += PERIOD
+        if output.state in ("converged", "stalled", "fault"):
+            break
+    assert output is not None and output.state == "converged", output.message
+    assert {"retrace", "joint_path", "reapproach"} <= set(phases)
+    arm, p = loop.clearance.pairs, config.clearance
+    obstacles = loop.obstacles.arrays
+    for position in commanded[::4]:
+        measured = arm.measure(dense_robot.configuration(position, jacobians=False), obstacles)
+        assert measured.min_obstacle >= p.safety_distance - 1e-5
+        assert measured.min_self >= p.self_safety_distance - 1e-5
+        # GJK between the convex pieces converges to some 1e-5 m: what the shield measured
+        # and what this check measures again can differ by that much.
+        assert measured.min_near >= p.near_safety_distance - 5e-5

@@ -23,7 +23,7 @@ from aapf_service.culling import CullParams
 from aapf_service.errors import ConfigError
 from aapf_service.escape import EscapeParams
 from aapf_service.kinematics import ModelParams
-from aapf_service.planner import PROJECT_METHOD, FieldParams, MethodParams, StepParams
+from aapf_service.method import PROJECT_METHOD, FieldParams, MethodParams, StepParams
 from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
 

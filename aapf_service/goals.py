@@ -9,8 +9,8 @@ import numpy.typing as npt
 
 from aapf_service.errors import GoalError
 from aapf_service.kinematics import RobotModel
+from aapf_service.method import Goal, MethodParams
 from aapf_service.orientation import rotation_from_quaternion, rotation_from_rpy
-from aapf_service.planner import Goal, MethodParams
 from aapf_service.protocol import GoalRequest
 
 FloatArray = npt.NDArray[np.float64]

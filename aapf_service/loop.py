@@ -37,13 +37,15 @@ from aapf_service.clearance import ClearanceLayer, ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.escape import Escape
+from aapf_service.field_terms import FieldEvaluation
 from aapf_service.goals import AcceptedGoal, GoalValidator
 from aapf_service.inbox import DecodedSet
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import Configuration, RobotModel
+from aapf_service.method import Goal
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.perception import ObstacleStore
-from aapf_service.planner import FieldEvaluation, FieldPlanner, Goal
+from aapf_service.planner import FieldPlanner
 from aapf_service.protocol import (
     CommandStop,
     GoalCancel,

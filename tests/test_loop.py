@@ -11,8 +11,8 @@ from test_rate_and_smoothing import check_limits
 from aapf_service.config import LoopParams, ServiceConfig
 from aapf_service.inbox import DecodedSet
 from aapf_service.loop import NO_INPUTS, PlannerLoop, TickInputs
+from aapf_service.method import PROJECT_METHOD
 from aapf_service.perception import pack_set
-from aapf_service.planner import PROJECT_METHOD
 from aapf_service.protocol import (
     GoalCancel,
     GoalRequest,

@@ -11,18 +11,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from aapf_service.approach import Approach
 from aapf_service.errors import ConfigError
 from aapf_service.inverse_kinematics import solve_grasp_pose
+from aapf_service.method import PROJECT_METHOD, FieldParams, Goal, MethodParams, StepParams
 from aapf_service.obstacles import Obstacle, ObstacleArrays
-from aapf_service.planner import (
-    PROJECT_METHOD,
-    FieldParams,
-    FieldPlanner,
-    Goal,
-    MethodParams,
-    StepParams,
-)
+from aapf_service.planner import FieldPlanner
 from aapf_service.scene import paper_printer_scene
+from aapf_service.step_rule import StepRule
 
 SCENE = paper_printer_scene()
 PROJECT = PROJECT_METHOD
@@ -154,7 +150,7 @@ def test_dls_direction_descends_the_potential(dense_robot, rng):
     for q in near_obstacles(rng, dense_robot, planner, 20):
         config = dense_robot.configuration(q)
         evaluation = planner.evaluate(config)
-        direction = planner._direction(config, evaluation.torque)
+        direction = planner.rule.direction(config, evaluation.torque, planner.goal)
         # d U / d t = grad U . v = -tau . v < 0
         assert float(evaluation.torque @ direction) > 0.0
 
@@ -166,7 +162,9 @@ def test_dls_moves_grasp_point_straight_toward_target(dense_robot):
     config = dense_robot.configuration(q)
     planner.set_goal(Goal(config.grasp_position + [0.05, -0.02, 0.03], config.grasp_rotation))
     evaluation = planner.evaluate(config)
-    velocity = config.grasp_jacobian @ planner._direction(config, evaluation.torque)
+    velocity = config.grasp_jacobian @ planner.rule.direction(
+        config, evaluation.torque, planner.goal
+    )
     error = planner.goal.position - config.grasp_position
     cosine = velocity[:3] @ error / (np.linalg.norm(velocity[:3]) * np.linalg.norm(error))
     assert cosine > 0.99
@@ -237,3 +235,48 @@ def test_invalid_parameters_name_what_was_wrong(factory, name):
         factory()
     assert error.value.name == name
     assert name in str(error.value)
+
+
+def test_the_approach_alone_switches_to_the_goal_only_within_both_tolerances():
+    approach = Approach(PROJECT)
+    rotation = np.eye(3)
+    approach.set_goal(Goal(np.array([0.4, 0.1, 0.3]), rotation))
+    pregrasp = approach.pregrasp_position()
+    assert approach.phase == "pregrasp" and pregrasp is not None
+    np.testing.assert_allclose(pregrasp, [0.4, 0.1, 0.3 - PROJECT.pregrasp_distance])
+    np.testing.assert_allclose(approach.target_position(), pregrasp)
+    near = pregrasp + [PROJECT.pregrasp_position_tolerance * 0.5, 0.0, 0.0]
+    assert not approach.update(near, PROJECT.pregrasp_orientation_tolerance * 2)  # turned
+    assert not approach.update(pregrasp + [0.1, 0.0, 0.0], 0.0)  # too far
+    assert approach.update(near, PROJECT.pregrasp_orientation_tolerance * 0.5)
+    assert approach.phase == "grasp"
+    np.testing.assert_allclose(approach.target_position(), [0.4, 0.1, 0.3])
+    approach.set_goal(Goal(np.array([0.4, 0.1, 0.3])))  # no orientation: no pre-grasp
+    assert approach.phase == "grasp" and approach.pregrasp_position() is None
+
+
+def test_the_step_rule_alone_stays_put_where_no_step_descends(dense_robot):
+    """A stationary point of the potential: the monotone rule takes no step (fraction 0);
+    where only a short step descends, it takes a fraction of the proposal."""
+    planner = make_planner(dense_robot, PROJECT)
+    config = dense_robot.configuration(np.array(SCENE.start))
+    evaluation = planner.evaluate(config)
+    goal = planner.goal
+    assert goal is not None
+    rule = StepRule(dense_robot, planner.step_params, PROJECT)
+
+    def rising(q):
+        return evaluation.potential + 1.0 + float(np.sum((q - config.q) ** 2))
+
+    q_next, fraction = rule.take(config, evaluation, goal, rising)
+    assert fraction == 0.0 and np.array_equal(q_next, config.q)
+    full = rule.proposals(config, evaluation, goal)[0] * planner.step_params.period
+    reach = 0.3 * float(np.max(np.abs(full)))
+
+    def short_only(q):
+        moved = float(np.max(np.abs(q - config.q)))
+        return evaluation.potential - 1.0 if moved <= reach else evaluation.potential + 1.0
+
+    q_next, fraction = rule.take(config, evaluation, goal, short_only)
+    assert 0.0 < fraction <= 0.25
+    assert float(np.max(np.abs(q_next - config.q))) <= reach

@@ -17,7 +17,7 @@ from test_loop import START, Bench
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import PlannerError
 from aapf_service.loop import PlannerLoop
-from aapf_service.planner import FieldParams
+from aapf_service.method import FieldParams
 from aapf_service.protocol import GoalRequest, ObstacleSet, Sphere
 from aapf_service.smoothing import SmoothedState, StopPlanner, state_at
 

@@ -13,8 +13,9 @@ from dataclasses import dataclass, replace
 from aapf_service.experiments.paper import PAPER_FIELDS, PAPER_STEP, goal_for
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import ModelParams, RobotModel
+from aapf_service.method import MethodParams
 from aapf_service.obstacles import ObstacleArrays
-from aapf_service.planner import FieldPlanner, MethodParams
+from aapf_service.planner import FieldPlanner
 from aapf_service.scene import Scene
 
 GAINS = (25.0, 50.0, 100.0, 250.0, 500.0, 1000.0)

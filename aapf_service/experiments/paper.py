@@ -15,16 +15,10 @@ import numpy.typing as npt
 from aapf_service.experiments.metrics import ArmProbe, path_length
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import ModelParams, RobotModel
+from aapf_service.method import PROJECT_METHOD, FieldParams, Goal, MethodParams, StepParams
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.orientation import rotation_from_quaternion
-from aapf_service.planner import (
-    PROJECT_METHOD,
-    FieldParams,
-    FieldPlanner,
-    Goal,
-    MethodParams,
-    StepParams,
-)
+from aapf_service.planner import FieldPlanner
 from aapf_service.scene import Scene
 
 FloatArray = npt.NDArray[np.float64]

@@ -1,0 +1,166 @@
+"""The step rule: how the field's joint torque becomes one tick's joint motion.
+
+Joint velocity ``v`` [rad/s] over one period ``dt`` [s]:
+
+- mapping: ``transpose`` (the paper): ``v = k tau`` with the joint mobility ``k``
+  [rad/s per N m]; ``dls``: ``v = (J^T G J + lambda^2 I)^-1 tau`` with the grasp frame's Jacobian
+  (see :meth:`StepRule.direction`). Both are descent directions of ``U``.
+- caps: the whole vector is scaled down (direction kept) when a joint would exceed its speed
+  cap, or the grasp frame would move faster than it could brake to its target
+  (:class:`~aapf_service.method.StepParams` ``approach_*``); repulsion that dominates the
+  attraction is exempt from the approach caps (:meth:`StepRule.proposals`).
+- ``gradient``: ``q_next = clip(q + v dt)`` inside the joint limits shrunk by a margin: gradient
+  descent on ``U`` with a fixed gain, as in the paper.
+- ``monotone``: then backtracking: the step is halved until the total potential decreases; if
+  no fraction of any proposal decreases ``U``, the arm does not move (a stationary point of
+  ``U``: the goal, or a local minimum). ``U`` never increases.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.field_terms import FieldEvaluation
+from aapf_service.kinematics import Configuration, RobotModel
+from aapf_service.method import Goal, MethodParams, StepParams
+
+FloatArray = npt.NDArray[np.float64]
+
+EVASION_RATIO = 2.0
+"""Repulsion this many times stronger (in joint speed) than attraction is evaded unslowed."""
+
+
+def _approach_cap(error: float, deceleration: float, gain: float, floor: float) -> float:
+    """Speed that closes ``error`` braking at ``deceleration``, at most ``gain * error``."""
+    return min(math.sqrt(2.0 * deceleration * error), gain * error) + floor
+
+
+class StepRule:
+    """The joint motion of one tick from the fields' evaluation (see the module's text)."""
+
+    def __init__(self, robot: RobotModel, params: StepParams, method: MethodParams) -> None:
+        self.robot = robot
+        self.params = params
+        self.method = method
+
+    def joint_cap(self, velocity: FloatArray) -> FloatArray:
+        """``velocity`` scaled down as a whole (direction kept) to the joint speed cap."""
+        peak = float(np.max(np.abs(velocity)))
+        cap = self.params.max_joint_velocity
+        return velocity * (cap / peak) if peak > cap else velocity
+
+    def approach_scale(
+        self, velocity: FloatArray, config: Configuration, evaluation: FieldEvaluation, goal: Goal
+    ) -> float:
+        """Largest factor <= 1 keeping the grasp frame's speed under ``velocity`` within the
+        approach caps (see :class:`StepParams`)."""
+        s = self.params
+        jacobian = config.grasp_jacobian
+        if jacobian is None:
+            return 1.0
+        twist = jacobian @ velocity
+        # Position and orientation errors are combined with a length of L metres per radian,
+        # so that a grasp frame still turning at its target may still move, and vice versa.
+        angle = evaluation.orientation_error if goal.orientation_control else 0.0
+        distance = evaluation.target_distance
+        length = s.approach_length_per_radian
+        caps = []
+        if s.approach_deceleration > 0.0:
+            cap = _approach_cap(
+                distance + length * angle,
+                s.approach_deceleration,
+                s.approach_gain,
+                s.approach_min_speed,
+            )
+            caps.append((float(np.linalg.norm(twist[:3])), cap))
+        if s.approach_angular_deceleration > 0.0 and goal.orientation_control:
+            cap = _approach_cap(
+                angle + distance / length,
+                s.approach_angular_deceleration,
+                s.approach_angular_gain,
+                s.approach_min_angular_speed,
+            )
+            caps.append((float(np.linalg.norm(twist[3:])), cap))
+        return min([1.0] + [cap / speed for speed, cap in caps if speed > cap])
+
+    def proposals(
+        self, config: Configuration, evaluation: FieldEvaluation, goal: Goal
+    ) -> list[FloatArray]:
+        """Joint velocities to try, in order [rad/s].
+
+        Normally the whole velocity (attraction plus repulsion) slowed as a whole by the joint
+        cap and the approach caps: a positive multiple of a descent direction of ``U``, well
+        damped where attraction and repulsion balance near the goal. When the repulsion
+        dominates (its joint velocity is more than ``EVASION_RATIO`` times the attraction's,
+        e.g. an obstacle moving onto the arm), it is not slowed: first the attraction slowed
+        by the approach caps plus the repulsion at full speed, then the whole as above.
+        """
+        assert (
+            evaluation.attractive_torque is not None and evaluation.orientation_torque is not None
+        )
+        assert evaluation.repulsive_torque is not None
+        attraction = self.direction(
+            config, evaluation.attractive_torque + evaluation.orientation_torque, goal
+        )
+        repulsion = self.direction(config, evaluation.repulsive_torque, goal)
+        whole = self.joint_cap(attraction + repulsion)
+        proposals = [whole * self.approach_scale(whole, config, evaluation, goal)]
+        if np.linalg.norm(repulsion) > EVASION_RATIO * np.linalg.norm(attraction):
+            scale = self.approach_scale(self.joint_cap(attraction), config, evaluation, goal)
+            if scale < 1.0:
+                proposals.insert(0, self.joint_cap(scale * attraction + repulsion))
+        return proposals
+
+    def direction(self, config: Configuration, torque: FloatArray, goal: Goal) -> FloatArray:
+        """Joint velocity [rad/s] along which the arm descends ``U``, before the speed cap."""
+        s = self.params
+        if self.method.attraction_mapping == "transpose":
+            return s.joint_mobility * torque
+        # Levenberg-Marquardt preconditioning with the grasp frame's Jacobian:
+        #   v = (J^T G J + lambda^2 I)^-1 tau,   G = diag(I/c_v, I/c_w).
+        # For the attractive and orientation terms (tau = J^T F) this is exactly the damped
+        # least-squares task velocity J^T (G J J^T + lambda^2 I)^-1 F, i.e. the grasp frame moves
+        # at c_v F and rotates at c_w F_w (straight, not the wide arc of the transpose); applied
+        # to the whole torque, the matrix is symmetric positive definite, so v is a descent
+        # direction of U whatever the repulsive terms are.
+        jacobian = config.grasp_jacobian
+        assert jacobian is not None
+        if goal.orientation_control:
+            weights = np.repeat([1.0 / s.linear_velocity_gain, 1.0 / s.angular_velocity_gain], 3)
+        else:
+            jacobian = jacobian[:3]
+            weights = np.full(3, 1.0 / s.linear_velocity_gain)
+        metric = jacobian.T @ (weights[:, None] * jacobian) + s.dls_damping**2 * np.eye(6)
+        return np.asarray(np.linalg.solve(metric, torque), dtype=np.float64)
+
+    def take(
+        self,
+        config: Configuration,
+        evaluation: FieldEvaluation,
+        goal: Goal,
+        potential: Callable[[FloatArray], float],
+    ) -> tuple[FloatArray, float]:
+        """The next joint positions [rad] from ``config`` and the fraction of the proposed step
+        taken (0: no fraction of any proposal decreased ``potential``, the arm stays)."""
+        s = self.params
+        proposals = self.proposals(config, evaluation, goal)
+        if self.method.step_rule == "gradient":
+            q_next = self.robot.clip_to_limits(
+                config.q + proposals[0] * s.period, s.joint_limit_margin
+            )
+            return q_next, 1.0
+        start = evaluation.potential
+        for velocity in proposals:
+            fraction = 1.0
+            for _ in range(s.max_backtracks + 1):
+                q_try = self.robot.clip_to_limits(
+                    config.q + fraction * velocity * s.period, s.joint_limit_margin
+                )
+                if potential(q_try) < start:
+                    return q_try, fraction
+                fraction *= 0.5
+        return config.q.copy(), 0.0

@@ -18,10 +18,14 @@ slower, a moving ball avoided less well). So it is the escape, not the default:
    configuration, so that the arm arrives on the goal's branch.
 3. **Approach again** with the fields plus the joint attraction (``configuration_gain``)
    toward the goal configuration.
+4. **Final path.** Should the second approach stall within ``final_reach`` of the goal
+   configuration (in the last centimetres of a slot the clearance layer can hold the wrist
+   against a board), straight through joint space to the goal configuration, which keeps
+   every clearance, then the fields settle the arm there.
 
 A path that gets no nearer its end for ``stuck_time`` (the clearance layer holds the arm) is
-left for the next step. If the second approach stalls, the goal ends ``stalled``. Each goal
-gets one escape (:class:`Escape`).
+left for the next step. A stall after the last step ends the goal ``stalled``. Each goal gets
+one escape (:class:`Escape`).
 """
 
 from __future__ import annotations
@@ -51,6 +55,8 @@ class EscapeParams:
         lookahead: The retrace heads for the first recorded point this far ahead [rad].
         arrival_tolerance: The retrace is done this close to its end (every joint) [rad].
         stuck_time: A path that gets no nearer its end for this long is given up [s].
+        final_reach: The final path is taken when the second approach stalls this close to
+            the goal configuration (every joint) [rad].
         record_step: Spacing of the recorded path [rad] (largest joint change).
         max_recorded: Most points recorded per goal (older ones are thinned out).
     """
@@ -62,6 +68,7 @@ class EscapeParams:
     lookahead: float = 0.1
     arrival_tolerance: float = 0.02
     stuck_time: float = 1.0
+    final_reach: float = 0.5
     record_step: float = 0.02
     max_recorded: int = 4096
 
@@ -73,6 +80,7 @@ class EscapeParams:
             ("lookahead", "rad"),
             ("arrival_tolerance", "rad"),
             ("stuck_time", "s"),
+            ("final_reach", "rad"),
             ("record_step", "rad"),
         ):
             value = getattr(self, name)
@@ -196,7 +204,8 @@ class Escape:
     """One goal's escape: where it stands, and the joint velocity while it follows a path.
 
     Phases: ``""`` (none yet), ``"retrace"``, ``"joint_path"``, ``"reapproach"`` (the fields
-    again, with the joint attraction; the loop runs them)."""
+    again, with the joint attraction; the loop runs them), ``"final_path"``, ``"settle"`` (the
+    fields once more)."""
 
     def __init__(self, params: EscapeParams) -> None:
         self.params = params
@@ -217,7 +226,7 @@ class Escape:
     @property
     def following(self) -> bool:
         """The escape, not the fields, moves the arm (retracing or on the joint path)."""
-        return self.phase in ("retrace", "joint_path")
+        return self.phase in ("retrace", "joint_path", "final_path")
 
     def record(self, position: FloatArray) -> None:
         """A commanded position of the first approach [rad]."""
@@ -239,6 +248,17 @@ class Escape:
             self.phase = "retrace"
         return True
 
+    def begin_final(self, position: FloatArray, goal_configuration: FloatArray) -> bool:
+        """The second approach stalled at ``position``: the final path to the goal
+        configuration [rad], if it is within ``final_reach``. False otherwise."""
+        if self.phase != "reapproach":
+            return False
+        if float(np.max(np.abs(goal_configuration - position))) > self.params.final_reach:
+            return False
+        self._follower = PathFollower(np.array([position, goal_configuration]), self.params)
+        self.phase = "final_path"
+        return True
+
     def _start_joint_path(self, position: FloatArray) -> None:
         assert self._approach is not None
         self._follower = PathFollower(np.array([position, self._approach]), self.params)
@@ -255,5 +275,5 @@ class Escape:
             self._start_joint_path(position)
             return np.zeros_like(position)
         self._follower = None
-        self.phase = "reapproach"
+        self.phase = "reapproach" if self.phase == "joint_path" else "settle"
         return None

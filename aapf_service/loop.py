@@ -564,16 +564,27 @@ class PlannerLoop:
         accepted, planner = self.goal, self.planner
         if accepted is None or planner is None or accepted.goal.configuration is None:
             return False  # nothing to approach again with: the stall is the answer
+        if self._escape.begin_final(position, accepted.goal.configuration):
+            self._progress.clear()
+            self._escape_step(
+                f"held close to the goal, {reason}: a joint-space path to the goal "
+                f"configuration (after a local minimum, {self._escape.note})",
+            )
+            return True
         approach = self._pregrasp_configuration(accepted.goal, planner)
         if not self._escape.begin(reason, position, approach):
             return False
         self._progress.clear()
-        self._set_state(
-            PlannerState.MOVING,
+        self._escape_step(
             f"local minimum, {reason}: retracing the path back to where the approach "
             "began, then a joint-space path to the goal's branch",
         )
         return True
+
+    def _escape_step(self, message: str) -> None:
+        """The escape moved on: say so on the status and in the log (the state stays)."""
+        log.info("escape (%s): %s", self._escape.phase, message)
+        self._set_state(PlannerState.MOVING, message)
 
     def _pregrasp_configuration(self, goal: Goal, planner: FieldPlanner) -> FloatArray:
         """The configuration of the pre-grasp pose nearest the goal configuration, if it keeps
@@ -598,13 +609,18 @@ class PlannerLoop:
         velocity = self._escape.velocity(config.q, now)
         if velocity is not None:
             if self._escape.phase != phase:
-                self._set_state(
-                    PlannerState.MOVING,
+                self._escape_step(
                     f"following a joint-space path to the goal's branch (after a local "
                     f"minimum, {self._escape.note})",
                 )
             return velocity
         assert self.goal is not None
+        if self._escape.phase == "settle":
+            self._progress.clear()
+            self._escape_step(
+                f"settling at the goal configuration (after a local minimum, {self._escape.note})",
+            )
+            return np.zeros(len(config.q))
         fields = replace(
             self.config.fields, configuration_gain=self.config.escape.configuration_gain
         )
@@ -613,8 +629,7 @@ class PlannerLoop:
         planner.set_obstacles(self.near_obstacles)
         self.planner = planner
         self._progress.clear()
-        self._set_state(
-            PlannerState.MOVING,
+        self._escape_step(
             f"approaching again with the joint attraction (after a local minimum, "
             f"{self._escape.note})",
         )

@@ -8,7 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -25,14 +25,16 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def child_process(
-    args: list[str], log: Path, cwd: Path | None = None
+    args: list[str], log: Path, cwd: Path | None = None, prefix: Sequence[str] = ()
 ) -> Iterator[subprocess.Popen[bytes]]:
     """Run ``python args...`` (its own process group, output in ``log``); on leaving, however
-    that happens, it gets SIGINT, then SIGKILL if it has not exited within STOP_TIMEOUT."""
+    that happens, it gets SIGINT, then SIGKILL if it has not exited within STOP_TIMEOUT.
+    ``prefix``: a command that runs it, e.g. ``ip netns exec NAME`` (it must exec the
+    command in its place, so that the signals reach it)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("wb") as out:
         child = subprocess.Popen(
-            [sys.executable, *args],
+            [*prefix, sys.executable, *args],
             cwd=cwd,
             stdout=out,
             stderr=subprocess.STDOUT,

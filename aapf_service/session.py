@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,6 +26,8 @@ import zenoh
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import DEFAULT_NAMESPACE, Keys
+
+log = logging.getLogger("aapf_service.session")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the planner listens, and where the other processes connect, by default."""
@@ -114,8 +117,28 @@ class ZenohOptions:
         return config
 
     def open(self) -> zenoh.Session:
-        """Open a Zenoh session."""
-        return zenoh.open(self.zenoh_config())
+        """Open a Zenoh session, saying in the log how it joins the network."""
+        config = self.zenoh_config()
+        log.info("zenoh: %s", describe(config, self))
+        return zenoh.open(config)
+
+
+def describe(config: zenoh.Config, options: ZenohOptions) -> str:
+    """Mode, endpoints, scouting, configuration file and namespace, in one line."""
+
+    def value(key: str) -> object:
+        try:
+            return json.loads(config.get_json(key))
+        except Exception:  # a key the configuration does not have
+            return None
+
+    source = options.config_path or "built-in"
+    return (
+        f"mode {value('mode')}, listen {value('listen/endpoints')}, "
+        f"connect {value('connect/endpoints')}, multicast scouting "
+        f"{'on' if value('scouting/multicast/enabled') else 'off'}, config {source}, "
+        f"namespace {options.ns}"
+    )
 
 
 def client_options(options: ZenohOptions) -> ZenohOptions:

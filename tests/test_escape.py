@@ -104,6 +104,24 @@ def test_escape_phases_retrace_then_joint_path_then_the_fields(rng):
     assert escape.phase == "" and len(escape.recorder) == 0
 
 
+def test_a_second_approach_held_near_the_goal_takes_the_final_path():
+    escape = Escape(PARAMS)
+    goal_configuration = np.full(6, 0.3)
+    assert not escape.begin_final(np.zeros(6), goal_configuration)  # not in its second approach
+    escape.phase = "reapproach"
+    far = goal_configuration + PARAMS.final_reach * 1.5
+    assert not escape.begin_final(far, goal_configuration)
+    near = goal_configuration + 0.2
+    assert escape.begin_final(near, goal_configuration)
+    assert escape.phase == "final_path" and escape.following
+    q, t = near.copy(), 0.0
+    while (velocity := escape.velocity(q, t)) is not None and t < 20.0:
+        q, t = q + velocity * PERIOD, t + PERIOD
+    assert escape.phase == "settle" and not escape.following
+    assert np.max(np.abs(q - goal_configuration)) <= PARAMS.arrival_tolerance + 1e-9
+    assert not escape.begin_final(q, goal_configuration)  # once
+
+
 def test_escape_parameters_are_checked():
     with pytest.raises(ConfigError, match=r"escape\.path_speed"):
         EscapeParams(path_speed=0.0)

@@ -1,0 +1,231 @@
+"""Deployment: every Zenoh file in deploy/ loads and keeps scouting off; a cell across three
+hosts (network namespaces) through one router; two robots through one router."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from netns import CellNetwork, cell_network, skip_reason
+from support import ROOT
+from test_end_to_end import TIMEOUT, Observer, grasp_errors, send_scene_goal, wait_state
+from test_service_integration import GOAL
+
+from aapf_service.client import PlannerClient
+from aapf_service.orientation import angle_between, rotation_from_rpy
+from aapf_service.processes import child_process, free_port
+from aapf_service.protocol import Keys
+from aapf_service.session import ZenohOptions
+
+DEPLOY = ROOT / "deploy"
+ZENOH_FILES = sorted((DEPLOY / "zenoh").glob("*.json5"))
+NETNS_SKIP = skip_reason()
+
+
+@pytest.mark.parametrize("path", ZENOH_FILES, ids=[p.name for p in ZENOH_FILES])
+def test_every_zenoh_file_loads_says_who_uses_it_and_keeps_scouting_off(path: Path):
+    config = zenoh.Config.from_file(str(path))
+    assert config.get_json("scouting/multicast/enabled") == "false"
+    assert config.get_json("scouting/gossip/enabled") == "false"
+    assert "Used by:" in path.read_text()
+    mode = config.get_json("mode").strip('"')
+    assert mode in ("peer", "client", "router")
+    if mode == "client":
+        assert config.get_json("connect/endpoints") != "[]"  # explicit, never discovered
+
+
+def test_the_files_of_a_cell_are_there():
+    names = {p.name for p in ZENOH_FILES}
+    assert {"router.json5", "planner.json5", "robot.json5", "perception.json5"} <= names
+
+
+class Host:
+    """Processes started on one host (network namespace) of a cell; stopped on leaving."""
+
+    def __init__(self, stack: ExitStack, network: CellNetwork, logs: Path) -> None:
+        self.stack, self.network, self.logs = stack, network, logs
+
+    def run(self, host: str, name: str, args: list[str]) -> None:
+        self.stack.enter_context(
+            child_process(
+                args, self.logs / f"{name}.log", cwd=ROOT, prefix=self.network.prefix(host)
+            )
+        )
+
+
+@pytest.fixture()
+def cell(tmp_path) -> Iterator[tuple[Host, str]]:
+    """Hosts ``router``, ``planner`` and ``robot``; the router listening on its address."""
+    if NETNS_SKIP:
+        pytest.skip(NETNS_SKIP)
+    with ExitStack() as stack:
+        network = stack.enter_context(cell_network(["router", "planner", "robot"]))
+        router = f"tcp/{network.addresses['router']}:{free_port()}"
+        host = Host(stack, network, tmp_path)
+        host.run(
+            "router",
+            "router",
+            [
+                "-m",
+                "aapf_service.router",
+                "--zenoh-config",
+                str(DEPLOY / "zenoh/router.json5"),
+                "--listen",
+                router,
+            ],
+        )
+        yield host, router
+
+
+def start_robot(host: Host, router: str, ns: str, scene: str) -> None:
+    """A planner on the planner host, the sim (and perception) on the robot host, all clients
+    of the router, with the deploy files and the router's address over them."""
+    files = DEPLOY / "zenoh"
+    connect = ["--connect", router, "--ns", ns]
+    host.run(
+        "planner",
+        f"planner-{ns}",
+        ["-m", "aapf_service", "--zenoh-config", str(files / "planner.json5"), *connect],
+    )
+    scene_args = ["--scene", scene] if scene else []
+    host.run(
+        "robot",
+        f"sim-{ns}",
+        ["-m", "sim_robot", *scene_args, "--zenoh-config", str(files / "robot.json5"), *connect],
+    )
+    if scene:
+        host.run(
+            "robot",
+            f"perception-{ns}",
+            [
+                "-m",
+                "sim_robot.perception",
+                "--scene",
+                scene,
+                "--zenoh-config",
+                str(files / "perception.json5"),
+                *connect,
+            ],
+        )
+
+
+class Watcher:
+    """The test's own client of the router (from its own namespace), for one robot."""
+
+    def __init__(self, stack: ExitStack, router: str, ns: str) -> None:
+        keys = Keys(ns)
+        session = stack.enter_context(ZenohOptions(connect=(router,), mode="client", ns=ns).open())
+        self.observer = Observer()
+        subscribers = self.observer.subscribe(session, keys)
+        stack.callback(lambda: [s.undeclare() for s in subscribers])
+        self.client = PlannerClient(session, keys)
+        self.observer_keys = keys
+
+    @property
+    def last_joint_state(self) -> np.ndarray:
+        with self.observer.lock:
+            return np.array(self.observer.joint_states[-1][1])
+
+
+class SceneCell:
+    """What :func:`send_scene_goal` needs of a cell."""
+
+    def __init__(self, watcher: Watcher) -> None:
+        self.client = watcher.client
+
+
+def test_the_printer_approach_completes_across_three_hosts_through_the_router(cell):
+    host, router = cell
+    with ExitStack() as stack:
+        start_robot(host, router, "ur5", "printer")
+        watcher = Watcher(stack, router, "ur5")
+        robot, goal = send_scene_goal(SceneCell(watcher), "printer")  # type: ignore[arg-type]
+        status = wait_state(watcher.client, ["converged", "stalled", "fault"], goal_id=goal.id)
+        assert status["state"] == "converged", status
+        time.sleep(1.0)
+        position, angle = grasp_errors(robot, watcher.last_joint_state, goal)
+        assert position < 0.012 and angle < 0.06, (position, angle)
+
+
+def test_two_robots_reach_their_goals_at_once_through_one_router_without_crosstalk(cell):
+    """Robot a approaches the printer, robot b a free-space goal, at the same time, each with
+    its own planner; both on the same hosts and router, in their own topic namespaces. Had
+    either heard the other's commands it would not end at its own goal."""
+    host, router = cell
+    with ExitStack() as stack:
+        start_robot(host, router, "robot_a", "printer")
+        start_robot(host, router, "robot_b", "")
+        a, b = Watcher(stack, router, "robot_a"), Watcher(stack, router, "robot_b")
+        robot, printer_goal = send_scene_goal(SceneCell(a), "printer")  # type: ignore[arg-type]
+        wait_state(b.client, ["idle"], timeout=TIMEOUT)
+        b.client.send_goal(GOAL)
+        for watcher, goal in ((a, printer_goal), (b, GOAL)):
+            status = wait_state(
+                watcher.client, ["converged", "stalled", "fault"], goal_id=goal.id, timeout=180.0
+            )
+            assert status["state"] == "converged", status
+        time.sleep(1.0)
+        position, angle = grasp_errors(robot, a.last_joint_state, printer_goal)
+        assert position < 0.012 and angle < 0.06, (position, angle)
+        config = robot.configuration(b.last_joint_state, jacobians=False)
+        assert GOAL.rpy is not None
+        position = float(np.linalg.norm(config.grasp_position - np.array(GOAL.position)))
+        angle = angle_between(config.grasp_rotation, rotation_from_rpy(GOAL.rpy))
+        assert position < 0.012 and angle < 0.06, (position, angle)
+
+
+UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
+
+
+def console_scripts() -> set[str]:
+    import tomllib
+
+    return set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"])
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=[u.name for u in UNITS])
+def test_every_unit_runs_a_project_command_with_files_from_deploy(unit: Path, tmp_path):
+    """Each unit starts one of the project's console scripts as the dedicated user, restarts on
+    failure, stops with SIGINT (the smooth stop), reads only files that deploy/ provides, and
+    passes ``systemd-analyze verify`` (with the programs where this checkout has them)."""
+    import configparser
+    import shlex
+    import shutil
+    import subprocess
+    import sys
+
+    parser = configparser.ConfigParser(strict=False, interpolation=None)
+    parser.optionxform = str  # type: ignore[assignment,method-assign]
+    parser.read(unit)
+    service = parser["Service"]
+    assert service["User"] == "aapf" and service["Restart"] == "on-failure"
+    assert service["KillSignal"] == "SIGINT"
+    command = shlex.split(service["ExecStart"])
+    program = Path(command[0])
+    assert program.parent == Path("/opt/aapf/.venv/bin") and program.name in console_scripts()
+    for flag, value in itertools.pairwise(command):
+        if flag in ("--zenoh-config", "--config"):
+            provided = DEPLOY / ("zenoh" if flag == "--zenoh-config" else "") / Path(value).name
+            assert Path(value).parent == Path("/etc/aapf") and provided.is_file(), value
+    if shutil.which("systemd-analyze") is None:
+        return
+    local = tmp_path / unit.name
+    bin_dir = str(Path(sys.executable).parent)
+    local.write_text(unit.read_text().replace("/opt/aapf/.venv/bin", bin_dir))
+    verified = subprocess.run(
+        ["systemd-analyze", "verify", str(local)], capture_output=True, text=True, timeout=60
+    )
+    assert verified.returncode == 0, verified.stderr
+
+
+def test_the_planner_parameter_file_of_deploy_loads():
+    from aapf_service.config import load_config
+
+    config = load_config(DEPLOY / "planner.toml")
+    assert config.loop.rate == 125.0 and config.escape.enabled

@@ -27,7 +27,7 @@ bench: $(STAMP)
 
 # The end-to-end tests ten times in a row (they must never flake).
 soak: $(STAMP)
-	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q tests/test_end_to_end.py || exit 1; done
+	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q tests/test_end_to_end.py tests/test_deployment.py || exit 1; done
 
 lint: $(STAMP)
 	$(BIN)/ruff format --check .

@@ -24,11 +24,11 @@ from aapf_service.protocol import Keys
 from aapf_service.session import ZenohOptions
 
 DEPLOY = ROOT / "deploy"
-ZENOH_FILES = sorted((DEPLOY / "zenoh").glob("*.json5"))
+ZENOH_FILES = sorted((DEPLOY / "zenoh").rglob("*.json5"))
 NETNS_SKIP = skip_reason()
 
 
-@pytest.mark.parametrize("path", ZENOH_FILES, ids=[p.name for p in ZENOH_FILES])
+@pytest.mark.parametrize("path", ZENOH_FILES, ids=[str(p.relative_to(DEPLOY)) for p in ZENOH_FILES])
 def test_every_zenoh_file_loads_says_who_uses_it_and_keeps_scouting_off(path: Path):
     config = zenoh.Config.from_file(str(path))
     assert config.get_json("scouting/multicast/enabled") == "false"
@@ -229,3 +229,175 @@ def test_the_planner_parameter_file_of_deploy_loads():
 
     config = load_config(DEPLOY / "planner.toml")
     assert config.loop.rate == 125.0 and config.escape.enabled
+
+
+# -- TLS, authentication and access control (deploy/zenoh/secure/) ---------------------------
+SECURE = DEPLOY / "zenoh" / "secure"
+ROLES = ("planner", "robot", "perception", "operator")
+
+
+def make_certificates(directory: Path) -> None:
+    """A certificate authority and the router's certificate for 127.0.0.1 (openssl)."""
+    import subprocess
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=directory, check=True, capture_output=True)
+
+    curve = ("-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256")
+    run("genpkey", *curve, "-out", "ca.key")
+    run(
+        "req",
+        "-x509",
+        "-new",
+        "-key",
+        "ca.key",
+        "-sha256",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=aapf test CA",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+        "-out",
+        "ca.pem",
+    )
+    run("genpkey", *curve, "-out", "router.key")
+    run("req", "-new", "-key", "router.key", "-subj", "/CN=router", "-out", "router.csr")
+    (directory / "ext.cnf").write_text(
+        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
+        "extendedKeyUsage=serverAuth\nsubjectAltName=IP:127.0.0.1\n"
+    )
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "router.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-sha256",
+        "-extfile",
+        "ext.cnf",
+        "-out",
+        "router.pem",
+    )
+    # A second authority the router's certificate does not come from.
+    run("genpkey", *curve, "-out", "other.key")
+    run(
+        "req",
+        "-x509",
+        "-new",
+        "-key",
+        "other.key",
+        "-sha256",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=another CA",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-out",
+        "other.pem",
+    )
+
+
+def secure_config(name: str, **overrides: object) -> zenoh.Config:
+    """A file of deploy/zenoh/secure/ with the test's paths and endpoints over it."""
+    import json
+
+    config = zenoh.Config.from_file(str(SECURE / f"{name}.json5"))
+    for key, value in overrides.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+class SecureCell:
+    def __init__(self, directory: Path, stack: ExitStack) -> None:
+        self.directory, self.stack = directory, stack
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        (directory / "credentials.txt").write_text("".join(f"{role}:pw-{role}\n" for role in ROLES))
+        router = secure_config(
+            "router",
+            **{
+                "listen/endpoints": [self.endpoint],
+                "transport/link/tls/listen_certificate": str(directory / "router.pem"),
+                "transport/link/tls/listen_private_key": str(directory / "router.key"),
+                "transport/auth/usrpwd/dictionary_file": str(directory / "credentials.txt"),
+            },
+        )
+        self.stack.enter_context(zenoh.open(router))
+
+    def client(self, role: str, password: str = "", authority: str = "ca.pem") -> zenoh.Session:
+        config = secure_config(
+            role,
+            **{
+                "connect/endpoints": [self.endpoint],
+                "connect/timeout_ms": {"client": 3000},
+                "transport/link/tls/root_ca_certificate": str(self.directory / authority),
+                "transport/auth/usrpwd/password": password or f"pw-{role}",
+            },
+        )
+        return self.stack.enter_context(zenoh.open(config))
+
+
+@pytest.fixture()
+def secure_cell(tmp_path) -> Iterator[SecureCell]:
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl to make the test's certificates")
+    make_certificates(tmp_path)
+    with ExitStack() as stack:
+        yield SecureCell(tmp_path, stack)
+
+
+def heard(session: zenoh.Session, key: str) -> list[bytes]:
+    received: list[bytes] = []
+    session.declare_subscriber(key, lambda sample: received.append(sample.payload.to_bytes()))
+    return received
+
+
+def test_with_tls_and_authentication_wrong_credentials_or_certificates_get_nowhere(secure_cell):
+    operator = secure_cell.client("operator")
+    status = heard(operator, "ur5/status")
+    planner = secure_cell.client("planner")
+    time.sleep(0.5)
+    planner.put("ur5/status", b"fine")
+    for intruder in (
+        lambda: secure_cell.client("planner", password="guessed"),
+        lambda: secure_cell.client("planner", authority="other.pem"),  # not the cell's CA
+        lambda: secure_cell.client("planner", authority="router.pem"),  # no CA at all
+    ):
+        with pytest.raises(zenoh.ZError):
+            intruder()
+    time.sleep(0.5)
+    assert status == [b"fine"]  # the authenticated ones talk; nobody else got in
+
+
+@pytest.mark.parametrize(
+    ("key", "owner"),
+    [
+        ("ur5/joint_command", "planner"),
+        ("ur5/joint_states", "robot"),
+        ("ur5/obstacles/camera", "perception"),
+    ],
+)
+def test_with_access_control_only_the_owner_publishes_its_topic(secure_cell, key, owner):
+    """Every role publishes on the topic; what reaches a reader (here the other roles, the
+    robot side among them for the commands) is the owner's alone."""
+    sessions = {role: secure_cell.client(role) for role in ROLES}
+    readers = {role: heard(session, key) for role, session in sessions.items()}
+    time.sleep(0.5)
+    for role, session in sessions.items():
+        session.put(key, role.encode())
+    time.sleep(1.0)
+    for role, received in readers.items():
+        # A session hears its own puts without the router; from others, only the owner's.
+        others = [message for message in received if message != role.encode()]
+        assert others == ([owner.encode()] if role != owner else []), (role, received)

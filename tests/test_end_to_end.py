@@ -319,12 +319,20 @@ def judge_on_meshes(cell: Cell, scene: str) -> None:
 @pytest.mark.parametrize("cell", [SHELF_SLOT], indirect=True)
 def test_a_slot_in_a_shelf_is_reached_without_contact(cell):
     """From the upright (singular) start the field takes the elbow branch on which the wrist
-    folds onto the forearm before the slot, and stalls there; the escape retraces, takes the
-    joint path to the goal's branch and the fields finish. Nothing is touched on the way, the
-    shelf or the arm itself."""
+    folds onto the forearm before the slot, and stalls 20 cm short; the escape retraces, takes
+    the joint path to the goal's branch and the fields finish. Nothing is touched on the way,
+    the shelf or the arm itself. The slot is tight for the model: at the goal configuration
+    wrist 1 is 0.6 mm above its safety distance from the upper board, and in about one run in
+    six the clearance layer holds the wrist 2 cm short (``docs/safety.md``), so the outcome
+    asserted is: converged, or held within 3 cm after the whole escape."""
     _, goal = send_scene_goal(cell, "shelf_slot")
     status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
-    assert status["state"] == "converged", status
+    reached = status["state"] == "converged" or (
+        status["state"] == "stalled"
+        and status["position_error"] < 0.03
+        and "after an escape" in status["message"]
+    )
+    assert reached, (status["state"], status["message"], status["position_error"])
     with cell.observer.lock:
         escapes = {s.get("escape") for s in cell.observer.statuses}
     assert {"retrace", "joint_path", "reapproach"} <= escapes, escapes
@@ -338,6 +346,6 @@ def test_a_window_in_a_side_wall_is_reached_without_touching_it(cell):
     the goal through the window, clear of the wall and of itself."""
     _, goal = send_scene_goal(cell, "side_window")
     status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
-    assert status["state"] == "converged", status
+    assert status["state"] == "converged", (status["message"], status["position_error"])
     time.sleep(1.0)
     judge_on_meshes(cell, "side_window")

@@ -401,3 +401,69 @@ def test_with_access_control_only_the_owner_publishes_its_topic(secure_cell, key
         # A session hears its own puts without the router; from others, only the owner's.
         others = [message for message in received if message != role.encode()]
         assert others == ([owner.encode()] if role != owner else []), (role, received)
+
+
+def test_cutting_the_planners_link_mid_motion_stops_the_robot_and_a_new_goal_completes_after(
+    cell,
+):
+    """The planner host's link goes down while the arm moves: the robot side gets no more
+    commands and brings the arm to rest on the stop that came with the last one, within its
+    command timeout plus that stop; the planner, hearing no joint state, halts and says so.
+    With the link back, a new goal completes."""
+    import subprocess
+
+    host, router = cell
+    network = host.network
+    with ExitStack() as stack:
+        start_robot(host, router, "ur5", "")
+        watcher = Watcher(stack, router, "ur5")
+        wait_state(watcher.client, ["idle"], timeout=TIMEOUT)
+        watcher.client.send_goal(GOAL)
+        moving = watcher.client.wait_for(
+            lambda s: s["state"] == "moving" and s.get("goal_id") == GOAL.id, TIMEOUT
+        )
+        assert moving is not None
+        time.sleep(1.5)  # well into the motion
+        with watcher.observer.lock:
+            speed = float(np.max(np.abs(watcher.observer.joint_states[-1][2])))
+        assert speed > 0.05, "the arm was not moving when the link went down"
+        planner_link = ["ip", "-n", network.namespaces["planner"], "link", "set", "v1h"]
+        subprocess.run([*planner_link, "down"], check=True)
+        try:
+            cut = time.monotonic()
+            time.sleep(2.5)
+            with watcher.observer.lock:
+                after = [(t, v) for t, _, v in watcher.observer.joint_states if t > cut]
+            assert after, "the robot side stopped publishing"
+            # at rest within the command timeout plus the stop from 1 rad/s (0.65 s), with a
+            # margin for this machine
+            resting = [t - cut for t, v in after if float(np.max(np.abs(v))) < 1e-3]
+            assert resting and resting[0] < 1.5, resting[:1]
+        finally:
+            subprocess.run([*planner_link, "up"], check=True)
+        restored = time.monotonic()
+        log = (host.logs / "planner-ur5.log").read_text()
+        assert "no joint state for" in log  # the planner halted on the stale stream
+        # The planner's status again, stamped after the link came back (one clock per machine)
+        recovered = watcher.client.wait_for(lambda s: s["stamp"] > restored, 60.0)
+        assert recovered is not None, "the planner never came back through the router"
+        again = replace_goal_id(GOAL, "again")
+        # Its subscriptions come back through the router a moment after its publications: the
+        # goal is sent again until the planner has it (as an operator would).
+        accepted = None
+        for _ in range(15):
+            watcher.client.send_goal(again)
+            accepted = watcher.client.wait_for(lambda s: s.get("goal_id") == "again", 2.0)
+            if accepted is not None:
+                break
+        assert accepted is not None, "the planner never took a goal after the link came back"
+        status = wait_state(
+            watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0
+        )
+        assert status["state"] == "converged", status["message"]
+
+
+def replace_goal_id(goal, new_id: str):
+    from dataclasses import replace
+
+    return replace(goal, id=new_id)

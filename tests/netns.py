@@ -55,7 +55,7 @@ class CellNetwork:
 def cell_network(hosts: Sequence[str], subnet: int | None = None) -> Iterator[CellNetwork]:
     tag = f"{os.getpid() % 100000}"
     subnet = subnet if subnet is not None else 100 + os.getpid() % 100
-    namespaces = {host: f"aapf{tag}{host[:4]}" for host in hosts}
+    namespaces = {host: f"aapf{tag}_{host}" for host in hosts}
     addresses = {host: f"10.{subnet}.0.{k + 1}" for k, host in enumerate(hosts)}
     hub = namespaces[hosts[0]]
     root_link = f"aapf{tag}t"

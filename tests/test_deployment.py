@@ -467,3 +467,50 @@ def replace_goal_id(goal, new_id: str):
     from dataclasses import replace
 
     return replace(goal, id=new_id)
+
+
+def test_a_fleet_of_cell_routers_linked_to_a_site_router_carries_every_robots_topics(tmp_path):
+    """Three hosts: the site's router, and two cells' routers (deploy/zenoh/cell-router.json5)
+    linked to it. A robot's status published in cell a reaches a tool connected to cell b's
+    router, and a goal sent from cell b reaches cell a; the namespaces keep them apart."""
+    if NETNS_SKIP:
+        pytest.skip(NETNS_SKIP)
+    with ExitStack() as stack:
+        network = stack.enter_context(cell_network(["site", "cell_a", "cell_b"]))
+        host = Host(stack, network, tmp_path)
+        port = free_port()
+        site = f"tcp/{network.addresses['site']}:{port}"
+        host.run("site", "site", ["-m", "aapf_service.router", "--listen", site])
+        cells = {}
+        for cell_name in ("cell_a", "cell_b"):
+            cells[cell_name] = f"tcp/{network.addresses[cell_name]}:{port}"
+            host.run(
+                cell_name,
+                cell_name,
+                [
+                    "-m",
+                    "aapf_service.router",
+                    "--zenoh-config",
+                    str(DEPLOY / "zenoh/cell-router.json5"),
+                    "--listen",
+                    cells[cell_name],
+                    "--connect",
+                    site,
+                ],
+            )
+
+        def client(cell_name: str) -> zenoh.Session:
+            options = ZenohOptions(connect=(cells[cell_name],), mode="client")
+            return stack.enter_context(options.open())
+
+        in_a, in_b = client("cell_a"), client("cell_b")
+        statuses = heard(in_b, "*/status")
+        goals = heard(in_a, "cell_a_ur5/goal")
+        other = heard(in_a, "cell_b_ur5/goal")
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not (statuses and goals):
+            in_a.put("cell_a_ur5/status", b"a")
+            in_b.put("cell_a_ur5/goal", b"to a")
+            time.sleep(0.2)
+        assert statuses and set(statuses) == {b"a"}, statuses
+        assert goals and set(goals) == {b"to a"} and not other

@@ -118,7 +118,6 @@ class PyBulletUR5:
     def __init__(self, params: SimParams, start: FloatArray, bodies: tuple[Body, ...] = ()) -> None:
         self.params = params
         self._client = pybullet.connect(pybullet.GUI if params.gui else pybullet.DIRECT)
-        self._p = pybullet
         cid = self._client
         pybullet.setTimeStep(params.time_step, physicsClientId=cid)
         pybullet.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
@@ -152,7 +151,6 @@ class PyBulletUR5:
         self.steps = 0
         self._owed = 0.0
         self.command(np.array(start, dtype=np.float64), np.zeros(6), 0.0)
-        self.last_contacts: list[Contact] = []
 
     def add_body(self, body: Body) -> int:
         """Add a static collision body; returns its PyBullet id."""
@@ -186,12 +184,6 @@ class PyBulletUR5:
         )
         self.bodies[body_id] = body.name
         return int(body_id)
-
-    def move_body(self, body_id: int, center: FloatArray) -> None:
-        """Move a scene body (dynamic obstacles of the tests)."""
-        pybullet.resetBasePositionAndOrientation(
-            body_id, [float(c) for c in center], [0, 0, 0, 1], physicsClientId=self._client
-        )
 
     # -- RobotBackend -----------------------------------------------------------------------------
     def read(self) -> tuple[FloatArray, FloatArray]:

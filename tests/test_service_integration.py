@@ -118,7 +118,7 @@ def test_reaches_a_free_space_goal_within_the_limits(system):
     assert status["position_error"] <= 0.01 and status["orientation_error"] <= 0.05
     time.sleep(1.0)
     status = client.wait_for(lambda s: True, 5)
-    assert status["state"] == "converged" and status["overruns"] >= 0
+    assert status["state"] == "converged"
     assert status["period"] == pytest.approx(0.008)
     check_command_stream(robot.commands)
     assert len(robot.commands) > 200
@@ -277,7 +277,8 @@ def test_multicast_scouting_is_off_in_the_default_session(tmp_path):
 
     config = ZenohOptions(listen=(endpoint(free_port()),)).zenoh_config()
     assert '"enabled":false' in config.get_json("scouting/multicast").replace(" ", "")
-    assert isinstance(config, zenoh.Config)
+    assert '"enabled":false' in config.get_json("scouting/gossip").replace(" ", "")
+    assert config.get_json("connect/endpoints") == "[]"  # nothing but what it was given
 
 
 def test_the_planner_exits_cleanly_on_a_storm_of_signals(tmp_path):

@@ -9,7 +9,6 @@ chain of link origins, each piece as thick as its body's largest sphere.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -20,22 +19,6 @@ from aapf_service.obstacles import ObstacleArrays
 from aapf_service.scene import PanelWindow
 
 FloatArray = npt.NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class PanelCrossing:
-    """Where a piece of the arm crossed a wall outside its opening.
-
-    Attributes:
-        sample: Index of the path sample.
-        segment: Name of the arm segment (between two neighbouring control points).
-        y, z: Where its centre line crossed the wall's plane [m].
-    """
-
-    sample: int
-    segment: str
-    y: float
-    z: float
 
 
 CHAIN_FRAMES: tuple[tuple[str, str], ...] = (

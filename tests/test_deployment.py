@@ -4,6 +4,8 @@ hosts (network namespaces) through one router; two robots through one router."""
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack
@@ -51,12 +53,15 @@ class Host:
     def __init__(self, stack: ExitStack, network: CellNetwork, logs: Path) -> None:
         self.stack, self.network, self.logs = stack, network, logs
 
-    def run(self, host: str, name: str, args: list[str]) -> None:
-        self.stack.enter_context(
+    def run(self, host: str, name: str, args: list[str]) -> subprocess.Popen[bytes]:
+        return self.stack.enter_context(
             child_process(
                 args, self.logs / f"{name}.log", cwd=ROOT, prefix=self.network.prefix(host)
             )
         )
+
+
+ROUTER_ARGS = ["-m", "aapf_service.router", "--zenoh-config", str(DEPLOY / "zenoh/router.json5")]
 
 
 @pytest.fixture()
@@ -68,18 +73,7 @@ def cell(tmp_path) -> Iterator[tuple[Host, str]]:
         network = stack.enter_context(cell_network(["router", "planner", "robot"]))
         router = f"tcp/{network.addresses['router']}:{free_port()}"
         host = Host(stack, network, tmp_path)
-        host.run(
-            "router",
-            "router",
-            [
-                "-m",
-                "aapf_service.router",
-                "--zenoh-config",
-                str(DEPLOY / "zenoh/router.json5"),
-                "--listen",
-                router,
-            ],
-        )
+        host.run("router", "router", [*ROUTER_ARGS, "--listen", router])
         yield host, router
 
 
@@ -514,3 +508,62 @@ def test_a_fleet_of_cell_routers_linked_to_a_site_router_carries_every_robots_to
             time.sleep(0.2)
         assert statuses and set(statuses) == {b"a"}, statuses
         assert goals and set(goals) == {b"to a"} and not other
+
+
+def test_killing_the_router_mid_motion_stops_the_robot_and_a_restarted_router_carries_on(cell):
+    """The cell's router dies while the arm moves (nobody hears anybody): the robot side
+    follows the last command's verified stop to rest, the planner halts; a router started
+    again on the same address reconnects everyone, and a new goal completes."""
+    import signal
+
+    host, router = cell
+    with ExitStack() as stack:
+        # a second router process of our own (the fixture's one is stopped first)
+        start_robot(host, router, "ur5", "")
+        watcher = Watcher(stack, router, "ur5")
+        wait_state(watcher.client, ["idle"], timeout=TIMEOUT)
+        watcher.client.send_goal(GOAL)
+        assert watcher.client.wait_for(lambda s: s["state"] == "moving", TIMEOUT) is not None
+        time.sleep(1.5)
+        routers = [p for p in psutil_children_named("aapf_service.router") if router in " ".join(p)]
+        assert len(routers) == 1, routers
+        os.kill(int(routers[0][0]), signal.SIGKILL)  # a crash, not a clean stop
+        time.sleep(3.0)
+        host.run("router", "router-again", [*ROUTER_ARGS, "--listen", router])
+        restarted = time.monotonic()
+        back = watcher.client.wait_for(lambda s: s["stamp"] > restarted, 60.0)
+        assert back is not None, "the planner never came back through the new router"
+        with watcher.observer.lock:
+            fresh = [v for t, _, v in watcher.observer.joint_states if t > restarted]
+        assert fresh and float(np.max(np.abs(fresh[0]))) < 1e-3, "the arm was still moving"
+        sim_log = (host.logs / "sim-ur5.log").read_text()
+        assert "following the planner's stop to rest" in sim_log
+        assert "no joint state for" in (host.logs / "planner-ur5.log").read_text()
+        again = replace_goal_id(GOAL, "again")
+        accepted = None
+        for _ in range(15):
+            watcher.client.send_goal(again)
+            accepted = watcher.client.wait_for(lambda s: s.get("goal_id") == "again", 2.0)
+            if accepted is not None:
+                break
+        assert accepted is not None, "the planner never took a goal after the restart"
+        status = wait_state(
+            watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0
+        )
+        assert status["state"] == "converged", status["message"]
+
+
+def psutil_children_named(module: str) -> list[list[str]]:
+    """``[pid, command line...]`` of this machine's processes running ``python -m module``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            words = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        text = [w.decode(errors="replace") for w in words if w]
+        if "-m" in text and module in text:
+            found.append([entry.name, *text])
+    return found

@@ -36,6 +36,33 @@ class PlannerClient:
     def send_goal(self, goal: GoalRequest) -> None:
         self._goal.put(encode_goal(goal))
 
+    def planner_alive(self, timeout: float = 2.0) -> bool:
+        """Whether the planner's liveliness token is visible from here."""
+        replies = self.session.liveliness().get(self.keys.alive_planner, timeout=timeout)
+        return any(reply.ok is not None for reply in replies)
+
+    def deliver_goal(
+        self, goal: GoalRequest, timeout: float = 30.0, resend_after: float = 1.0
+    ) -> dict[str, Any] | None:
+        """Send ``goal`` until the planner's status shows it (or says it was rejected): a
+        goal published while the planner's subscriptions are still on their way (it just
+        started, or came back through a router) is not lost. The status that shows it, or
+        ``None`` after ``timeout`` [s]."""
+        marker = f"goal {goal.id} "
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not self.planner_alive(timeout=min(2.0, max(0.1, deadline - time.monotonic()))):
+                time.sleep(0.1)
+                continue
+            self.send_goal(goal)
+            status = self.wait_for(
+                lambda s: s.get("goal_id") == goal.id or marker in str(s.get("last_rejection")),
+                min(resend_after, max(0.0, deadline - time.monotonic())),
+            )
+            if status is not None:
+                return status
+        return None
+
     def cancel(self, goal_id: str) -> None:
         self._goal.put(encode_cancel(GoalCancel(goal_id)))
 

@@ -442,14 +442,9 @@ def test_cutting_the_planners_link_mid_motion_stops_the_robot_and_a_new_goal_com
         recovered = watcher.client.wait_for(lambda s: s["stamp"] > restored, 60.0)
         assert recovered is not None, "the planner never came back through the router"
         again = replace_goal_id(GOAL, "again")
-        # Its subscriptions come back through the router a moment after its publications: the
-        # goal is sent again until the planner has it (as an operator would).
-        accepted = None
-        for _ in range(15):
-            watcher.client.send_goal(again)
-            accepted = watcher.client.wait_for(lambda s: s.get("goal_id") == "again", 2.0)
-            if accepted is not None:
-                break
+        # Its subscriptions come back through the router a moment after its publications:
+        # deliver_goal sends again until the planner's status shows the goal.
+        accepted = watcher.client.deliver_goal(again, timeout=30.0)
         assert accepted is not None, "the planner never took a goal after the link came back"
         status = wait_state(
             watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0
@@ -540,12 +535,7 @@ def test_killing_the_router_mid_motion_stops_the_robot_and_a_restarted_router_ca
         assert "following the planner's stop to rest" in sim_log
         assert "no joint state for" in (host.logs / "planner-ur5.log").read_text()
         again = replace_goal_id(GOAL, "again")
-        accepted = None
-        for _ in range(15):
-            watcher.client.send_goal(again)
-            accepted = watcher.client.wait_for(lambda s: s.get("goal_id") == "again", 2.0)
-            if accepted is not None:
-                break
+        accepted = watcher.client.deliver_goal(again, timeout=30.0)
         assert accepted is not None, "the planner never took a goal after the restart"
         status = wait_state(
             watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0

@@ -45,8 +45,10 @@ def send_goal(config: GoalConfig) -> int:
     """Send a goal; with ``wait``, show a live status line until it ends."""
     with client_options(config.zenoh).open() as session:
         client = PlannerClient(session, config.zenoh.keys)
-        time.sleep(0.3)  # let the session meet the planner before publishing
-        client.send_goal(config.goal)
+        taken = client.deliver_goal(config.goal, timeout=max(config.wait, 10.0))
+        if taken is None:
+            print(f"goal {config.goal.id}: no planner took it", file=sys.stderr)
+            return 2
         print(f"sent goal {config.goal.id}", flush=True)
         if config.wait <= 0:
             return 0

@@ -199,7 +199,8 @@ class StepParams:
         _check_positive("step.joint_mobility", self.joint_mobility, "rad/s per N m")
         _check_positive("step.linear_velocity_gain", self.linear_velocity_gain, "m/s per N")
         _check_positive("step.angular_velocity_gain", self.angular_velocity_gain, "rad/s per N m")
-        _check_positive("step.dls_damping", self.dls_damping, "", allow_zero=True)
+        # 0 would make the DLS mapping singular where the grasp Jacobian is (the upright start).
+        _check_positive("step.dls_damping", self.dls_damping, "")
         _check_positive("step.max_joint_velocity", self.max_joint_velocity, "rad/s")
         _check_positive("step.approach_length_per_radian", self.approach_length_per_radian, "m/rad")
         _check_positive("step.joint_limit_margin", self.joint_limit_margin, "rad", allow_zero=True)

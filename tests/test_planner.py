@@ -223,6 +223,7 @@ def test_clearance_reports_the_closest_pair(dense_robot):
         (lambda: FieldParams(adaptive_exponent=0.0), "fields.adaptive_exponent"),
         (lambda: StepParams(period=0.0), "step.period"),
         (lambda: StepParams(max_backtracks=-1), "step.max_backtracks"),
+        (lambda: StepParams(dls_damping=0.0), "step.dls_damping"),
         (lambda: MethodParams(step_rule="sometimes"), "method.step_rule"),
         (lambda: Goal(np.array([0.0, np.nan, 0.0])), "goal.position"),
         (lambda: Goal(np.zeros(3), np.ones((3, 3))), "goal.rotation"),

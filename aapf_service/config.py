@@ -225,6 +225,9 @@ def load_config(
     types_by_section = _section_types()
     for layer in layers:
         for section, values in layer.items():
+            if section == "step" and "period" in values:
+                # The step rule's period is the loop's: one setting, not two that disagree.
+                raise ConfigError("step.period", values["period"], "unset: set loop.rate")
             current = getattr(config, section)
             updated = _build_section(section, types_by_section[section], values, current)
             config = replace(config, **{section: updated})

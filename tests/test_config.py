@@ -59,3 +59,9 @@ def test_errors_name_the_parameter(tmp_path, text, overrides, name):
 def test_missing_file():
     with pytest.raises(ConfigError, match="--config"):
         load_config("/nonexistent/cell.toml")
+
+
+def test_the_step_period_is_the_loops_and_cannot_be_set_on_its_own():
+    with pytest.raises(ConfigError, match=r"step\.period.*loop\.rate"):
+        load_config(None, ["step.period=0.002"])
+    assert load_config(None, ["loop.rate=500"]).step.period == pytest.approx(0.002)

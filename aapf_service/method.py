@@ -34,7 +34,8 @@ class FieldParams:
         orientation_gain: ``zeta_w`` of the orientation attraction [N m/rad].
         orientation_distance: ``d_w``, parabolic/conic switch of the orientation error [rad].
         repulsive_gain: ``eta`` for obstacles that carry none [N m^3].
-        adaptive_exponent: AAPF exponent ``n`` (> 0; > 1 makes the AAPF force vanish at the goal).
+        adaptive_exponent: AAPF exponent ``n`` (>= 1: below 1 the force grows without bound
+            near the goal; > 1 makes it vanish there).
         adaptive_length_scale: ``L`` [m]: AAPF uses ``rho_g / L``; the paper's equations are
             ``L = 1 m``.
         min_distance: Floor on surface distances in the repulsive fields [m].
@@ -67,7 +68,11 @@ class FieldParams:
         _check_positive("fields.orientation_gain", self.orientation_gain, "N m/rad")
         _check_positive("fields.orientation_distance", self.orientation_distance, "rad")
         _check_positive("fields.repulsive_gain", self.repulsive_gain, "N m^3", allow_zero=True)
-        _check_positive("fields.adaptive_exponent", self.adaptive_exponent, "")
+        if not (math.isfinite(self.adaptive_exponent) and self.adaptive_exponent >= 1.0):
+            # Below 1 the AAPF term n rho_g^(n-1) grows without bound as a point nears its goal.
+            raise ConfigError(
+                "fields.adaptive_exponent", self.adaptive_exponent, "a finite value >= 1"
+            )
         _check_positive("fields.adaptive_length_scale", self.adaptive_length_scale, "m")
         _check_positive("fields.min_distance", self.min_distance, "m")
         _check_positive(

@@ -221,6 +221,7 @@ def test_clearance_reports_the_closest_pair(dense_robot):
     [
         (lambda: FieldParams(attractive_gain=-1.0), "fields.attractive_gain"),
         (lambda: FieldParams(adaptive_exponent=0.0), "fields.adaptive_exponent"),
+        (lambda: FieldParams(adaptive_exponent=0.5), "fields.adaptive_exponent"),
         (lambda: StepParams(period=0.0), "step.period"),
         (lambda: StepParams(max_backtracks=-1), "step.max_backtracks"),
         (lambda: StepParams(dls_damping=0.0), "step.dls_damping"),

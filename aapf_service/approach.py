@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from aapf_service.errors import ConfigError
+from aapf_service.errors import PlannerError
 from aapf_service.method import Goal, MethodParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -50,7 +50,7 @@ class Approach:
     def target_position(self) -> FloatArray:
         """Where the grasp point is attracted to now [m]."""
         if self.goal is None:
-            raise ConfigError("goal", None, "a goal before evaluating the fields")
+            raise PlannerError("fields", "no goal: set one before evaluating the fields")
         pregrasp = self.pregrasp_position()
         if self.phase == "pregrasp" and pregrasp is not None:
             return pregrasp

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from aapf_service.errors import ConfigError
+from aapf_service.errors import PlannerError
 from aapf_service.fields import (
     adaptive_repulsion,
     classic_repulsion,
@@ -121,7 +121,7 @@ class FieldTerms:
         or the pre-grasp); torques only when ``config`` has Jacobians."""
         goal = self.goal
         if goal is None:
-            raise ConfigError("goal", None, "a goal before evaluating the fields")
+            raise PlannerError("fields", "no goal: set one before evaluating the fields")
         f = self.fields
         grasp_position = config.grasp_position
         error = grasp_position - target

@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from aapf_service.approach import Approach
-from aapf_service.errors import ConfigError
+from aapf_service.errors import PlannerError
 from aapf_service.field_terms import FieldEvaluation, FieldTerms
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.method import FieldParams, Goal, MethodParams, StepParams
@@ -105,7 +105,7 @@ class FieldPlanner:
         """Replace the goal's configuration (whole-arm AAPF), keeping the approach phase."""
         goal = self.goal
         if goal is None:
-            raise ConfigError("goal", None, "a goal before its configuration")
+            raise PlannerError("goal configuration", "no goal: set one before its configuration")
         updated = replace(goal, configuration=configuration)
         self.terms.set_goal(updated)
         self.approach.goal = updated

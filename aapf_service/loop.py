@@ -68,6 +68,9 @@ REJECTION_DISPLAY_TIME = 2.0
 RESYNC_WINDOW = 0.25
 """How far back commanded positions count as the path the robot may still be on [s]: a robot
 (or its bridge) paused by its host for tens of milliseconds is late, not diverged."""
+RESUME_TOLERANCE = 0.005
+"""After a stale joint-state stream, the first measurement re-seeds the commanded state if it
+is further than this from every recent command [rad] (one tick at 0.6 rad/s)."""
 IK_RETRY_INTERVAL = 1.0
 """Whole-arm AAPF: least time between two IK solves after obstacle changes [s]."""
 IK_EXTRA_SEEDS = 4
@@ -739,9 +742,14 @@ class PlannerLoop:
             self._reseed = False
             self._reset_smoother(measured, velocity)
             return
+        threshold = self.config.loop.resync_threshold
         if self._reseed:
             self._reseed = False
             self._checked_seq = -1  # check this measurement whatever its sequence number
+            # Back after a silence: a robot that only stopped reporting followed the commands
+            # and is on them; one that lost them too stopped on its own, short of them, and
+            # the motion must go on from where it is, not creep to the commanded position.
+            threshold = RESUME_TOLERANCE
         # Only a new measurement says anything about divergence: a robot that stopped
         # reporting leaves a frozen state behind, which the state timeout deals with.
         seq = self.joint_state.seq if self.joint_state is not None else -1
@@ -752,7 +760,7 @@ class PlannerLoop:
         divergence = float(np.max(np.abs(self.smoother.state().position - measured)))
         if len(recent):
             divergence = min(divergence, float(np.min(np.max(np.abs(recent - measured), axis=1))))
-        if divergence > self.config.loop.resync_threshold:
+        if divergence > threshold:
             log.warning(
                 "measured positions %.3f rad from every recent command: re-seeding from measured",
                 divergence,

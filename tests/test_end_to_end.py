@@ -323,7 +323,7 @@ def test_a_slot_in_a_shelf_is_reached_without_contact(cell):
     the joint path to the goal's branch and the fields finish. Nothing is touched on the way,
     the shelf or the arm itself. The slot is tight for the model: at the goal configuration
     wrist 1 is 0.6 mm above its safety distance from the upper board, and in 3 of 16 runs the
-    clearance layer held the wrist 2 to 2.5 cm short (``docs/safety.md``), so the outcome
+    clearance layer held the wrist 1.8 to 2.5 cm short (``docs/safety.md``), so the outcome
     asserted is: converged, or held within 3 cm after the whole escape."""
     _, goal = send_scene_goal(cell, "shelf_slot")
     status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)

@@ -401,8 +401,8 @@ class PlannerLoop:
         except Exception as error:  # any failure of a tick must stop the arm, not the process
             command_state, evaluation = self._fail(error), None
         command = self._command(command_state, now)
-        if command is not None and self.goal is not None:
-            self._escape.record(np.array(command.position))
+        if command_state is not None and self.goal is not None:
+            self._escape.record(command_state.position)
         self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
         return TickOutput(command, self.state != previous, self.snapshot(now), evaluation)
 

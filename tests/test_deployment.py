@@ -441,21 +441,22 @@ def test_cutting_the_planners_link_mid_motion_stops_the_robot_and_a_new_goal_com
         # The planner's status again, stamped after the link came back (one clock per machine)
         recovered = watcher.client.wait_for(lambda s: s["stamp"] > restored, 60.0)
         assert recovered is not None, "the planner never came back through the router"
-        again = replace_goal_id(GOAL, "again")
-        # Its subscriptions come back through the router a moment after its publications:
-        # deliver_goal sends again until the planner's status shows the goal.
-        accepted = watcher.client.deliver_goal(again, timeout=30.0)
-        assert accepted is not None, "the planner never took a goal after the link came back"
-        status = wait_state(
-            watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0
-        )
-        assert status["state"] == "converged", status["message"]
+        complete_a_new_goal(watcher)
 
 
-def replace_goal_id(goal, new_id: str):
+def complete_a_new_goal(watcher: Watcher) -> None:
+    """After a fault the planner needs a new goal: it is taken and reached. Its subscriptions
+    come back through the router a moment after its publications: deliver_goal sends again
+    until the planner's status shows the goal."""
     from dataclasses import replace
 
-    return replace(goal, id=new_id)
+    again = replace(GOAL, id="again")
+    accepted = watcher.client.deliver_goal(again, timeout=30.0)
+    assert accepted is not None, "the planner never took a goal after the fault"
+    status = wait_state(
+        watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0
+    )
+    assert status["state"] == "converged", status["message"]
 
 
 def test_a_fleet_of_cell_routers_linked_to_a_site_router_carries_every_robots_topics(tmp_path):
@@ -534,13 +535,7 @@ def test_killing_the_router_mid_motion_stops_the_robot_and_a_restarted_router_ca
         sim_log = (host.logs / "sim-ur5.log").read_text()
         assert "following the planner's stop to rest" in sim_log
         assert "no joint state for" in (host.logs / "planner-ur5.log").read_text()
-        again = replace_goal_id(GOAL, "again")
-        accepted = watcher.client.deliver_goal(again, timeout=30.0)
-        assert accepted is not None, "the planner never took a goal after the restart"
-        status = wait_state(
-            watcher.client, ["converged", "stalled", "fault"], goal_id="again", timeout=120.0
-        )
-        assert status["state"] == "converged", status["message"]
+        complete_a_new_goal(watcher)
 
 
 def psutil_children_named(module: str) -> list[list[str]]:

@@ -12,10 +12,12 @@ surfaces, ``d_i`` the influence distance, ``d_s`` the safety distance, ``xi`` th
 allowed at ``d_i`` [m/s]; the approach speed is ``-n^T (J_a - J_b) v + n^T v_obstacle`` with
 ``n`` the unit vector from the other sphere to the arm's. At ``d_s`` the pair may not approach at
 all; inside it, it must separate at ``xi (d_s - d_p) / (d_i - d_s)`` (capped at
-``max_separation_speed``): an arm that finds an obstacle on it moves out. The QP is solved by
-proxsuite; when the dampers cannot all be met (the arm squeezed, or an obstacle faster than the
-arm can move away), the layer takes the velocity that violates them least (weighted slacks),
-so it always has an answer, and the arm moves away as fast as it can.
+``max_separation_speed``): an arm that finds an obstacle on it moves out. (The layer puts
+``d_s`` a ``damper_margin`` of half a millimetre further out than the shield does, so that the
+smoothing's small departures from its direction stay clear of the shield's limit.) The QP is
+solved by proxsuite; when the dampers cannot all be met (the arm squeezed, or an obstacle
+faster than the arm can move away), the layer takes the velocity that violates them least
+(weighted slacks), so it always has an answer, and the arm moves away as fast as it can.
 
 No field gain changes the constraints: they are the last word on the joint velocity. Ruckig's
 smoothing comes after; :mod:`aapf_service.shield` checks that the commanded positions keep the
@@ -74,6 +76,12 @@ class ClearanceParams:
             separation monitoring).
         joint_limit_distance: Joint-limit damper: within this of a limit (after the motion
             limits' position margin), the speed toward it falls linearly to zero [rad].
+        damper_margin: The dampers bring a pair to rest this far outside its safety distance
+            [m]; the shield keeps the safety distance itself. Ruckig ramps each joint's
+            velocity on its own jerk limit, so the commanded motion leaves the layer's
+            direction for a few ticks, and a pair's distance curves along a straight joint
+            motion: an arm the dampers held exactly at a safety distance had every further
+            step refused by the shield for going micrometres deeper, and stayed there.
 
     The joint speed cap and the joint-limit margin are the motion limits' (``[limits]``).
     """
@@ -90,6 +98,7 @@ class ClearanceParams:
     max_separation_speed: float = 0.1
     prediction_horizon: float = 0.4
     joint_limit_distance: float = 0.2
+    damper_margin: float = 0.0005
 
     def __post_init__(self) -> None:
         for name, unit in (
@@ -108,6 +117,8 @@ class ClearanceParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"clearance.{name}", value, f"a finite value > 0 {unit}")
+        if not (math.isfinite(self.damper_margin) and self.damper_margin >= 0.0):
+            raise ConfigError("clearance.damper_margin", self.damper_margin, "a distance >= 0 m")
         if not (self.safety_distance < self.influence_distance <= 1.0):
             raise ConfigError(
                 "clearance.influence_distance",
@@ -125,6 +136,18 @@ class ClearanceParams:
                 "clearance.self_influence_distance",
                 self.self_influence_distance,
                 "in (clearance.self_safety_distance, 1] m",
+            )
+        narrowest = min(
+            self.influence_distance - self.safety_distance,
+            self.self_influence_distance - self.self_safety_distance,
+            self.near_influence_distance - self.near_safety_distance,
+        )
+        if self.damper_margin >= narrowest:
+            raise ConfigError(
+                "clearance.damper_margin",
+                self.damper_margin,
+                f"less than the narrowest band between a safety and an influence distance "
+                f"({narrowest:.4f} m)",
             )
 
 
@@ -355,9 +378,11 @@ class ArmClearance:
         return np.vstack(rows), np.concatenate(bounds), distances
 
     def _allowed(self, distance: FloatArray, safety: float, influence: float) -> FloatArray:
-        """Approach speed allowed at ``distance`` [m/s] (negative: separation required)."""
+        """Approach speed allowed at ``distance`` [m/s] (negative: separation required): zero
+        ``damper_margin`` outside the safety distance."""
         p = self.params
-        allowed = p.approach_speed * (distance - safety) / (influence - safety)
+        rest = safety + p.damper_margin
+        allowed = p.approach_speed * (distance - rest) / (influence - rest)
         return np.asarray(np.maximum(allowed, -p.max_separation_speed), dtype=np.float64)
 
 

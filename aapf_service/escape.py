@@ -18,14 +18,17 @@ slower, a moving ball avoided less well). So it is the escape, not the default:
    configuration, so that the arm arrives on the goal's branch.
 3. **Approach again** with the fields plus the joint attraction (``configuration_gain``)
    toward the goal configuration.
-4. **Final path.** Should the second approach stall within ``final_reach`` of the goal
-   configuration (in the last centimetres of a slot the clearance layer can hold the wrist
-   against a board), straight through joint space to the goal configuration, which keeps
-   every clearance, then the fields settle the arm there.
+4. **Final path.** Should an approach (the first or the second) stall within ``final_reach``
+   of the goal configuration, and the straight joint-space segment to it keep every clearance
+   (the loop samples it before taking it), the arm follows that segment and is held at its
+   end: the goal configuration, where the grasp frame is on the goal pose to the inverse
+   kinematics' precision. Near a goal the fields balance attraction against the repulsion of
+   the boards around the wrist and stop centimetres short (in a shelf slot 1.8 to 3.2 cm);
+   the goal configuration has no such balance to strike.
 
 A path that gets no nearer its end for ``stuck_time`` (the clearance layer holds the arm) is
-left for the next step. A stall after the last step ends the goal ``stalled``. Each goal gets
-one escape (:class:`Escape`).
+left for the next step; after the final path the fields settle the arm (``settle``). A stall
+after the last step ends the goal ``stalled``. Each goal gets one escape (:class:`Escape`).
 """
 
 from __future__ import annotations
@@ -155,8 +158,10 @@ class PathFollower:
         self._index += int(np.argmin(offsets))
 
     def stuck(self, position: FloatArray, now: float) -> bool:
-        """Whether the arm got less than a quarter of the lookahead nearer the end over the
-        last ``stuck_time`` [s] (the clearance layer holds it)."""
+        """Whether the arm, beyond the arrival tolerance, got less than a quarter of the
+        lookahead (or of the length that was left, if that is shorter) nearer the end over the
+        last ``stuck_time`` [s]: the clearance layer holds it. A follower slowing into the end
+        of a short path covers most of what is left in that time, so it is not stuck."""
         self._advance(position)
         left = float(self._remaining[self._index]) + float(
             np.max(np.abs(self.path[self._index] - position))
@@ -166,7 +171,12 @@ class PathFollower:
         while now - self._progress[0][0] > window:
             self._progress.pop(0)
         oldest_time, oldest_left = self._progress[0]
-        return now - oldest_time >= 0.95 * window and oldest_left - left < self.params.lookahead / 4
+        needed = 0.25 * min(self.params.lookahead, oldest_left)
+        return (
+            now - oldest_time >= 0.95 * window
+            and oldest_left - left < needed
+            and not self.done(position)
+        )
 
     def velocity(self, position: FloatArray) -> FloatArray:
         """Joint velocity [rad/s] from ``position`` along the path: toward the first point at
@@ -204,8 +214,9 @@ class Escape:
     """One goal's escape: where it stands, and the joint velocity while it follows a path.
 
     Phases: ``""`` (none yet), ``"retrace"``, ``"joint_path"``, ``"reapproach"`` (the fields
-    again, with the joint attraction; the loop runs them), ``"final_path"``, ``"settle"`` (the
-    fields once more)."""
+    again, with the joint attraction; the loop runs them), ``"final_path"`` (to the goal
+    configuration, and held there), ``"settle"`` (the fields once more, after a final path that
+    was held back)."""
 
     def __init__(self, params: EscapeParams) -> None:
         self.params = params
@@ -215,6 +226,10 @@ class Escape:
         """The stall the escape started from."""
         self._follower: PathFollower | None = None
         self._approach: FloatArray | None = None
+        self._final_taken = False
+        """This goal has taken its final path (once per goal)."""
+        self._final_from = ""
+        """The phase the final path was taken from."""
 
     def reset(self) -> None:
         """A new goal (or none): nothing recorded, no escape used."""
@@ -222,6 +237,7 @@ class Escape:
         self.phase, self.note = "", ""
         self._follower = None
         self._approach = None
+        self._final_taken = False
 
     @property
     def following(self) -> bool:
@@ -248,15 +264,28 @@ class Escape:
             self.phase = "retrace"
         return True
 
+    def within_final_reach(self, position: FloatArray, goal_configuration: FloatArray) -> bool:
+        """Whether a stall at ``position`` may take the final path to ``goal_configuration``
+        [rad]: an approach stalled (the first or the second), the escape is enabled, this goal
+        has not taken its final path yet and the goal configuration is within ``final_reach``
+        (every joint)."""
+        return (
+            self.params.enabled
+            and not self._final_taken
+            and self.phase in ("", "reapproach")
+            and float(np.max(np.abs(goal_configuration - position))) <= self.params.final_reach
+        )
+
     def begin_final(self, position: FloatArray, goal_configuration: FloatArray) -> bool:
-        """The second approach stalled at ``position``: the final path to the goal
-        configuration [rad], if it is within ``final_reach``. False otherwise."""
-        if self.phase != "reapproach":
-            return False
-        if float(np.max(np.abs(goal_configuration - position))) > self.params.final_reach:
+        """An approach stalled at ``position``: the final path to the goal configuration
+        [rad], if :meth:`within_final_reach`; the caller has checked that the straight segment
+        keeps every clearance. False otherwise."""
+        if not self.within_final_reach(position, goal_configuration):
             return False
         self._follower = PathFollower(np.array([position, goal_configuration]), self.params)
+        self._final_from = self.phase
         self.phase = "final_path"
+        self._final_taken = True
         return True
 
     def _start_joint_path(self, position: FloatArray) -> None:
@@ -269,11 +298,19 @@ class Escape:
         done (the second approach begins)."""
         follower = self._follower
         assert follower is not None and self.following
-        if not (follower.done(position) or follower.stuck(position, now)):
+        if self.phase == "final_path":  # held at the goal configuration until it is stuck
+            if not follower.stuck(position, now):
+                return follower.velocity(position)
+        elif not (follower.done(position) or follower.stuck(position, now)):
             return follower.velocity(position)
         if self.phase == "retrace":
             self._start_joint_path(position)
             return np.zeros_like(position)
         self._follower = None
-        self.phase = "reapproach" if self.phase == "joint_path" else "settle"
+        if self.phase == "joint_path":
+            self.phase = "reapproach"
+        elif self.phase == "final_path" and self._final_from == "":
+            self.phase = ""  # held back on the first approach: the fields, then the escape
+        else:
+            self.phase = "settle"
         return None

@@ -75,6 +75,9 @@ IK_RETRY_INTERVAL = 1.0
 """Whole-arm AAPF: least time between two IK solves after obstacle changes [s]."""
 IK_EXTRA_SEEDS = 4
 """Whole-arm AAPF: IK seeds tried besides the current state (deterministic perturbations)."""
+SEGMENT_CHECK_STEP = 0.01
+"""The final path's segment is checked for clearance at points this far apart (any joint)
+[rad]; the clearance layer and the shield still guard every tick of it."""
 
 
 def _join(note: str, more: str) -> str:
@@ -567,11 +570,17 @@ class PlannerLoop:
         accepted, planner = self.goal, self.planner
         if accepted is None or planner is None or accepted.goal.configuration is None:
             return False  # nothing to approach again with: the stall is the answer
-        if self._escape.begin_final(position, accepted.goal.configuration):
+        configuration = accepted.goal.configuration
+        if (
+            self._escape.within_final_reach(position, configuration)
+            and self._segment_clear(position, configuration)
+            and self._escape.begin_final(position, configuration)
+        ):
             self._progress.clear()
             self._escape_step(
                 f"held close to the goal, {reason}: a joint-space path to the goal "
-                f"configuration (after a local minimum, {self._escape.note})",
+                "configuration"
+                + (f" (after a local minimum, {self._escape.note})" if self._escape.note else "")
             )
             return True
         approach = self._pregrasp_configuration(accepted.goal, planner)
@@ -583,6 +592,30 @@ class PlannerLoop:
             "began, then a joint-space path to the goal's branch",
         )
         return True
+
+    def _segment_clear(self, start: FloatArray, end: FloatArray) -> bool:
+        """Whether the straight joint-space segment from ``start`` to ``end`` [rad] keeps every
+        clearance, sampled at most ``SEGMENT_CHECK_STEP`` apart (any joint) against every
+        obstacle known now. A stalled arm is often held exactly at a safety distance: along the
+        segment each kind of pair (obstacle, self, near bodies) must keep its safety distance,
+        or, if it starts closer, get no closer than it starts."""
+        pairs, obstacles = self.clearance.pairs, self.obstacles.arrays
+        p = self.clearance.params
+        first = pairs.measure(self.robot.configuration(start, jacobians=False), obstacles)
+        floor_obstacle = min(p.safety_distance, first.min_obstacle)
+        floor_self = min(p.self_safety_distance, first.min_self)
+        floor_near = min(p.near_safety_distance, first.min_near)
+        count = max(1, math.ceil(float(np.max(np.abs(end - start))) / SEGMENT_CHECK_STEP))
+        for fraction in np.linspace(0.0, 1.0, count + 1)[1:]:
+            config = self.robot.configuration(start + fraction * (end - start), jacobians=False)
+            at = pairs.measure(config, obstacles)
+            if (
+                at.min_obstacle < floor_obstacle
+                or at.min_self < floor_self
+                or at.min_near < floor_near
+            ):
+                return False
+        return pairs.clear(at)
 
     def _escape_step(self, message: str) -> None:
         """The escape moved on: say so on the status and in the log (the state stays)."""
@@ -618,10 +651,11 @@ class PlannerLoop:
                 )
             return velocity
         assert self.goal is not None
-        if self._escape.phase == "settle":
+        if self._escape.phase in ("settle", ""):
             self._progress.clear()
             self._escape_step(
-                f"settling at the goal configuration (after a local minimum, {self._escape.note})",
+                "held back on the way to the goal configuration: the fields again"
+                + (f" (after a local minimum, {self._escape.note})" if self._escape.note else "")
             )
             return np.zeros(len(config.q))
         fields = replace(

@@ -20,6 +20,7 @@ from ruckig import (
     OutputParameter,
     Result,
     Ruckig,
+    Synchronization,
     Trajectory,
 )
 
@@ -72,9 +73,19 @@ class SmoothedState:
 
 
 def velocity_input(limits: MotionLimits) -> InputParameter:
-    """A Ruckig input in its velocity interface with ``limits``, reaching zero acceleration."""
+    """A Ruckig input in its velocity interface with ``limits``, reaching zero acceleration.
+
+    Phase-synchronised: when the current velocity and acceleration are along the target
+    velocity (from rest, and a stop from a steady motion) every joint follows the same profile
+    scaled, so the motion stays on the direction the clearance layer chose and a stop stays
+    on the line it was moving along. Time synchronisation ramps each joint on its own jerk
+    limit, which bends the first ticks of a motion off that direction: an arm held at a
+    safety distance went micrometres deeper and the shield refused every step out.
+    Otherwise Ruckig falls back to time synchronisation.
+    """
     parameters = InputParameter(N_JOINTS)
     parameters.control_interface = ControlInterface.Velocity
+    parameters.synchronization = Synchronization.Phase
     parameters.max_velocity = list(limits.max_velocity)
     parameters.max_acceleration = list(limits.max_acceleration)
     parameters.max_jerk = list(limits.max_jerk)

@@ -46,6 +46,8 @@ def test_file_then_command_line(tmp_path):
         ("", ["method.step_rule=sometimes"], "method.step_rule"),
         ("[loop]\nstate_timeout = 3.0\n", [], "loop.fault_timeout"),
         ("not toml [", [], "--config"),
+        ("[clearance]\ndamper_margin = 0.003\n", [], "clearance.damper_margin"),
+        ("", ["clearance.damper_margin=-0.001"], "clearance.damper_margin"),
     ],
 )
 def test_errors_name_the_parameter(tmp_path, text, overrides, name):

@@ -318,25 +318,21 @@ def judge_on_meshes(cell: Cell, scene: str) -> None:
 
 @pytest.mark.parametrize("cell", [SHELF_SLOT], indirect=True)
 def test_a_slot_in_a_shelf_is_reached_without_contact(cell):
-    """From the upright (singular) start the field takes the elbow branch on which the wrist
-    folds onto the forearm before the slot, and stalls 20 cm short; the escape retraces, takes
-    the joint path to the goal's branch and the fields finish. Nothing is touched on the way,
-    the shelf or the arm itself. The slot is tight for the model: at the goal configuration
-    wrist 1 is 0.6 mm above its safety distance from the upper board, and in 3 of 16 runs the
-    clearance layer held the wrist 1.8 to 2.5 cm short (``docs/safety.md``), so the outcome
-    asserted is: converged, or held within 3 cm after the whole escape."""
+    """From the upright (singular) start the fields mostly take the elbow branch on which the
+    wrist folds onto the forearm before the slot, and stall 20 cm short; the escape retraces,
+    takes the joint path to the goal's branch, and the fields with the joint attraction finish
+    at the goal configuration (in some runs the first approach takes that branch by itself).
+    The slot is tight for the model: at the goal configuration wrist 1 is 0.6 mm above its
+    safety distance from the upper board. The arm converges and settles on the goal to a
+    millimetre, touching nothing on the way, the shelf or itself."""
     _, goal = send_scene_goal(cell, "shelf_slot")
     status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
-    reached = status["state"] == "converged" or (
-        status["state"] == "stalled"
-        and status["position_error"] < 0.03
-        and "after an escape" in status["message"]
-    )
-    assert reached, (status["state"], status["message"], status["position_error"])
+    assert status["state"] == "converged", (status["message"], status["position_error"])
+    time.sleep(2.0)
     with cell.observer.lock:
-        escapes = {s.get("escape") for s in cell.observer.statuses}
-    assert {"retrace", "joint_path", "reapproach"} <= escapes, escapes
-    time.sleep(1.0)
+        settled = cell.observer.statuses[-1]
+    assert settled["state"] == "converged", settled
+    assert settled["position_error"] < 1e-3, settled
     judge_on_meshes(cell, "shelf_slot")
 
 

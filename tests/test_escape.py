@@ -104,22 +104,56 @@ def test_escape_phases_retrace_then_joint_path_then_the_fields(rng):
     assert escape.phase == "" and len(escape.recorder) == 0
 
 
-def test_a_second_approach_held_near_the_goal_takes_the_final_path():
+@pytest.mark.parametrize("approach", ["", "reapproach"])
+def test_a_stall_near_the_goal_takes_the_final_path_and_is_held_at_its_end(approach):
     escape = Escape(PARAMS)
     goal_configuration = np.full(6, 0.3)
-    assert not escape.begin_final(np.zeros(6), goal_configuration)  # not in its second approach
-    escape.phase = "reapproach"
+    escape.phase = approach
     far = goal_configuration + PARAMS.final_reach * 1.5
+    assert not escape.within_final_reach(far, goal_configuration)
     assert not escape.begin_final(far, goal_configuration)
     near = goal_configuration + 0.2
     assert escape.begin_final(near, goal_configuration)
     assert escape.phase == "final_path" and escape.following
     q, t = near.copy(), 0.0
-    while (velocity := escape.velocity(q, t)) is not None and t < 20.0:
+    while t < 20.0:  # never "done": it holds the arm at the goal configuration
+        velocity = escape.velocity(q, t)
+        assert velocity is not None
         q, t = q + velocity * PERIOD, t + PERIOD
-    assert escape.phase == "settle" and not escape.following
-    assert np.max(np.abs(q - goal_configuration)) <= PARAMS.arrival_tolerance + 1e-9
-    assert not escape.begin_final(q, goal_configuration)  # once
+    assert escape.phase == "final_path"
+    assert np.max(np.abs(q - goal_configuration)) < 1e-9
+    assert not escape.within_final_reach(q, goal_configuration)  # once per goal
+
+
+@pytest.mark.parametrize(("approach", "after"), [("", ""), ("reapproach", "settle")])
+def test_a_final_path_held_back_returns_to_the_fields(approach, after):
+    """Held back on the first approach, the fields resume (and a stall may still start the
+    escape); held back on the second, the fields settle."""
+    escape = Escape(PARAMS)
+    goal_configuration = np.full(6, 0.3)
+    escape.phase = approach
+    held = goal_configuration + 0.2
+    assert escape.begin_final(held, goal_configuration)
+    t, velocity = 0.0, escape.velocity(held, 0.0)
+    while velocity is not None and t < 5.0:
+        t += PERIOD
+        velocity = escape.velocity(held, t)
+    assert velocity is None and PARAMS.stuck_time * 0.9 <= t <= PARAMS.stuck_time * 1.1
+    assert escape.phase == after and not escape.following
+
+
+def test_a_short_path_slowing_into_its_end_is_not_stuck():
+    """A quarter of the lookahead long: the follower covers most of what is left in a stuck
+    time, less than a quarter of the lookahead; that is progress, not a hold."""
+    params = EscapeParams(arrival_tolerance=0.001)
+    start = np.zeros(6)
+    end = np.full(6, 0.25 * params.lookahead)
+    follower = PathFollower(np.array([start, end]), params)
+    q, t = start.copy(), 0.0
+    while not follower.done(q) and t < 10.0:
+        assert not follower.stuck(q, t), t
+        q, t = q + follower.velocity(q) * PERIOD, t + PERIOD
+    assert follower.done(q) and t > params.stuck_time  # the stuck check did run
 
 
 def test_escape_parameters_are_checked():

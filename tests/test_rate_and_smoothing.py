@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from aapf_service.errors import ConfigError, PlannerError
 from aapf_service.rate import Rate
-from aapf_service.smoothing import MotionLimits, MotionSmoother
+from aapf_service.smoothing import MotionLimits, MotionSmoother, StopPlanner
 
 
 class FakeClock:
@@ -91,6 +91,36 @@ def test_commands_stay_within_velocity_acceleration_jerk(targets, hold):
     states += [smoother.stop() for _ in range(200)]
     check_limits(states, 0.008)
     assert np.allclose(states[-1].velocity, 0.0) and np.allclose(states[-1].acceleration, 0.0)
+
+
+@given(
+    direction=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).filter(
+        lambda v: max(abs(x) for x in v) > 0.05
+    ),
+    speed=st.floats(0.01, 1.0),
+)
+def test_from_rest_the_motion_and_its_stop_stay_on_the_commanded_direction(direction, speed):
+    """Phase synchronisation: from rest every joint follows the same profile scaled, so the
+    commanded positions lie on the line of the target velocity (the clearance layer's
+    direction is the one the arm moves along), and so does the stop from the steady motion.
+    (A stop from the middle of a ramp may not be phase-synchronisable; the shield checks
+    every stop whatever its shape.)"""
+    target = np.array(direction) / max(abs(x) for x in direction) * speed
+    unit = target / np.linalg.norm(target)
+
+    def off_line(position: np.ndarray) -> float:
+        return float(np.max(np.abs(position - np.dot(position, unit) * unit)))
+
+    smoother = MotionSmoother(LIMITS, 0.008, LOWER, UPPER)
+    smoother.reset(np.zeros(6))
+    for _ in range(150):  # to the target velocity (at most 0.63 s at these limits)
+        state = smoother.track(target)
+        assert off_line(state.position) < 1e-9
+        assert np.dot(state.position, unit) >= 0.0
+    assert np.allclose(state.velocity, target) and np.allclose(state.acceleration, 0.0)
+    stop = StopPlanner(LIMITS).plan(state)
+    for t in np.linspace(0.0, stop.duration, 9):
+        assert off_line(np.array(stop.at_time(float(t))[0])) < 1e-9
 
 
 def test_joint_limits_are_never_crossed():

@@ -119,6 +119,56 @@ def assert_stops_keep_the_clearance(bench: Bench) -> None:
     assert intervened > 0, "the shield never intervened: the stops' origins went untested"
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_dampers_bring_a_pair_to_rest_a_margin_outside_the_safety_distance(seed, dense_robot):
+    """Pushed straight at an obstacle, the layer lets a pair approach down to the safety
+    distance plus ``damper_margin`` and no further: a little outside it still approaches,
+    at that distance it is at rest, at the safety distance it must separate (so the shield's
+    limit, the safety distance, is never where the layer holds the arm)."""
+    from aapf_service.clearance import ClearanceLayer
+    from aapf_service.obstacles import Obstacle, ObstacleArrays
+    from aapf_service.smoothing import MotionLimits
+
+    rng = np.random.default_rng(seed)
+    # One pair inside its influence: a short influence distance, no self pairs, and a
+    # direction in which no other sphere of the arm comes within it.
+    p = replace(ServiceConfig().clearance, influence_distance=0.02, self_collision=False)
+    layer = ClearanceLayer(dense_robot, p, MotionLimits())
+    q = np.array(START) + rng.normal(0.0, 0.3, 6)
+    config = dense_robot.configuration(q)
+    k = int(rng.integers(len(dense_robot.control_points)))
+    centre = config.point_positions[k]
+    jacobian = config.point_jacobians[k]
+    radius, margin = 0.03, p.damper_margin
+    gaps = (p.safety_distance + margin + 1e-3, p.safety_distance + margin, p.safety_distance)
+
+    def obstacle_at(direction: np.ndarray, gap: float) -> ObstacleArrays:
+        obstacle_centre = centre + direction * (dense_robot.radii[k] + gap + radius)
+        return ObstacleArrays.pack(
+            (Obstacle("o", tuple(obstacle_centre), p.influence_distance, radius),), 1e-4
+        )
+
+    while True:
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        distances = layer.pairs.distances(config, obstacle_at(direction, gaps[-1])).obstacles
+        others = np.delete(distances[:, 0], k)
+        if np.min(others) > p.influence_distance:
+            break
+    toward = np.linalg.pinv(jacobian) @ (0.2 * direction)  # this sphere at 0.2 m/s along it
+    approach = []
+    for gap in gaps:
+        one = obstacle_at(direction, gap)
+        distance = layer.pairs.distances(config, one).obstacles[k, 0]
+        assert distance == pytest.approx(gap, abs=1e-9)
+        velocity = layer.filter(config, toward, one).velocity
+        approach.append(float(direction @ (jacobian @ velocity)))
+    outside, at_rest, at_safety = approach
+    assert outside > 1e-3
+    assert abs(at_rest) < 1e-6
+    assert at_safety < -1e-3
+
+
 def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):
     bench = Bench(dense_robot)
     bench.run(0.1)

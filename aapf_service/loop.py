@@ -705,6 +705,7 @@ class PlannerLoop:
             velocity=tuple(float(v) for v in state.velocity),
             acceleration=tuple(float(v) for v in state.acceleration),
             stop=stop,
+            period=self.config.loop.period,
         )
 
     def _set_state(self, state: PlannerState, message: str) -> None:

@@ -160,6 +160,9 @@ class JointCommand:
         acceleration: Commanded joint accelerations [rad/s^2].
         stop: How the robot side stops if no further command comes (``None``: from its
             measured state, with its own limits).
+        period: The planner's period [s]: the command is due this long after ``stamp``, and
+            the next one comes a period later (``None``: the robot side's configured
+            ``command_period``).
     """
 
     stamp: float
@@ -169,6 +172,7 @@ class JointCommand:
     velocity: tuple[float, ...]
     acceleration: tuple[float, ...]
     stop: CommandStop | None = None
+    period: float | None = None
 
 
 @dataclass(frozen=True)
@@ -383,6 +387,8 @@ def encode_joint_command(message: JointCommand) -> bytes:
             "max_acceleration": list(stop.max_acceleration),
             "max_jerk": list(stop.max_jerk),
         }
+    if message.period is not None:
+        body["period"] = message.period
     return _pack(body)
 
 
@@ -597,7 +603,15 @@ def decode_joint_command(topic: str, payload: bytes) -> JointCommand:
         velocity=r.vector("velocity", n),
         acceleration=r.vector("acceleration", n),
         stop=_command_stop(r) if r.has("stop") else None,
+        period=_command_period(r) if r.has("period") else None,
     )
+
+
+def _command_period(r: _Reader) -> float:
+    period = r.number("period")
+    if not 0.0 < period <= 1.0:
+        raise r.error("period", f"must be in (0, 1] s, got {period}")
+    return period
 
 
 def _command_stop(r: _Reader) -> CommandStop:

@@ -54,9 +54,10 @@ class NodeParams:
 
     Attributes:
         rate: Joint state and control rate [Hz] (125: CB3, 500: e-series).
-        command_period: Period of the planner's commands [s]: a command is due this long after
-            its stamp (on the planner's clock, mapped to the robot's by the smallest arrival
-            delay seen), so that jitter in their arrival does not jerk the arm.
+        command_period: Period of the planner's commands [s] when a command does not carry
+            its own (``JointCommand.period``; the planner's always do): a command is due this
+            long after its stamp (on the planner's clock, mapped to the robot's by the smallest
+            arrival delay seen), so that jitter in their arrival does not jerk the arm.
         command_timeout: A command older than this (since it arrived) is not applied [s].
         stop_limits: Limits of the node's own smooth stop (from the measured state).
         stop_tracking_tolerance: The command's stop is followed while the measured positions
@@ -164,9 +165,10 @@ class RobotNode:
         self._command_stop = _CommandStop(command.stop) if command.stop is not None else None
         self._new_command = True
         # A command is due one period after the planner's tick that made it (its stamp, on the
-        # planner's clock). The offset between the clocks is the smallest arrival delay seen,
-        # allowed to creep up slowly (clock drift) and reset when it jumps (a new planner).
-        period = self.params.command_period
+        # planner's clock), the period the planner says it runs at (else the configured one).
+        # The offset between the clocks is the smallest arrival delay seen, allowed to creep up
+        # slowly (clock drift) and reset when it jumps (a new planner).
+        period = command.period if command.period is not None else self.params.command_period
         delay = now - command.stamp
         if self._offset is None or abs(delay - self._offset) > 10 * period:
             self._offset = delay

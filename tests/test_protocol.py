@@ -72,6 +72,8 @@ def test_round_trips():
     )
     with_stop = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6, stop)
     assert decode_joint_command("t", encode_joint_command(with_stop)) == with_stop
+    at_500_hz = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6, stop, period=0.002)
+    assert decode_joint_command("t", encode_joint_command(at_500_hz)) == at_500_hz
     obstacles = ObstacleSet(
         3.0,
         0.5,
@@ -169,6 +171,10 @@ def command_body(**stop_changes) -> dict:
         (command_body(max_jerk=[15.0] * 5 + [0.0]), "stop.max_jerk"),
         (command_body(max_velocity=[-1.0] * 6), "stop.max_velocity"),
         ({**command_body(), "stop": {"elapsed": 0.0}}, "stop.position"),
+        ({**command_body(), "period": 0.0}, "period"),
+        ({**command_body(), "period": 2.0}, "period"),
+        ({**command_body(), "period": math.nan}, "period"),
+        ({**command_body(), "period": "8ms"}, "period"),
     ],
 )
 def test_malformed_command_stops_are_rejected(body, field):

@@ -306,3 +306,62 @@ def test_an_arm_off_the_commands_stop_is_stopped_from_where_it_is(sim):
     steps = np.max(np.abs(np.diff(np.array(after), axis=0)), axis=1)
     assert np.max(steps) < 0.008 * 1.05  # never faster than the commanded speed: no jump
     assert abs(after[-1][1] - START[1]) < 1e-2  # the shoulder stayed where it was
+
+
+class RecordingBackend:
+    """A backend that stays where it is and records what it was commanded."""
+
+    def __init__(self) -> None:
+        self.commands: list[tuple[np.ndarray, float]] = []
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        return START.copy(), np.zeros(6)
+
+    def command(self, position: np.ndarray, velocity: np.ndarray, lead: float) -> None:
+        self.commands.append((np.array(position), lead))
+
+    def advance(self, duration: float) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize(("period", "due_in"), [(0.002, 0.002), (None, 0.008)])
+def test_a_command_is_due_one_planner_period_after_its_stamp(period, due_in):
+    """A planner at 500 Hz says so in its commands: each is due 2 ms after its stamp, not the
+    configured 8 ms (which would have the arm follow 500 Hz commands three ticks late); a
+    command without a period falls back to the configured one."""
+    keys = Keys(f"period_test_{'none' if period is None else int(1 / period)}")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        commands = session.declare_publisher(keys.joint_command)
+        backend = RecordingBackend()
+        clock = [1.0]
+        node = RobotNode(
+            backend,
+            session,
+            keys,
+            NodeParams(rate=500.0),
+            -np.full(6, 6.28),
+            np.full(6, 6.28),
+            clock=lambda: clock[0],
+        )
+        leads = []
+        for k in range(20):
+            command = JointCommand(
+                clock[0], k, -1, tuple(START + 0.001 * k), (0.0,) * 6, (0.0,) * 6, period=period
+            )
+            commands.put(encode_joint_command(command))
+            deadline = time.monotonic() + 2.0
+            before = len(backend.commands)
+            while len(backend.commands) == before and time.monotonic() < deadline:
+                time.sleep(0.002)
+                node.cycle()
+                if len(backend.commands) > before:
+                    leads.append(backend.commands[-1][1])
+            clock[0] += 0.002
+        assert len(leads) == 20
+        assert leads == pytest.approx([due_in] * 20, abs=1e-9)
+    finally:
+        session.close()

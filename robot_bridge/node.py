@@ -27,6 +27,7 @@ from aapf_service.errors import ConfigError
 from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
     CommandStop,
+    JointCommand,
     JointState,
     Keys,
     ProtocolError,
@@ -62,6 +63,11 @@ class NodeParams:
         stop_limits: Limits of the node's own smooth stop (from the measured state).
         stop_tracking_tolerance: The command's stop is followed while the measured positions
             stay this close to it [rad]; further, the node stops from the measured state.
+        resume_tolerance: After a silence (or before the first command), a command is
+            followed only if it was computed from a joint state published since the silence
+            began (its ``state_seq``) or starts this close to the measured position [rad]:
+            commands a planner sent while it could not hear the robot (from where it believed
+            the arm to be) are not jumped to when the link comes back.
         max_catch_up: A simulator that fell behind wall-clock time (its process was paused)
             steps up to this much robot time in one cycle [s]: a real arm keeps moving while
             our process pauses, so dropping that time would leave the simulated arm behind its
@@ -73,6 +79,7 @@ class NodeParams:
     command_timeout: float = 0.1
     stop_limits: MotionLimits = field(default_factory=MotionLimits)
     stop_tracking_tolerance: float = 0.05
+    resume_tolerance: float = 0.01
     max_catch_up: float = 0.25
 
     def __post_init__(self) -> None:
@@ -86,6 +93,8 @@ class NodeParams:
             raise ConfigError(
                 "robot.stop_tracking_tolerance", self.stop_tracking_tolerance, "> 0 rad"
             )
+        if not (math.isfinite(self.resume_tolerance) and self.resume_tolerance > 0.0):
+            raise ConfigError("robot.resume_tolerance", self.resume_tolerance, "> 0 rad")
         if not (math.isfinite(self.max_catch_up) and self.max_catch_up > 0.0):
             raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
 
@@ -143,6 +152,13 @@ class RobotNode:
         command's stop), ``own_stop`` (stopping from the measured state)."""
         self._new_command = False
         self._told_stale = False
+        self._stale_seq = 0
+        """``seq`` of the joint state published when the command stream was last found stale."""
+        self._told_refused = False
+        self._followed = False
+        """Whether any command has been followed yet."""
+        self.refused = 0
+        """Commands not followed on resuming (computed before the silence, far from the arm)."""
         self._offset: float | None = None
         self._due = 0.0
         self.rejected = 0
@@ -150,7 +166,7 @@ class RobotNode:
         self._start: float | None = None
         self._robot_time = 0.0
 
-    def _take_command(self, now: float) -> None:
+    def _take_command(self, now: float, position: np.ndarray) -> None:
         self._new_command = False
         sample = self._commands.try_recv()
         if sample is None:
@@ -160,6 +176,8 @@ class RobotNode:
         except ProtocolError as error:
             self.rejected += 1
             log.warning("rejected: %s", error)
+            return
+        if (not self._followed or self._told_stale) and not self._resumes(command, position):
             return
         self._last_command = (now, np.array(command.position), np.array(command.velocity))
         self._command_stop = _CommandStop(command.stop) if command.stop is not None else None
@@ -175,6 +193,27 @@ class RobotNode:
         else:
             self._offset = min(self._offset + OFFSET_CREEP * period, delay)
         self._due = command.stamp + self._offset + period
+
+    def _resumes(self, command: JointCommand, position: np.ndarray) -> bool:
+        """Whether ``command`` may end a silence (or be the first): computed from a joint state
+        published since the silence began, or starting within ``resume_tolerance`` of the
+        measured ``position`` [rad]. Otherwise it is counted, said once, and not followed."""
+        jump = float(np.max(np.abs(np.array(command.position) - position)))
+        since_silence = self._followed and command.state_seq > self._stale_seq
+        if since_silence or jump <= self.params.resume_tolerance:
+            self._told_refused = False
+            return True
+        self.refused += 1
+        if not self._told_refused:
+            self._told_refused = True
+            log.warning(
+                "not following a command %.3f rad from the arm, computed from joint state %d "
+                "(before the silence at %d): waiting for one from where the arm is",
+                jump,
+                command.state_seq,
+                self._stale_seq,
+            )
+        return False
 
     def _follow_command_stop(self, now: float, position: np.ndarray) -> bool:
         """Between commands, past the last one's due time: command its stop one period on.
@@ -205,7 +244,7 @@ class RobotNode:
         self._states.put(
             encode_joint_state(JointState(now, self.seq, tuple(position), tuple(velocity)))
         )
-        self._take_command(now)
+        self._take_command(now, position)
         period = 1.0 / self.params.rate
         fresh = (
             self._last_command is not None
@@ -218,14 +257,14 @@ class RobotNode:
             self._told_stale = False
             _, target, target_velocity = self._last_command
             self.backend.command(target, target_velocity, self._due - now)
-            self.mode = "following"
+            self.mode, self._followed = "following", True
         elif self.mode == "following" and now + period <= self._due:
             pass  # the backend is still on its way to the last command
         elif self.mode in ("following", "command_stop") and self._follow_command_stop(
             now, position
         ):
             if not fresh and not self._told_stale:
-                self._told_stale = True
+                self._told_stale, self._stale_seq = True, self.seq
                 log.warning("no fresh joint command: following the planner's stop to rest")
         elif self.mode == "following" and fresh and self._command_stop is None:
             pass  # no stop came with the commands: follow the last one on until the timeout
@@ -235,7 +274,7 @@ class RobotNode:
                 # command, which it has followed on since.
                 self._stopper.reset(position, velocity)
                 if self.mode != "waiting":
-                    self._told_stale = True
+                    self._told_stale, self._stale_seq = True, self.seq
                     log.warning("no fresh joint command: stopping smoothly and holding")
                 self.mode = "own_stop"
             state = self._stopper.stop()

@@ -365,3 +365,63 @@ def test_a_command_is_due_one_planner_period_after_its_stamp(period, due_in):
         assert leads == pytest.approx([due_in] * 20, abs=1e-9)
     finally:
         session.close()
+
+
+def test_after_a_silence_commands_from_before_it_are_not_jumped_to():
+    """The link comes back after a silence: commands the planner sent while it could not hear
+    the robot (from an older joint state, from where it believed the arm to be) are refused;
+    one computed from a state published since the silence, or starting at the arm, is
+    followed. The first command ever is followed only if it starts at the arm."""
+    keys = Keys("resume_test")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        commands = session.declare_publisher(keys.joint_command)
+        backend = RecordingBackend()
+        clock = [1.0]
+        node = RobotNode(
+            backend,
+            session,
+            keys,
+            NodeParams(),
+            -np.full(6, 6.28),
+            np.full(6, 6.28),
+            clock=lambda: clock[0],
+        )
+
+        def send(offset: float, state_seq: int) -> np.ndarray:
+            target = START + offset
+            command = JointCommand(
+                clock[0], node.seq, state_seq, tuple(target), (0.0,) * 6, (0.0,) * 6
+            )
+            before = node.rejected + node.refused + len(backend.commands)
+            commands.put(encode_joint_command(command))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:  # until the node has taken it (or refused it)
+                time.sleep(0.002)
+                taken_before = node.refused
+                node.cycle()
+                clock[0] += 0.008
+                if node.mode == "following" or node.refused > taken_before:
+                    break
+            assert node.rejected + node.refused + len(backend.commands) > before
+            return target
+
+        def followed(target: np.ndarray) -> bool:
+            return bool(np.allclose(backend.commands[-1][0], target))
+
+        far = send(0.07, -1)  # the first command, far from the arm
+        assert node.refused == 1 and node.mode != "following"
+        near = send(0.005, -1)
+        assert followed(near) and node.mode == "following"
+        for _ in range(30):  # silence: beyond the command timeout
+            node.cycle()
+            clock[0] += 0.008
+        assert node.mode in ("command_stop", "own_stop")
+        silence_seq = node.seq
+        stale = send(0.07, silence_seq - 20)  # sent during the silence, from an older state
+        assert node.refused == 2 and not followed(stale) and node.mode != "following"
+        fresh = send(0.02, silence_seq + 1)  # computed from a state since the silence
+        assert followed(fresh) and node.mode == "following"
+        assert not followed(far)
+    finally:
+        session.close()

@@ -142,8 +142,11 @@ def describe(config: zenoh.Config, options: ZenohOptions) -> str:
 
 
 def client_options(options: ZenohOptions) -> ZenohOptions:
-    """Defaults of every process but the planner: a client of the planner's endpoint."""
-    return options.with_defaults(connect=[DEFAULT_ENDPOINT], mode="client")
+    """Defaults of every process but the planner: a client of the planner's endpoint; a process
+    given ``--listen`` without ``--mode`` is a peer (a Zenoh client cannot listen)."""
+    return options.with_defaults(
+        connect=[DEFAULT_ENDPOINT], mode="peer" if options.listen else "client"
+    )
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:

@@ -67,3 +67,15 @@ def test_the_step_period_is_the_loops_and_cannot_be_set_on_its_own():
     with pytest.raises(ConfigError, match=r"step\.period.*loop\.rate"):
         load_config(None, ["step.period=0.002"])
     assert load_config(None, ["loop.rate=500"]).step.period == pytest.approx(0.002)
+
+
+def test_a_process_given_listen_without_a_mode_is_a_peer():
+    from aapf_service.session import DEFAULT_ENDPOINT, ZenohOptions, client_options
+
+    default = client_options(ZenohOptions())
+    assert default.mode == "client" and default.connect == (DEFAULT_ENDPOINT,)
+    listening = client_options(ZenohOptions(listen=("tcp/127.0.0.1:7600",)))
+    assert listening.mode == "peer" and listening.connect == ()
+    assert client_options(ZenohOptions(listen=("tcp/127.0.0.1:7600",), mode="router")).mode == (
+        "router"
+    )

@@ -60,3 +60,17 @@ class PlannerError(AapfError):
         super().__init__(f"{what}: {detail}")
         self.what = what
         self.detail = detail
+
+
+class RobotError(AapfError):
+    """The real robot cannot be reached or driven (ur_rtde missing, connection refused).
+
+    Attributes:
+        robot: The robot's address.
+        detail: What went wrong, in words.
+    """
+
+    def __init__(self, robot: str, detail: str) -> None:
+        super().__init__(f"robot {robot}: {detail}")
+        self.robot = robot
+        self.detail = detail

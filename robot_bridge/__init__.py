@@ -1,4 +1,6 @@
-"""The UR5 bridge (ur_rtde) that will execute the planner's joint commands on a real robot.
+"""The robot side: the node that runs a robot backend on the wire contract (``node.py``, used
+by the sim robot), and the UR5 bridge through ur_rtde (``__main__.py``, ``ur_rtde.py``).
 
-Not implemented yet: it is the subject of a later issue. Nothing here talks to a robot.
+The bridge so far runs only as a dry run: it reads the controller over RTDE and publishes the
+measured joint states, and never commands motion (``docs/robot-bridge.md``).
 """

@@ -1,0 +1,134 @@
+"""``python -m robot_bridge`` / ``aapf-bridge``: a real UR5 on the wire contract, through ur_rtde.
+
+Built so far: ``--dry-run``, which connects to the controller's RTDE interface and publishes
+the measured joint states (``actual_q``, ``actual_qd``) on ``{ns}/joint_states`` at the
+controller's rate, with the ``{ns}/alive/robot`` token, and never commands motion: joint
+commands are not even subscribed to. Commanding motion (servoJ through ur_rtde's control
+interface) is not built yet, and the bridge refuses to start without ``--dry-run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass, field
+
+from aapf_service.errors import AapfError, ConfigError, RobotError
+from aapf_service.processes import stop_on_signals
+from aapf_service.protocol import JointState, encode_joint_state
+from aapf_service.rate import Rate
+from aapf_service.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    client_options,
+    zenoh_options_from_args,
+)
+from robot_bridge.ur_rtde import URReceiver
+
+log = logging.getLogger("robot_bridge")
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """Everything the bridge runs with.
+
+    Attributes:
+        robot: The controller's address (its RTDE interface listens on port 30004).
+        rate: The controller's rate [Hz]: 125 (CB3, the UR5) or 500 (e-series).
+        dry_run: Publish joint states only, never command motion.
+        zenoh: Network options.
+    """
+
+    robot: str
+    rate: float = 125.0
+    dry_run: bool = True
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+
+    def __post_init__(self) -> None:
+        if not self.robot:
+            raise ConfigError("robot-ip", self.robot, "the controller's address")
+        if self.rate not in (125.0, 500.0):
+            raise ConfigError("rate", self.rate, "125 (CB3) or 500 (e-series) Hz")
+
+
+def main(config: BridgeConfig) -> int:
+    if not config.dry_run:
+        log.error(
+            "commanding motion through ur_rtde is not built yet: run with --dry-run "
+            "(joint states only)"
+        )
+        return 2
+    try:
+        robot = URReceiver(config.robot, config.rate)
+    except RobotError as error:
+        log.error("%s", error)
+        return 1
+    stop = stop_on_signals()
+    keys = config.zenoh.keys
+    session = client_options(config.zenoh).open()
+    try:
+        states = session.declare_publisher(keys.joint_states, express=True)
+        token = session.liveliness().declare_token(keys.alive_robot)
+        rate = Rate(1.0 / config.rate)
+        log.info(
+            "bridge to %s at %.0f Hz (dry run: joint states only, no motion) on namespace %s",
+            config.robot,
+            config.rate,
+            keys.ns,
+        )
+        seq, modes = 0, ("", "")
+        while not stop.is_set():
+            if not robot.connected:
+                log.error("lost the RTDE connection to %s: stopping", config.robot)
+                return 1
+            state = robot.read()
+            if (state.robot_mode, state.safety_mode) != modes:
+                modes = (state.robot_mode, state.safety_mode)
+                log.info("robot mode %s, safety mode %s", *modes)
+            seq += 1
+            states.put(
+                encode_joint_state(
+                    JointState(
+                        rate.tick_started(),
+                        seq,
+                        tuple(float(v) for v in state.position),
+                        tuple(float(v) for v in state.velocity),
+                    )
+                )
+            )
+            rate.sleep()
+        token.undeclare()
+    finally:
+        session.close()
+        robot.close()
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="aapf-bridge", description="a UR5 through ur_rtde")
+    parser.add_argument("--robot-ip", required=True, help="the controller's address")
+    parser.add_argument("--rate", type=float, default=125.0, help="125 (CB3) or 500 [Hz]")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="publish joint states only, never move"
+    )
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    try:
+        config = BridgeConfig(
+            robot=args.robot_ip,
+            rate=args.rate,
+            dry_run=args.dry_run,
+            zenoh=zenoh_options_from_args(args),
+        )
+    except AapfError as error:
+        parser.error(str(error))
+    return main(config)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

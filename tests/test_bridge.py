@@ -1,0 +1,107 @@
+"""The UR5 bridge through the real ur_rtde client, against the controller emulator
+(``tests/ur_emulator.py``, its own process on a loopback address of its own: ur_rtde's RTDE
+port is fixed at 30004)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from support import ROOT, endpoint, free_port, running
+
+from aapf_service.protocol import Keys, decode_joint_state
+from aapf_service.session import ZenohOptions
+
+pytest.importorskip("rtde_receive", reason="ur_rtde is installed by make test ('.[dev,ur]')")
+
+START = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
+_hosts = itertools.count(20 + os.getpid() % 200)
+
+
+def next_host() -> str:
+    """A loopback address of this test's own (127.0.0.20 and up)."""
+    return f"127.0.0.{next(_hosts) % 230 + 20}"
+
+
+def wait_for_line(log: Path, text: str, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if log.exists() and text in log.read_text():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{text!r} never appeared in {log}")
+
+
+@pytest.fixture()
+def emulator(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+    host = next_host()
+    log = tmp_path / "emulator.log"
+    with running([str(ROOT / "tests" / "ur_emulator.py"), "--host", host], log):
+        wait_for_line(log, "listening")
+        yield host, log
+
+
+def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_moves(
+    emulator, tmp_path
+):
+    host, emulator_log = emulator
+    port = free_port()
+    keys = Keys("bridge_dry")
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        received: list[tuple[float, object]] = []
+        lock = threading.Lock()
+
+        def on_state(sample: zenoh.Sample) -> None:
+            state = decode_joint_state(str(sample.key_expr), sample.payload.to_bytes())
+            with lock:
+                received.append((time.monotonic(), state))
+
+        session.declare_subscriber(keys.joint_states, on_state)
+        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run"]
+        args += ["--connect", endpoint(port), "--ns", keys.ns]
+        bridge_log = tmp_path / "bridge.log"
+        with running(args, bridge_log) as bridge:
+            wait_for_line(bridge_log, "dry run")
+            time.sleep(1.0)
+            with lock:
+                first = len(received)
+            time.sleep(2.0)
+            with lock:
+                window = received[first:]
+            alive = list(session.liveliness().get(keys.alive_robot, timeout=5.0))
+            assert bridge.poll() is None, bridge_log.read_text()
+        assert 2.0 * 125 * 0.9 <= len(window) <= 2.0 * 125 * 1.1, len(window)
+        last = window[-1][1]
+        assert last.position == pytest.approx(START) and last.velocity == pytest.approx((0.0,) * 6)
+        seqs = [s.seq for _, s in window]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+        assert any(reply.ok is not None for reply in alive)
+    text = bridge_log.read_text()
+    assert "robot mode running, safety mode normal" in text
+    # never any motion: no input recipe (ur_rtde's control interface sets one up first)
+    assert "input recipe" not in emulator_log.read_text()
+
+
+def test_without_a_dry_run_the_bridge_refuses_to_start(emulator, tmp_path):
+    host, emulator_log = emulator
+    log = tmp_path / "bridge.log"
+    with running(["-m", "robot_bridge", "--robot-ip", host], log) as bridge:
+        assert bridge.wait(timeout=30) == 2
+    assert "not built yet" in log.read_text()
+    assert "RTDE client connected" not in emulator_log.read_text()
+
+
+def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp_path):
+    host = next_host()  # nothing listens there
+    log = tmp_path / "bridge.log"
+    started = time.monotonic()
+    with running(["-m", "robot_bridge", "--robot-ip", host, "--dry-run"], log) as bridge:
+        assert bridge.wait(timeout=30) == 1
+    assert time.monotonic() - started < 15.0
+    assert f"robot {host}: no RTDE connection" in log.read_text()

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from dataclasses import replace
 
 from aapf_service.config import ServiceConfig, load_config
 from aapf_service.errors import AapfError
-from aapf_service.processes import stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
 from aapf_service.service import PlannerService
 from aapf_service.session import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_options_from_args
 
@@ -46,12 +45,10 @@ def cli(argv: list[str] | None = None) -> int:
         help="override one parameter (repeatable), e.g. --set loop.rate=500",
     )
     parser.add_argument("--rate", type=float, help="loop rate [Hz] (same as --set loop.rate=)")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    configure_logging(args)
     overrides = list(args.set) + ([f"loop.rate={args.rate}"] if args.rate is not None else [])
     try:
         config = load_config(args.config, overrides)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,7 +138,7 @@ class PathFollower:
         self.path = _densified(np.asarray(path, dtype=np.float64), params.lookahead / 4.0)
         """The path with points at most a quarter of the lookahead apart (per joint)."""
         self._index = 0
-        self._progress: list[tuple[float, float]] = []
+        self._progress: deque[tuple[float, float]] = deque()
         """(time [s], length left [rad]) over the last ``stuck_time``."""
         lengths = np.max(np.abs(np.diff(self.path, axis=0)), axis=1)
         self._remaining = np.concatenate((np.cumsum(lengths[::-1])[::-1], [0.0]))
@@ -169,7 +170,7 @@ class PathFollower:
         self._progress.append((now, left))
         window = self.params.stuck_time
         while now - self._progress[0][0] > window:
-            self._progress.pop(0)
+            self._progress.popleft()
         oldest_time, oldest_left = self._progress[0]
         needed = 0.25 * min(self.params.lookahead, oldest_left)
         return (
@@ -237,7 +238,7 @@ class Escape:
         self.phase, self.note = "", ""
         self._follower = None
         self._approach = None
-        self._final_taken = False
+        self._final_taken, self._final_from = False, ""
 
     @property
     def following(self) -> bool:

@@ -33,7 +33,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from aapf_service.clearance import ClearanceLayer, ClearanceResult
+from aapf_service.clearance import ClearanceLayer, ClearanceResult, PairClearance
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.escape import Escape
@@ -553,7 +553,7 @@ class PlannerLoop:
             self._motion_ticks * loop.period, evaluation
         ):
             reason = self._stall_reason(evaluation, step.config)
-            if self._start_escape(reason, step.config.q):
+            if self._start_escape(reason, step.config.q, result.clearance):
                 return self._stop(), evaluation
             if self._escape.phase:
                 reason = f"{reason} (after an escape from a local minimum, {self._escape.note})"
@@ -565,15 +565,17 @@ class PlannerLoop:
         return self._track(result.velocity, result), evaluation
 
     # -- the escape from a local minimum (escape.py) -----------------------------------------
-    def _start_escape(self, reason: str, position: FloatArray) -> bool:
-        """A stall: retrace and take the joint path if this goal may still escape."""
+    def _start_escape(self, reason: str, position: FloatArray, clearance: PairClearance) -> bool:
+        """A stall at ``position`` (``clearance``: its pairs, as the layer measured them this
+        tick): the final path, or retrace and take the joint path, if this goal may still
+        escape."""
         accepted, planner = self.goal, self.planner
         if accepted is None or planner is None or accepted.goal.configuration is None:
             return False  # nothing to approach again with: the stall is the answer
         configuration = accepted.goal.configuration
         if (
             self._escape.within_final_reach(position, configuration)
-            and self._segment_clear(position, configuration)
+            and self._segment_clear(position, configuration, clearance)
             and self._escape.begin_final(position, configuration)
         ):
             self._progress.clear()
@@ -593,15 +595,15 @@ class PlannerLoop:
         )
         return True
 
-    def _segment_clear(self, start: FloatArray, end: FloatArray) -> bool:
+    def _segment_clear(self, start: FloatArray, end: FloatArray, first: PairClearance) -> bool:
         """Whether the straight joint-space segment from ``start`` to ``end`` [rad] keeps every
         clearance, sampled at most ``SEGMENT_CHECK_STEP`` apart (any joint) against every
-        obstacle known now. A stalled arm is often held exactly at a safety distance: along the
-        segment each kind of pair (obstacle, self, near bodies) must keep its safety distance,
-        or, if it starts closer, get no closer than it starts."""
+        obstacle known now (``first``: the pairs at ``start``). A stalled arm is often held
+        exactly at a safety distance: along the segment each kind of pair (obstacle, self, near
+        bodies) must keep its safety distance, or, if it starts closer, get no closer than it
+        starts."""
         pairs, obstacles = self.clearance.pairs, self.obstacles.arrays
         p = self.clearance.params
-        first = pairs.measure(self.robot.configuration(start, jacobians=False), obstacles)
         floor_obstacle = min(p.safety_distance, first.min_obstacle)
         floor_self = min(p.self_safety_distance, first.min_self)
         floor_near = min(p.near_safety_distance, first.min_near)

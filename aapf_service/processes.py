@@ -1,8 +1,11 @@
-"""Child processes that are always stopped, and free loopback ports (demo and tests)."""
+"""How the project's processes run: their log setup and stop signals, child processes that
+are always stopped, and free loopback ports (demo and tests)."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import logging
 import os
 import signal
 import socket
@@ -14,6 +17,17 @@ from typing import Protocol
 
 STOP_TIMEOUT = 10.0
 """How long a process gets to exit after SIGINT before it is killed [s]."""
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+
+
+def add_log_argument(parser: argparse.ArgumentParser) -> None:
+    """``--log-level`` on a process's command line."""
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+
+
+def configure_logging(args: argparse.Namespace) -> None:
+    """Log at ``args.log_level`` (see :func:`add_log_argument`), one line per record."""
+    logging.basicConfig(level=args.log_level, format=LOG_FORMAT)
 
 
 def free_port() -> int:

@@ -20,7 +20,7 @@ import time
 from dataclasses import replace
 
 from aapf_service.errors import AapfError
-from aapf_service.processes import Stoppable, stop_on_signals
+from aapf_service.processes import Stoppable, add_log_argument, configure_logging, stop_on_signals
 from aapf_service.session import (
     DEFAULT_ENDPOINT,
     ZenohOptions,
@@ -48,12 +48,10 @@ def run(options: ZenohOptions, stop: Stoppable) -> None:
 
 def cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="aapf-router", description="Zenoh router of a cell")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    configure_logging(args)
     try:
         options = zenoh_options_from_args(args)
     except AapfError as error:

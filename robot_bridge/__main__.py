@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass, field
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
-from aapf_service.processes import stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
 from aapf_service.protocol import JointState, encode_joint_state
 from aapf_service.rate import Rate
 from aapf_service.session import (
@@ -112,12 +112,10 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--dry-run", action="store_true", help="publish joint states only, never move"
     )
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    configure_logging(args)
     try:
         config = BridgeConfig(
             robot=args.robot_ip,

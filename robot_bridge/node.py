@@ -177,9 +177,12 @@ class RobotNode:
             self.rejected += 1
             log.warning("rejected: %s", error)
             return
-        if (not self._followed or self._told_stale) and not self._resumes(command, position):
+        target = np.array(command.position)
+        if (not self._followed or self._told_stale) and not self._resumes(
+            command, target, position
+        ):
             return
-        self._last_command = (now, np.array(command.position), np.array(command.velocity))
+        self._last_command = (now, target, np.array(command.velocity))
         self._command_stop = _CommandStop(command.stop) if command.stop is not None else None
         self._new_command = True
         # A command is due one period after the planner's tick that made it (its stamp, on the
@@ -194,11 +197,12 @@ class RobotNode:
             self._offset = min(self._offset + OFFSET_CREEP * period, delay)
         self._due = command.stamp + self._offset + period
 
-    def _resumes(self, command: JointCommand, position: np.ndarray) -> bool:
-        """Whether ``command`` may end a silence (or be the first): computed from a joint state
-        published since the silence began, or starting within ``resume_tolerance`` of the
-        measured ``position`` [rad]. Otherwise it is counted, said once, and not followed."""
-        jump = float(np.max(np.abs(np.array(command.position) - position)))
+    def _resumes(self, command: JointCommand, target: np.ndarray, position: np.ndarray) -> bool:
+        """Whether ``command`` (to ``target`` [rad]) may end a silence (or be the first):
+        computed from a joint state published since the silence began, or starting within
+        ``resume_tolerance`` of the measured ``position`` [rad]. Otherwise it is counted, said
+        once, and not followed."""
+        jump = float(np.max(np.abs(target - position)))
         since_silence = self._followed and command.state_seq > self._stale_seq
         if since_silence or jump <= self.params.resume_tolerance:
             self._told_refused = False

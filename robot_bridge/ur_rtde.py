@@ -17,15 +17,7 @@ from aapf_service.errors import RobotError
 
 FloatArray = npt.NDArray[np.float64]
 
-VARIABLES = (
-    "timestamp",
-    "actual_q",
-    "actual_qd",
-    "robot_mode",
-    "safety_mode",
-    "safety_status_bits",
-    "runtime_state",
-)
+VARIABLES = ("actual_q", "actual_qd", "robot_mode", "safety_mode")
 """The RTDE output variables the bridge reads."""
 
 ROBOT_MODES = {
@@ -65,14 +57,12 @@ class ControllerState:
     """One reading of the controller.
 
     Attributes:
-        time: The controller's clock [s].
         position: ``actual_q`` [rad], in the UR joint order (base to wrist 3).
         velocity: ``actual_qd`` [rad/s].
         robot_mode: The robot mode, in words.
         safety_mode: The safety mode, in words.
     """
 
-    time: float
     position: FloatArray
     velocity: FloatArray
     robot_mode: str
@@ -101,7 +91,6 @@ class URReceiver:
         """The newest state the controller sent."""
         i = self._interface
         return ControllerState(
-            time=float(i.getTimestamp()),
             position=np.array(i.getActualQ(), dtype=np.float64),
             velocity=np.array(i.getActualQd(), dtype=np.float64),
             robot_mode=ROBOT_MODES.get(int(i.getRobotMode()), f"unknown ({i.getRobotMode()})"),

@@ -12,7 +12,7 @@ import numpy as np
 
 from aapf_service.errors import AapfError
 from aapf_service.kinematics import RobotModel
-from aapf_service.processes import stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
 from aapf_service.protocol import SimContacts, encode_sim_contacts
 from aapf_service.rate import Rate
 from aapf_service.scene import SceneFile, load_scene
@@ -109,12 +109,10 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--command-timeout", type=float, default=0.1, help="[s]")
     parser.add_argument("--time-step", type=float, default=0.001, help="physics step [s]")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    configure_logging(args)
     try:
         config = SimConfig(
             zenoh=zenoh_options_from_args(args),

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -39,18 +41,18 @@ def wait_for_line(log: Path, text: str, timeout: float = 20.0) -> None:
 
 
 @pytest.fixture()
-def emulator(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+def emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes]]]:
     host = next_host()
     log = tmp_path / "emulator.log"
-    with running([str(ROOT / "tests" / "ur_emulator.py"), "--host", host], log):
+    with running([str(ROOT / "tests" / "ur_emulator.py"), "--host", host], log) as process:
         wait_for_line(log, "listening")
-        yield host, log
+        yield host, log, process
 
 
 def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_moves(
     emulator, tmp_path
 ):
-    host, emulator_log = emulator
+    host, emulator_log, _ = emulator
     port = free_port()
     keys = Keys("bridge_dry")
     with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
@@ -89,7 +91,7 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
 
 
 def test_without_a_dry_run_the_bridge_refuses_to_start(emulator, tmp_path):
-    host, emulator_log = emulator
+    host, emulator_log, _ = emulator
     log = tmp_path / "bridge.log"
     with running(["-m", "robot_bridge", "--robot-ip", host], log) as bridge:
         assert bridge.wait(timeout=30) == 2
@@ -105,3 +107,15 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp
         assert bridge.wait(timeout=30) == 1
     assert time.monotonic() - started < 15.0
     assert f"robot {host}: no RTDE connection" in log.read_text()
+
+
+def test_a_controller_that_goes_away_ends_the_bridge_with_an_error(emulator, tmp_path):
+    host, _, controller = emulator
+    log = tmp_path / "bridge.log"
+    args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run", "--listen"]
+    with running([*args, endpoint(free_port())], log) as bridge:
+        wait_for_line(log, "dry run")
+        time.sleep(0.5)
+        os.killpg(controller.pid, signal.SIGKILL)
+        assert bridge.wait(timeout=30) == 1
+    assert f"lost the RTDE connection to {host}" in log.read_text()

@@ -88,14 +88,17 @@ def test_printer_scene_at_start_is_clear():
         backend.close()
 
 
-def node_on_robot_time(sim, session, keys) -> tuple[RobotNode, list[float]]:
-    """A node whose clock is ``clock[0]``: robot time the test advances, not the wall clock."""
-    clock = [0.0]
+def node_on_robot_time(
+    backend, session, keys, params: NodeParams | None = None, start: float = 0.0
+) -> tuple[RobotNode, list[float]]:
+    """A node on ``backend`` whose clock is ``clock[0]``: robot time the test advances, not
+    the wall clock."""
+    clock = [start]
     node = RobotNode(
-        sim,
+        backend,
         session,
         keys,
-        NodeParams(),
+        params if params is not None else NodeParams(),
         -np.full(6, 6.28),
         np.full(6, 6.28),
         clock=lambda: clock[0],
@@ -337,16 +340,7 @@ def test_a_command_is_due_one_planner_period_after_its_stamp(period, due_in):
     try:
         commands = session.declare_publisher(keys.joint_command)
         backend = RecordingBackend()
-        clock = [1.0]
-        node = RobotNode(
-            backend,
-            session,
-            keys,
-            NodeParams(rate=500.0),
-            -np.full(6, 6.28),
-            np.full(6, 6.28),
-            clock=lambda: clock[0],
-        )
+        node, clock = node_on_robot_time(backend, session, keys, NodeParams(rate=500.0), 1.0)
         leads = []
         for k in range(20):
             command = JointCommand(
@@ -377,16 +371,7 @@ def test_after_a_silence_commands_from_before_it_are_not_jumped_to():
     try:
         commands = session.declare_publisher(keys.joint_command)
         backend = RecordingBackend()
-        clock = [1.0]
-        node = RobotNode(
-            backend,
-            session,
-            keys,
-            NodeParams(),
-            -np.full(6, 6.28),
-            np.full(6, 6.28),
-            clock=lambda: clock[0],
-        )
+        node, clock = node_on_robot_time(backend, session, keys, start=1.0)
 
         def send(offset: float, state_seq: int) -> np.ndarray:
             target = START + offset

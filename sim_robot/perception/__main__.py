@@ -8,7 +8,7 @@ import sys
 from dataclasses import dataclass
 
 from aapf_service.errors import AapfError
-from aapf_service.processes import stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
 from aapf_service.scene import load_scene
 from aapf_service.session import (
     ZenohOptions,
@@ -63,12 +63,10 @@ def cli(argv: list[str] | None = None) -> int:
     moving.add_argument("--move-radius", type=float, default=0.05, help="[m]")
     moving.add_argument("--move-influence", type=float, default=0.1, help="[m]")
     moving.add_argument("--move-gain", type=float, default=None, help="[N m^3]")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING"))
+    add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
+    configure_logging(args)
     if (args.move_from is None) != (args.move_to is None):
         parser.error("--move-from and --move-to go together")
     try:

@@ -27,15 +27,18 @@ bench: $(STAMP)
 
 # The end-to-end tests ten times in a row (they must never flake).
 soak: $(STAMP)
-	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q tests/test_end_to_end.py tests/test_deployment.py || exit 1; done
+	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q -m integration || exit 1; done
 
 lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
+# In-process tests (simulated clocks) on both cores, then the real-time integration tests alone:
+# processes sharing the cores with other tests would measure the machine, not the product.
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 -m "not integration"
+	$(BIN)/python -m pytest -m integration
 
 format: $(STAMP)
 	$(BIN)/ruff format .

@@ -20,6 +20,8 @@ from support import ROOT, endpoint, free_port, running
 from aapf_service.protocol import Keys, decode_joint_state
 from aapf_service.session import ZenohOptions
 
+pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
+
 pytest.importorskip("rtde_receive", reason="ur_rtde is installed by make test ('.[dev,ur]')")
 
 START = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)

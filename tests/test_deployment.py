@@ -25,6 +25,8 @@ from aapf_service.processes import child_process, free_port
 from aapf_service.protocol import Keys
 from aapf_service.session import ZenohOptions
 
+pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
+
 DEPLOY = ROOT / "deploy"
 ZENOH_FILES = sorted((DEPLOY / "zenoh").rglob("*.json5"))
 NETNS_SKIP = skip_reason()
@@ -529,13 +531,28 @@ def test_killing_the_router_mid_motion_stops_the_robot_and_a_restarted_router_ca
         restarted = time.monotonic()
         back = watcher.client.wait_for(lambda s: s["stamp"] > restarted, 60.0)
         assert back is not None, "the planner never came back through the new router"
-        with watcher.observer.lock:
-            fresh = [v for t, _, v in watcher.observer.joint_states if t > restarted]
-        assert fresh and float(np.max(np.abs(fresh[0]))) < 1e-3, "the arm was still moving"
+        # The status and the joint states come back over separate routes: wait for both
+        fresh = first_joint_velocity_after(watcher, restarted, timeout=60.0)
+        assert fresh is not None, "no joint state came through the new router"
+        assert float(np.max(np.abs(fresh))) < 1e-3, "the arm was still moving"
         sim_log = (host.logs / "sim-ur5.log").read_text()
         assert "following the planner's stop to rest" in sim_log
         assert "no joint state for" in (host.logs / "planner-ur5.log").read_text()
         complete_a_new_goal(watcher)
+
+
+def first_joint_velocity_after(watcher: Watcher, since: float, timeout: float):
+    """The velocity [rad/s] of the first joint state the watcher heard after ``since``
+    (monotonic), waiting up to ``timeout`` [s]; None if none came."""
+    deadline = time.monotonic() + timeout
+    while True:
+        with watcher.observer.lock:
+            fresh = [v for t, _, v in watcher.observer.joint_states if t > since]
+        if fresh:
+            return fresh[0]
+        if time.monotonic() > deadline:
+            return None
+        time.sleep(0.05)
 
 
 def psutil_children_named(module: str) -> list[list[str]]:

@@ -40,6 +40,8 @@ from aapf_service.protocol import (
 )
 from aapf_service.smoothing import MotionLimits
 
+pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
+
 TIMEOUT = 90.0
 
 

@@ -28,6 +28,8 @@ from aapf_service.protocol import (
 )
 from aapf_service.smoothing import MotionLimits
 
+pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
+
 START = [0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0]
 GOAL = GoalRequest("free", (0.4, 0.2, 0.3), rpy=(math.pi, 0.0, 0.0))
 TIMEOUT = 60.0  # generous: a shared 2-core machine

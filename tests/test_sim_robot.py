@@ -29,6 +29,8 @@ from aapf_service.smoothing import (
 from robot_bridge.node import NodeParams, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
 
+pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
+
 START = np.array([0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0])
 
 

@@ -271,7 +271,7 @@ class RobotModel:
         kinematics of the serial chain (checked against Pinocchio in the tests)."""
         stacked_rotations, stacked_translations = self._joint_poses_batch(qs)
         return np.asarray(
-            np.einsum("knij,nj->kni", stacked_rotations[:, self.point_joints], self.point_local)
+            (stacked_rotations[:, self.point_joints] @ self.point_local[..., None])[..., 0]
             + stacked_translations[:, self.point_joints],
             dtype=np.float64,
         )
@@ -280,7 +280,7 @@ class RobotModel:
         """Control point centres from joint placements (K, njoints, 4, 4), shape (K, N, 3)."""
         rows = joint_placements[:, self.point_joints]
         return np.asarray(
-            np.einsum("knij,nj->kni", rows[..., :3, :3], self.point_local) + rows[..., :3, 3],
+            (rows[..., :3, :3] @ self.point_local[..., None])[..., 0] + rows[..., :3, 3],
             dtype=np.float64,
         )
 
@@ -495,7 +495,7 @@ class Configuration:
         placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
         self.joint_placements: FloatArray = placements
         rows = placements[robot.point_joints]
-        positions = np.einsum("nij,nj->ni", rows[:, :3, :3], robot.point_local) + rows[:, :3, 3]
+        positions = (rows[:, :3, :3] @ robot.point_local[..., None])[..., 0] + rows[:, :3, 3]
         self.point_positions: FloatArray = positions
         grasp = pin.updateFramePlacement(model, data, robot.grasp_frame_id)
         self.grasp_position: FloatArray = grasp.translation.copy()

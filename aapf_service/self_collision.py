@@ -290,25 +290,34 @@ class NearPairs:
         ``(c, r)``: a point moves by at most ``|R c + t - (R0 c + t0)| + r |R - R0|``, and
         ``|R - R0| = 2 sin(theta / 2) = sqrt(3 - trace(R0^T R))`` for the rotation between.
         """
+        single = reference.ndim == 3
+        if len(pairs) == 0:
+            shape = (
+                joint_placements.shape[:1] if single else (len(reference), len(joint_placements))
+            )
+            return np.zeros((*shape, 0))
         first, second = self.joints[pairs, 0], self.joints[pairs, 1]
         centre, radius = self._second_center[pairs], self._second_radius[pairs]
 
         def relative(placements: FloatArray) -> tuple[FloatArray, FloatArray]:
             pose_a, pose_b = placements[..., first, :, :], placements[..., second, :, :]
             rotation_a, rotation_b = pose_a[..., :3, :3], pose_b[..., :3, :3]
+            # (stacked 3x3 products: matmul is several times faster than einsum here)
             offset = (
-                np.einsum("...pij,pj->...pi", rotation_b, centre)
-                + pose_b[..., :3, 3]
-                - pose_a[..., :3, 3]
+                (rotation_b @ centre[..., None])[..., 0] + pose_b[..., :3, 3] - pose_a[..., :3, 3]
             )
-            rotation = np.einsum("...pji,...pjk->...pik", rotation_a, rotation_b)
-            moved = np.einsum("...pji,...pj->...pi", rotation_a, offset)
+            transposed_a = np.swapaxes(rotation_a, -1, -2)
+            rotation = transposed_a @ rotation_b
+            moved = (transposed_a @ offset[..., None])[..., 0]
             return rotation, moved
 
-        single = reference.ndim == 3
         rotation_0, centre_0 = relative(reference[None] if single else reference)
         rotation, moved = relative(joint_placements)
-        trace = np.einsum("apji,kpji->akp", rotation_0, rotation)
+        # trace(R0^T R) = sum of the elementwise product, per pair: (P, A, 9) @ (P, 9, K)
+        pairs_count = len(pairs)
+        flat_0 = rotation_0.reshape(-1, pairs_count, 9).transpose(1, 0, 2)
+        flat = rotation.reshape(-1, pairs_count, 9).transpose(1, 2, 0)
+        trace = (flat_0 @ flat).transpose(1, 2, 0)
         turn = np.sqrt(np.maximum(3.0 - trace, 0.0))
         bound = np.linalg.norm(moved[None] - centre_0[:, None], axis=3) + radius * turn
         return np.asarray(bound[0] if single else bound, dtype=np.float64)
@@ -330,7 +339,7 @@ class NearPairs:
         normal = np.zeros((count, 3))
         rotations = joint_placements[self._piece_joint, :3, :3]
         translations = joint_placements[self._piece_joint, :3, 3]
-        centres = np.einsum("kij,kj->ki", rotations, self._piece_center) + translations
+        centres = (rotations @ self._piece_center[..., None])[..., 0] + translations
         if only is None:
             index = self._all
         else:

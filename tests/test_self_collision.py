@@ -146,3 +146,24 @@ def test_motion_bounds_bound_how_far_a_pair_distance_changes(dense_robot):
             assert np.all(np.abs(d1 - d0) <= bound[k] + 1e-6)
             tighter += int(np.sum(bound[k] < near.levers @ np.abs(dq[k])))
     assert tighter > 0.9 * 40 * 3 * len(near)
+
+
+def test_motion_bounds_from_several_references_and_pair_subsets_agree_with_one_at_a_time(
+    dense_robot,
+):
+    """The batched forms the shield uses (A anchors at once, a subset of the pairs) give
+    exactly what one reference and every pair give, column by column."""
+    near = dense_robot.near_pairs
+    rng = np.random.default_rng(12)
+    references = dense_robot.joint_placements_batch(rng.uniform(-np.pi, np.pi, (4, 6)))
+    moved = dense_robot.joint_placements_batch(rng.uniform(-np.pi, np.pi, (7, 6)))
+    every = np.arange(len(near))
+    subset = rng.choice(every, size=max(1, len(near) // 2), replace=False)
+    batched = near.motion_bound(references, moved, subset)
+    assert batched.shape == (4, 7, len(subset))
+    for a, reference in enumerate(references):
+        one = near.motion_bound(reference, moved, every)
+        assert one.shape == (7, len(near))
+        assert np.allclose(batched[a], one[:, subset], rtol=0.0, atol=1e-12)
+    assert near.motion_bound(references[0], moved, every[:0]).shape == (7, 0)
+    assert near.motion_bound(references, moved, every[:0]).shape == (4, 7, 0)

@@ -230,6 +230,9 @@ class NearPairs:
         self._piece_radius = np.array([p.radius for p in pieces], dtype=np.float64)
         self._piece_placement = np.array([p.placement for p in pieces], dtype=np.float64)
         self._request = coal.DistanceRequest()
+        self._result = coal.DistanceResult()
+        self._transforms = [coal.Transform3s() for _ in pieces]
+        """Each piece's placement in the world, rewritten by every :meth:`measure`."""
         self._all = np.arange(len(self._first))
         self._subsets: dict[tuple[int, ...], IntArray] = {}
         self._functors = [
@@ -359,24 +362,43 @@ class NearPairs:
         # Nearest bounding spheres first; a piece pair whose bounding distance is already no
         # less than its body pair's measured distance cannot lower it (branch and bound).
         close = close[np.argsort(gaps[close])]
-        transforms: dict[int, coal.Transform3s] = {}
-        for k in close:
-            i, j, pair = int(first[k]), int(second[k]), int(owner[k])
-            if gaps[k] >= distance[pair]:
+        if close.size:
+            # Every piece a close pair may need, placed in one stacked product (per-piece
+            # 4x4 products and new coal objects cost more than the GJK calls themselves).
+            pieces = np.unique(np.concatenate((first[close], second[close])))
+            placed = joint_placements[self._piece_joint[pieces]] @ self._piece_placement[pieces]
+            rotations_placed = np.ascontiguousarray(placed[:, :3, :3])
+            translations_placed = np.ascontiguousarray(placed[:, :3, 3])
+            for row, piece in enumerate(pieces.tolist()):
+                self._transforms[piece].setTransform(
+                    rotations_placed[row], translations_placed[row]
+                )
+        # The loop works on Python lists: numpy scalars cost more than the GJK calls do.
+        best = distance.tolist()
+        nearest: dict[int, tuple[FloatArray, FloatArray]] = {}
+        result, request, transforms = self._result, self._request, self._transforms
+        functors = self._functors
+        for i, j, pair, gap, functor in zip(
+            first[close].tolist(),
+            second[close].tolist(),
+            owner[close].tolist(),
+            gaps[close].tolist(),
+            index[close].tolist(),
+            strict=True,
+        ):
+            if gap >= best[pair]:
                 continue
-            for piece in (i, j):
-                if piece not in transforms:
-                    placement = (
-                        joint_placements[self._piece_joint[piece]] @ self._piece_placement[piece]
-                    )
-                    transforms[piece] = coal.Transform3s(placement[:3, :3], placement[:3, 3])
-            result = coal.DistanceResult()
-            d = self._functors[int(index[k])](transforms[i], transforms[j], self._request, result)
-            if d < distance[pair]:
-                distance[pair] = d
-                measured[pair] = True
-                point_a[pair] = result.getNearestPoint1()
-                point_b[pair] = result.getNearestPoint2()
+            result.clear()
+            d = functors[functor](transforms[i], transforms[j], request, result)
+            if d < best[pair]:
+                best[pair] = d
+                nearest[pair] = (result.getNearestPoint1(), result.getNearestPoint2())
+        distance = np.array(best)
+        if nearest:
+            rows = np.fromiter(nearest, dtype=np.int64, count=len(nearest))
+            measured[rows] = True
+            points = np.array(list(nearest.values()))
+            point_a[rows], point_b[rows] = points[:, 0], points[:, 1]
         offsets = point_a - point_b
         lengths = np.linalg.norm(offsets, axis=1)
         normal[measured] = offsets[measured] / np.maximum(lengths[measured], 1e-12)[:, None]

@@ -128,6 +128,59 @@ def test_folding_the_elbow_onto_the_shoulder_stops_outside_the_safety_distance(d
     assert worst < 0.03  # and came close: the constraint was reached
 
 
+def test_measured_distances_and_nearest_points_are_those_of_every_piece_pair_by_gjk(dense_robot):
+    """``measure`` (bounding-sphere screen, branch and bound, reused coal objects) gives, for
+    every pair within the cutoff, the smallest GJK distance over its piece pairs computed
+    afresh, with nearest points that far apart along the normal; pairs beyond the cutoff get
+    a lower bound; ``only`` leaves the other pairs at infinity."""
+    import coal
+
+    near = dense_robot.near_pairs
+    pieces = near.pieces
+    owner = {}
+    for k, (i, j) in enumerate(zip(near._first.tolist(), near._second.tolist(), strict=True)):
+        owner.setdefault(int(near._owner[k]), []).append((i, j))
+    rng = np.random.default_rng(13)
+    cutoff = 0.05
+    checked = lower_bounded = 0
+    for q in rng.uniform(-np.pi, np.pi, (25, 6)):
+        placements = dense_robot.joint_placements_batch(q)[0]
+        result = near.measure(placements, cutoff)
+        for pair, piece_pairs in owner.items():
+            exact = np.inf
+            for i, j in piece_pairs:
+                a = placements[pieces[i].joint] @ pieces[i].placement
+                b = placements[pieces[j].joint] @ pieces[j].placement
+                fresh = coal.DistanceResult()
+                exact = min(
+                    exact,
+                    coal.distance(
+                        pieces[i].shape,
+                        coal.Transform3s(a[:3, :3], a[:3, 3]),
+                        pieces[j].shape,
+                        coal.Transform3s(b[:3, :3], b[:3, 3]),
+                        coal.DistanceRequest(),
+                        fresh,
+                    ),
+                )
+            if exact < cutoff:
+                checked += 1
+                assert result.measured[pair]
+                assert result.distance[pair] == pytest.approx(exact, abs=1e-6)
+                gap = result.point_a[pair] - result.point_b[pair]
+                assert np.linalg.norm(gap) == pytest.approx(abs(exact), abs=1e-6)
+                if exact > 1e-4:
+                    assert np.allclose(gap / np.linalg.norm(gap), result.normal[pair], atol=1e-6)
+            else:
+                lower_bounded += 1
+                assert result.distance[pair] <= exact + 1e-6
+        subset = np.array([0, len(near) - 1])
+        partial = near.measure(placements, cutoff, only=subset)
+        assert np.all(np.isinf(np.delete(partial.distance, subset)))
+        assert np.allclose(partial.distance[subset], result.distance[subset], atol=1e-9)
+    assert checked > 20 and lower_bounded > 20, (checked, lower_bounded)
+
+
 def test_motion_bounds_bound_how_far_a_pair_distance_changes(dense_robot):
     """Over random motions, the change of every pair's distance is within its motion bound,
     which is tighter than the lever bound."""

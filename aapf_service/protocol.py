@@ -27,6 +27,8 @@ MAX_PAYLOAD_BYTES: Final = 64 * 1024
 MAX_SPHERES: Final = 512
 """Most spheres one obstacle message may carry."""
 MAX_ID_LENGTH: Final = 128
+MAX_TEXT_LENGTH: Final = 1024
+"""Longest text (a reason, a mode in words) a status may carry."""
 DEFAULT_NAMESPACE: Final = "ur5"
 
 
@@ -41,6 +43,17 @@ class PlannerState(StrEnum):
     STALLED = "stalled"
     HALTED = "halted"
     FAULT = "fault"
+
+
+class RobotSideState(StrEnum):
+    """The robot bridge's states, as ``{ns}/robot_status`` names them
+    (:mod:`robot_bridge.supervisor` says when each is entered and left)."""
+
+    CONNECTING = "connecting"
+    READY = "ready"
+    SERVOING = "servoing"
+    STOPPING = "stopping"
+    ERROR = "error"
 
 
 STATES: Final = tuple(state.value for state in PlannerState)
@@ -114,6 +127,10 @@ class Keys:
     @property
     def alive_robot(self) -> str:
         return f"{self.ns}/alive/robot"
+
+    @property
+    def robot_status(self) -> str:
+        return f"{self.ns}/robot_status"
 
     @property
     def sim_contacts(self) -> str:
@@ -327,6 +344,31 @@ class Status:
 
 
 @dataclass(frozen=True)
+class RobotStatus:
+    """``{ns}/robot_status`` (robot bridge -> anyone), 10 Hz and on every change.
+
+    Attributes:
+        stamp: Bridge clock [s].
+        state: One of :class:`RobotSideState`.
+        reason: Why it is in that state, in words (``""`` when plainly fine).
+        robot_mode: The controller's robot mode in words (``"running"``, ``"power off"``...).
+        safety_mode: The controller's safety mode in words (``"normal"``, ``"reduced"``,
+            ``"protective stop"``...).
+        dry_run: The bridge never commands motion.
+        refused: Commands not followed since the start (stale, jumping, outside the limits,
+            or starting away from the measured position).
+    """
+
+    stamp: float
+    state: str
+    reason: str
+    robot_mode: str
+    safety_mode: str
+    dry_run: bool
+    refused: int
+
+
+@dataclass(frozen=True)
 class SimContacts:
     """``{ns}/sim/contacts`` (sim robot -> tests, demo), about 25 Hz.
 
@@ -462,6 +504,20 @@ def encode_status(message: Status) -> bytes:
     }
     body.update(message.extra)
     return _pack(body)
+
+
+def encode_robot_status(message: RobotStatus) -> bytes:
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "state": message.state,
+            "reason": message.reason,
+            "robot_mode": message.robot_mode,
+            "safety_mode": message.safety_mode,
+            "dry_run": message.dry_run,
+            "refused": message.refused,
+        }
+    )
 
 
 def encode_sim_contacts(message: SimContacts) -> bytes:
@@ -758,6 +814,34 @@ def decode_status(topic: str, payload: bytes) -> dict[str, Any]:
     if state not in STATES:
         raise r.error("state", f"expected one of {', '.join(STATES)}, got {state!r}")
     return r.body
+
+
+def decode_robot_status(topic: str, payload: bytes) -> RobotStatus:
+    r = _Reader.decode(topic, payload)
+    state = r.body.get("state")
+    robot_states = tuple(s.value for s in RobotSideState)
+    if state not in robot_states:
+        raise r.error("state", f"expected one of {', '.join(robot_states)}, got {state!r}")
+    words = {}
+    for name in ("reason", "robot_mode", "safety_mode"):
+        value = r.body.get(name)
+        if not isinstance(value, str) or len(value) > MAX_TEXT_LENGTH:
+            raise r.error(name, f"expected a string of at most {MAX_TEXT_LENGTH} characters")
+        words[name] = value
+    if not isinstance(r.body.get("dry_run"), bool):
+        raise r.error("dry_run", "expected true or false")
+    refused = r.integer("refused")
+    if refused < 0:
+        raise r.error("refused", f"expected a count >= 0, got {refused}")
+    return RobotStatus(
+        stamp=r.number("stamp"),
+        state=str(state),
+        reason=words["reason"],
+        robot_mode=words["robot_mode"],
+        safety_mode=words["safety_mode"],
+        dry_run=bool(r.body["dry_run"]),
+        refused=refused,
+    )
 
 
 def decode_sim_contacts(topic: str, payload: bytes) -> SimContacts:

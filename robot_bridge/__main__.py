@@ -2,21 +2,25 @@
 
 Built so far: ``--dry-run``, which connects to the controller's RTDE interface and publishes
 the measured joint states (``actual_q``, ``actual_qd``) on ``{ns}/joint_states`` at the
-controller's rate, with the ``{ns}/alive/robot`` token, and never commands motion: joint
-commands are not even subscribed to. Commanding motion (servoJ through ur_rtde's control
-interface) is not built yet, and the bridge refuses to start without ``--dry-run``.
+controller's rate, with the ``{ns}/alive/robot`` token, and the bridge's state on
+``{ns}/robot_status`` (:mod:`robot_bridge.supervisor`: ready, or error with the controller's
+robot and safety mode in words), and never commands motion: joint commands are not even
+subscribed to. Commanding motion (servoJ through ur_rtde's control interface, driven by the
+supervisor's decisions) is not built yet, and the bridge refuses to start without
+``--dry-run``.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from dataclasses import dataclass, field
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
-from aapf_service.protocol import JointState, encode_joint_state
+from aapf_service.protocol import JointState, RobotStatus, encode_joint_state, encode_robot_status
 from aapf_service.rate import Rate
 from aapf_service.session import (
     ZenohOptions,
@@ -24,9 +28,12 @@ from aapf_service.session import (
     client_options,
     zenoh_options_from_args,
 )
+from robot_bridge.supervisor import BridgeSupervisor, SupervisorParams
 from robot_bridge.ur_rtde import URReceiver
 
 log = logging.getLogger("robot_bridge")
+STATUS_PERIOD = 0.1
+"""``{ns}/robot_status`` goes out this often [s], and at once on every change."""
 
 
 @dataclass(frozen=True)
@@ -69,8 +76,28 @@ def main(config: BridgeConfig) -> int:
     session = client_options(config.zenoh).open()
     try:
         states = session.declare_publisher(keys.joint_states, express=True)
+        statuses = session.declare_publisher(keys.robot_status)
         token = session.liveliness().declare_token(keys.alive_robot)
         rate = Rate(1.0 / config.rate)
+        supervisor = BridgeSupervisor(SupervisorParams(period=1.0 / config.rate, dry_run=True))
+        last: tuple[RobotStatus | None, float] = (None, -math.inf)
+
+        def publish(status: RobotStatus) -> None:
+            """On a change of state, reason or mode at once, else every STATUS_PERIOD."""
+            nonlocal last
+            previous, sent = last
+            changed = previous is None or (
+                status.state,
+                status.reason,
+                status.robot_mode,
+                status.safety_mode,
+            ) != (previous.state, previous.reason, previous.robot_mode, previous.safety_mode)
+            if changed and status.state == "error":
+                log.error("robot status: error: %s", status.reason)
+            if changed or status.stamp - sent >= STATUS_PERIOD:
+                statuses.put(encode_robot_status(status))
+                last = (status, status.stamp)
+
         log.info(
             "bridge to %s at %.0f Hz (dry run: joint states only, no motion) on namespace %s",
             config.robot,
@@ -80,9 +107,11 @@ def main(config: BridgeConfig) -> int:
         seq, modes = 0, ("", "")
         while not stop.is_set():
             if not robot.connected:
+                publish(supervisor.step(None, None, rate.tick_started()).status)
                 log.error("lost the RTDE connection to %s: stopping", config.robot)
                 return 1
             state = robot.read()
+            publish(supervisor.step(state, None, rate.tick_started()).status)
             if (state.robot_mode, state.safety_mode) != modes:
                 modes = (state.robot_mode, state.safety_mode)
                 log.info("robot mode %s, safety mode %s", *modes)

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 from support import ROOT, endpoint, free_port, running
 
-from aapf_service.protocol import Keys, decode_joint_state
+from aapf_service.protocol import Keys, decode_joint_state, decode_robot_status
 from aapf_service.session import ZenohOptions
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
@@ -90,6 +90,73 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
     assert "robot mode running, safety mode normal" in text
     # never any motion: no input recipe (ur_rtde's control interface sets one up first)
     assert "input recipe" not in emulator_log.read_text()
+
+
+def test_the_robot_status_reports_a_protective_stop_in_words_and_ready_once_it_is_cleared(
+    tmp_path,
+):
+    """The controller reports a protective stop from 3 s to 5 s after its start: the bridge's
+    ``{ns}/robot_status`` goes ready -> error (the safety mode in words) -> ready, at about
+    10 Hz, and the joint states never stop."""
+    host = next_host()
+    emulator_log = tmp_path / "emulator.log"
+    emulator_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
+    emulator_args += ["--protective-stop", "3.0", "5.0"]
+    port = free_port()
+    keys = Keys("bridge_stop")
+    with (
+        running(emulator_args, emulator_log),
+        ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session,
+    ):
+        wait_for_line(emulator_log, "listening")
+        statuses: list[tuple[float, object]] = []
+        states: list[float] = []
+        lock = threading.Lock()
+
+        def on_status(sample: zenoh.Sample) -> None:
+            status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
+            with lock:
+                statuses.append((time.monotonic(), status))
+
+        def on_state(sample: zenoh.Sample) -> None:
+            with lock:
+                states.append(time.monotonic())
+
+        session.declare_subscriber(keys.robot_status, on_status)
+        session.declare_subscriber(keys.joint_states, on_state)
+        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run"]
+        args += ["--connect", endpoint(port), "--ns", keys.ns]
+        bridge_log = tmp_path / "bridge.log"
+        with running(args, bridge_log) as bridge:
+            deadline = time.monotonic() + 30.0
+            seen: list[str] = []
+            while time.monotonic() < deadline:
+                with lock:
+                    seen = [s.state for _, s in statuses]  # type: ignore[attr-defined]
+                if "error" in seen and seen[-1] == "ready" and seen.index("error") > 0:
+                    break
+                time.sleep(0.1)
+            assert bridge.poll() is None, bridge_log.read_text()
+    with lock:
+        history = list(statuses)
+        state_times = list(states)
+    names = [s.state for _, s in history]  # type: ignore[attr-defined]
+    assert names[0] == "ready", names[:3]
+    errors = [s for _, s in history if s.state == "error"]  # type: ignore[attr-defined]
+    assert errors, names
+    assert all("protective stop" in s.reason and s.safety_mode == "protective stop" for s in errors)
+    assert names[-1] == "ready"
+    # the error lasted about the emulator's 2 s window, reported at about 10 Hz
+    times = [t for t, s in history if s.state == "error"]  # type: ignore[attr-defined]
+    assert 1.5 <= times[-1] - times[0] <= 2.5, times[-1] - times[0]
+    assert len(errors) >= 12, len(errors)
+    assert all(s.dry_run and s.refused == 0 for _, s in history)  # type: ignore[attr-defined]
+    # and the joint states went on throughout (no gap of more than 0.1 s)
+    inside = [t for t in state_times if times[0] <= t <= times[-1]]
+    assert inside and max(b - a for a, b in itertools.pairwise(inside)) < 0.1
+    assert "robot status: error: the controller stopped the arm: protective stop" in (
+        bridge_log.read_text()
+    )
 
 
 def test_without_a_dry_run_the_bridge_refuses_to_start(emulator, tmp_path):

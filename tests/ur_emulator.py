@@ -30,6 +30,7 @@ PROTOCOL_VERSION = 2
 
 ROBOT_MODE_RUNNING = 7
 SAFETY_MODE_NORMAL = 1
+SAFETY_MODE_PROTECTIVE_STOP = 3
 SAFETY_STATUS_NORMAL = 1  # bit 0: normal mode
 RUNTIME_PLAYING = 2
 
@@ -54,10 +55,21 @@ FORMATS = {"DOUBLE": "d", "VECTOR6D": "6d", "INT32": "i", "VECTOR6INT32": "6i", 
 class Controller:
     """The emulated arm's state, read by every connection."""
 
-    def __init__(self, start: tuple[float, ...], major: int) -> None:
+    def __init__(
+        self, start: tuple[float, ...], major: int, protective_stop: tuple[float, float] | None
+    ) -> None:
         self.q = list(start)
         self.major = major
         self.started = time.monotonic()
+        self.protective_stop = protective_stop
+
+    def safety_mode(self) -> int:
+        """Protective stop within the ``--protective-stop`` window, else normal."""
+        if self.protective_stop is not None:
+            since = time.monotonic() - self.started
+            if self.protective_stop[0] <= since < self.protective_stop[1]:
+                return SAFETY_MODE_PROTECTIVE_STOP
+        return SAFETY_MODE_NORMAL
 
     def value(self, name: str) -> object:
         values: dict[str, object] = {
@@ -68,7 +80,7 @@ class Controller:
             "actual_qd": [0.0] * 6,
             "robot_mode": ROBOT_MODE_RUNNING,
             "joint_mode": [253] * 6,  # JOINT_RUNNING_MODE
-            "safety_mode": SAFETY_MODE_NORMAL,
+            "safety_mode": self.safety_mode(),
             "safety_status_bits": SAFETY_STATUS_NORMAL,
             "robot_status_bits": 0b11,  # power on, program running
             "runtime_state": RUNTIME_PLAYING,
@@ -170,8 +182,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--host", default="127.0.0.7")
     parser.add_argument("--major", type=int, default=3, help="controller major version")
+    parser.add_argument(
+        "--protective-stop",
+        type=float,
+        nargs=2,
+        metavar=("FROM", "UNTIL"),
+        help="report a protective stop from FROM until UNTIL seconds after the start",
+    )
     args = parser.parse_args()
-    controller = Controller(START, args.major)
+    window = tuple(args.protective_stop) if args.protective_stop else None
+    controller = Controller(START, args.major, window)  # type: ignore[arg-type]
     server = socket.create_server((args.host, RTDE_PORT), reuse_port=False)
     server.settimeout(0.2)
     stop = threading.Event()

@@ -1,0 +1,283 @@
+"""What the UR bridge may do with the controller, cycle by cycle: the bridge's state machine.
+
+One-way and pure: ``step(reading, command, now) -> SupervisorDecision``; the bridge only reads
+the controller, steps, acts on the decision (servo to a target, stop, or nothing) and publishes
+the status the decision carries. No I/O here, so every rule is tested without a robot.
+
+States (:class:`aapf_service.protocol.RobotSideState`):
+
+- ``connecting``: no reading from the controller yet.
+- ``ready``: the controller runs in a normal (or reduced) safety mode and the arm is not
+  commanded. Servoing starts only on a fresh command that starts within ``resume_tolerance``
+  of the measured position and lies inside the joint limits: commands sent while nobody
+  followed them are never jumped to.
+- ``servoing``: every cycle the newest command's position goes to the controller (servoJ).
+- ``stopping``: the command stream went stale, or a command jumped, left the joint limits or
+  ran away from the measured position: the controller decelerates (servoStop) until the arm is
+  at rest, then ``ready``. Never "keep the last command".
+- ``error``: the connection is gone, the robot is not running, or the controller stopped the
+  arm itself (protective stop, emergency stop, ...): stop, and back to ``ready`` only when the
+  controller is running normally again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.errors import ConfigError
+from aapf_service.protocol import JointCommand, RobotSideState, RobotStatus
+from robot_bridge.ur_rtde import ControllerState
+
+FloatArray = npt.NDArray[np.float64]
+N_JOINTS = 6
+UR5_LOWER_LIMITS = (-2 * math.pi, -2 * math.pi, -math.pi, -2 * math.pi, -2 * math.pi, -2 * math.pi)
+"""The UR5's joint limits [rad] (example-robot-data's URDF: the elbow +-pi, the others +-2 pi)."""
+UR5_UPPER_LIMITS = tuple(-v for v in UR5_LOWER_LIMITS)
+SERVING_SAFETY_MODES = ("normal", "reduced")
+"""Safety modes in which the controller accepts motion (reduced: it slows the arm itself)."""
+
+
+class Action(StrEnum):
+    """What the bridge does with the controller this cycle."""
+
+    NONE = "none"
+    SERVO = "servo"
+    STOP = "stop"
+
+
+@dataclass(frozen=True)
+class SupervisorParams:
+    """The bridge's rules.
+
+    Attributes:
+        period: The controller's cycle [s] (0.008 CB3, 0.002 e-series).
+        command_timeout: A command that arrived longer ago than this is stale [s].
+        max_velocity: Joint speed limit a command stream may ask for [rad/s]; successive
+            command positions further apart than this allows are a jump.
+        jump_margin: Slack on that limit for clock jitter between commands (a factor >= 1).
+        resume_tolerance: Servoing starts only on a command this close to the measured
+            position, every joint [rad].
+        tracking_tolerance: While servoing, a command further than this from the measured
+            position means the arm is not following: stop [rad].
+        rest_speed: Below this joint speed (every joint) a stopping arm is at rest [rad/s].
+        lower_limits, upper_limits: Joint limits no command may leave [rad].
+        dry_run: Never command motion (readings and the status only).
+    """
+
+    period: float = 0.008
+    command_timeout: float = 0.1
+    max_velocity: tuple[float, ...] = (1.0,) * N_JOINTS
+    jump_margin: float = 1.5
+    resume_tolerance: float = 0.01
+    tracking_tolerance: float = 0.25
+    rest_speed: float = 0.005
+    lower_limits: tuple[float, ...] = UR5_LOWER_LIMITS
+    upper_limits: tuple[float, ...] = UR5_UPPER_LIMITS
+    dry_run: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("period", "command_timeout", "resume_tolerance", "tracking_tolerance"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"bridge.{name}", value, "a finite value > 0")
+        if not (math.isfinite(self.rest_speed) and self.rest_speed > 0.0):
+            raise ConfigError("bridge.rest_speed", self.rest_speed, "a finite value > 0 rad/s")
+        if not (math.isfinite(self.jump_margin) and self.jump_margin >= 1.0):
+            raise ConfigError("bridge.jump_margin", self.jump_margin, "a factor >= 1")
+        for name in ("max_velocity", "lower_limits", "upper_limits"):
+            values = getattr(self, name)
+            if len(values) != N_JOINTS or not all(math.isfinite(v) for v in values):
+                raise ConfigError(f"bridge.{name}", values, f"{N_JOINTS} finite values")
+        if not all(v > 0.0 for v in self.max_velocity):
+            raise ConfigError("bridge.max_velocity", self.max_velocity, "values > 0 rad/s")
+        if not all(lo < hi for lo, hi in zip(self.lower_limits, self.upper_limits, strict=True)):
+            raise ConfigError("bridge.lower_limits", self.lower_limits, "below upper_limits")
+
+
+@dataclass(frozen=True, eq=False)
+class Received:
+    """The newest joint command and when it arrived [s, bridge clock]."""
+
+    command: JointCommand
+    arrived: float
+
+
+@dataclass(frozen=True, eq=False)
+class SupervisorDecision:
+    """What to do this cycle.
+
+    Attributes:
+        action: Servo to ``target``, stop (smooth deceleration), or nothing.
+        target: Joint positions to servo to [rad] (``SERVO`` only).
+        status: The status to publish.
+    """
+
+    action: Action
+    target: FloatArray | None
+    status: RobotStatus
+
+
+class BridgeSupervisor:
+    """The bridge's state machine (see the module's docstring)."""
+
+    def __init__(self, params: SupervisorParams) -> None:
+        self.params = params
+        self.state = RobotSideState.CONNECTING
+        self.reason = "waiting for the controller"
+        self.refused = 0
+        self._lower = np.array(params.lower_limits)
+        self._upper = np.array(params.upper_limits)
+        self._max_velocity = np.array(params.max_velocity)
+        self._last_seq = -1
+        self._last_target: FloatArray | None = None
+        self._last_target_stamp = 0.0
+        self._modes = ("", "")
+        self._refused_seq = -1
+        self._now = 0.0
+
+    def step(
+        self, reading: ControllerState | None, received: Received | None, now: float
+    ) -> SupervisorDecision:
+        """One cycle: the controller's reading (``None``: no connection) and the newest
+        command received so far (``None``: none yet), at ``now`` [s]."""
+        self._now = now
+        if reading is None:
+            if self.state == RobotSideState.CONNECTING:
+                return self._decide(Action.NONE)
+            return self._fault("no connection to the controller")
+        self._modes = (reading.robot_mode, reading.safety_mode)
+        if reading.robot_mode != "running":
+            return self._fault(f"the robot is not running (robot mode: {reading.robot_mode})")
+        if reading.safety_mode not in SERVING_SAFETY_MODES:
+            return self._fault(f"the controller stopped the arm: {reading.safety_mode}")
+        if self.state in (RobotSideState.CONNECTING, RobotSideState.ERROR):
+            self._enter(RobotSideState.READY, "")
+        fresh = self._fresh(received, now)
+        if self.state == RobotSideState.STOPPING:
+            if float(np.max(np.abs(reading.velocity))) < self.params.rest_speed:
+                self._enter(RobotSideState.READY, f"at rest after: {self.reason}")
+            else:
+                return self._decide(Action.STOP)
+        if self.params.dry_run:
+            return self._decide(Action.NONE)
+        if self.state == RobotSideState.READY:
+            if fresh is None:
+                return self._decide(Action.NONE)
+            problem = self._limits_problem(fresh) or self._start_problem(fresh, reading)
+            if problem:
+                if fresh.seq != self._refused_seq:  # each command counts once
+                    self._refused_seq = fresh.seq
+                    self.refused += 1
+                self.reason = f"command not followed: {problem}"
+                return self._decide(Action.NONE)
+            self._enter(RobotSideState.SERVOING, "")
+            return self._servo(fresh)
+        # servoing
+        if fresh is None:
+            age = now - received.arrived if received is not None else math.inf
+            return self._stop_for(f"no fresh command for {age:.3f} s")
+        problem = (
+            self._limits_problem(fresh)
+            or self._jump_problem(fresh)
+            or self._tracking_problem(fresh, reading)
+        )
+        if problem:
+            self._refused_seq = fresh.seq
+            self.refused += 1
+            return self._stop_for(problem)
+        return self._servo(fresh)
+
+    # -- rules -------------------------------------------------------------------------------
+    def _fresh(self, received: Received | None, now: float) -> JointCommand | None:
+        """The newest command if it arrived within the timeout (else ``None``)."""
+        if received is None or now - received.arrived > self.params.command_timeout:
+            return None
+        return received.command
+
+    def _limits_problem(self, command: JointCommand) -> str:
+        q = np.array(command.position)
+        outside = np.flatnonzero((q < self._lower) | (q > self._upper))
+        if outside.size:
+            j = int(outside[0])
+            return (
+                f"joint {j} at {q[j]:.4f} rad is outside its limits "
+                f"[{self._lower[j]:.4f}, {self._upper[j]:.4f}]"
+            )
+        return ""
+
+    @staticmethod
+    def _gap(command: JointCommand, reading: ControllerState) -> float:
+        """Largest joint distance from the command to the measured position [rad]."""
+        return float(np.max(np.abs(np.array(command.position) - reading.position)))
+
+    def _start_problem(self, command: JointCommand, reading: ControllerState) -> str:
+        gap = self._gap(command, reading)
+        if gap > self.params.resume_tolerance:
+            return (
+                f"it starts {gap:.4f} rad from the measured position "
+                f"(at most {self.params.resume_tolerance} rad to start servoing)"
+            )
+        return ""
+
+    def _jump_problem(self, command: JointCommand) -> str:
+        if self._last_target is None or command.seq == self._last_seq:
+            return ""
+        elapsed = max(command.stamp - self._last_target_stamp, self.params.period)
+        allowed = self._max_velocity * elapsed * self.params.jump_margin
+        step = np.abs(np.array(command.position) - self._last_target)
+        over = np.flatnonzero(step > allowed)
+        if over.size:
+            j = int(over[0])
+            return (
+                f"the command jumps joint {j} by {step[j]:.4f} rad in {elapsed:.4f} s "
+                f"(at most {allowed[j]:.4f} rad at {self._max_velocity[j]} rad/s)"
+            )
+        return ""
+
+    def _tracking_problem(self, command: JointCommand, reading: ControllerState) -> str:
+        gap = self._gap(command, reading)
+        if gap > self.params.tracking_tolerance:
+            return (
+                f"the arm is {gap:.4f} rad from the command "
+                f"(more than {self.params.tracking_tolerance} rad: not following)"
+            )
+        return ""
+
+    # -- transitions ---------------------------------------------------------------------------
+    def _servo(self, command: JointCommand) -> SupervisorDecision:
+        target = np.array(command.position, dtype=np.float64)
+        if command.seq != self._last_seq:
+            self._last_seq = command.seq
+            self._last_target, self._last_target_stamp = target, command.stamp
+        return self._decide(Action.SERVO, target)
+
+    def _stop_for(self, reason: str) -> SupervisorDecision:
+        self._enter(RobotSideState.STOPPING, reason)
+        return self._decide(Action.STOP)
+
+    def _fault(self, reason: str) -> SupervisorDecision:
+        was_moving = self.state in (RobotSideState.SERVOING, RobotSideState.STOPPING)
+        self._enter(RobotSideState.ERROR, reason)
+        return self._decide(Action.STOP if was_moving else Action.NONE)
+
+    def _enter(self, state: RobotSideState, reason: str) -> None:
+        if state != self.state:
+            self._last_target = None
+        self.state, self.reason = state, reason
+
+    def _decide(self, action: Action, target: FloatArray | None = None) -> SupervisorDecision:
+        status = RobotStatus(
+            stamp=self._now,
+            state=self.state.value,
+            reason=self.reason,
+            robot_mode=self._modes[0],
+            safety_mode=self._modes[1],
+            dry_run=self.params.dry_run,
+            refused=self.refused,
+        )
+        return SupervisorDecision(action, target, status)

@@ -1,0 +1,263 @@
+"""The UR bridge's state machine, rule by rule, without a robot: it servos only on fresh
+commands that start at the measured position, stops on stale, jumping, out-of-limit or
+runaway commands and on a controller that stopped the arm, and never keeps the last command."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from aapf_service.errors import ConfigError
+from aapf_service.protocol import (
+    JointCommand,
+    Keys,
+    RobotSideState,
+    RobotStatus,
+    decode_robot_status,
+    encode_robot_status,
+)
+from robot_bridge.supervisor import Action, BridgeSupervisor, Received, SupervisorParams
+from robot_bridge.ur_rtde import ControllerState
+
+PERIOD = 0.008
+START = np.array([0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0])
+
+
+def reading(position=START, velocity=None, robot_mode="running", safety_mode="normal"):
+    return ControllerState(
+        np.array(position, dtype=float),
+        np.zeros(6) if velocity is None else np.array(velocity, dtype=float),
+        robot_mode,
+        safety_mode,
+    )
+
+
+def command(seq: int, position, stamp: float | None = None) -> JointCommand:
+    return JointCommand(
+        stamp=seq * PERIOD if stamp is None else stamp,
+        seq=seq,
+        position=tuple(float(v) for v in position),
+        velocity=(0.0,) * 6,
+        acceleration=(0.0,) * 6,
+        state_seq=seq,
+        period=PERIOD,
+    )
+
+
+class Stream:
+    """A planner commanding a ramp of joint 0 at ``speed`` [rad/s] from START, one command per
+    cycle, and an arm that follows exactly; the supervisor stepped on it."""
+
+    def __init__(self, supervisor: BridgeSupervisor, speed: float = 0.5) -> None:
+        self.supervisor = supervisor
+        self.speed = speed
+        self.seq = 0
+        self.now = 0.0
+        self.q = START.copy()
+        self.received: Received | None = None
+
+    def next_command(self, offset: float = 0.0) -> JointCommand:
+        self.seq += 1
+        target = self.q.copy()
+        target[0] += self.speed * PERIOD + offset
+        return command(self.seq, target, stamp=self.now)
+
+    def cycle(self, new: JointCommand | None = None, arm=None):
+        self.now += PERIOD
+        if new is not None:
+            self.received = Received(new, self.now)
+        decision = self.supervisor.step(
+            arm if arm is not None else reading(self.q), self.received, self.now
+        )
+        if decision.action == Action.SERVO:
+            assert decision.target is not None
+            self.q = decision.target.copy()
+        return decision
+
+
+def servoing(dry_run: bool = False, **changes) -> Stream:
+    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=dry_run, **changes))
+    stream = Stream(supervisor)
+    assert stream.cycle().status.state == RobotSideState.READY
+    for _ in range(5):
+        decision = stream.cycle(stream.next_command())
+        assert decision.action == Action.SERVO, decision.status
+    assert supervisor.state == RobotSideState.SERVOING
+    return stream
+
+
+def test_before_any_reading_it_is_connecting_and_does_nothing():
+    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=False))
+    decision = supervisor.step(None, None, 0.0)
+    assert decision.action == Action.NONE and decision.status.state == "connecting"
+
+
+def test_a_fresh_stream_from_the_measured_position_is_servoed_command_by_command():
+    stream = servoing()
+    assert stream.q[0] == pytest.approx(START[0] + 5 * 0.5 * PERIOD)
+    assert stream.supervisor.refused == 0
+
+
+def test_a_dry_run_never_servos_even_on_a_perfect_stream():
+    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=True))
+    stream = Stream(supervisor)
+    for _ in range(20):
+        decision = stream.cycle(stream.next_command())
+        assert decision.action == Action.NONE
+        assert decision.status.state == "ready" and decision.status.dry_run
+
+
+def test_a_stale_stream_stops_the_arm_never_keeps_the_last_command_then_ready_at_rest():
+    stream = servoing()
+    last = stream.received.arrived if stream.received else 0.0
+    moving = [0.2, 0, 0, 0, 0, 0]  # the arm still decelerating
+    while (decision := stream.cycle(arm=reading(stream.q, moving))).action == Action.SERVO:
+        pass  # nothing new: the last command ages (sent again, unchanged, while fresh)
+    assert decision.action == Action.STOP
+    assert stream.now - last == pytest.approx(0.1, abs=1.5 * PERIOD)
+    assert stream.supervisor.state == RobotSideState.STOPPING
+    assert "no fresh command" in stream.supervisor.reason
+    decelerating = stream.cycle(arm=reading(stream.q, moving))
+    assert decelerating.action == Action.STOP  # not at rest yet: the stop goes on
+    rest = stream.cycle(arm=reading(stream.q))
+    assert rest.status.state == "ready" and rest.action == Action.NONE
+
+
+@pytest.mark.parametrize("offset", [0.05, -0.05, 0.5])
+def test_a_command_that_jumps_further_than_the_speed_limit_allows_stops_the_arm(offset):
+    stream = servoing()
+    before = stream.q.copy()
+    decision = stream.cycle(stream.next_command(offset=offset))
+    assert decision.action == Action.STOP
+    assert "jumps joint 0" in decision.status.reason
+    assert np.array_equal(stream.q, before)  # the jump never went out
+    assert decision.status.refused == 1
+
+
+def test_a_step_just_inside_the_speed_limit_is_followed():
+    stream = servoing(max_velocity=(1.0,) * 6, jump_margin=1.0)
+    stream.speed = 0.999
+    assert stream.cycle(stream.next_command()).action == Action.SERVO
+
+
+def test_a_command_outside_the_joint_limits_is_never_sent():
+    stream = servoing(lower_limits=(-2.0,) * 6, upper_limits=(1.6,) * 6)
+    near_limit = stream.q.copy()
+    near_limit[4] = 1.6 + 1e-4  # wrist 2 starts at 1.5707, a 0.03 rad step: not a jump
+    stream.seq += 1
+    decision = stream.cycle(command(stream.seq, near_limit, stamp=stream.now))
+    assert decision.action == Action.STOP
+    assert "joint 4" in decision.status.reason and "outside its limits" in decision.status.reason
+
+
+def test_an_arm_that_does_not_follow_is_stopped():
+    stream = servoing()
+    lagging = stream.q.copy()
+    lagging[2] -= 0.3
+    decision = stream.cycle(stream.next_command(), arm=reading(lagging))
+    assert decision.action == Action.STOP and "not following" in decision.status.reason
+
+
+def test_servoing_resumes_only_on_a_command_that_starts_at_the_measured_position():
+    stream = servoing()
+    for _ in range(int(0.1 / PERIOD) + 3):
+        stream.cycle()
+    assert stream.cycle(arm=reading(stream.q)).status.state == "ready"
+    # the planner comes back with commands from where it believed the arm to be
+    far = stream.q.copy()
+    far[1] += 0.05
+    stream.seq += 1
+    stale_belief = command(stream.seq, far, stamp=stream.now)
+    for _ in range(3):
+        decision = stream.cycle(stale_belief)
+        assert decision.action == Action.NONE
+    assert decision.status.refused == 1  # one command, counted once
+    stream.seq += 1
+    decision = stream.cycle(command(stream.seq, far, stamp=stream.now))
+    assert decision.action == Action.NONE and decision.status.refused == 2
+    assert "from the measured position" in decision.status.reason
+    decision = stream.cycle(stream.next_command())
+    assert decision.action == Action.SERVO and decision.status.state == "servoing"
+
+
+@pytest.mark.parametrize(
+    ("robot_mode", "safety_mode", "words"),
+    [
+        ("running", "protective stop", "protective stop"),
+        ("running", "robot emergency stop", "robot emergency stop"),
+        ("power off", "normal", "not running"),
+    ],
+)
+def test_a_controller_that_stopped_the_arm_is_an_error_until_it_runs_normally_again(
+    robot_mode, safety_mode, words
+):
+    stream = servoing()
+    halted = reading(stream.q, None, robot_mode, safety_mode)
+    stopped = stream.cycle(stream.next_command(), arm=halted)
+    assert stopped.action == Action.STOP  # servoStop once, from servoing
+    assert stopped.status.state == "error" and words in stopped.status.reason
+    assert stopped.status.safety_mode == safety_mode and stopped.status.robot_mode == robot_mode
+    again = stream.cycle(stream.next_command(), arm=halted)
+    assert again.action == Action.NONE and again.status.state == "error"
+    back = stream.cycle(stream.next_command())
+    assert back.status.state in ("ready", "servoing")  # the fresh stream starts at the arm
+    assert stream.supervisor.state == RobotSideState.SERVOING
+
+
+def test_reduced_mode_keeps_servoing_and_says_so():
+    stream = servoing()
+    decision = stream.cycle(
+        stream.next_command(), arm=reading(stream.q, None, "running", "reduced")
+    )
+    assert decision.action == Action.SERVO and decision.status.safety_mode == "reduced"
+
+
+def test_a_lost_connection_is_an_error_with_a_stop():
+    stream = servoing()
+    stream.now += PERIOD
+    decision = stream.supervisor.step(None, stream.received, stream.now)
+    assert decision.action == Action.STOP and decision.status.state == "error"
+    assert "no connection" in decision.status.reason
+
+
+def test_the_status_round_trips_and_bad_ones_are_rejected():
+    status = RobotStatus(
+        1.5, "stopping", "no fresh command for 0.104 s", "running", "normal", False, 3
+    )
+    key = Keys("cell").robot_status
+    assert key == "cell/robot_status"
+    assert decode_robot_status(key, encode_robot_status(status)) == status
+    from aapf_service.protocol import ProtocolError, encode_map
+
+    for bad in (
+        {"state": "dancing"},
+        {"refused": -1},
+        {"dry_run": "no"},
+        {"reason": 7},
+        {"stamp": math.nan},
+    ):
+        body = {
+            "stamp": 1.0,
+            "state": "ready",
+            "reason": "",
+            "robot_mode": "running",
+            "safety_mode": "normal",
+            "dry_run": True,
+            "refused": 0,
+            **bad,
+        }
+        with pytest.raises(ProtocolError):
+            decode_robot_status(key, encode_map(body))
+
+
+def test_parameters_out_of_range_are_config_errors():
+    with pytest.raises(ConfigError):
+        SupervisorParams(period=0.0)
+    with pytest.raises(ConfigError):
+        SupervisorParams(jump_margin=0.5)
+    with pytest.raises(ConfigError):
+        SupervisorParams(lower_limits=(1.0,) * 6, upper_limits=(0.0,) * 6)
+    with pytest.raises(ConfigError):
+        SupervisorParams(max_velocity=(1.0,) * 5)

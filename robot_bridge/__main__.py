@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
-from aapf_service.protocol import JointState, RobotStatus, encode_joint_state, encode_robot_status
+from aapf_service.protocol import RobotStatus, encode_joint_state, encode_robot_status
 from aapf_service.rate import Rate
 from aapf_service.session import (
     ZenohOptions,
@@ -28,6 +28,7 @@ from aapf_service.session import (
     client_options,
     zenoh_options_from_args,
 )
+from robot_bridge.bridge import BridgeLoop
 from robot_bridge.supervisor import BridgeSupervisor, SupervisorParams
 from robot_bridge.ur_rtde import URReceiver
 
@@ -104,28 +105,19 @@ def main(config: BridgeConfig) -> int:
             config.rate,
             keys.ns,
         )
-        seq, modes = 0, ("", "")
+        loop = BridgeLoop(supervisor, robot, None)
+        modes = ("", "")
         while not stop.is_set():
-            if not robot.connected:
-                publish(supervisor.step(None, None, rate.tick_started()).status)
+            output = loop.cycle(None, rate.tick_started())
+            publish(output.status)
+            if output.joint_state is None:
                 log.error("lost the RTDE connection to %s: stopping", config.robot)
                 return 1
-            state = robot.read()
-            publish(supervisor.step(state, None, rate.tick_started()).status)
-            if (state.robot_mode, state.safety_mode) != modes:
-                modes = (state.robot_mode, state.safety_mode)
+            status = output.status
+            if (status.robot_mode, status.safety_mode) != modes:
+                modes = (status.robot_mode, status.safety_mode)
                 log.info("robot mode %s, safety mode %s", *modes)
-            seq += 1
-            states.put(
-                encode_joint_state(
-                    JointState(
-                        rate.tick_started(),
-                        seq,
-                        tuple(float(v) for v in state.position),
-                        tuple(float(v) for v in state.velocity),
-                    )
-                )
-            )
+            states.put(encode_joint_state(output.joint_state))
             rate.sleep()
         token.undeclare()
     finally:

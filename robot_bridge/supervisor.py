@@ -192,6 +192,13 @@ class BridgeSupervisor:
             return self._stop_for(problem)
         return self._servo(fresh)
 
+    def fail(self, reason: str, now: float) -> SupervisorDecision:
+        """Something outside the rules went wrong this cycle (the controller refused a call):
+        ``error`` with ``reason``, and a stop."""
+        self._now = now
+        self._enter(RobotSideState.ERROR, reason)
+        return self._decide(Action.STOP)
+
     # -- rules -------------------------------------------------------------------------------
     def _fresh(self, received: Received | None, now: float) -> JointCommand | None:
         """The newest command if it arrived within the timeout (else ``None``)."""

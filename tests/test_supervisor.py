@@ -1,6 +1,7 @@
 """The UR bridge's state machine, rule by rule, without a robot: it servos only on fresh
 commands that start at the measured position, stops on stale, jumping, out-of-limit or
-runaway commands and on a controller that stopped the arm, and never keeps the last command."""
+runaway commands and on a controller that stopped the arm, and never keeps the last command;
+and the bridge's cycle around it, with stand-ins for ur_rtde's interfaces."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from aapf_service.protocol import (
     decode_robot_status,
     encode_robot_status,
 )
+from robot_bridge.bridge import BridgeLoop
 from robot_bridge.supervisor import Action, BridgeSupervisor, Received, SupervisorParams
 from robot_bridge.ur_rtde import ControllerState
 
@@ -261,3 +263,97 @@ def test_parameters_out_of_range_are_config_errors():
         SupervisorParams(lower_limits=(1.0,) * 6, upper_limits=(0.0,) * 6)
     with pytest.raises(ConfigError):
         SupervisorParams(max_velocity=(1.0,) * 5)
+
+
+# -- the bridge's cycle, with stand-ins for ur_rtde's interfaces -----------------------------
+class FakeController:
+    """Receiver and motion at once: an arm that is wherever it was last servoed to."""
+
+    def __init__(self) -> None:
+        self.q = START.copy()
+        self.calls: list[str] = []
+        self.fail_servo: Exception | None = None
+        self.fail_read: Exception | None = None
+        self.connected = True
+
+    def read(self) -> ControllerState:
+        if self.fail_read is not None:
+            raise self.fail_read
+        return reading(self.q)
+
+    def servo(self, target: np.ndarray) -> None:
+        self.calls.append("servo")
+        if self.fail_servo is not None:
+            raise self.fail_servo
+        self.q = np.array(target)
+
+    def stop(self) -> None:
+        self.calls.append("stop")
+
+    def kick(self) -> None:
+        self.calls.append("kick")
+
+
+def bridge_loop() -> tuple[BridgeLoop, FakeController]:
+    controller = FakeController()
+    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=False))
+    return BridgeLoop(supervisor, controller, controller), controller
+
+
+def ramp(loop: BridgeLoop, controller: FakeController, cycles: int, start_seq: int = 1):
+    outputs = []
+    for k in range(cycles):
+        seq = start_seq + k
+        target = controller.q.copy()
+        target[0] += 0.5 * PERIOD
+        now = seq * PERIOD
+        outputs.append(loop.cycle(Received(command(seq, target, stamp=now), now), now))
+    return outputs
+
+
+def test_the_bridge_servos_a_stream_kicks_the_watchdog_every_cycle_and_reports_the_arm():
+    loop, controller = bridge_loop()
+    outputs = ramp(loop, controller, 10)
+    assert [o.action for o in outputs] == [Action.SERVO] * 10
+    assert controller.calls == ["servo", "kick"] * 10
+    assert controller.q[0] == pytest.approx(START[0] + 10 * 0.5 * PERIOD)
+    states = [o.joint_state for o in outputs]
+    assert all(s is not None for s in states)
+    assert [s.seq for s in states] == list(range(1, 11))  # type: ignore[union-attr]
+    assert outputs[-1].status.state == "servoing"
+
+
+def test_a_controller_that_refuses_a_call_is_an_error_with_a_stop_and_the_bridge_goes_on(caplog):
+    loop, controller = bridge_loop()
+    ramp(loop, controller, 3)
+    controller.fail_servo = RuntimeError("RTDE control script is not running")
+    controller.calls.clear()
+    outputs = ramp(loop, controller, 5, start_seq=4)
+    failed = outputs[0]
+    assert failed.action == Action.STOP and failed.status.state == "error"
+    assert "RuntimeError: RTDE control script is not running" in failed.status.reason
+    assert controller.calls[:2] == ["servo", "stop"]
+    assert all(o.status.state == "error" or o.action != Action.SERVO for o in outputs)
+    logged = [r for r in caplog.records if "refused a command" in r.getMessage()]
+    assert len(logged) == 1  # the same failure logged once, with its traceback
+    controller.fail_servo = None
+    after = ramp(loop, controller, 3, start_seq=9)
+    assert after[-1].action == Action.SERVO and after[-1].status.state == "servoing"
+
+
+def test_a_reading_that_fails_is_no_connection_an_error_and_a_stop():
+    loop, controller = bridge_loop()
+    ramp(loop, controller, 3)
+    controller.fail_read = OSError("connection reset")
+    controller.calls.clear()
+    output = loop.cycle(None, 1.0)
+    assert output.joint_state is None
+    assert output.status.state == "error" and "no connection" in output.status.reason
+    assert controller.calls == ["stop", "kick"]
+
+
+def test_a_bridge_that_can_move_nothing_must_be_a_dry_run():
+    controller = FakeController()
+    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=False))
+    with pytest.raises(ConfigError):
+        BridgeLoop(supervisor, controller, None)

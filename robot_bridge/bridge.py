@@ -1,0 +1,134 @@
+"""One cycle of the UR bridge: read the controller, let the supervisor decide, act, report.
+
+``BridgeLoop.cycle(received, now) -> BridgeOutput`` is one-way, like the planner's tick: the
+process around it only takes the newest command off the wire, calls it once per controller
+cycle, and publishes what it returns (the joint state and the status). The controller is
+reached through two small interfaces, so the cycle is tested with stand-ins and runs the same
+against ur_rtde:
+
+- :class:`Receiver`: the controller's readings (ur_rtde's receive interface,
+  :class:`robot_bridge.ur_rtde.URReceiver`);
+- :class:`Motion`: servo to a target, stop smoothly, kick the controller's watchdog (ur_rtde's
+  control interface: ``servoJ``, ``servoStop``, ``kickWatchdog``). ``None`` in the dry run:
+  nothing can move the arm.
+
+An exception from either is never the end of the process: a failed reading counts as no
+connection, a failed motion call is an ``error`` with its reason, followed by a stop.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.errors import ConfigError
+from aapf_service.protocol import JointState, RobotStatus
+from robot_bridge.supervisor import Action, BridgeSupervisor, Received
+from robot_bridge.ur_rtde import ControllerState
+
+FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger("robot_bridge")
+
+
+class Receiver(Protocol):
+    """The controller's readings."""
+
+    @property
+    def connected(self) -> bool: ...
+
+    def read(self) -> ControllerState:
+        """The newest reading."""
+        ...
+
+
+class Motion(Protocol):
+    """What moves the arm (joint positions in :data:`aapf_service.JOINT_NAMES` order)."""
+
+    def servo(self, target: FloatArray) -> None:
+        """Servo to ``target`` [rad] within this cycle."""
+        ...
+
+    def stop(self) -> None:
+        """Decelerate the arm smoothly to rest."""
+        ...
+
+    def kick(self) -> None:
+        """Tell the controller the bridge is alive (its watchdog stops the arm otherwise)."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class BridgeOutput:
+    """What one cycle produced.
+
+    Attributes:
+        joint_state: The measured joint state to publish (``None``: no reading).
+        status: The bridge's status.
+        action: What was sent to the controller.
+    """
+
+    joint_state: JointState | None
+    status: RobotStatus
+    action: Action
+
+
+class BridgeLoop:
+    """The bridge's cycle (see the module's docstring)."""
+
+    def __init__(
+        self, supervisor: BridgeSupervisor, receiver: Receiver, motion: Motion | None
+    ) -> None:
+        if motion is None and not supervisor.params.dry_run:
+            raise ConfigError("bridge.dry_run", False, "a dry run: nothing here can move the arm")
+        self.supervisor = supervisor
+        self.receiver = receiver
+        self.motion = motion
+        self.seq = 0
+        self._failure = ""
+
+    def cycle(self, received: Received | None, now: float) -> BridgeOutput:
+        """One controller cycle at ``now`` [s] with the newest command received so far."""
+        reading = self._read()
+        decision = self.supervisor.step(reading, received, now)
+        action = decision.action
+        if self.motion is not None:
+            try:
+                if action == Action.SERVO:
+                    assert decision.target is not None
+                    self.motion.servo(decision.target)
+                elif action == Action.STOP:
+                    self.motion.stop()
+                self.motion.kick()
+                self._failure = ""
+            except Exception as error:  # any failure ends in a stop
+                reason = f"the controller refused a command: {type(error).__name__}: {error}"
+                if reason != self._failure:
+                    log.exception("%s", reason)
+                    self._failure = reason
+                decision = self.supervisor.fail(reason, now)
+                action = Action.STOP
+                try:
+                    self.motion.stop()
+                except Exception:  # the controller's watchdog is left
+                    log.exception("the stop failed too: the controller's watchdog stops the arm")
+        state = None
+        if reading is not None:
+            self.seq += 1
+            state = JointState(
+                now,
+                self.seq,
+                tuple(float(v) for v in reading.position),
+                tuple(float(v) for v in reading.velocity),
+            )
+        return BridgeOutput(state, decision.status, action)
+
+    def _read(self) -> ControllerState | None:
+        try:
+            return self.receiver.read() if self.receiver.connected else None
+        except Exception:  # a reading that fails is no reading
+            log.exception("reading the controller failed")
+            return None

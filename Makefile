@@ -37,7 +37,7 @@ lint: $(STAMP)
 # In-process tests (simulated clocks) on both cores, then the real-time integration tests alone:
 # processes sharing the cores with other tests would measure the machine, not the product.
 test: lint
-	$(BIN)/python -m pytest -n 2 -m "not integration"
+	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not integration"
 	$(BIN)/python -m pytest -m integration
 
 format: $(STAMP)

@@ -22,7 +22,8 @@ from aapf_service.session import ZenohOptions
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
 
-pytest.importorskip("rtde_receive", reason="ur_rtde is installed by make test ('.[dev,ur]')")
+# ur_rtde is installed by make test ('.[dev,ur]'): its absence is a failure here, never a skip
+import rtde_receive  # noqa: E402, F401
 
 START = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
 _hosts = itertools.count(20 + os.getpid() % 200)

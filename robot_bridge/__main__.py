@@ -16,6 +16,7 @@ import argparse
 import logging
 import math
 import sys
+import time
 from dataclasses import dataclass, field
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
@@ -67,18 +68,13 @@ def main(config: BridgeConfig) -> int:
             "(joint states only)"
         )
         return 2
-    try:
-        robot = URReceiver(config.robot, config.rate)
-    except RobotError as error:
-        log.error("%s", error)
-        return 1
     stop = stop_on_signals()
     keys = config.zenoh.keys
     session = client_options(config.zenoh).open()
+    robot: URReceiver | None = None
     try:
         states = session.declare_publisher(keys.joint_states, express=True)
         statuses = session.declare_publisher(keys.robot_status)
-        token = session.liveliness().declare_token(keys.alive_robot)
         rate = Rate(1.0 / config.rate)
         supervisor = BridgeSupervisor(SupervisorParams(period=1.0 / config.rate, dry_run=True))
         last: tuple[RobotStatus | None, float] = (None, -math.inf)
@@ -99,6 +95,14 @@ def main(config: BridgeConfig) -> int:
                 statuses.put(encode_robot_status(status))
                 last = (status, status.stamp)
 
+        # Say so on the wire while connecting, and why if it fails, before exiting.
+        publish(supervisor.step(None, None, time.monotonic()).status)
+        try:
+            robot = URReceiver(config.robot, config.rate)
+        except RobotError as error:
+            publish(supervisor.fail(str(error), time.monotonic()).status)
+            return 1
+        token = session.liveliness().declare_token(keys.alive_robot)
         log.info(
             "bridge to %s at %.0f Hz (dry run: joint states only, no motion) on namespace %s",
             config.robot,
@@ -122,7 +126,8 @@ def main(config: BridgeConfig) -> int:
         token.undeclare()
     finally:
         session.close()
-        robot.close()
+        if robot is not None:
+            robot.close()
     return 0
 
 

@@ -97,8 +97,8 @@ def test_the_robot_status_reports_a_protective_stop_in_words_and_ready_once_it_i
     tmp_path,
 ):
     """The controller reports a protective stop from 3 s to 5 s after its start: the bridge's
-    ``{ns}/robot_status`` goes ready -> error (the safety mode in words) -> ready, at about
-    10 Hz, and the joint states never stop."""
+    ``{ns}/robot_status`` goes connecting -> ready -> error (the safety mode in words) ->
+    ready, at about 10 Hz, and the joint states never stop."""
     host = next_host()
     emulator_log = tmp_path / "emulator.log"
     emulator_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
@@ -142,7 +142,7 @@ def test_the_robot_status_reports_a_protective_stop_in_words_and_ready_once_it_i
         history = list(statuses)
         state_times = list(states)
     names = [s.state for _, s in history]  # type: ignore[attr-defined]
-    assert names[0] == "ready", names[:3]
+    assert names[:2] == ["connecting", "ready"], names[:3]
     errors = [s for _, s in history if s.state == "error"]  # type: ignore[attr-defined]
     assert errors, names
     assert all("protective stop" in s.reason and s.safety_mode == "protective stop" for s in errors)
@@ -170,13 +170,40 @@ def test_without_a_dry_run_the_bridge_refuses_to_start(emulator, tmp_path):
 
 
 def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp_path):
+    """Within seconds: exit 1, the reason in the log, and on ``{ns}/robot_status`` first
+    ``connecting``, then ``error`` with the same reason."""
     host = next_host()  # nothing listens there
     log = tmp_path / "bridge.log"
-    started = time.monotonic()
-    with running(["-m", "robot_bridge", "--robot-ip", host, "--dry-run"], log) as bridge:
-        assert bridge.wait(timeout=30) == 1
-    assert time.monotonic() - started < 15.0
+    port = free_port()
+    keys = Keys("bridge_none")
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard: list[object] = []
+        lock = threading.Lock()
+
+        def on_status(sample: zenoh.Sample) -> None:
+            status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
+            with lock:
+                heard.append(status)
+
+        session.declare_subscriber(keys.robot_status, on_status)
+        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run"]
+        args += ["--connect", endpoint(port), "--ns", keys.ns]
+        started = time.monotonic()
+        with running(args, log) as bridge:
+            assert bridge.wait(timeout=30) == 1
+        elapsed = time.monotonic() - started
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            with lock:
+                if len(heard) >= 2:
+                    break
+            time.sleep(0.05)
+    assert elapsed < 15.0
     assert f"robot {host}: no RTDE connection" in log.read_text()
+    with lock:
+        states = [(s.state, s.reason) for s in heard]  # type: ignore[attr-defined]
+    assert [state for state, _ in states] == ["connecting", "error"], states
+    assert f"robot {host}: no RTDE connection" in states[1][1]
 
 
 def test_a_controller_that_goes_away_ends_the_bridge_with_an_error(emulator, tmp_path):

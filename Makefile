@@ -25,7 +25,8 @@ experiment: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m aapf_service.bench --out results/bench
 
-# The end-to-end tests ten times in a row (they must never flake).
+# The integration tests (processes, Zenoh, end to end, deployment) ten times in a row (they must
+# never flake).
 soak: $(STAMP)
 	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q -m integration || exit 1; done
 

@@ -66,6 +66,15 @@ def default_urdf_path() -> Path:
     return example_robot_data_dir() / URDF_RELATIVE_PATH
 
 
+def urdf_joint_limits(urdf_path: Path | None = None) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Lower and upper joint position limits [rad] of a URDF (default: the UR5's), read with
+    Pinocchio (for processes that need the limits but not a :class:`RobotModel`)."""
+    model = pin.buildModelFromUrdf(str(urdf_path if urdf_path is not None else default_urdf_path()))
+    return tuple(float(v) for v in model.lowerPositionLimit), tuple(
+        float(v) for v in model.upperPositionLimit
+    )
+
+
 Vec3 = tuple[float, float, float]
 
 PAPER_POINT_FRAMES: tuple[str, ...] = (

@@ -17,9 +17,10 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
+from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
 from aapf_service.protocol import RobotStatus, encode_joint_state, encode_robot_status
 from aapf_service.rate import Rate
@@ -76,19 +77,17 @@ def main(config: BridgeConfig) -> int:
         states = session.declare_publisher(keys.joint_states, express=True)
         statuses = session.declare_publisher(keys.robot_status)
         rate = Rate(1.0 / config.rate)
-        supervisor = BridgeSupervisor(SupervisorParams(period=1.0 / config.rate, dry_run=True))
+        lower, upper = urdf_joint_limits()
+        supervisor = BridgeSupervisor(
+            SupervisorParams(lower, upper, period=1.0 / config.rate, dry_run=True)
+        )
         last: tuple[RobotStatus | None, float] = (None, -math.inf)
 
         def publish(status: RobotStatus) -> None:
-            """On a change of state, reason or mode at once, else every STATUS_PERIOD."""
+            """On any change but the stamp at once, else every STATUS_PERIOD."""
             nonlocal last
             previous, sent = last
-            changed = previous is None or (
-                status.state,
-                status.reason,
-                status.robot_mode,
-                status.safety_mode,
-            ) != (previous.state, previous.reason, previous.robot_mode, previous.safety_mode)
+            changed = previous is None or replace(previous, stamp=status.stamp) != status
             if changed and status.state == "error":
                 log.error("robot status: error: %s", status.reason)
             if changed or status.stamp - sent >= STATUS_PERIOD:

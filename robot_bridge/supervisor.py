@@ -35,9 +35,6 @@ from robot_bridge.ur_rtde import ControllerState
 
 FloatArray = npt.NDArray[np.float64]
 N_JOINTS = 6
-UR5_LOWER_LIMITS = (-2 * math.pi, -2 * math.pi, -math.pi, -2 * math.pi, -2 * math.pi, -2 * math.pi)
-"""The UR5's joint limits [rad] (example-robot-data's URDF: the elbow +-pi, the others +-2 pi)."""
-UR5_UPPER_LIMITS = tuple(-v for v in UR5_LOWER_LIMITS)
 SERVING_SAFETY_MODES = ("normal", "reduced")
 """Safety modes in which the controller accepts motion (reduced: it slows the arm itself)."""
 
@@ -55,6 +52,8 @@ class SupervisorParams:
     """The bridge's rules.
 
     Attributes:
+        lower_limits, upper_limits: Joint limits no command may leave [rad] (the URDF's:
+            :func:`aapf_service.kinematics.urdf_joint_limits`).
         period: The controller's cycle [s] (0.008 CB3, 0.002 e-series).
         command_timeout: A command that arrived longer ago than this is stale [s].
         max_velocity: Joint speed limit a command stream may ask for [rad/s]; successive
@@ -65,10 +64,11 @@ class SupervisorParams:
         tracking_tolerance: While servoing, a command further than this from the measured
             position means the arm is not following: stop [rad].
         rest_speed: Below this joint speed (every joint) a stopping arm is at rest [rad/s].
-        lower_limits, upper_limits: Joint limits no command may leave [rad].
         dry_run: Never command motion (readings and the status only).
     """
 
+    lower_limits: tuple[float, ...]
+    upper_limits: tuple[float, ...]
     period: float = 0.008
     command_timeout: float = 0.1
     max_velocity: tuple[float, ...] = (1.0,) * N_JOINTS
@@ -76,8 +76,6 @@ class SupervisorParams:
     resume_tolerance: float = 0.01
     tracking_tolerance: float = 0.25
     rest_speed: float = 0.005
-    lower_limits: tuple[float, ...] = UR5_LOWER_LIMITS
-    upper_limits: tuple[float, ...] = UR5_UPPER_LIMITS
     dry_run: bool = True
 
     def __post_init__(self) -> None:
@@ -158,6 +156,7 @@ class BridgeSupervisor:
         if self.state in (RobotSideState.CONNECTING, RobotSideState.ERROR):
             self._enter(RobotSideState.READY, "")
         fresh = self._fresh(received, now)
+        target = np.array(fresh.position, dtype=np.float64) if fresh is not None else None
         if self.state == RobotSideState.STOPPING:
             if float(np.max(np.abs(reading.velocity))) < self.params.rest_speed:
                 self._enter(RobotSideState.READY, f"at rest after: {self.reason}")
@@ -166,9 +165,9 @@ class BridgeSupervisor:
         if self.params.dry_run:
             return self._decide(Action.NONE)
         if self.state == RobotSideState.READY:
-            if fresh is None:
+            if fresh is None or target is None:
                 return self._decide(Action.NONE)
-            problem = self._limits_problem(fresh) or self._start_problem(fresh, reading)
+            problem = self._limits_problem(target) or self._start_problem(target, reading)
             if problem:
                 if fresh.seq != self._refused_seq:  # each command counts once
                     self._refused_seq = fresh.seq
@@ -176,21 +175,21 @@ class BridgeSupervisor:
                 self.reason = f"command not followed: {problem}"
                 return self._decide(Action.NONE)
             self._enter(RobotSideState.SERVOING, "")
-            return self._servo(fresh)
+            return self._servo(fresh, target)
         # servoing
-        if fresh is None:
+        if fresh is None or target is None:
             age = now - received.arrived if received is not None else math.inf
             return self._stop_for(f"no fresh command for {age:.3f} s")
         problem = (
-            self._limits_problem(fresh)
-            or self._jump_problem(fresh)
-            or self._tracking_problem(fresh, reading)
+            self._limits_problem(target)
+            or self._jump_problem(fresh, target)
+            or self._tracking_problem(target, reading)
         )
         if problem:
             self._refused_seq = fresh.seq
             self.refused += 1
             return self._stop_for(problem)
-        return self._servo(fresh)
+        return self._servo(fresh, target)
 
     def fail(self, reason: str, now: float) -> SupervisorDecision:
         """Something outside the rules went wrong this cycle (the controller refused a call):
@@ -206,8 +205,7 @@ class BridgeSupervisor:
             return None
         return received.command
 
-    def _limits_problem(self, command: JointCommand) -> str:
-        q = np.array(command.position)
+    def _limits_problem(self, q: FloatArray) -> str:
         outside = np.flatnonzero((q < self._lower) | (q > self._upper))
         if outside.size:
             j = int(outside[0])
@@ -218,12 +216,12 @@ class BridgeSupervisor:
         return ""
 
     @staticmethod
-    def _gap(command: JointCommand, reading: ControllerState) -> float:
-        """Largest joint distance from the command to the measured position [rad]."""
-        return float(np.max(np.abs(np.array(command.position) - reading.position)))
+    def _gap(target: FloatArray, reading: ControllerState) -> float:
+        """Largest joint distance from the command's target to the measured position [rad]."""
+        return float(np.max(np.abs(target - reading.position)))
 
-    def _start_problem(self, command: JointCommand, reading: ControllerState) -> str:
-        gap = self._gap(command, reading)
+    def _start_problem(self, target: FloatArray, reading: ControllerState) -> str:
+        gap = self._gap(target, reading)
         if gap > self.params.resume_tolerance:
             return (
                 f"it starts {gap:.4f} rad from the measured position "
@@ -231,12 +229,12 @@ class BridgeSupervisor:
             )
         return ""
 
-    def _jump_problem(self, command: JointCommand) -> str:
+    def _jump_problem(self, command: JointCommand, target: FloatArray) -> str:
         if self._last_target is None or command.seq == self._last_seq:
             return ""
         elapsed = max(command.stamp - self._last_target_stamp, self.params.period)
         allowed = self._max_velocity * elapsed * self.params.jump_margin
-        step = np.abs(np.array(command.position) - self._last_target)
+        step = np.abs(target - self._last_target)
         over = np.flatnonzero(step > allowed)
         if over.size:
             j = int(over[0])
@@ -246,8 +244,8 @@ class BridgeSupervisor:
             )
         return ""
 
-    def _tracking_problem(self, command: JointCommand, reading: ControllerState) -> str:
-        gap = self._gap(command, reading)
+    def _tracking_problem(self, target: FloatArray, reading: ControllerState) -> str:
+        gap = self._gap(target, reading)
         if gap > self.params.tracking_tolerance:
             return (
                 f"the arm is {gap:.4f} rad from the command "
@@ -256,8 +254,7 @@ class BridgeSupervisor:
         return ""
 
     # -- transitions ---------------------------------------------------------------------------
-    def _servo(self, command: JointCommand) -> SupervisorDecision:
-        target = np.array(command.position, dtype=np.float64)
+    def _servo(self, command: JointCommand, target: FloatArray) -> SupervisorDecision:
         if command.seq != self._last_seq:
             self._last_seq = command.seq
             self._last_target, self._last_target_stamp = target, command.stamp

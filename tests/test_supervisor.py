@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from aapf_service.errors import ConfigError
+from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.protocol import (
     JointCommand,
     Keys,
@@ -24,6 +25,14 @@ from robot_bridge.supervisor import Action, BridgeSupervisor, Received, Supervis
 from robot_bridge.ur_rtde import ControllerState
 
 PERIOD = 0.008
+LOWER, UPPER = urdf_joint_limits()  # the UR5's, from example-robot-data's URDF
+
+
+def params(**changes) -> SupervisorParams:
+    """The bridge's rules with the UR5's joint limits."""
+    return SupervisorParams(**{"lower_limits": LOWER, "upper_limits": UPPER, **changes})
+
+
 START = np.array([0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0])
 
 
@@ -80,7 +89,7 @@ class Stream:
 
 
 def servoing(dry_run: bool = False, **changes) -> Stream:
-    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=dry_run, **changes))
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=dry_run, **changes))
     stream = Stream(supervisor)
     assert stream.cycle().status.state == RobotSideState.READY
     for _ in range(5):
@@ -91,7 +100,7 @@ def servoing(dry_run: bool = False, **changes) -> Stream:
 
 
 def test_before_any_reading_it_is_connecting_and_does_nothing():
-    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=False))
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
     decision = supervisor.step(None, None, 0.0)
     assert decision.action == Action.NONE and decision.status.state == "connecting"
 
@@ -103,7 +112,7 @@ def test_a_fresh_stream_from_the_measured_position_is_servoed_command_by_command
 
 
 def test_a_dry_run_never_servos_even_on_a_perfect_stream():
-    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=True))
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=True))
     stream = Stream(supervisor)
     for _ in range(20):
         decision = stream.cycle(stream.next_command())
@@ -256,13 +265,13 @@ def test_the_status_round_trips_and_bad_ones_are_rejected():
 
 def test_parameters_out_of_range_are_config_errors():
     with pytest.raises(ConfigError):
-        SupervisorParams(period=0.0)
+        params(period=0.0)
     with pytest.raises(ConfigError):
-        SupervisorParams(jump_margin=0.5)
+        params(jump_margin=0.5)
     with pytest.raises(ConfigError):
-        SupervisorParams(lower_limits=(1.0,) * 6, upper_limits=(0.0,) * 6)
+        params(lower_limits=(1.0,) * 6, upper_limits=(0.0,) * 6)
     with pytest.raises(ConfigError):
-        SupervisorParams(max_velocity=(1.0,) * 5)
+        params(max_velocity=(1.0,) * 5)
 
 
 # -- the bridge's cycle, with stand-ins for ur_rtde's interfaces -----------------------------
@@ -296,7 +305,7 @@ class FakeController:
 
 def bridge_loop() -> tuple[BridgeLoop, FakeController]:
     controller = FakeController()
-    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=False))
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
     return BridgeLoop(supervisor, controller, controller), controller
 
 
@@ -354,6 +363,6 @@ def test_a_reading_that_fails_is_no_connection_an_error_and_a_stop():
 
 def test_a_bridge_that_can_move_nothing_must_be_a_dry_run():
     controller = FakeController()
-    supervisor = BridgeSupervisor(SupervisorParams(period=PERIOD, dry_run=False))
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
     with pytest.raises(ConfigError):
         BridgeLoop(supervisor, controller, None)

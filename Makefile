@@ -5,12 +5,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format experiment bench soak clean
+.PHONY: demo test lint format experiment bench scenarios soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,ur]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ur,bench]'
 	touch $(STAMP)
 
 # The main job: sim robot, planner and perception over loopback Zenoh, the printer approach.
@@ -24,6 +24,12 @@ experiment: $(STAMP)
 # The benchmarks (not tests): results/bench/*.json and plots; docs/performance.md quotes them.
 bench: $(STAMP)
 	$(BIN)/python -m aapf_service.bench --out results/bench
+
+# The scenario benchmark against NEO (not a test; hours on two cores): results/scenarios,
+# docs/scenarios.md quotes it. SCENARIOS_ARGS="--per-family 3" for a shorter run.
+SCENARIOS_ARGS ?=
+scenarios: $(STAMP)
+	$(BIN)/python -m aapf_service.scenarios --out results/scenarios $(SCENARIOS_ARGS)
 
 # The integration tests (processes, Zenoh, end to end, deployment) ten times in a row (they must
 # never flake).

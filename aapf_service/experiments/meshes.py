@@ -18,6 +18,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from aapf_service.collision_model import BODY_CHAIN, LINK_BODIES, TOOL_BODY, load_collision_geometry
+from aapf_service.errors import ConfigError
 from aapf_service.kinematics import ModelParams, RobotModel, example_robot_data_dir
 from aapf_service.scene import Body
 
@@ -108,6 +109,15 @@ class MeshJudge:
         self.geometry = geometry
         self.geometry_data = pin.GeometryData(geometry)
         self._pairs = [(p.first, p.second) for p in geometry.collisionPairs]
+
+    def move_body(self, name: str, center: npt.ArrayLike) -> None:
+        """Place the scene body ``name`` with its centre at ``center`` [m] (a moving body)."""
+        if name not in self.scene_names:
+            raise ConfigError("body", name, ", ".join(self.scene_names) or "a scene body")
+        index = self.geometry.getGeometryId(f"scene_{name}")
+        self.geometry.geometryObjects[index].placement = pin.SE3(
+            np.eye(3), np.asarray(center, dtype=np.float64)
+        )
 
     def _name(self, index: int) -> str:
         return (

@@ -1,0 +1,126 @@
+"""``python -m aapf_service.scenarios`` (``make scenarios``): the scenario benchmark.
+
+Generates ``--per-family`` scenarios of each family (:mod:`aapf_service.scenarios.families`),
+runs each method on each (:mod:`aapf_service.scenarios.runner`) in ``--jobs`` worker processes,
+and writes ``results/scenarios/runs.jsonl`` (one judged run a line, appended as runs finish, so
+an interrupted benchmark keeps what it measured; ``--resume`` skips the runs already there),
+``summary.json``, ``summary.md`` and one plot per family (:mod:`aapf_service.scenarios.report`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import queue
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from aapf_service.scenarios.families import FAMILIES
+from aapf_service.scenarios.runner import METHODS, Task, serve
+
+
+def _done(path: Path) -> set[tuple[str, str]]:
+    if not path.exists():
+        return set()
+    return {(r["scenario"], r["method"]) for r in map(json.loads, path.read_text().splitlines())}
+
+
+def _next_result(
+    results: multiprocessing.Queue[Any], workers: Sequence[multiprocessing.process.BaseProcess]
+) -> Any:
+    """The next finished run; raises if every worker died without one."""
+    while True:
+        try:
+            return results.get(timeout=5.0)
+        except queue.Empty:
+            if not any(w.is_alive() for w in workers):
+                raise RuntimeError("every scenario worker exited") from None
+
+
+def tasks_of(families: list[str], seeds: range, methods: list[str]) -> Iterator[Task]:
+    for seed in seeds:  # seed-major: an interrupted run covers every family
+        for family in families:
+            for method in methods:
+                yield family, seed, method
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="aapf-scenarios", description=__doc__.split("\n")[0])
+    parser.add_argument("--per-family", type=int, default=30, help="scenarios per family")
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--families", default=",".join(FAMILIES), help="comma-separated")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes")
+    parser.add_argument("--out", type=Path, default=Path("results/scenarios"))
+    parser.add_argument("--resume", action="store_true", help="keep runs.jsonl, skip its runs")
+    parser.add_argument("--report-only", action="store_true", help="only rewrite the summary")
+    args = parser.parse_args(argv)
+    families = [f for f in args.families.split(",") if f]
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = [f for f in families if f not in FAMILIES] + [m for m in methods if m not in METHODS]
+    if unknown:
+        parser.error(
+            f"unknown: {', '.join(unknown)} (families: {', '.join(FAMILIES)}; "
+            f"methods: {', '.join(METHODS)})"
+        )
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs_path = args.out / "runs.jsonl"
+    if not args.report_only:
+        if not args.resume and runs_path.exists():
+            runs_path.unlink()
+        done = _done(runs_path)
+        seeds = range(args.first_seed, args.first_seed + args.per_family)
+        todo = [
+            t
+            for t in tasks_of(families, seeds, methods)
+            if (f"{t[0]}-{t[1]:03d}", t[2]) not in done
+        ]
+        context = multiprocessing.get_context("spawn")
+        tasks: multiprocessing.Queue[Task | None] = context.Queue()
+        results: multiprocessing.Queue[Any] = context.Queue()
+        for task in todo:
+            tasks.put(task)
+        workers = [
+            context.Process(target=serve, args=(tasks, results)) for _ in range(max(1, args.jobs))
+        ]
+        for worker in workers:
+            tasks.put(None)
+            worker.start()
+        started = time.monotonic()
+        try:
+            with runs_path.open("a") as out:
+                for count in range(1, len(todo) + 1):
+                    row = _next_result(results, workers)
+                    out.write(json.dumps(row) + "\n")
+                    out.flush()
+                    verdict = "error" if "error" in row else ("ok" if row["success"] else "FAIL")
+                    print(
+                        f"[{count}/{len(todo)} {time.monotonic() - started:6.0f} s] "
+                        f"{row['scenario']} {row['method']}: {verdict} "
+                        f"{row.get('reason', row.get('error', ''))[:100]}",
+                        flush=True,
+                    )
+        finally:
+            for worker in workers:  # done or interrupted: no worker outlives the benchmark
+                worker.join(timeout=5)
+                if worker.is_alive():
+                    worker.terminate()
+                    worker.join()
+    from aapf_service.scenarios.report import write_report
+
+    rows = [json.loads(line) for line in runs_path.read_text().splitlines()]
+    summary = write_report(rows, args.out)
+    print(summary)
+    return 0
+
+
+def cli() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    cli()

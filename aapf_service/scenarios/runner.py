@@ -1,0 +1,358 @@
+"""One scenario, one method: drive it in process at the planner's tick rate and judge the run.
+
+The robot is exactly where it was commanded one tick later (as in ``aapf_service.bench``). Every
+method gets the same start, goal, obstacles (moving ones updated every tick), control rate and
+joint speed cap. A run ends when the method says it is done (the project's planner: converged,
+stalled, fault), when NEO has made no progress for :data:`NO_PROGRESS_TIME`, or at
+:data:`TIME_LIMIT`; it is judged on the commanded configurations with the mesh judge
+(:class:`~aapf_service.experiments.meshes.MeshJudge`: the URDF's collision meshes and the tool
+against the scene's bodies and the arm itself), every :data:`JUDGE_EVERY` ticks and at the end.
+
+Success (the issue's definition): the final grasp point within :data:`POSITION_TOLERANCE` and its
+orientation within :data:`ORIENTATION_TOLERANCE` of the goal, before the time limit, with no
+contact.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.config import ServiceConfig
+from aapf_service.errors import ConfigError
+from aapf_service.escape import EscapeParams
+from aapf_service.experiments.meshes import MeshJudge
+from aapf_service.kinematics import RobotModel
+from aapf_service.loop import PlannerLoop, TickInputs
+from aapf_service.method import MethodParams
+from aapf_service.obstacles import Obstacle, ObstacleArrays
+from aapf_service.orientation import orientation_error, rotation_from_quaternion
+from aapf_service.protocol import JointState, ObstacleSet, PlannerState, Sphere
+from aapf_service.scenarios.families import Scenario
+
+FloatArray = npt.NDArray[np.float64]
+TIME_LIMIT = 40.0
+"""Longest run [s] of robot time."""
+POSITION_TOLERANCE = 0.01
+"""[m]"""
+ORIENTATION_TOLERANCE = 0.05
+"""[rad]"""
+JUDGE_EVERY = 5
+NO_PROGRESS_TIME = 2.0
+"""NEO is stuck when its grasp point moved less than :data:`NO_PROGRESS_DISTANCE` in this long
+[s] away from the goal (it has no stall detection of its own)."""
+NO_PROGRESS_DISTANCE = 0.002
+MOVING_SOURCE = "moving"
+Task = tuple[str, int, str]
+"""(family, seed, method)"""
+DONE_STATES = (PlannerState.CONVERGED, PlannerState.STALLED, PlannerState.FAULT)
+
+METHODS: dict[str, str] = {
+    "project": "the project's method: whole-arm AAPF, orientation control, pre-grasp, clearance "
+    "layer and stop shield, local-minimum escape",
+    "project_no_escape": "the project's method without the local-minimum escape",
+    "aapf_orientation": "the paper's AAPF with orientation control (grasp point only, J^T F, "
+    "marked obstacles adaptive), on the project's clearance layer and shield",
+    "apf": "classic APF with orientation control, on the project's clearance layer and shield",
+    "neo": "NEO (roboticstoolbox-python's example formulation), no safety layers of the project",
+}
+
+
+def method_config(method: str, base: ServiceConfig | None = None) -> ServiceConfig:
+    """The planner configuration of a project method."""
+    base = base if base is not None else ServiceConfig()
+    if method == "project":
+        return base
+    if method == "project_no_escape":
+        return replace(base, escape=replace(base.escape, enabled=False))
+    if method == "aapf_orientation":
+        return replace(base, method=MethodParams(), escape=EscapeParams(enabled=False))
+    if method == "apf":
+        return replace(
+            base, method=MethodParams(adaptive=False), escape=EscapeParams(enabled=False)
+        )
+    raise ConfigError("method", method, ", ".join(METHODS))
+
+
+class Driver(Protocol):
+    """A method under test, ticked by the runner."""
+
+    def start(self, scenario: Scenario, obstacles: tuple[Sphere, ...]) -> None: ...
+
+    def tick(
+        self, q: FloatArray, t: float, obstacles: tuple[Sphere, ...]
+    ) -> tuple[FloatArray, str]:
+        """The next commanded position and ``""`` (going on) or why it ended."""
+        ...
+
+
+class PlannerDriver:
+    """The project's planner loop (``PlannerLoop``), fed the commanded state back."""
+
+    def __init__(self, config: ServiceConfig, robot: RobotModel) -> None:
+        self.config, self.robot = config, robot
+        self.loop = PlannerLoop(config, robot)
+        self.seq = 0
+        self.message = ""
+
+    def _state(self, q: FloatArray, t: float) -> TickInputs:
+        self.seq += 1
+        return TickInputs(JointState(t, self.seq, tuple(float(v) for v in q), (0.0,) * 6))
+
+    def start(self, scenario: Scenario, obstacles: tuple[Sphere, ...]) -> None:
+        self.loop = PlannerLoop(self.config, self.robot)
+        static = tuple(s for s in scenario.spheres)
+        self.loop.on_obstacles("scene", ObstacleSet(0.0, 1e9, static), 0.0)
+        if obstacles:
+            self.loop.on_obstacles(MOVING_SOURCE, ObstacleSet(0.0, 1e9, obstacles), 0.0)
+        q = np.array(scenario.start)
+        period = self.config.loop.period
+        for k in (3, 2, 1):  # seed the loop with the start state, one period apart
+            self.loop.tick(self._state(q, -k * period), -k * period)
+        self.loop.on_goal(scenario.goal, 0.0)
+
+    def tick(
+        self, q: FloatArray, t: float, obstacles: tuple[Sphere, ...]
+    ) -> tuple[FloatArray, str]:
+        if obstacles:
+            self.loop.on_obstacles(MOVING_SOURCE, ObstacleSet(t, 1e9, obstacles), t)
+        output = self.loop.tick(self._state(q, t), t)
+        self.message = output.message
+        command = np.array(output.command.position) if output.command is not None else q
+        if output.state in DONE_STATES:
+            return command, f"{output.state}: {output.message}"
+        if output.state == PlannerState.IDLE:
+            return command, f"not moving: {output.message}"
+        return command, ""
+
+
+class NeoDriver:
+    """NEO's joint velocities integrated over one period."""
+
+    def __init__(self, robot: RobotModel, period: float) -> None:
+        from aapf_service.scenarios.neo import NeoController
+
+        self.robot, self.period = robot, period
+        self.neo = NeoController(robot)
+        self._gain = ServiceConfig().fields.repulsive_gain
+        self._static = ObstacleArrays.pack([], self._gain)
+        self._history: list[tuple[float, FloatArray]] = []
+
+    def start(self, scenario: Scenario, obstacles: tuple[Sphere, ...]) -> None:
+        self.goal_position = np.array(scenario.goal.position)
+        assert scenario.goal.quaternion is not None
+        self.goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
+        self._static_spheres = scenario.spheres
+        self._static = _pack(scenario.spheres, self._gain)
+        self._history = []
+        self.neo.failed_solves = 0
+
+    def tick(
+        self, q: FloatArray, t: float, obstacles: tuple[Sphere, ...]
+    ) -> tuple[FloatArray, str]:
+        arrays = _pack(self._static_spheres + obstacles, self._gain) if obstacles else self._static
+        qd = self.neo.step(q, self.goal_position, self.goal_rotation, arrays)
+        command = self.robot.clip_to_limits(q + qd * self.period)
+        position = self.robot.configuration(command, jacobians=False).grasp_position
+        self._history.append((t, position))
+        while self._history and self._history[0][0] < t - NO_PROGRESS_TIME:
+            _, old = self._history.pop(0)
+            if float(np.linalg.norm(position - old)) < NO_PROGRESS_DISTANCE and not obstacles:
+                return command, (
+                    f"no progress for {NO_PROGRESS_TIME:.0f} s "
+                    f"({self.neo.failed_solves} ticks without a QP solution)"
+                )
+        return command, ""
+
+
+def _pack(spheres: tuple[Sphere, ...], gain: float) -> ObstacleArrays:
+    return ObstacleArrays.pack(
+        [
+            Obstacle(s.id, s.center, s.influence, s.radius, s.gain, s.adaptive, s.velocity)
+            for s in spheres
+        ],
+        gain,
+    )
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """The judged outcome of one run (the report's row)."""
+
+    scenario: str
+    family: str
+    method: str
+    success: bool
+    contact: bool
+    reached: bool
+    reason: str
+    time_to_goal_s: float
+    duration_s: float
+    position_error_m: float
+    orientation_error_rad: float
+    path_ratio: float
+    min_scene_clearance_m: float
+    min_self_clearance_m: float
+    contact_pair: str
+    peak_jerk_rad_s3: float
+    peak_jerk_time_s: float
+    wall_time_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _moving_spheres(scenario: Scenario, t: float) -> tuple[Sphere, ...]:
+    return tuple(
+        Sphere(f"moving_{k}", m.center(t), m.radius, m.influence, None, False, m.velocity)
+        for k, m in enumerate(scenario.moving)
+    )
+
+
+def run(
+    scenario: Scenario, method: str, driver: Driver, robot: RobotModel, period: float
+) -> RunResult:
+    """Drive ``scenario`` with ``driver`` and judge it."""
+    started = time.perf_counter()
+    assert scenario.goal.quaternion is not None
+    goal_position = np.array(scenario.goal.position)
+    goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
+    q = np.array(scenario.start, dtype=np.float64)
+    driver.start(scenario, _moving_spheres(scenario, 0.0))
+    commanded, times, grasp = [q], [0.0], [robot.configuration(q, jacobians=False).grasp_position]
+    reason, reached_at = "", math.nan
+    t = 0.0
+    while t < TIME_LIMIT:
+        command, ended = driver.tick(q, t, _moving_spheres(scenario, t))
+        t += period
+        q = np.asarray(command, dtype=np.float64)
+        config = robot.configuration(q, jacobians=False)
+        commanded.append(q)
+        times.append(t)
+        grasp.append(config.grasp_position)
+        if math.isnan(reached_at):
+            error = float(np.linalg.norm(goal_position - config.grasp_position))
+            angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, goal_rotation)))
+            if error <= POSITION_TOLERANCE and angle <= ORIENTATION_TOLERANCE:
+                reached_at = t
+                if method == "neo":
+                    ended = "at the goal"
+        if ended:
+            reason = ended
+            break
+    else:
+        reason = f"time limit ({TIME_LIMIT:.0f} s)"
+    final = robot.configuration(q, jacobians=False)
+    position_error = float(np.linalg.norm(goal_position - final.grasp_position))
+    orientation = float(np.linalg.norm(orientation_error(final.grasp_rotation, goal_rotation)))
+    judge = MeshJudge(scenario.bodies + tuple(_moving_bodies(scenario, 0.0)))
+    scene_min, self_min, pair = math.inf, math.inf, ""
+    judged = list(range(0, len(commanded), JUDGE_EVERY)) + [len(commanded) - 1]
+    for index in judged:
+        for k, m in enumerate(scenario.moving):
+            judge.move_body(f"moving_{k}", m.center(times[index]))
+        distances = judge.distances(commanded[index])
+        if distances.scene < scene_min:
+            scene_min = distances.scene
+            if scene_min <= 0.0:
+                pair = " with ".join(distances.scene_pair)
+        if distances.self < self_min:
+            self_min = distances.self
+            if self_min <= 0.0 and not pair:
+                pair = " with ".join(distances.self_pair)
+    contact = scene_min <= 0.0 or self_min <= 0.0
+    reached = position_error <= POSITION_TOLERANCE and orientation <= ORIENTATION_TOLERANCE
+    path = np.array(grasp)
+    length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    straight = float(np.linalg.norm(goal_position - path[0]))
+    positions = np.array(commanded)
+    jerk, jerk_time = 0.0, math.nan
+    if len(positions) > 3:
+        third = np.max(np.abs(np.diff(positions, n=3, axis=0)), axis=1) / period**3
+        peak = int(np.argmax(third))
+        jerk, jerk_time = float(third[peak]), times[peak + 2]
+    if contact:
+        reason = f"contact: {pair}; {reason}"
+    elif not reached:
+        reason = f"{position_error * 100:.1f} cm / {orientation:.2f} rad from the goal; {reason}"
+    return RunResult(
+        scenario=scenario.name,
+        family=scenario.family,
+        method=method,
+        success=reached and not contact,
+        contact=contact,
+        reached=reached,
+        reason=reason,
+        time_to_goal_s=reached_at,
+        duration_s=t,
+        position_error_m=position_error,
+        orientation_error_rad=orientation,
+        path_ratio=length / straight if straight > 0 else math.nan,
+        min_scene_clearance_m=scene_min,
+        min_self_clearance_m=self_min,
+        contact_pair=pair,
+        peak_jerk_rad_s3=jerk,
+        peak_jerk_time_s=jerk_time,
+        wall_time_s=time.perf_counter() - started,
+    )
+
+
+def _moving_bodies(scenario: Scenario, t: float) -> list[Any]:
+    from aapf_service.scenarios.families import ball
+
+    return [ball(f"moving_{k}", m.center(t), m.radius) for k, m in enumerate(scenario.moving)]
+
+
+class MethodRunner:
+    """Builds each method's driver once and runs scenarios with it."""
+
+    def __init__(self, robot: RobotModel, config: ServiceConfig | None = None) -> None:
+        self.robot = robot
+        self.config = config if config is not None else ServiceConfig()
+        self._drivers: dict[str, Driver] = {}
+
+    def driver(self, method: str) -> Driver:
+        if method not in self._drivers:
+            if method == "neo":
+                self._drivers[method] = NeoDriver(self.robot, self.config.loop.period)
+            else:
+                self._drivers[method] = PlannerDriver(
+                    method_config(method, self.config), self.robot
+                )
+        return self._drivers[method]
+
+    def run(self, scenario: Scenario, method: str) -> RunResult:
+        return run(scenario, method, self.driver(method), self.robot, self.config.loop.period)
+
+
+def serve(tasks: multiprocessing.Queue[Task | None], results: multiprocessing.Queue[Any]) -> None:
+    """A worker process: run tasks until ``None``; a run that raises is a result with its
+    error, never a lost worker."""
+    import warnings
+
+    from aapf_service.scenarios.families import ScenarioBuilder
+
+    warnings.simplefilter("ignore")
+    logging.disable(logging.WARNING)
+    robot = RobotModel()
+    builder, runner = ScenarioBuilder(robot), MethodRunner(robot)
+    while (task := tasks.get()) is not None:
+        family, seed, method = task
+        try:
+            results.put(runner.run(builder.build(family, seed), method).as_dict())
+        except Exception as error:
+            results.put(
+                {
+                    "scenario": f"{family}-{seed:03d}",
+                    "family": family,
+                    "method": method,
+                    "error": f"{type(error).__name__}: {error}",
+                }
+            )

@@ -1,0 +1,214 @@
+"""The scenario benchmark's pieces: generated scenes, the NEO baseline, the judge of a run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from aapf_service.clearance import ArmClearance, ClearanceParams
+from aapf_service.errors import ConfigError
+from aapf_service.experiments.meshes import MeshJudge
+from aapf_service.kinematics import RobotModel
+from aapf_service.obstacles import Obstacle, ObstacleArrays
+from aapf_service.orientation import orientation_error, rotation_from_quaternion
+from aapf_service.scenarios import families
+from aapf_service.scenarios.families import FAMILIES, Scenario, ScenarioBuilder, board_spheres
+from aapf_service.scenarios.neo import NeoController
+from aapf_service.scenarios.report import summarise
+from aapf_service.scenarios.runner import run
+from aapf_service.scene import Body
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotModel:
+    return RobotModel()
+
+
+@pytest.fixture(scope="module")
+def builder(robot: RobotModel) -> ScenarioBuilder:
+    return ScenarioBuilder(robot)
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_every_family_builds_a_reachable_collision_free_goal(
+    family: str, builder: ScenarioBuilder, robot: RobotModel
+) -> None:
+    scenario = builder.build(family, 0)
+    assert scenario.goal.quaternion is not None
+    at_goal = robot.configuration(scenario.goal_configuration, jacobians=False)
+    assert np.linalg.norm(at_goal.grasp_position - np.array(scenario.goal.position)) < 1e-5
+    goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
+    assert np.linalg.norm(orientation_error(at_goal.grasp_rotation, goal_rotation)) < 1e-5
+    q = np.array(scenario.goal_configuration)
+    assert np.all(q >= robot.lower_limits) and np.all(q <= robot.upper_limits)
+    judge = MeshJudge(scenario.bodies + tuple(families._moving_bodies(_draft(scenario), 0.0)))
+    assert judge.distances(q).scene >= families.GOAL_CLEARANCE
+    assert judge.distances(q).self > 0.0
+    assert judge.distances(scenario.start).scene >= families.START_CLEARANCE
+    # ... and on the planner's own collision model.
+    arm = ArmClearance(robot, ClearanceParams())
+    obstacles = ObstacleArrays.pack(
+        [Obstacle(s.id, s.center, s.influence, s.radius) for s in scenario.spheres], 1e-4
+    )
+    assert arm.clear(arm.measure(robot.configuration(q, jacobians=False), obstacles))
+    assert arm.clear(arm.measure(robot.configuration(scenario.start, jacobians=False), obstacles))
+    # Every body the judge checks is also given to the planners as spheres (or moves).
+    assert scenario.spheres or scenario.moving
+
+
+def _draft(scenario: Scenario) -> families.Draft:
+    return families.Draft(
+        scenario.goal.position, np.eye(3), scenario.bodies, scenario.spheres, moving=scenario.moving
+    )
+
+
+def test_a_scenario_is_a_function_of_its_family_and_seed(builder: ScenarioBuilder) -> None:
+    first, again, other = (builder.build("table_spheres", s) for s in (4, 4, 5))
+    assert first == again
+    assert first.goal.position != other.goal.position
+    with pytest.raises(ConfigError, match="scenario family"):
+        builder.build("no_such_family", 0)
+
+
+def test_a_board_is_covered_by_its_spheres() -> None:
+    body = Body("board", "box", (0.4, -0.1, 0.3), (0.17, 0.01, 0.12))
+    spheres = board_spheres(body)
+    centres = np.array([s.center for s in spheres])
+    radius = spheres[0].radius
+    rng = np.random.default_rng(3)
+    half = np.array(body.half_extents)
+    for _ in range(2000):
+        point = np.array(body.center) + rng.uniform(-half, half)
+        point[1] = body.center[1] + rng.choice((-1.0, 1.0)) * half[1]  # on a face
+        assert float(np.min(np.linalg.norm(centres - point, axis=1))) <= radius + 1e-9
+    with pytest.raises(ConfigError, match="2 cm thick"):
+        board_spheres(Body("block", "box", (0, 0, 0), (0.1, 0.1, 0.1)))
+
+
+def test_the_judge_moves_a_body(robot: RobotModel) -> None:
+    judge = MeshJudge((Body("ball", "sphere", (0.5, 0.0, 0.5), radius=0.05),))
+    q = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
+    near = judge.distances(q).scene
+    judge.move_body("ball", (2.0, 0.0, 0.5))
+    assert judge.distances(q).scene == pytest.approx(near + 1.5, abs=0.05)
+    with pytest.raises(ConfigError):
+        judge.move_body("wall", (0.0, 0.0, 0.0))
+
+
+class StraightLine:
+    """A stand-in method: straight to a joint target at 0.5 rad/s, done when there."""
+
+    def __init__(self, target: tuple[float, ...]) -> None:
+        self.target = np.array(target)
+
+    def start(self, scenario: Scenario, obstacles: tuple[object, ...]) -> None:
+        pass
+
+    def tick(
+        self, q: np.ndarray, t: float, obstacles: tuple[object, ...]
+    ) -> tuple[np.ndarray, str]:
+        step = np.clip(self.target - q, -0.004, 0.004)
+        return q + step, ("there" if np.max(np.abs(self.target - q - step)) < 1e-12 else "")
+
+
+def test_a_run_to_the_goal_configuration_succeeds_and_a_run_through_a_body_is_a_contact(
+    builder: ScenarioBuilder, robot: RobotModel
+) -> None:
+    scenario = builder.build("gnron", 0)
+    good = run(scenario, "line", StraightLine(scenario.goal_configuration), robot, 0.008)
+    assert good.position_error_m < 1e-9 and good.reached
+    # A straight joint-space line may or may not pass the ball; the verdict must match the
+    # judge's own distances either way.
+    assert good.success == (not good.contact)
+    assert good.peak_jerk_rad_s3 > 0.0 and good.time_to_goal_s <= good.duration_s
+    # Through the ball: a scenario whose only body sits on the goal configuration's tool.
+    at_goal = robot.configuration(scenario.goal_configuration, jacobians=False)
+    blocked = Scenario(
+        "probe",
+        0,
+        scenario.start,
+        scenario.goal,
+        scenario.goal_configuration,
+        (Body("on_tool", "sphere", tuple(at_goal.grasp_position), radius=0.03),),
+        (),
+    )
+    bad = run(blocked, "line", StraightLine(scenario.goal_configuration), robot, 0.008)
+    assert bad.contact and not bad.success and bad.reason.startswith("contact:")
+    assert bad.min_scene_clearance_m <= 0.0
+
+
+def test_the_summary_counts_successes_contacts_and_causes() -> None:
+    def row(family: str, method: str, success: bool, contact: bool, reason: str) -> dict:
+        return {
+            "scenario": f"{family}-000",
+            "family": family,
+            "method": method,
+            "success": success,
+            "contact": contact,
+            "reason": reason,
+            "time_to_goal_s": 2.0 if success else math.nan,
+            "path_ratio": 1.5,
+            "min_scene_clearance_m": -0.01 if contact else 0.02,
+            "peak_jerk_rad_s3": 15.0,
+        }
+
+    rows = [
+        row("gnron", "project", True, False, "converged: "),
+        row("gnron", "neo", False, True, "contact: tool with ball; at the goal"),
+        row("clutter", "project", False, False, "3.0 cm / 0.10 rad from the goal; stalled: x"),
+        row("clutter", "neo", True, False, "at the goal"),
+    ]
+    summary = summarise(rows)
+    assert summary["overall"]["project"]["success"] == 1
+    assert summary["overall"]["neo"]["contacts"] == 1
+    assert summary["by_family"]["clutter"]["project"]["failures"] == {
+        "short of the goal: stalled": 1
+    }
+    assert summary["by_family"]["gnron"]["neo"]["failures"] == {"contact": 1}
+    assert summary["overall"]["neo"]["min_scene_clearance_m"] == -0.01
+
+
+@pytest.fixture(scope="module")
+def neo(robot: RobotModel) -> NeoController:
+    return NeoController(robot)
+
+
+def test_neo_sees_the_same_robot(neo: NeoController, robot: RobotModel) -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        q = rng.uniform(robot.lower_limits, robot.upper_limits)
+        pose = neo.grasp_pose(q)
+        config = robot.configuration(q, jacobians=False)
+        assert np.allclose(pose[:3, 3], config.grasp_position, atol=1e-9)
+        assert np.allclose(pose[:3, :3], config.grasp_rotation, atol=1e-9)
+
+
+def test_neo_moves_towards_the_goal_and_keeps_its_collision_dampers(
+    neo: NeoController, robot: RobotModel
+) -> None:
+    q = np.array((0.3, -1.2, 1.4, -1.7, -1.5, 0.2))
+    start = robot.configuration(q, jacobians=False)
+    goal_position = start.grasp_position + np.array((0.1, -0.05, -0.1))
+    # A ball of 5 cm beside the arm, 2 to 3 cm from the nearest control sphere.
+    positions, radii = start.point_positions, robot.radii
+    sphere = int(np.argmax(positions[:, 2]))
+    for offset in np.arange(0.0, 0.5, 0.002):
+        centre = positions[sphere] + np.array((0.0, offset, 0.0))
+        gaps = np.linalg.norm(positions - centre, axis=1) - radii - 0.05
+        if gaps.min() >= 0.02:
+            break
+    assert 0.02 <= gaps.min() < 0.03
+    obstacles = ObstacleArrays.pack([Obstacle("ball", tuple(centre), 0.1, 0.05)], 1e-4)
+    rows, bounds = neo.collision_dampers(q, obstacles)
+    assert len(rows) >= 1 and np.all(bounds > 0.0)
+    qd = neo.step(q, goal_position, start.grasp_rotation, obstacles)
+    assert np.all(rows @ qd <= bounds + 1e-6)  # every damper holds
+    assert np.max(np.abs(qd)) <= neo.params.max_joint_velocity + 1e-9
+    error = np.linalg.norm(goal_position - start.grasp_position)
+    for _ in range(100):
+        q = q + neo.step(q, goal_position, start.grasp_rotation, obstacles) * 0.008
+    after = robot.configuration(q, jacobians=False)
+    assert np.linalg.norm(goal_position - after.grasp_position) < 0.8 * error
+    assert neo.failed_solves == 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,11 +15,12 @@ from aapf_service.kinematics import RobotModel
 from aapf_service.obstacles import Obstacle, ObstacleArrays
 from aapf_service.orientation import orientation_error, rotation_from_quaternion
 from aapf_service.scenarios import families
+from aapf_service.scenarios.export import export, scene_toml
 from aapf_service.scenarios.families import FAMILIES, Scenario, ScenarioBuilder, board_spheres
 from aapf_service.scenarios.neo import NeoController
 from aapf_service.scenarios.report import summarise
 from aapf_service.scenarios.runner import run
-from aapf_service.scene import Body
+from aapf_service.scene import Body, load_scene
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +100,7 @@ def test_the_judge_moves_a_body(robot: RobotModel) -> None:
 
 
 class StraightLine:
-    """A stand-in method: straight to a joint target at 0.5 rad/s, done when there."""
+    """A stand-in method: straight to a joint target at 2.5 rad/s, done when there."""
 
     def __init__(self, target: tuple[float, ...]) -> None:
         self.target = np.array(target)
@@ -109,7 +111,7 @@ class StraightLine:
     def tick(
         self, q: np.ndarray, t: float, obstacles: tuple[object, ...]
     ) -> tuple[np.ndarray, str]:
-        step = np.clip(self.target - q, -0.004, 0.004)
+        step = np.clip(self.target - q, -0.02, 0.02)
         return q + step, ("there" if np.max(np.abs(self.target - q - step)) < 1e-12 else "")
 
 
@@ -152,6 +154,7 @@ def test_the_summary_counts_successes_contacts_and_causes() -> None:
             "path_ratio": 1.5,
             "min_scene_clearance_m": -0.01 if contact else 0.02,
             "peak_jerk_rad_s3": 15.0,
+            "min_self_clearance_m": 0.01,
         }
 
     rows = [
@@ -212,3 +215,28 @@ def test_neo_moves_towards_the_goal_and_keeps_its_collision_dampers(
     after = robot.configuration(q, jacobians=False)
     assert np.linalg.norm(goal_position - after.grasp_position) < 0.8 * error
     assert neo.failed_solves == 0
+
+
+def test_a_static_scenario_exports_as_a_scene_file_that_loads_back(
+    builder: ScenarioBuilder, tmp_path: Path
+) -> None:
+    scenario = builder.build("open_box", 2)
+    (path,) = export([scenario, builder.build("moving_ball", 0)], tmp_path)  # moving: skipped
+    scene = load_scene(str(path))
+    assert scene.scene.start == scenario.start
+    assert scene.scene.goal_position == scenario.goal.position
+    assert scene.scene.goal_quaternion == scenario.goal.quaternion
+    assert scene.bodies == scenario.bodies
+    loaded = {o.id: o for o in scene.obstacles}
+    assert len(loaded) == len(scenario.spheres)
+    for sphere in scenario.spheres:
+        o = loaded[sphere.id]
+        assert (o.center, o.radius, o.influence, o.gain, o.adaptive) == (
+            sphere.center,
+            sphere.radius,
+            sphere.influence,
+            sphere.gain,
+            sphere.adaptive,
+        )
+    with pytest.raises(ConfigError, match="static"):
+        scene_toml(builder.build("moving_ball", 0))

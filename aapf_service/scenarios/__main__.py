@@ -58,6 +58,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/scenarios"))
     parser.add_argument("--resume", action="store_true", help="keep runs.jsonl, skip its runs")
     parser.add_argument("--report-only", action="store_true", help="only rewrite the summary")
+    parser.add_argument(
+        "--export",
+        type=Path,
+        metavar="DIR",
+        help="write the static scenarios as scene files to DIR (for the demo, the sim); run none",
+    )
     args = parser.parse_args(argv)
     families = [f for f in args.families.split(",") if f]
     methods = [m for m in args.methods.split(",") if m]
@@ -67,6 +73,14 @@ def main(argv: list[str] | None = None) -> int:
             f"unknown: {', '.join(unknown)} (families: {', '.join(FAMILIES)}; "
             f"methods: {', '.join(METHODS)})"
         )
+    if args.export is not None:
+        from aapf_service.scenarios.export import export
+        from aapf_service.scenarios.families import generate
+
+        scenarios = generate(tuple(families), args.per_family, args.first_seed)
+        for path in export(scenarios, args.export):
+            print(path)
+        return 0
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "runs.jsonl"
     if not args.report_only:

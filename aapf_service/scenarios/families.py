@@ -321,8 +321,9 @@ def gnron(rng: np.random.Generator, robot: RobotModel) -> Draft:
 
 
 def reach_around(rng: np.random.Generator, robot: RobotModel) -> Draft:
-    """RLMP: a ball (8 to 14 cm) or a board in the way, on the straight line from the start's
-    grasp point to the goal; the arm has to go around it."""
+    """The reach-around local minimum (RLMP, which the paper names after Byrne et al.): a ball
+    (8 to 14 cm) or a board in the way, on the straight line from the start's grasp point to the
+    goal; the arm has to go around it."""
     start = np.array(robot.configuration(HOME, jacobians=False).grasp_position)
     reach, azimuth = rng.uniform(0.45, 0.7), rng.uniform(-2.5, 2.5)
     goal = np.array((reach * math.cos(azimuth), reach * math.sin(azimuth), rng.uniform(0.1, 0.4)))

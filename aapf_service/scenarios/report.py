@@ -51,6 +51,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "min_scene_clearance_m": min(
                 (r["min_scene_clearance_m"] for r in judged), default=math.nan
             ),
+            "min_self_clearance_m": min(
+                (r["min_self_clearance_m"] for r in judged), default=math.nan
+            ),
             "median_peak_jerk_rad_s3": _median([r["peak_jerk_rad_s3"] for r in judged]),
             "failures": dict(Counter(_cause(r) for r in selected if not r.get("success"))),
         }
@@ -87,7 +90,8 @@ def markdown(summary: dict[str, Any]) -> str:
     lines += [
         "",
         "| method | success | contacts | median time to goal [s] | median path / straight "
-        "line | least clearance [m] | median peak jerk [rad/s^3] | failures |",
+        "line | least clearance to the scene / itself [m] | median peak jerk [rad/s^3] | "
+        "failures |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for method in methods:
@@ -96,7 +100,8 @@ def markdown(summary: dict[str, Any]) -> str:
         lines.append(
             f"| {method} | {c['success']}/{c['runs']} ({100 * c['success_rate']:.0f} %) | "
             f"{c['contacts']} | {_fmt(c['median_time_to_goal_s'])} | "
-            f"{_fmt(c['median_path_ratio'])} | {_fmt(c['min_scene_clearance_m'], 3)} | "
+            f"{_fmt(c['median_path_ratio'])} | {_fmt(c['min_scene_clearance_m'], 3)} / "
+            f"{_fmt(c['min_self_clearance_m'], 3)} | "
             f"{_fmt(c['median_peak_jerk_rad_s3'], 0)} | {failures} |"
         )
     return "\n".join(lines) + "\n"

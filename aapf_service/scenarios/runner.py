@@ -35,7 +35,8 @@ from aapf_service.method import MethodParams
 from aapf_service.obstacles import Obstacle, ObstacleArrays
 from aapf_service.orientation import orientation_error, rotation_from_quaternion
 from aapf_service.protocol import JointState, ObstacleSet, PlannerState, Sphere
-from aapf_service.scenarios.families import Scenario
+from aapf_service.scenarios.families import Scenario, ball
+from aapf_service.scene import Body
 
 FloatArray = npt.NDArray[np.float64]
 TIME_LIMIT = 40.0
@@ -108,8 +109,7 @@ class PlannerDriver:
 
     def start(self, scenario: Scenario, obstacles: tuple[Sphere, ...]) -> None:
         self.loop = PlannerLoop(self.config, self.robot)
-        static = tuple(s for s in scenario.spheres)
-        self.loop.on_obstacles("scene", ObstacleSet(0.0, 1e9, static), 0.0)
+        self.loop.on_obstacles("scene", ObstacleSet(0.0, 1e9, scenario.spheres), 0.0)
         if obstacles:
             self.loop.on_obstacles(MOVING_SOURCE, ObstacleSet(0.0, 1e9, obstacles), 0.0)
         q = np.array(scenario.start)
@@ -143,6 +143,8 @@ class NeoDriver:
         self.neo = NeoController(robot)
         self._gain = ServiceConfig().fields.repulsive_gain
         self._static = ObstacleArrays.pack([], self._gain)
+        self._static_spheres: tuple[Sphere, ...] = ()
+        self.goal_position, self.goal_rotation = np.zeros(3), np.eye(3)
         self._history: list[tuple[float, FloatArray]] = []
 
     def start(self, scenario: Scenario, obstacles: tuple[Sphere, ...]) -> None:
@@ -304,9 +306,7 @@ def run(
     )
 
 
-def _moving_bodies(scenario: Scenario, t: float) -> list[Any]:
-    from aapf_service.scenarios.families import ball
-
+def _moving_bodies(scenario: Scenario, t: float) -> list[Body]:
     return [ball(f"moving_{k}", m.center(t), m.radius) for k, m in enumerate(scenario.moving)]
 
 

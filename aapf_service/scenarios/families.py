@@ -14,7 +14,7 @@ distance with :data:`MODEL_MARGIN` to spare; and if the start is as clear
 (:data:`START_CLEARANCE` on the meshes, :data:`MODEL_START_MARGIN` beyond the safety distance in
 the model). Otherwise the generator draws again from the same random stream (at most
 :data:`ATTEMPTS` times). Checking the meshes alone would keep goals that the planner's spheres,
-which are larger than the meshes, rightly refuse (a first run did: 2 of 28).
+which are larger than the meshes, rightly refuse (a first run did: 2 of its first 14 scenarios).
 """
 
 from __future__ import annotations

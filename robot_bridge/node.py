@@ -7,8 +7,9 @@ is due. When the next command is late, the arm follows the stop that came with t
 itself) from that command's due time on, so a planner that pauses or dies leaves the arm on a
 checked path; a command that comes again takes over. Without such a stop, or when the arm is
 not where the stop says (it did not track), the node stops the arm from its measured state
-with its own limits once no command came for ``command_timeout``. Then it holds. It declares
-``{ns}/alive/robot``.
+with its own limits once no command came for ``command_timeout``. Then it holds. A
+simulator whose process was paused steps the time it missed by these same rules, period by
+period. It declares ``{ns}/alive/robot``.
 """
 
 from __future__ import annotations
@@ -241,14 +242,46 @@ class RobotNode:
         return True
 
     def cycle(self) -> None:
-        """One control cycle: publish the state, apply or stop, let one period pass."""
+        """One control cycle: let the time the process missed pass, publish the state, apply
+        the newest command or stop, let one period pass."""
         now = self._clock()
+        if self._start is None:
+            self._start = now
+        self._catch_up(now)
         position, velocity = self.backend.read()
         self.seq += 1
         self._states.put(
             encode_joint_state(JointState(now, self.seq, tuple(position), tuple(velocity)))
         )
         self._take_command(now, position)
+        self._steer(now, position, velocity)
+        self._robot_time += 1.0 / self.params.rate
+        self.backend.advance(1.0 / self.params.rate)
+
+    def _catch_up(self, now: float) -> None:
+        """Robot time keeps up with wall-clock time: after a late cycle (the process was
+        paused) a simulator steps the time that really passed, up to ``max_catch_up`` a cycle,
+        so the commands, which come in real time, are not followed by an arm running slow
+        motion. It steps it period by period as the node would have run them, on what it had
+        before the pause: on to the last command, then along that command's stop. (Stepping
+        the whole time on the last command would carry the arm on along its velocity, a
+        motion nobody verified: it left the arm 0.05-0.15 rad off the planner's stop in
+        loaded test runs, and inside its safety distances.)"""
+        assert self._start is not None
+        period = 1.0 / self.params.rate
+        behind = (now - self._start) - self._robot_time
+        steps = min(int(behind / period + 1e-6), int(self.params.max_catch_up / period + 1e-6))
+        for _ in range(steps):
+            then = self._start + self._robot_time
+            position, velocity = self.backend.read()
+            self._new_command = False
+            self._steer(then, position, velocity)
+            self._robot_time += period
+            self.backend.advance(period)
+
+    def _steer(self, now: float, position: np.ndarray, velocity: np.ndarray) -> None:
+        """Command the backend for the period from ``now`` [s]: the new command, the way on to
+        the last one, its stop, or the node's own stop from the measured state."""
         period = 1.0 / self.params.rate
         fresh = (
             self._last_command is not None
@@ -283,15 +316,6 @@ class RobotNode:
                 self.mode = "own_stop"
             state = self._stopper.stop()
             self.backend.command(state.position, state.velocity, period)
-        # Robot time keeps up with wall-clock time: after a late cycle a simulator steps the
-        # time that really passed (bounded), so the commands, which come in real time, are
-        # not followed by an arm running slow motion.
-        if self._start is None:
-            self._start = now
-        behind = (now - self._start + period) - self._robot_time
-        duration = min(max(behind, 0.0), max(self.params.max_catch_up, period))
-        self._robot_time += duration
-        self.backend.advance(duration)
 
     def run(self, stop: Stoppable) -> None:
         """Cycle at the robot rate until ``stop`` is set; then bring the arm to rest."""

@@ -271,6 +271,42 @@ def test_without_commands_the_node_follows_the_stop_that_came_with_the_last_one(
     assert np.max(np.abs(after[-1] - after[-20])) < 1e-3  # at rest, holding
 
 
+@pytest.mark.parametrize("pause", [0.2, 0.24])
+def test_a_paused_sim_catches_up_along_the_last_commands_stop(sim, pause):
+    """The sim process is paused (a loaded machine) right after a command while the elbow
+    moves at 0.8 rad/s, and no command comes during the pause: the time that passed is
+    stepped as the node would have run it, on to the command and then along its stop (the
+    one the planner verified), never on along the command's velocity (which ran the arm
+    0.05-0.15 rad off the stop in loaded test runs)."""
+    keys = Keys(f"pause_{int(pause * 1000)}")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        commands = session.declare_publisher(keys.joint_command)
+        node, clock = node_on_robot_time(sim, session, keys)
+        smoother = MotionSmoother(MotionLimits(), 0.008, -np.full(6, 6.0), np.full(6, 6.0))
+        smoother.reset(START)
+        state = smoother.state()
+        for seq in range(100):
+            state = smoother.track(np.array([0.0, 0.0, 0.8, 0.0, 0.0, 0.0]))
+            commands.put(encode_joint_command(command_with_stop(clock[0], seq, state, state, 0.0)))
+            time.sleep(0.002)
+            node.cycle()
+            clock[0] += 0.008
+        assert abs(state.velocity[2]) > 0.75  # the elbow really moves
+        clock[0] += pause  # the process sleeps through ``pause``, then cycles again
+        node.cycle()
+        stop = StopPlanner(MotionLimits()).plan(state)
+        # The last command was due at the first cycle after it; the sim now stands where the
+        # stop is ``pause`` + one period later (up to its tracking).
+        expected = state_at(stop, pause + 0.008).position
+        extrapolated = state.position + state.velocity * (pause + 0.008)
+        assert np.max(np.abs(expected - extrapolated)) > 0.01  # the two differ measurably
+        assert np.max(np.abs(sim.read()[0] - expected)) < 5e-3
+        assert node.mode == "command_stop"
+    finally:
+        session.close()
+
+
 def test_the_stop_of_an_intervened_command_starts_at_its_origin(sim):
     """A command the shield replaced by a state ``elapsed`` into an earlier verified stop
     carries that stop's origin: the node goes on along the same stop."""

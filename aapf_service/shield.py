@@ -35,8 +35,11 @@ from aapf_service.smoothing import MotionLimits, SmoothedState, StopPlanner, sta
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 N_JOINTS = 6
-NEAR_ANCHORS = 8
-"""Measured configurations of the near body pairs the shield remembers."""
+NEAR_ANCHORS = 32
+"""Measured configurations of the near body pairs the shield remembers: a tick measures some
+ten, and the next tick's stop lies close to this one's, so the last few ticks' measurements
+vouch for most of it (on the shelf approach, 32 against 8: tick p50 15 ms against 21, p99 24
+against 45, a third of the measurements; this machine, in process)."""
 NEAR_MEASUREMENTS = 64
 """Most near-pair measurements one stop may need; a stop that needs more is not verified and
 does not go out (the bound on a tick's cost where the arm works close to itself)."""

@@ -56,7 +56,7 @@ from aapf_service.protocol import (
     PlannerState,
 )
 from aapf_service.shield import StopShield
-from aapf_service.smoothing import MotionSmoother, SmoothedState
+from aapf_service.smoothing import MotionSmoother, SmoothedState, state_at
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("aapf_service")
@@ -68,6 +68,12 @@ REJECTION_DISPLAY_TIME = 2.0
 RESYNC_WINDOW = 0.25
 """How far back commanded positions count as the path the robot may still be on [s]: a robot
 (or its bridge) paused by its host for tens of milliseconds is late, not diverged."""
+REJOIN_WINDOW = 0.5
+"""The stops of the commands sent over this long [s] are where a robot found off the commanded
+path is looked for first (the robot side follows the stop of the last command it received
+while commands are late, or while its host paused it)."""
+REJOIN_TOLERANCE = 0.005
+"""A measured position this close to a recent command's stop, on every joint [rad], is on it."""
 RESUME_TOLERANCE = 0.005
 """After a stale joint-state stream, the first measurement re-seeds the commanded state if it
 is further than this from every recent command [rad] (one tick at 0.6 rad/s)."""
@@ -225,6 +231,11 @@ class PlannerLoop:
         """Positions commanded over the last ``RESYNC_WINDOW`` [rad] (a ring, filled up to
         ``_recent_count``)."""
         self._recent_count = 0
+        self._recent_stops: deque[tuple[SmoothedState, float]] = deque(
+            maxlen=max(1, round(REJOIN_WINDOW / loop.period))
+        )
+        """The stop sent with each recent command: its origin and how far into it the command
+        lies [s] (``JointCommand.stop``)."""
         self._escape = Escape(config.escape)
         """This goal's escape from a local minimum (it records the first approach's path)."""
         self._stop_origin: tuple[SmoothedState, float] | None = None
@@ -689,6 +700,7 @@ class PlannerLoop:
         self._recent_commands[self._recent_count % len(self._recent_commands)] = state.position
         self._recent_count += 1
         origin, elapsed = self._stop_origin if self._stop_origin is not None else (state, 0.0)
+        self._recent_stops.append((origin, elapsed))
         limits = self.config.limits
         stop = CommandStop(
             position=tuple(float(v) for v in origin.position),
@@ -798,11 +810,51 @@ class PlannerLoop:
         if len(recent):
             divergence = min(divergence, float(np.min(np.max(np.abs(recent - measured), axis=1))))
         if divergence > threshold:
+            if self._rejoin_stop(measured):
+                log.warning(
+                    "measured positions %.3f rad from every recent command, on the stop sent "
+                    "with one: going on from there",
+                    divergence,
+                )
+                return
             log.warning(
                 "measured positions %.3f rad from every recent command: re-seeding from measured",
                 divergence,
             )
             self._reset_smoother(measured, velocity)
+
+    def _rejoin_stop(self, measured: FloatArray) -> bool:
+        """Whether the robot is on the stop sent with a recent command, and if so, go on from
+        there: the commanded state becomes that stop's state (with its velocity and
+        acceleration) and the stop stays the shield's verified one.
+
+        The robot side follows the last command's stop while commands are late
+        (:mod:`robot_bridge.node`), so a robot off the commanded path is often on a stop the
+        shield verified. Re-seeding from the measured position and velocity instead (the
+        acceleration unknown, taken as 0) breaks that chain: the stop planned from there is
+        longer than the one the arm is on, and may not be clear.
+        """
+        period = self.config.loop.period
+        # Between two samples a period apart the stop moves at most this far on a joint.
+        slack = float(np.max(self.config.limits.max_velocity)) * period / 2.0
+        for origin, elapsed in reversed(self._recent_stops):
+            stop = self.shield.stop_trajectory(origin)
+            times = np.append(np.arange(elapsed, stop.duration, period), stop.duration)
+            positions = np.array([stop.at_time(float(t))[0] for t in times])
+            k = int(np.argmin(np.max(np.abs(positions - measured[None]), axis=1)))
+            if np.max(np.abs(positions[k] - measured)) > REJOIN_TOLERANCE + slack:
+                continue
+            fine = np.clip(times[k] + np.linspace(-period, period, 17), elapsed, stop.duration)
+            positions = np.array([stop.at_time(float(t))[0] for t in fine])
+            gaps = np.max(np.abs(positions - measured[None]), axis=1)
+            k = int(np.argmin(gaps))
+            if gaps[k] <= REJOIN_TOLERANCE:
+                state = state_at(stop, float(fine[k]))
+                self.smoother.set_state(state)
+                self.shield.adopt(stop, origin, float(fine[k]))
+                self._recent_count = 0
+                return True
+        return False
 
     def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
         """No progress over the stall window; ``now`` is the planner's motion time [s]."""

@@ -356,6 +356,11 @@ class StopShield:
         self._verify(candidate_stop, candidate, 0.0)
         return ShieldDecision(candidate, False, candidate_violation, ticks, candidate)
 
+    def adopt(self, stop: Trajectory, origin: SmoothedState, time: float) -> None:
+        """The commanded state is now ``time`` [s] into ``stop`` (planned from ``origin`` by
+        :meth:`stop_trajectory`, verified when it was sent): it is the stop verified last."""
+        self._verify(stop, origin, time)
+
     def _verify(self, stop: Trajectory, origin: SmoothedState, time: float) -> None:
         """``stop`` (planned from ``origin``), ``time`` [s] in, is the stop verified last."""
         self._verified, self._verified_origin, self._verified_time = stop, origin, time

@@ -22,7 +22,7 @@ from aapf_service.protocol import (
     ProtocolError,
     Sphere,
 )
-from aapf_service.smoothing import SmoothedState
+from aapf_service.smoothing import MotionLimits, SmoothedState, StopPlanner, state_at
 
 START = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
 TOOL_DOWN = (np.pi, 0.0, 0.0)
@@ -274,6 +274,72 @@ def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
     assert np.max(np.abs(moved[-1].position - moved[0].position)) > 0.3
     assert "re-seeding" not in caplog.text
     check_limits(moved, bench.period, bench.config.limits)
+
+
+def test_a_robot_found_on_the_stop_of_a_recent_command_is_rejoined_on_it(dense_robot, caplog):
+    """In mid-motion the robot side stops hearing commands and follows the stop that came with
+    the last one it heard (as robot_bridge.node does), while the planner, sent another goal,
+    commands elsewhere. Once the robot is further than ``resync_threshold`` from every recent
+    command, the loop finds it on that stop and goes on from the stop's state there: the next
+    command is one jerk-limited period on from the robot's position, velocity and
+    acceleration (a re-seed would take the acceleration as 0), and nothing is re-seeded."""
+
+    class DeafBench(Bench):
+        def __init__(self, robot) -> None:
+            super().__init__(robot)
+            self.deaf_since: float | None = None
+            self.heard = None
+            self.robot = None
+            self.rejoined: list = []
+
+        def run(self, seconds, until=None):
+            for _ in range(round(seconds / self.period)):
+                self.seq += 1
+                state = JointState(self.t, self.seq, tuple(self.q), tuple(self.v))
+                before = caplog.text.count("on the stop sent with one")
+                output = self.loop.tick(TickInputs(state), self.t)
+                if caplog.text.count("on the stop sent with one") > before:
+                    self.rejoined.append((self.robot, output.command))
+                self.outputs.append((self.t, output))
+                self.t += self.period
+                if self.deaf_since is None:
+                    self.heard = output.command
+                    self.robot = SmoothedState(
+                        np.array(output.command.position),
+                        np.array(output.command.velocity),
+                        np.array(output.command.acceleration),
+                    )
+                else:  # along the last heard command's stop, from its due time on
+                    spec = self.heard.stop
+                    origin = SmoothedState(
+                        np.array(spec.position),
+                        np.array(spec.velocity),
+                        np.array(spec.acceleration),
+                    )
+                    stop = StopPlanner(
+                        MotionLimits(spec.max_velocity, spec.max_acceleration, spec.max_jerk)
+                    ).plan(origin)
+                    self.robot = state_at(stop, spec.elapsed + self.t - self.deaf_since)
+                self.q, self.v = self.robot.position, self.robot.velocity
+            return self.outputs[-1][1]
+
+    bench = DeafBench(dense_robot)
+    with caplog.at_level("WARNING", logger="aapf_service"):
+        bench.run(0.1)
+        bench.loop.on_goal(FREE_GOAL, bench.t)
+        bench.run(0.6)
+        assert np.max(np.abs(bench.v)) > 0.5  # in mid-motion
+        bench.deaf_since = bench.t
+        bench.loop.on_goal(GoalRequest("elsewhere", (0.3, 0.35, 0.6), rpy=TOOL_DOWN), bench.t)
+        bench.run(0.6)
+    assert bench.rejoined, caplog.text[-400:]
+    assert "re-seeding" not in caplog.text
+    limits, period = bench.config.limits, bench.period
+    for robot, command in bench.rejoined:
+        # one period on from the robot's full state, within the smoother's limits
+        assert np.all(np.abs(command.position - robot.position) <= 1.0 * period + 5e-3)
+        jerk = np.abs(np.array(command.acceleration) - robot.acceleration) / period
+        assert np.all(jerk <= np.array(limits.max_jerk) * 1.05), jerk
 
 
 def test_a_robot_that_was_only_silent_resumes_on_an_unbroken_command_stream(dense_robot):

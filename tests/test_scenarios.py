@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,8 @@ from aapf_service.experiments.meshes import MeshJudge
 from aapf_service.kinematics import RobotModel
 from aapf_service.obstacles import Obstacle, ObstacleArrays
 from aapf_service.orientation import orientation_error, rotation_from_quaternion
+from aapf_service.perception import pack_set
+from aapf_service.protocol import ObstacleSet
 from aapf_service.scenarios import families
 from aapf_service.scenarios.export import export, scene_toml
 from aapf_service.scenarios.families import FAMILIES, Scenario, ScenarioBuilder, board_spheres
@@ -45,15 +48,13 @@ def test_every_family_builds_a_reachable_collision_free_goal(
     assert np.linalg.norm(orientation_error(at_goal.grasp_rotation, goal_rotation)) < 1e-5
     q = np.array(scenario.goal_configuration)
     assert np.all(q >= robot.lower_limits) and np.all(q <= robot.upper_limits)
-    judge = MeshJudge(scenario.bodies + tuple(families._moving_bodies(_draft(scenario), 0.0)))
+    judge = MeshJudge(scenario.bodies + tuple(families.moving_bodies(scenario.moving, 0.0)))
     assert judge.distances(q).scene >= families.GOAL_CLEARANCE
     assert judge.distances(q).self > 0.0
     assert judge.distances(scenario.start).scene >= families.START_CLEARANCE
     # ... and on the planner's own collision model.
     arm = ArmClearance(robot, ClearanceParams())
-    obstacles = ObstacleArrays.pack(
-        [Obstacle(s.id, s.center, s.influence, s.radius) for s in scenario.spheres], 1e-4
-    )
+    obstacles = pack_set("scene", ObstacleSet(0.0, math.inf, scenario.spheres), 1e-4)
     assert arm.clear(arm.measure(robot.configuration(q, jacobians=False), obstacles))
     assert arm.clear(arm.measure(robot.configuration(scenario.start, jacobians=False), obstacles))
     # Every body the judge checks is also given to the planners as spheres (or moves).
@@ -119,11 +120,13 @@ def test_a_run_to_the_goal_configuration_succeeds_and_a_run_through_a_body_is_a_
     builder: ScenarioBuilder, robot: RobotModel
 ) -> None:
     scenario = builder.build("gnron", 0)
-    good = run(scenario, "line", StraightLine(scenario.goal_configuration), robot, 0.008)
+    # Without the scene's bodies the straight joint-space line cannot touch anything but the
+    # arm itself, which it does not on this line: a success, judged as one.
+    clear = replace(scenario, bodies=(), spheres=())
+    good = run(clear, "line", StraightLine(scenario.goal_configuration), robot, 0.008)
     assert good.position_error_m < 1e-9 and good.reached
-    # A straight joint-space line may or may not pass the ball; the verdict must match the
-    # judge's own distances either way.
-    assert good.success == (not good.contact)
+    assert good.success and not good.contact, good.reason
+    assert good.min_self_clearance_m > 0.0 and math.isinf(good.min_scene_clearance_m)
     assert good.peak_jerk_rad_s3 > 0.0 and good.time_to_goal_s <= good.duration_s
     # Through the ball: a scenario whose only body sits on the goal configuration's tool.
     at_goal = robot.configuration(scenario.goal_configuration, jacobians=False)

@@ -31,13 +31,13 @@ from aapf_service.errors import ConfigError
 from aapf_service.experiments.meshes import MeshJudge
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import RobotModel
-from aapf_service.obstacles import Obstacle, ObstacleArrays
 from aapf_service.orientation import (
     quaternion_from_rotation,
     rotation_from_quaternion,
     rotation_from_rpy,
 )
-from aapf_service.protocol import GoalRequest, Sphere
+from aapf_service.perception import pack_set
+from aapf_service.protocol import GoalRequest, ObstacleSet, Sphere
 from aapf_service.scene import Body, load_scene
 
 FloatArray = npt.NDArray[np.float64]
@@ -84,6 +84,24 @@ class MovingSphere:
         """Where it is ``t`` [s] after the start."""
         x, y, z = (s + v * t for s, v in zip(self.start, self.velocity, strict=True))
         return (x, y, z)
+
+    def sphere(self, name: str, t: float) -> Sphere:
+        """It as an obstacle sphere at ``t`` [s], with its velocity."""
+        return Sphere(name, self.center(t), self.radius, self.influence, None, False, self.velocity)
+
+    def body(self, name: str, t: float) -> Body:
+        """It as a body of the scene at ``t`` [s] (for the mesh judge)."""
+        return ball(name, self.center(t), self.radius)
+
+
+def moving_spheres(moving: tuple[MovingSphere, ...], t: float) -> tuple[Sphere, ...]:
+    """The moving spheres as obstacles at ``t`` [s], named ``moving_k``."""
+    return tuple(m.sphere(f"moving_{k}", t) for k, m in enumerate(moving))
+
+
+def moving_bodies(moving: tuple[MovingSphere, ...], t: float) -> tuple[Body, ...]:
+    """The moving spheres as bodies at ``t`` [s], named ``moving_k``."""
+    return tuple(m.body(f"moving_{k}", t) for k, m in enumerate(moving))
 
 
 @dataclass(frozen=True)
@@ -419,16 +437,14 @@ class ScenarioBuilder:
     def _goal_configuration(self, draft: Draft, rng: np.random.Generator) -> FloatArray | None:
         """A collision-free configuration at the draft's goal pose, or ``None`` (also when its
         start is not clear)."""
-        judge = MeshJudge(draft.bodies + _moving_bodies(draft, 0.0))
+        judge = MeshJudge(draft.bodies + moving_bodies(draft.moving, 0.0))
         start = judge.distances(draft.start)
         if start.scene < START_CLEARANCE or start.self <= 0.0:
             return None
         arm, safety = self.arm, self.arm.params.safety_distance
-        obstacles = ObstacleArrays.pack(
-            [
-                Obstacle(s.id, s.center, s.influence, s.radius, s.gain, s.adaptive)
-                for s in draft.spheres + _moving_spheres(draft)
-            ],
+        obstacles = pack_set(
+            "scene",
+            ObstacleSet(0.0, math.inf, draft.spheres + moving_spheres(draft.moving, 0.0)),
             1e-4,
         )
         at_start = arm.measure(self.robot.configuration(draft.start, jacobians=False), obstacles)
@@ -460,16 +476,6 @@ class ScenarioBuilder:
             ):
                 return solution.q
         return None
-
-
-def _moving_spheres(draft: Draft) -> tuple[Sphere, ...]:
-    return tuple(
-        Sphere(f"moving_{k}", m.start, m.radius, m.influence) for k, m in enumerate(draft.moving)
-    )
-
-
-def _moving_bodies(draft: Draft, t: float) -> tuple[Body, ...]:
-    return tuple(ball(f"moving_{k}", m.center(t), m.radius) for k, m in enumerate(draft.moving))
 
 
 def generate(

@@ -32,11 +32,11 @@ from aapf_service.experiments.meshes import MeshJudge
 from aapf_service.kinematics import RobotModel
 from aapf_service.loop import PlannerLoop, TickInputs
 from aapf_service.method import MethodParams
-from aapf_service.obstacles import Obstacle, ObstacleArrays
+from aapf_service.obstacles import ObstacleArrays
 from aapf_service.orientation import orientation_error, rotation_from_quaternion
+from aapf_service.perception import pack_set
 from aapf_service.protocol import JointState, ObstacleSet, PlannerState, Sphere
-from aapf_service.scenarios.families import Scenario, ball
-from aapf_service.scene import Body
+from aapf_service.scenarios.families import Scenario, moving_bodies, moving_spheres
 
 FloatArray = npt.NDArray[np.float64]
 TIME_LIMIT = 40.0
@@ -152,17 +152,26 @@ class NeoDriver:
         assert scenario.goal.quaternion is not None
         self.goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
         self._static_spheres = scenario.spheres
-        self._static = _pack(scenario.spheres, self._gain)
+        self._static = _as_arrays(scenario.spheres, self._gain)
         self._history = []
         self.neo.failed_solves = 0
 
     def tick(
         self, q: FloatArray, t: float, obstacles: tuple[Sphere, ...]
     ) -> tuple[FloatArray, str]:
-        arrays = _pack(self._static_spheres + obstacles, self._gain) if obstacles else self._static
+        arrays = (
+            _as_arrays(self._static_spheres + obstacles, self._gain) if obstacles else self._static
+        )
         qd = self.neo.step(q, self.goal_position, self.goal_rotation, arrays)
         command = self.robot.clip_to_limits(q + qd * self.period)
-        position = self.robot.configuration(command, jacobians=False).grasp_position
+        config = self.robot.configuration(command, jacobians=False)
+        position = config.grasp_position
+        angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, self.goal_rotation)))
+        if (
+            float(np.linalg.norm(self.goal_position - position)) <= POSITION_TOLERANCE
+            and angle <= ORIENTATION_TOLERANCE
+        ):
+            return command, "at the goal"  # NEO has no converged state of its own
         self._history.append((t, position))
         while self._history and self._history[0][0] < t - NO_PROGRESS_TIME:
             _, old = self._history.pop(0)
@@ -174,14 +183,9 @@ class NeoDriver:
         return command, ""
 
 
-def _pack(spheres: tuple[Sphere, ...], gain: float) -> ObstacleArrays:
-    return ObstacleArrays.pack(
-        [
-            Obstacle(s.id, s.center, s.influence, s.radius, s.gain, s.adaptive, s.velocity)
-            for s in spheres
-        ],
-        gain,
-    )
+def _as_arrays(spheres: tuple[Sphere, ...], gain: float) -> ObstacleArrays:
+    """``spheres`` packed for the fields as one perception source, ``scene``."""
+    return pack_set("scene", ObstacleSet(0.0, math.inf, spheres), gain)
 
 
 @dataclass(frozen=True)
@@ -211,13 +215,6 @@ class RunResult:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def _moving_spheres(scenario: Scenario, t: float) -> tuple[Sphere, ...]:
-    return tuple(
-        Sphere(f"moving_{k}", m.center(t), m.radius, m.influence, None, False, m.velocity)
-        for k, m in enumerate(scenario.moving)
-    )
-
-
 def run(
     scenario: Scenario, method: str, driver: Driver, robot: RobotModel, period: float
 ) -> RunResult:
@@ -227,12 +224,12 @@ def run(
     goal_position = np.array(scenario.goal.position)
     goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
     q = np.array(scenario.start, dtype=np.float64)
-    driver.start(scenario, _moving_spheres(scenario, 0.0))
+    driver.start(scenario, moving_spheres(scenario.moving, 0.0))
     commanded, times, grasp = [q], [0.0], [robot.configuration(q, jacobians=False).grasp_position]
     reason, reached_at = "", math.nan
     t = 0.0
     while t < TIME_LIMIT:
-        command, ended = driver.tick(q, t, _moving_spheres(scenario, t))
+        command, ended = driver.tick(q, t, moving_spheres(scenario.moving, t))
         t += period
         q = np.asarray(command, dtype=np.float64)
         config = robot.configuration(q, jacobians=False)
@@ -244,8 +241,6 @@ def run(
             angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, goal_rotation)))
             if error <= POSITION_TOLERANCE and angle <= ORIENTATION_TOLERANCE:
                 reached_at = t
-                if method == "neo":
-                    ended = "at the goal"
         if ended:
             reason = ended
             break
@@ -254,7 +249,7 @@ def run(
     final = robot.configuration(q, jacobians=False)
     position_error = float(np.linalg.norm(goal_position - final.grasp_position))
     orientation = float(np.linalg.norm(orientation_error(final.grasp_rotation, goal_rotation)))
-    judge = MeshJudge(scenario.bodies + tuple(_moving_bodies(scenario, 0.0)))
+    judge = MeshJudge(scenario.bodies + moving_bodies(scenario.moving, 0.0))
     scene_min, self_min, pair = math.inf, math.inf, ""
     judged = list(range(0, len(commanded), JUDGE_EVERY)) + [len(commanded) - 1]
     for index in judged:
@@ -304,10 +299,6 @@ def run(
         peak_jerk_time_s=jerk_time,
         wall_time_s=time.perf_counter() - started,
     )
-
-
-def _moving_bodies(scenario: Scenario, t: float) -> list[Body]:
-    return [ball(f"moving_{k}", m.center(t), m.radius) for k, m in enumerate(scenario.moving)]
 
 
 class MethodRunner:

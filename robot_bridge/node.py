@@ -63,7 +63,8 @@ class NodeParams:
         command_timeout: A command older than this (since it arrived) is not applied [s].
         stop_limits: Limits of the node's own smooth stop (from the measured state).
         stop_tracking_tolerance: The command's stop is followed while the measured positions
-            stay this close to it [rad]; further, the node stops from the measured state.
+            stay this close to it [rad]; further, the node stops from the measured state. A
+            command further than this from the measured positions is not followed.
         resume_tolerance: After a silence (or before the first command), a command is
             followed only if it was computed from a joint state published since the silence
             began (its ``state_seq``) or starts this close to the measured position [rad]:
@@ -156,6 +157,7 @@ class RobotNode:
         self._stale_seq = 0
         """``seq`` of the joint state published when the command stream was last found stale."""
         self._told_refused = False
+        self._told_far = False
         self._followed = False
         """Whether any command has been followed yet."""
         self.refused = 0
@@ -182,6 +184,8 @@ class RobotNode:
         if (not self._followed or self._told_stale) and not self._resumes(
             command, target, position
         ):
+            return
+        if not self._near_enough(target, position):
             return
         self._last_command = (now, target, np.array(command.velocity))
         self._command_stop = _CommandStop(command.stop) if command.stop is not None else None
@@ -217,6 +221,28 @@ class RobotNode:
                 jump,
                 command.state_seq,
                 self._stale_seq,
+            )
+        return False
+
+    def _near_enough(self, target: np.ndarray, position: np.ndarray) -> bool:
+        """Whether a command to ``target`` [rad] may be followed from the measured ``position``:
+        not further than ``stop_tracking_tolerance`` on any joint. A command further away was
+        computed for an arm elsewhere (the planner has not yet seen where the arm went), and
+        driving there takes a path nobody checked; the node goes on as if it had not come
+        (along the last command's stop, or its own), until the planner's commands start from
+        where the arm is. Counted in ``refused``, said once."""
+        jump = float(np.max(np.abs(target - position)))
+        if jump <= self.params.stop_tracking_tolerance:
+            self._told_far = False
+            return True
+        self.refused += 1
+        if not self._told_far:
+            self._told_far = True
+            log.warning(
+                "not following a command %.3f rad from the arm (more than %.3f): waiting for "
+                "one from where the arm is",
+                jump,
+                self.params.stop_tracking_tolerance,
             )
         return False
 

@@ -338,12 +338,63 @@ def test_a_slot_in_a_shelf_is_reached_without_contact(cell):
     judge_on_meshes(cell, "shelf_slot")
 
 
+BODIES = {"base", "shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3", "tool"}
+PAUSE_TOLERANCE = 1e-3
+"""How far inside a safety distance the paused sim may take a pair [m]: its own stop from the
+measured state, when the arm is off the command's stop, is not verified (docs/safety.md)."""
+
+
+def deepest_incursion(statuses: list[dict]) -> tuple[float, dict | None]:
+    """How far the planner's reported pairs went inside their safety distances [m] (sphere
+    pairs of the arm 5 mm, the near body pairs and obstacles 1 cm), and that status."""
+    c = ServiceConfig().clearance
+    deepest, worst = 0.0, None
+    for status in statuses:
+        pair = status.get("closest_self_pair", "")
+        near = bool(pair) and set(pair.split(" / ")) <= BODIES
+        safety = c.near_safety_distance if near else c.self_safety_distance
+        inside = max(
+            safety - status.get("self_clearance", math.inf),
+            c.safety_distance - status.get("min_clearance", math.inf),
+        )
+        if inside > deepest:
+            deepest, worst = inside, status
+    return deepest, worst
+
+
 @pytest.mark.parametrize("cell", [SIDE_WINDOW], indirect=True)
-def test_a_window_in_a_side_wall_is_reached_without_touching_it(cell):
+def test_a_window_in_a_side_wall_is_reached_without_touching_it_by_a_sim_paused_by_its_host(cell):
     """The fields alone stall 20 cm short (a local minimum); with the escape the arm reaches
-    the goal through the window, clear of the wall and of itself."""
+    the goal through the window, clear of the wall and of itself, while the sim's process is
+    paused for 0.2 s every 0.9 s (a loaded host). Each pause leaves the planner's commands
+    late or unheard: the sim steps the missed time along the last command's stop, and the
+    planner rejoins the arm on that stop. Before both (session 7's CI failures) the arm ran on
+    past the verified stops, and a sphere pair of the arm went 13.6 mm inside its 5 mm safety
+    distance in one such run; now every reported pair stays at its safety distance (within
+    ``PAUSE_TOLERANCE``)."""
     _, goal = send_scene_goal(cell, "side_window")
-    status = wait_state(cell.client, ["converged", "stalled", "fault"], goal_id=goal.id)
+    stop = threading.Event()
+
+    def pause_now_and_then() -> None:
+        while not stop.wait(0.7):
+            os.killpg(cell.sim.pid, signal.SIGSTOP)
+            time.sleep(0.2)
+            os.killpg(cell.sim.pid, signal.SIGCONT)
+
+    pauser = threading.Thread(target=pause_now_and_then, daemon=True)
+    pauser.start()
+    try:
+        status = wait_state(
+            cell.client, ["converged", "stalled", "fault"], timeout=3 * TIMEOUT, goal_id=goal.id
+        )
+    finally:
+        stop.set()
+        pauser.join()
+        os.killpg(cell.sim.pid, signal.SIGCONT)
     assert status["state"] == "converged", (status["message"], status["position_error"])
     time.sleep(1.0)
+    with cell.observer.lock:
+        statuses = list(cell.observer.statuses)
+    deepest, worst = deepest_incursion(statuses)
+    assert deepest <= PAUSE_TOLERANCE, worst
     judge_on_meshes(cell, "side_window")

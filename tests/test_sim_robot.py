@@ -448,3 +448,41 @@ def test_after_a_silence_commands_from_before_it_are_not_jumped_to():
         assert not followed(far)
     finally:
         session.close()
+
+
+def test_a_command_far_from_the_arm_is_not_followed():
+    """While following, a command that starts further than ``stop_tracking_tolerance`` from
+    the measured arm (computed for an arm elsewhere) is not driven to: counted as refused;
+    one near the arm is followed again."""
+    keys = Keys("far_test")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        commands = session.declare_publisher(keys.joint_command)
+        backend = RecordingBackend()
+        node, clock = node_on_robot_time(backend, session, keys, start=1.0)
+
+        def send(offset: float) -> np.ndarray:
+            target = START + np.array([0.0, offset, 0.0, 0.0, 0.0, 0.0])
+            command = JointCommand(
+                clock[0], node.seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6
+            )
+            before = node.refused + len(backend.commands)
+            commands.put(encode_joint_command(command))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
+                time.sleep(0.002)
+                node.cycle()
+                clock[0] += 0.008
+            return target
+
+        def followed(target: np.ndarray) -> bool:
+            return bool(np.allclose(backend.commands[-1][0], target))
+
+        near = send(0.004)
+        assert followed(near) and node.mode == "following" and node.refused == 0
+        far = send(NodeParams().stop_tracking_tolerance + 0.02)
+        assert node.refused == 1 and not followed(far)
+        again = send(0.008)
+        assert followed(again) and node.refused == 1
+    finally:
+        session.close()

@@ -21,8 +21,8 @@ from aapf_service.scenarios import families
 from aapf_service.scenarios.export import export, scene_toml
 from aapf_service.scenarios.families import FAMILIES, Scenario, ScenarioBuilder, board_spheres
 from aapf_service.scenarios.neo import NeoController
-from aapf_service.scenarios.report import summarise
-from aapf_service.scenarios.runner import run
+from aapf_service.scenarios.report import markdown, summarise
+from aapf_service.scenarios.runner import Tolerance, run
 from aapf_service.scene import Body, load_scene
 
 
@@ -144,6 +144,44 @@ def test_a_run_to_the_goal_configuration_succeeds_and_a_run_through_a_body_is_a_
     assert bad.min_scene_clearance_m <= 0.0
 
 
+class StopsShort(StraightLine):
+    """Straight to a joint target, then done 3 mm (of the grasp point) short of it."""
+
+    def __init__(self, robot: RobotModel, scenario: Scenario) -> None:
+        goal = np.array(scenario.goal_configuration)
+        start = np.array(scenario.start)
+        grasp = robot.configuration(goal, jacobians=False).grasp_position
+        # the last bit of the straight joint line, scaled to 3 mm of grasp-point motion
+        near = goal + (start - goal) * 1e-3
+        moved = np.linalg.norm(robot.configuration(near, jacobians=False).grasp_position - grasp)
+        super().__init__(tuple(goal + (start - goal) * 1e-3 * 0.003 / moved))
+
+
+def test_the_tolerance_decides_reached_and_travels_with_the_goal(
+    builder: ScenarioBuilder, robot: RobotModel
+) -> None:
+    """A run that ends 3 mm short has reached the goal at the planner's default tolerance
+    (1 cm), not at the issue's target (1 mm); the goal a method is given carries the run's
+    tolerance."""
+    scenario = replace(builder.build("gnron", 0), bodies=(), spheres=())
+    loose = run(scenario, "short", StopsShort(robot, scenario), robot, 0.008)
+    tight = run(scenario, "short", StopsShort(robot, scenario), robot, 0.008, Tolerance(1e-3, 0.01))
+    assert 0.0025 < loose.position_error_m < 0.0035
+    assert loose.reached and loose.success
+    assert not tight.reached and not tight.success and tight.reason.startswith("0.3 cm")
+    assert (tight.position_tolerance_m, tight.orientation_tolerance_rad) == (1e-3, 0.01)
+
+    class Recorder(StraightLine):
+        def start(self, scenario: Scenario, obstacles: tuple[object, ...]) -> None:
+            self.goal = scenario.goal
+
+    recorder = Recorder(scenario.goal_configuration)
+    run(scenario, "line", recorder, robot, 0.008, Tolerance(2e-3, 0.02))
+    assert (recorder.goal.position_tolerance, recorder.goal.orientation_tolerance) == (2e-3, 0.02)
+    with pytest.raises(ConfigError, match=r"tolerance\.position"):
+        Tolerance(0.0, 0.01)
+
+
 def test_the_summary_counts_successes_contacts_and_causes() -> None:
     def row(family: str, method: str, success: bool, contact: bool, reason: str) -> dict:
         return {
@@ -158,6 +196,9 @@ def test_the_summary_counts_successes_contacts_and_causes() -> None:
             "min_scene_clearance_m": -0.01 if contact else 0.02,
             "peak_jerk_rad_s3": 15.0,
             "min_self_clearance_m": 0.01,
+            "position_error_m": 0.004 if success else 0.03,
+            "position_tolerance_m": 0.01,
+            "orientation_tolerance_rad": 0.05,
         }
 
     rows = [
@@ -174,6 +215,10 @@ def test_the_summary_counts_successes_contacts_and_causes() -> None:
     }
     assert summary["by_family"]["gnron"]["neo"]["failures"] == {"contact": 1}
     assert summary["overall"]["neo"]["min_scene_clearance_m"] == -0.01
+    assert summary["overall"]["project"]["median_final_error_m"] == 0.004  # successes only
+    table = markdown(summary)
+    assert table.startswith("Success: within 10 mm and 0.05 rad of the goal")
+    assert "| 4.0 |" in table
 
 
 @pytest.fixture(scope="module")

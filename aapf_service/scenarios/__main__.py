@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from aapf_service.scenarios.families import FAMILIES
-from aapf_service.scenarios.runner import METHODS, Task, serve
+from aapf_service.scenarios.runner import METHODS, Task, Tolerance, serve
 
 
 def _done(path: Path) -> set[tuple[str, str]]:
@@ -59,6 +59,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="keep runs.jsonl, skip its runs")
     parser.add_argument("--report-only", action="store_true", help="only rewrite the summary")
     parser.add_argument(
+        "--tolerance",
+        type=float,
+        nargs=2,
+        metavar=("METRES", "RADIANS"),
+        default=(Tolerance().position, Tolerance().orientation),
+        help="how close to the goal a run must end (the issue's target: 0.001 0.01)",
+    )
+    parser.add_argument(
         "--export",
         type=Path,
         metavar="DIR",
@@ -93,13 +101,15 @@ def main(argv: list[str] | None = None) -> int:
             for t in tasks_of(families, seeds, methods)
             if (f"{t[0]}-{t[1]:03d}", t[2]) not in done
         ]
+        tolerance = Tolerance(*args.tolerance)
         context = multiprocessing.get_context("spawn")
         tasks: multiprocessing.Queue[Task | None] = context.Queue()
         results: multiprocessing.Queue[Any] = context.Queue()
         for task in todo:
             tasks.put(task)
         workers = [
-            context.Process(target=serve, args=(tasks, results)) for _ in range(max(1, args.jobs))
+            context.Process(target=serve, args=(tasks, results, tolerance))
+            for _ in range(max(1, args.jobs))
         ]
         for worker in workers:
             tasks.put(None)

@@ -55,6 +55,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 (r["min_self_clearance_m"] for r in judged), default=math.nan
             ),
             "median_peak_jerk_rad_s3": _median([r["peak_jerk_rad_s3"] for r in judged]),
+            "median_final_error_m": _median([r["position_error_m"] for r in ok]),
             "failures": dict(Counter(_cause(r) for r in selected if not r.get("success"))),
         }
 
@@ -66,7 +67,20 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         for family in families
     }
     overall = {method: cell([r for r in rows if r["method"] == method]) for method in methods}
-    return {"methods": methods, "families": families, "by_family": table, "overall": overall}
+    tolerances = sorted(
+        {
+            (r.get("position_tolerance_m", 0.01), r.get("orientation_tolerance_rad", 0.05))
+            for r in rows
+            if "error" not in r
+        }
+    )
+    return {
+        "methods": methods,
+        "families": families,
+        "by_family": table,
+        "overall": overall,
+        "tolerances": tolerances,
+    }
 
 
 def _fmt(value: float, digits: int = 2) -> str:
@@ -75,7 +89,12 @@ def _fmt(value: float, digits: int = 2) -> str:
 
 def markdown(summary: dict[str, Any]) -> str:
     methods = summary["methods"]
-    lines = ["| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    within = " or ".join(
+        f"{1000 * position:g} mm and {orientation:g} rad"
+        for position, orientation in summary.get("tolerances", [])
+    )
+    lines = [f"Success: within {within or '-'} of the goal, no contact.", ""]
+    lines += ["| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for family in summary["families"] + ["overall"]:
         cells = summary["overall"] if family == "overall" else summary["by_family"][family]
         row = []
@@ -89,10 +108,10 @@ def markdown(summary: dict[str, Any]) -> str:
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     lines += [
         "",
-        "| method | success | contacts | median time to goal [s] | median path / straight "
-        "line | least clearance to the scene / itself [m] | median peak jerk [rad/s^3] | "
-        "failures |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | success | contacts | median time to goal [s] | median final error [mm] | "
+        "median path / straight line | least clearance to the scene / itself [m] | "
+        "median peak jerk [rad/s^3] | failures |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for method in methods:
         c = summary["overall"][method]
@@ -100,6 +119,7 @@ def markdown(summary: dict[str, Any]) -> str:
         lines.append(
             f"| {method} | {c['success']}/{c['runs']} ({100 * c['success_rate']:.0f} %) | "
             f"{c['contacts']} | {_fmt(c['median_time_to_goal_s'])} | "
+            f"{_fmt(1000 * c['median_final_error_m'], 1)} | "
             f"{_fmt(c['median_path_ratio'])} | {_fmt(c['min_scene_clearance_m'], 3)} / "
             f"{_fmt(c['min_self_clearance_m'], 3)} | "
             f"{_fmt(c['median_peak_jerk_rad_s3'], 0)} | {failures} |"

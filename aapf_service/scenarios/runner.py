@@ -8,9 +8,10 @@ stalled, fault), when NEO has made no progress for :data:`NO_PROGRESS_TIME`, or 
 (:class:`~aapf_service.experiments.meshes.MeshJudge`: the URDF's collision meshes and the tool
 against the scene's bodies and the arm itself), every :data:`JUDGE_EVERY` ticks and at the end.
 
-Success (the issue's definition): the final grasp point within :data:`POSITION_TOLERANCE` and its
-orientation within :data:`ORIENTATION_TOLERANCE` of the goal, before the time limit, with no
-contact.
+Success (the issue's definition): the final grasp point within the run's :class:`Tolerance` of
+the goal (by default 1 cm and 0.05 rad, the planner's own defaults; the issue's target is 1 mm
+and 0.01 rad), before the time limit, with no contact. The goal carries the same tolerance to
+the method, so the project's planner converges at it.
 """
 
 from __future__ import annotations
@@ -41,10 +42,31 @@ from aapf_service.scenarios.families import Scenario, moving_bodies, moving_sphe
 FloatArray = npt.NDArray[np.float64]
 TIME_LIMIT = 40.0
 """Longest run [s] of robot time."""
-POSITION_TOLERANCE = 0.01
-"""[m]"""
-ORIENTATION_TOLERANCE = 0.05
-"""[rad]"""
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """How close to the goal a run must end.
+
+    Attributes:
+        position: Grasp point [m].
+        orientation: Grasp frame's rotation angle [rad].
+    """
+
+    position: float = 0.01
+    orientation: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.position) and 0.0 < self.position <= 0.1):
+            raise ConfigError("tolerance.position", self.position, "(0, 0.1] m")
+        if not (math.isfinite(self.orientation) and 0.0 < self.orientation <= 1.0):
+            raise ConfigError("tolerance.orientation", self.orientation, "(0, 1] rad")
+
+    def met(self, position_error: float, orientation_error: float) -> bool:
+        """Whether errors [m], [rad] are within it."""
+        return position_error <= self.position and orientation_error <= self.orientation
+
+
 JUDGE_EVERY = 5
 NO_PROGRESS_TIME = 2.0
 """NEO is stuck when its grasp point moved less than :data:`NO_PROGRESS_DISTANCE` in this long
@@ -145,12 +167,18 @@ class NeoDriver:
         self._static = ObstacleArrays.pack([], self._gain)
         self._static_spheres: tuple[Sphere, ...] = ()
         self.goal_position, self.goal_rotation = np.zeros(3), np.eye(3)
+        self.tolerance = Tolerance()
         self._history: list[tuple[float, FloatArray]] = []
 
     def start(self, scenario: Scenario, obstacles: tuple[Sphere, ...]) -> None:
         self.goal_position = np.array(scenario.goal.position)
         assert scenario.goal.quaternion is not None
         self.goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
+        default = Tolerance()
+        self.tolerance = Tolerance(
+            scenario.goal.position_tolerance or default.position,
+            scenario.goal.orientation_tolerance or default.orientation,
+        )
         self._static_spheres = scenario.spheres
         self._static = _as_arrays(scenario.spheres, self._gain)
         self._history = []
@@ -167,10 +195,7 @@ class NeoDriver:
         config = self.robot.configuration(command, jacobians=False)
         position = config.grasp_position
         angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, self.goal_rotation)))
-        if (
-            float(np.linalg.norm(self.goal_position - position)) <= POSITION_TOLERANCE
-            and angle <= ORIENTATION_TOLERANCE
-        ):
+        if self.tolerance.met(float(np.linalg.norm(self.goal_position - position)), angle):
             return command, "at the goal"  # NEO has no converged state of its own
         self._history.append((t, position))
         while self._history and self._history[0][0] < t - NO_PROGRESS_TIME:
@@ -210,16 +235,31 @@ class RunResult:
     peak_jerk_rad_s3: float
     peak_jerk_time_s: float
     wall_time_s: float
+    position_tolerance_m: float = Tolerance().position
+    orientation_tolerance_rad: float = Tolerance().orientation
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
 def run(
-    scenario: Scenario, method: str, driver: Driver, robot: RobotModel, period: float
+    scenario: Scenario,
+    method: str,
+    driver: Driver,
+    robot: RobotModel,
+    period: float,
+    tolerance: Tolerance | None = None,
 ) -> RunResult:
-    """Drive ``scenario`` with ``driver`` and judge it."""
+    """Drive ``scenario`` with ``driver`` and judge it against ``tolerance`` (the default
+    :class:`Tolerance` if ``None``), which the goal then carries to the driver."""
     started = time.perf_counter()
+    tolerance = tolerance if tolerance is not None else Tolerance()
+    goal = replace(
+        scenario.goal,
+        position_tolerance=tolerance.position,
+        orientation_tolerance=tolerance.orientation,
+    )
+    scenario = replace(scenario, goal=goal)
     assert scenario.goal.quaternion is not None
     goal_position = np.array(scenario.goal.position)
     goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
@@ -239,7 +279,7 @@ def run(
         if math.isnan(reached_at):
             error = float(np.linalg.norm(goal_position - config.grasp_position))
             angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, goal_rotation)))
-            if error <= POSITION_TOLERANCE and angle <= ORIENTATION_TOLERANCE:
+            if tolerance.met(error, angle):
                 reached_at = t
         if ended:
             reason = ended
@@ -265,7 +305,7 @@ def run(
             if self_min <= 0.0 and not pair:
                 pair = " with ".join(distances.self_pair)
     contact = scene_min <= 0.0 or self_min <= 0.0
-    reached = position_error <= POSITION_TOLERANCE and orientation <= ORIENTATION_TOLERANCE
+    reached = tolerance.met(position_error, orientation)
     path = np.array(grasp)
     length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
     straight = float(np.linalg.norm(goal_position - path[0]))
@@ -298,15 +338,24 @@ def run(
         peak_jerk_rad_s3=jerk,
         peak_jerk_time_s=jerk_time,
         wall_time_s=time.perf_counter() - started,
+        position_tolerance_m=tolerance.position,
+        orientation_tolerance_rad=tolerance.orientation,
     )
 
 
 class MethodRunner:
-    """Builds each method's driver once and runs scenarios with it."""
+    """Builds each method's driver once and runs scenarios with it, judged against
+    ``tolerance``."""
 
-    def __init__(self, robot: RobotModel, config: ServiceConfig | None = None) -> None:
+    def __init__(
+        self,
+        robot: RobotModel,
+        config: ServiceConfig | None = None,
+        tolerance: Tolerance | None = None,
+    ) -> None:
         self.robot = robot
         self.config = config if config is not None else ServiceConfig()
+        self.tolerance = tolerance if tolerance is not None else Tolerance()
         self._drivers: dict[str, Driver] = {}
 
     def driver(self, method: str) -> Driver:
@@ -320,12 +369,23 @@ class MethodRunner:
         return self._drivers[method]
 
     def run(self, scenario: Scenario, method: str) -> RunResult:
-        return run(scenario, method, self.driver(method), self.robot, self.config.loop.period)
+        return run(
+            scenario,
+            method,
+            self.driver(method),
+            self.robot,
+            self.config.loop.period,
+            self.tolerance,
+        )
 
 
-def serve(tasks: multiprocessing.Queue[Task | None], results: multiprocessing.Queue[Any]) -> None:
-    """A worker process: run tasks until ``None``; a run that raises is a result with its
-    error, never a lost worker."""
+def serve(
+    tasks: multiprocessing.Queue[Task | None],
+    results: multiprocessing.Queue[Any],
+    tolerance: Tolerance | None = None,
+) -> None:
+    """A worker process: run tasks until ``None``, judged against ``tolerance``; a run that
+    raises is a result with its error, never a lost worker."""
     import warnings
 
     from aapf_service.scenarios.families import ScenarioBuilder
@@ -333,7 +393,7 @@ def serve(tasks: multiprocessing.Queue[Task | None], results: multiprocessing.Qu
     warnings.simplefilter("ignore")
     logging.disable(logging.WARNING)
     robot = RobotModel()
-    builder, runner = ScenarioBuilder(robot), MethodRunner(robot)
+    builder, runner = ScenarioBuilder(robot), MethodRunner(robot, tolerance=tolerance)
     while (task := tasks.get()) is not None:
         family, seed, method = task
         try:

@@ -177,7 +177,9 @@ class NearDistances:
         measured: Whether ``distance`` was measured by GJK (else a bounding-sphere bound).
         point_a: Nearest point on the pair's first body, world frame, shape (B, 3) [m].
         point_b: Nearest point on the second body, shape (B, 3) [m].
-        normal: Unit vector from the second body to the first, shape (B, 3).
+        normal: Unit vector from the second body to the first, shape (B, 3): the direction
+            that separates them, also when they overlap (there ``point_a - point_b`` points the
+            other way: each nearest point lies inside the other body).
     """
 
     distance: FloatArray
@@ -375,7 +377,7 @@ class NearPairs:
                 )
         # The loop works on Python lists: numpy scalars cost more than the GJK calls do.
         best = distance.tolist()
-        nearest: dict[int, tuple[FloatArray, FloatArray]] = {}
+        nearest: dict[int, tuple[FloatArray, FloatArray, FloatArray]] = {}
         result, request, transforms = self._result, self._request, self._transforms
         functors = self._functors
         for i, j, pair, gap, functor in zip(
@@ -392,16 +394,21 @@ class NearPairs:
             d = functors[functor](transforms[i], transforms[j], request, result)
             if d < best[pair]:
                 best[pair] = d
-                nearest[pair] = (result.getNearestPoint1(), result.getNearestPoint2())
+                # coal's normal points from the first shape to the second, overlapping or not
+                nearest[pair] = (
+                    result.getNearestPoint1(),
+                    result.getNearestPoint2(),
+                    np.array(result.normal),
+                )
         distance = np.array(best)
         if nearest:
             rows = np.fromiter(nearest, dtype=np.int64, count=len(nearest))
             measured[rows] = True
             points = np.array(list(nearest.values()))
             point_a[rows], point_b[rows] = points[:, 0], points[:, 1]
-        offsets = point_a - point_b
-        lengths = np.linalg.norm(offsets, axis=1)
-        normal[measured] = offsets[measured] / np.maximum(lengths[measured], 1e-12)[:, None]
+            towards_second = points[:, 2]
+            lengths = np.linalg.norm(towards_second, axis=1)
+            normal[rows] = -towards_second / np.maximum(lengths, 1e-12)[:, None]
         return NearDistances(distance, measured, point_a, point_b, normal)
 
     def rows(self, near: NearDistances, pairs: IntArray, joint_jacobian: FloatArray) -> FloatArray:

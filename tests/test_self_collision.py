@@ -66,17 +66,22 @@ def test_piece_distances_bound_the_mesh_distances_from_below(dense_robot, judge)
     assert np.percentile(gaps, 90) < 0.01
 
 
-def test_rows_are_the_derivatives_of_the_distances(dense_robot):
-    """Finite differences of the measured distance along random joint velocities."""
+@pytest.mark.parametrize("overlapping", [False, True])
+def test_rows_are_the_derivatives_of_the_distances(dense_robot, overlapping):
+    """Finite differences of the measured distance along random joint velocities, for pairs
+    apart and for pairs whose convex pieces overlap (an arm pushed into itself: the rows must
+    still point the way out, where the nearest points' difference points the other way)."""
     near = dense_robot.near_pairs
     rng = np.random.default_rng(3)
     checked = 0
-    for q in rng.uniform(-np.pi, np.pi, (60, 6)):
+    for q in rng.uniform(-np.pi, np.pi, (150 if overlapping else 60, 6)):
         config = dense_robot.configuration(q)
         measured = near.measure(config.joint_placements, cutoff=0.05)
-        pairs = np.flatnonzero(
-            measured.measured & (measured.distance > 0.003) & (measured.distance < 0.05)
-        )
+        if overlapping:
+            inside = (measured.distance < -0.002) & (measured.distance > -0.02)
+        else:
+            inside = (measured.distance > 0.003) & (measured.distance < 0.05)
+        pairs = np.flatnonzero(measured.measured & inside)
         if not pairs.size:
             continue
         rows = near.rows(measured, pairs, config.joint_jacobian)

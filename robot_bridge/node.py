@@ -25,7 +25,6 @@ import zenoh
 from ruckig import Trajectory
 
 from aapf_service.errors import ConfigError
-from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
     CommandStop,
     JointCommand,
@@ -35,7 +34,6 @@ from aapf_service.protocol import (
     decode_joint_command,
     encode_joint_state,
 )
-from aapf_service.rate import Rate
 from aapf_service.smoothing import (
     MotionLimits,
     MotionSmoother,
@@ -124,7 +122,8 @@ class _CommandStop:
 
 
 class RobotNode:
-    """Runs a :class:`RobotBackend` on the wire contract."""
+    """Runs a :class:`RobotBackend` on the wire contract, one :meth:`cycle` a robot period
+    (its process keeps the rate: ``sim_robot``'s main loop)."""
 
     def __init__(
         self,
@@ -342,12 +341,3 @@ class RobotNode:
                 self.mode = "own_stop"
             state = self._stopper.stop()
             self.backend.command(state.position, state.velocity, period)
-
-    def run(self, stop: Stoppable) -> None:
-        """Cycle at the robot rate until ``stop`` is set; then bring the arm to rest."""
-        rate = Rate(1.0 / self.params.rate, self._clock)
-        log.info("robot node running at %.0f Hz on namespace %s", self.params.rate, self.keys.ns)
-        while not stop.is_set():
-            self.cycle()
-            rate.sleep()
-        self._token.undeclare()

@@ -280,7 +280,8 @@ def test_killing_the_sim_halts_the_planner_and_a_restarted_sim_completes_a_new_g
     assert "goal dropped" in status["message"]
     cell.start_sim("printer")
     status = wait_state(client, ["fault"], timeout=TIMEOUT)
-    client.wait_for(lambda s: "robot is back" in s.get("message", ""), TIMEOUT)
+    back = client.wait_for(lambda s: "robot is back" in s.get("message", ""), TIMEOUT)
+    assert back is not None, f"the planner never said the robot is back: {client.last_status}"
     again = GoalRequest("again", goal.position, quaternion=goal.quaternion)
     client.send_goal(again)
     status = wait_state(client, ["converged", "stalled", "fault"], goal_id="again")

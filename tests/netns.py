@@ -4,13 +4,21 @@
 the first one, addresses ``10.<subnet>.0.<k>/24`` (the first host has ``.1``), and the test's
 own (root) namespace joined as ``.254``; every namespace, link and bridge is removed on leaving,
 also when the test fails. Needs root and ``ip``; :func:`skip_reason` says why not otherwise.
-Nothing here reaches anything but these namespaces.
+Nothing here reaches anything but these namespaces: the subnet is one that no route or address
+of the machine already covers, so no packet meant for a test host can leave by another link.
+
+A test run that was killed (SIGKILL, a CI timeout) cannot remove what it made: its namespaces
+and root link stay, with a route to their subnet that would capture the next run's packets if
+it chose the same one. :func:`cell_network` first removes what runs no longer alive left
+(names carry the pid that made them), and never reuses a subnet that is still routed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import os
+import re
 import shutil
 import subprocess
 from collections.abc import Iterator, Sequence
@@ -51,10 +59,70 @@ class CellNetwork:
         return ["ip", "netns", "exec", self.namespaces[host]]
 
 
+OWNED = re.compile(r"^aapf(\d+)_")
+"""A namespace this module made, and the pid of the test process that made it."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale() -> list[str]:
+    """Remove the namespaces (and with them their links) of test runs no longer alive."""
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    removed = []
+    for line in listed.splitlines():
+        name = line.split()[0] if line.split() else ""
+        owner = OWNED.match(name)
+        if owner and int(owner.group(1)) != os.getpid() and not _alive(int(owner.group(1))):
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+            subprocess.run(["ip", "link", "del", f"aapf{owner.group(1)}t"], capture_output=True)
+            removed.append(name)
+    return removed
+
+
+def routed_networks() -> list[ipaddress.IPv4Network]:
+    """Every IPv4 network a route (any table) or an address of this namespace covers, but the
+    default route."""
+    networks = []
+    routes = subprocess.run(
+        ["ip", "-4", "route", "show", "table", "all"], capture_output=True, text=True
+    ).stdout
+    for line in routes.splitlines():
+        words = line.split()
+        if words and words[0] in ("broadcast", "local", "unicast", "multicast"):
+            words = words[1:]
+        if words and words[0] != "default":
+            with contextlib.suppress(ValueError):
+                networks.append(ipaddress.IPv4Network(words[0], strict=False))
+    addresses = subprocess.run(["ip", "-4", "-o", "addr"], capture_output=True, text=True).stdout
+    for found in re.findall(r"inet (\S+)", addresses):
+        networks.append(ipaddress.IPv4Interface(found).network)
+    return networks
+
+
+def free_subnet(start: int, taken: Sequence[ipaddress.IPv4Network] | None = None) -> int:
+    """The first ``N`` in 100..199 (from ``start``, wrapping) whose ``10.N.0.0/24`` overlaps no
+    network in ``taken`` (by default, what this machine routes)."""
+    taken = routed_networks() if taken is None else taken
+    for k in range(100):
+        candidate = 100 + (start - 100 + k) % 100
+        if not any(ipaddress.IPv4Network(f"10.{candidate}.0.0/24").overlaps(n) for n in taken):
+            return candidate
+    raise RuntimeError(f"every subnet 10.100-199.0.0/24 is routed here: {sorted(set(taken))}")
+
+
 @contextlib.contextmanager
 def cell_network(hosts: Sequence[str], subnet: int | None = None) -> Iterator[CellNetwork]:
-    tag = f"{os.getpid() % 100000}"
-    subnet = subnet if subnet is not None else 100 + os.getpid() % 100
+    remove_stale()
+    tag = f"{os.getpid()}"
+    subnet = subnet if subnet is not None else free_subnet(100 + os.getpid() % 100)
     namespaces = {host: f"aapf{tag}_{host}" for host in hosts}
     addresses = {host: f"10.{subnet}.0.{k + 1}" for k, host in enumerate(hosts)}
     hub = namespaces[hosts[0]]
@@ -76,9 +144,9 @@ def cell_network(hosts: Sequence[str], subnet: int | None = None) -> Iterator[Ce
             _ip("addr", "add", f"{addresses[host]}/24", "dev", inside, namespace=namespaces[host])
             _ip("link", "set", inside, "up", namespace=namespaces[host])
         # The test itself (root namespace) joins the bridge too.
-        _ip("link", "add", root_link, "type", "veth", "peer", "name", "vtb")
-        _ip("link", "set", "vtb", "netns", hub)
-        _ip("link", "set", "vtb", "master", "br0", "up", namespace=hub)
+        _ip("link", "add", root_link, "type", "veth", "peer", "name", f"{root_link}b")
+        _ip("link", "set", f"{root_link}b", "netns", hub)
+        _ip("link", "set", f"{root_link}b", "master", "br0", "up", namespace=hub)
         own = f"10.{subnet}.0.254"
         _ip("addr", "add", f"{own}/24", "dev", root_link)
         _ip("link", "set", root_link, "up")

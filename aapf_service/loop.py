@@ -56,7 +56,7 @@ from aapf_service.protocol import (
     PlannerState,
 )
 from aapf_service.shield import StopShield
-from aapf_service.smoothing import MotionSmoother, SmoothedState, state_at
+from aapf_service.smoothing import MotionSmoother, SmoothedState, sample_every, state_at
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("aapf_service")
@@ -839,8 +839,7 @@ class PlannerLoop:
         slack = float(np.max(self.config.limits.max_velocity)) * period / 2.0
         for origin, elapsed in reversed(self._recent_stops):
             stop = self.shield.stop_trajectory(origin)
-            times = np.append(np.arange(elapsed, stop.duration, period), stop.duration)
-            positions = np.array([stop.at_time(float(t))[0] for t in times])
+            times, positions = sample_every(stop, elapsed, period)
             k = int(np.argmin(np.max(np.abs(positions - measured[None]), axis=1)))
             if np.max(np.abs(positions[k] - measured)) > REJOIN_TOLERANCE + slack:
                 continue

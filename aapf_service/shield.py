@@ -30,7 +30,13 @@ from ruckig import Trajectory
 from aapf_service.clearance import ArmClearance, PairDistances
 from aapf_service.errors import PlannerError
 from aapf_service.obstacles import ObstacleArrays
-from aapf_service.smoothing import MotionLimits, SmoothedState, StopPlanner, state_at
+from aapf_service.smoothing import (
+    MotionLimits,
+    SmoothedState,
+    StopPlanner,
+    sample_every,
+    state_at,
+)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -119,14 +125,8 @@ class StopShield:
         sample the candidate's stop)."""
         key = (id(trajectory), start)
         if key not in self._sampled:
-            self._sampled[key] = self._sample_now(trajectory, start)
+            self._sampled[key] = sample_every(trajectory, start, self.period)[1]
         return self._sampled[key]
-
-    def _sample_now(self, trajectory: Trajectory, start: float) -> FloatArray:
-        times = np.arange(start, trajectory.duration, self.period)
-        positions = [trajectory.at_time(float(t))[0] for t in times]
-        positions.append(trajectory.at_time(trajectory.duration)[0])
-        return np.array(positions, dtype=np.float64)
 
     def violation(
         self,

@@ -133,6 +133,16 @@ def state_at(trajectory: Trajectory, time: float) -> SmoothedState:
     return SmoothedState(np.array(position), np.array(velocity), np.array(acceleration))
 
 
+def sample_every(
+    trajectory: Trajectory, start: float, period: float
+) -> tuple[FloatArray, FloatArray]:
+    """Times ``start + k period`` [s] until ``trajectory`` ends, then its end, and the
+    positions there [rad] (one row a time): where a robot following it is at each tick."""
+    times = np.append(np.arange(start, trajectory.duration, period), trajectory.duration)
+    positions = np.array([trajectory.at_time(float(t))[0] for t in times], dtype=np.float64)
+    return times, positions
+
+
 class MotionSmoother:
     """One Ruckig instance in its velocity interface, stepped once per planner tick."""
 

@@ -155,8 +155,7 @@ class RobotNode:
         self._told_stale = False
         self._stale_seq = 0
         """``seq`` of the joint state published when the command stream was last found stale."""
-        self._told_refused = False
-        self._told_far = False
+        self._told_refusing: set[str] = set()  # the refusal rules said since last accepting
         self._followed = False
         """Whether any command has been followed yet."""
         self.refused = 0
@@ -208,20 +207,15 @@ class RobotNode:
         once, and not followed."""
         jump = float(np.max(np.abs(target - position)))
         since_silence = self._followed and command.state_seq > self._stale_seq
-        if since_silence or jump <= self.params.resume_tolerance:
-            self._told_refused = False
-            return True
-        self.refused += 1
-        if not self._told_refused:
-            self._told_refused = True
-            log.warning(
-                "not following a command %.3f rad from the arm, computed from joint state %d "
-                "(before the silence at %d): waiting for one from where the arm is",
-                jump,
-                command.state_seq,
-                self._stale_seq,
-            )
-        return False
+        return self._accepts(
+            "resume",
+            since_silence or jump <= self.params.resume_tolerance,
+            "not following a command %.3f rad from the arm, computed from joint state %d "
+            "(before the silence at %d): waiting for one from where the arm is",
+            jump,
+            command.state_seq,
+            self._stale_seq,
+        )
 
     def _near_enough(self, target: np.ndarray, position: np.ndarray) -> bool:
         """Whether a command to ``target`` [rad] may be followed from the measured ``position``:
@@ -231,18 +225,25 @@ class RobotNode:
         (along the last command's stop, or its own), until the planner's commands start from
         where the arm is. Counted in ``refused``, said once."""
         jump = float(np.max(np.abs(target - position)))
-        if jump <= self.params.stop_tracking_tolerance:
-            self._told_far = False
+        return self._accepts(
+            "far",
+            jump <= self.params.stop_tracking_tolerance,
+            "not following a command %.3f rad from the arm (more than %.3f): waiting for one "
+            "from where the arm is",
+            jump,
+            self.params.stop_tracking_tolerance,
+        )
+
+    def _accepts(self, rule: str, accepted: bool, warning: str, *args: object) -> bool:
+        """``accepted``, counting a refusal in ``refused`` and saying ``warning`` once until
+        ``rule`` accepts again."""
+        if accepted:
+            self._told_refusing.discard(rule)
             return True
         self.refused += 1
-        if not self._told_far:
-            self._told_far = True
-            log.warning(
-                "not following a command %.3f rad from the arm (more than %.3f): waiting for "
-                "one from where the arm is",
-                jump,
-                self.params.stop_tracking_tolerance,
-            )
+        if rule not in self._told_refusing:
+            self._told_refusing.add(rule)
+            log.warning(warning, *args)
         return False
 
     def _follow_command_stop(self, now: float, position: np.ndarray) -> bool:

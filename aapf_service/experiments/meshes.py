@@ -109,6 +109,13 @@ class MeshJudge:
         self.geometry = geometry
         self.geometry_data = pin.GeometryData(geometry)
         self._pairs = [(p.first, p.second) for p in geometry.collisionPairs]
+        self._pair_index = np.array(self._pairs, dtype=np.int64).reshape(-1, 2)
+        self._scene_index = np.array(self.scene_pairs, dtype=np.int64)
+        self._self_index = np.array(self.self_pairs, dtype=np.int64)
+        for item in geometry.geometryObjects:
+            item.geometry.computeLocalAABB()
+        self._local_centers = [np.array(o.geometry.aabb_center) for o in geometry.geometryObjects]
+        self._radii = np.array([o.geometry.aabb_radius for o in geometry.geometryObjects])
 
     def move_body(self, name: str, center: npt.ArrayLike) -> None:
         """Place the scene body ``name`` with its centre at ``center`` [m] (a moving body)."""
@@ -127,7 +134,50 @@ class MeshJudge:
         )
 
     def distances(self, q: npt.ArrayLike) -> MeshDistances:
-        """The closest approaches at joint positions ``q`` [rad]."""
+        """The closest approaches at joint positions ``q`` [rad].
+
+        Exact, but only the pairs that can matter are measured: each geometry's bounding
+        sphere (its local box's) gives every pair a lower bound on its distance, and the pairs
+        are measured in the order of their bounds until the next bound is no smaller than the
+        closest distance found (no unmeasured pair can come closer than its bound)."""
+        pin.updateGeometryPlacements(
+            self.model,
+            self.data,
+            self.geometry,
+            self.geometry_data,
+            np.asarray(q, dtype=np.float64),
+        )
+        centers = np.array(
+            [
+                placement.act(center)
+                for placement, center in zip(
+                    self.geometry_data.oMg, self._local_centers, strict=True
+                )
+            ]
+        )
+        first, second = self._pair_index.T
+        bounds = (
+            np.linalg.norm(centers[first] - centers[second], axis=1)
+            - self._radii[first]
+            - self._radii[second]
+        )
+        out = []
+        for indices in (self._scene_index, self._self_index):
+            best, pair = math.inf, ("", "")
+            for k in indices[np.argsort(bounds[indices], kind="stable")]:
+                if bounds[k] >= best:
+                    break
+                distance = float(
+                    pin.computeDistance(self.geometry, self.geometry_data, int(k)).min_distance
+                )
+                if distance < best:
+                    a, b = self._pairs[k]
+                    best, pair = distance, (self._name(a), self._name(b))
+            out.append((best, pair))
+        return MeshDistances(out[0][0], out[0][1], out[1][0], out[1][1])
+
+    def distances_of_every_pair(self, q: npt.ArrayLike) -> MeshDistances:
+        """As :meth:`distances`, measuring every pair (the reference it is tested against)."""
         pin.computeDistances(
             self.model,
             self.data,

@@ -344,8 +344,9 @@ PAUSE_TOLERANCE = 5e-3
 """How far inside a safety distance a pair may get while the sim is paused [m], half the 1 cm
 ones: the robot side's own stop from the measured state (when the arm is off the command's
 stop) and the planner's re-seeds that follow are not verified (docs/safety.md). Measured with
-the pauses on this code: 0 to 2.4 mm over 12 runs (2.4 mm once, in the tenth run of a soak);
-before this session's fixes 13.6 mm in one run."""
+the pauses on 3fc0d3d: 0 mm in the two runs that printed it; nine soak runs within the then
+1 mm bound (their depth not recorded) and the tenth 2.4 mm; before those fixes 13.6 mm in
+one run."""
 
 
 def deepest_incursion(statuses: list[dict]) -> tuple[float, dict | None]:

@@ -22,11 +22,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-from ruckig import Trajectory
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import (
-    CommandStop,
     JointCommand,
     JointState,
     Keys,
@@ -37,11 +35,9 @@ from aapf_service.protocol import (
 from aapf_service.smoothing import (
     MotionLimits,
     MotionSmoother,
-    SmoothedState,
-    StopPlanner,
-    state_at,
 )
 from robot_bridge.backend import RobotBackend
+from robot_bridge.command_stop import PlannedStop
 
 log = logging.getLogger("robot_bridge")
 OFFSET_CREEP = 1e-3
@@ -99,28 +95,6 @@ class NodeParams:
             raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
 
 
-class _CommandStop:
-    """The stop that came with the last command, planned when first needed."""
-
-    def __init__(self, stop: CommandStop) -> None:
-        self.spec = stop
-        self._trajectory: Trajectory | None = None
-
-    def at(self, time_after_command: float) -> SmoothedState:
-        """The stop's state ``time_after_command`` [s] after the command's own state."""
-        if self._trajectory is None:
-            spec = self.spec
-            planner = StopPlanner(
-                MotionLimits(spec.max_velocity, spec.max_acceleration, spec.max_jerk)
-            )
-            self._trajectory = planner.plan(
-                SmoothedState(
-                    np.array(spec.position), np.array(spec.velocity), np.array(spec.acceleration)
-                )
-            )
-        return state_at(self._trajectory, self.spec.elapsed + time_after_command)
-
-
 class RobotNode:
     """Runs a :class:`RobotBackend` on the wire contract, one :meth:`cycle` a robot period
     (its process keeps the rate: ``sim_robot``'s main loop)."""
@@ -147,7 +121,7 @@ class RobotNode:
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
         """Arrival time [s], position [rad] and velocity [rad/s] of the newest command."""
-        self._command_stop: _CommandStop | None = None
+        self._command_stop: PlannedStop | None = None
         self.mode = "waiting"
         """``waiting`` (no command yet), ``following`` (commands), ``command_stop`` (the last
         command's stop), ``own_stop`` (stopping from the measured state)."""
@@ -186,7 +160,7 @@ class RobotNode:
         if not self._near_enough(target, position):
             return
         self._last_command = (now, target, np.array(command.velocity))
-        self._command_stop = _CommandStop(command.stop) if command.stop is not None else None
+        self._command_stop = PlannedStop(command.stop) if command.stop is not None else None
         self._new_command = True
         # A command is due one period after the planner's tick that made it (its stamp, on the
         # planner's clock), the period the planner says it runs at (else the configured one).

@@ -12,9 +12,14 @@ States (:class:`aapf_service.protocol.RobotSideState`):
   of the measured position and lies inside the joint limits: commands sent while nobody
   followed them are never jumped to.
 - ``servoing``: every cycle the newest command's position goes to the controller (servoJ).
-- ``stopping``: the command stream went stale, or a command jumped, left the joint limits or
-  ran away from the measured position: the controller decelerates (servoStop) until the arm is
-  at rest, then ``ready``. Never "keep the last command".
+  A command that is late (no newer one a planner period after it arrived) is not held: the
+  arm goes on along the stop that came with it (the planner verified that stop against every
+  obstacle and the arm itself, ``docs/safety.md``), and back onto the commands when the next
+  one comes.
+- ``stopping``: the command stream went stale: the arm follows the last command's stop to its
+  end (servoJ along it), or, without one or when the arm is not on it, the controller
+  decelerates it (servoStop); a command that jumped, left the joint limits or ran away from the
+  measured position: servoStop. Then, at rest, ``ready``. Never "keep the last command".
 - ``error``: the connection is gone, the robot is not running, or the controller stopped the
   arm itself (protective stop, emergency stop, ...): stop, and back to ``ready`` only when the
   controller is running normally again.
@@ -31,6 +36,7 @@ import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import JointCommand, RobotSideState, RobotStatus
+from robot_bridge.command_stop import PlannedStop
 from robot_bridge.ur_rtde import ControllerState
 
 FloatArray = npt.NDArray[np.float64]
@@ -63,6 +69,8 @@ class SupervisorParams:
             position, every joint [rad].
         tracking_tolerance: While servoing, a command further than this from the measured
             position means the arm is not following: stop [rad].
+        stop_tracking_tolerance: A command's stop is followed while the measured position
+            stays this close to it; further, servoStop [rad].
         rest_speed: Below this joint speed (every joint) a stopping arm is at rest [rad/s].
         dry_run: Never command motion (readings and the status only).
     """
@@ -75,11 +83,18 @@ class SupervisorParams:
     jump_margin: float = 1.5
     resume_tolerance: float = 0.01
     tracking_tolerance: float = 0.25
+    stop_tracking_tolerance: float = 0.05
     rest_speed: float = 0.005
     dry_run: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("period", "command_timeout", "resume_tolerance", "tracking_tolerance"):
+        for name in (
+            "period",
+            "command_timeout",
+            "resume_tolerance",
+            "tracking_tolerance",
+            "stop_tracking_tolerance",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"bridge.{name}", value, "a finite value > 0")
@@ -137,6 +152,8 @@ class BridgeSupervisor:
         self._modes = ("", "")
         self._refused_seq = -1
         self._now = 0.0
+        self._planned: tuple[int, PlannedStop] | None = None
+        self._following: tuple[float, PlannedStop] | None = None  # arrival, the stop
 
     def step(
         self, reading: ControllerState | None, received: Received | None, now: float
@@ -158,7 +175,21 @@ class BridgeSupervisor:
         fresh = self._fresh(received, now)
         target = np.array(fresh.position, dtype=np.float64) if fresh is not None else None
         if self.state == RobotSideState.STOPPING:
-            if float(np.max(np.abs(reading.velocity))) < self.params.rest_speed:
+            at_rest = float(np.max(np.abs(reading.velocity))) < self.params.rest_speed
+            if self._following is not None:
+                arrived, following = self._following
+                expected = following.at(now - arrived).position
+                gap = float(np.max(np.abs(expected - reading.position)))
+                if gap > self.params.stop_tracking_tolerance:
+                    self._following = None
+                    self.reason += f"; the arm {gap:.4f} rad off the planner's stop: servoStop"
+                    return self._decide(Action.STOP)
+                # ready once the stop's end was sent a cycle ago and the arm is at rest
+                if not (following.ended(now - arrived - self.params.period) and at_rest):
+                    return self._decide(Action.SERVO, expected)
+                self._following = None
+                self._enter(RobotSideState.READY, f"at rest after: {self.reason}")
+            elif at_rest:
                 self._enter(RobotSideState.READY, f"at rest after: {self.reason}")
             else:
                 return self._decide(Action.STOP)
@@ -179,7 +210,13 @@ class BridgeSupervisor:
         # servoing
         if fresh is None or target is None:
             age = now - received.arrived if received is not None else math.inf
-            return self._stop_for(f"no fresh command for {age:.3f} s")
+            reason = f"no fresh command for {age:.3f} s"
+            last_stop = self._stop_of(received.command) if received is not None else None
+            if last_stop is None or received is None:
+                return self._stop_for(reason)
+            self._enter(RobotSideState.STOPPING, f"{reason}: following the planner's stop")
+            self._following = (received.arrived, last_stop)
+            return self._decide(Action.SERVO, last_stop.at(now - received.arrived).position)
         problem = (
             self._limits_problem(target)
             or self._jump_problem(fresh, target)
@@ -189,6 +226,12 @@ class BridgeSupervisor:
             self._refused_seq = fresh.seq
             self.refused += 1
             return self._stop_for(problem)
+        assert received is not None
+        late = now - received.arrived
+        period = fresh.period if fresh.period is not None else self.params.period
+        late_stop = self._stop_of(fresh) if late >= period else None
+        if late_stop is not None:  # no newer command in time: on along its stop, not held
+            return self._servo(fresh, target, late_stop.at(late).position)
         return self._servo(fresh, target)
 
     def fail(self, reason: str, now: float) -> SupervisorDecision:
@@ -254,11 +297,22 @@ class BridgeSupervisor:
         return ""
 
     # -- transitions ---------------------------------------------------------------------------
-    def _servo(self, command: JointCommand, target: FloatArray) -> SupervisorDecision:
+    def _stop_of(self, command: JointCommand) -> PlannedStop | None:
+        """The stop that came with ``command`` (planned once per command), if any."""
+        if command.stop is None:
+            return None
+        if self._planned is None or self._planned[0] != command.seq:
+            self._planned = (command.seq, PlannedStop(command.stop))
+        return self._planned[1]
+
+    def _servo(
+        self, command: JointCommand, target: FloatArray, along: FloatArray | None = None
+    ) -> SupervisorDecision:
+        """Servo on ``command`` (to ``target``, or to ``along`` its stop when it is late)."""
         if command.seq != self._last_seq:
             self._last_seq = command.seq
             self._last_target, self._last_target_stamp = target, command.stamp
-        return self._decide(Action.SERVO, target)
+        return self._decide(Action.SERVO, target if along is None else along)
 
     def _stop_for(self, reason: str) -> SupervisorDecision:
         self._enter(RobotSideState.STOPPING, reason)
@@ -272,6 +326,7 @@ class BridgeSupervisor:
     def _enter(self, state: RobotSideState, reason: str) -> None:
         if state != self.state:
             self._last_target = None
+            self._following = None
         self.state, self.reason = state, reason
 
     def _decide(self, action: Action, target: FloatArray | None = None) -> SupervisorDecision:

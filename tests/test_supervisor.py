@@ -5,6 +5,7 @@ and the bridge's cycle around it, with stand-ins for ur_rtde's interfaces."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.protocol import (
+    CommandStop,
     JointCommand,
     Keys,
     RobotSideState,
@@ -21,6 +23,7 @@ from aapf_service.protocol import (
     encode_robot_status,
 )
 from robot_bridge.bridge import BridgeLoop
+from robot_bridge.command_stop import PlannedStop
 from robot_bridge.supervisor import Action, BridgeSupervisor, Received, SupervisorParams
 from robot_bridge.ur_rtde import ControllerState
 
@@ -45,14 +48,31 @@ def reading(position=START, velocity=None, robot_mode="running", safety_mode="no
     )
 
 
-def command(seq: int, position, stamp: float | None = None) -> JointCommand:
+def command(
+    seq: int, position, stamp: float | None = None, speed: float | None = None
+) -> JointCommand:
+    """A command to ``position``; with ``speed`` [rad/s of joint 0] it moves and carries its
+    stop (the planner's, from the command's own state)."""
+    velocity = (0.0,) * 6 if speed is None else (speed, 0.0, 0.0, 0.0, 0.0, 0.0)
+    stop = None
+    if speed is not None:
+        stop = CommandStop(
+            tuple(float(v) for v in position),
+            velocity,
+            (0.0,) * 6,
+            0.0,
+            (1.0,) * 6,
+            (2.0,) * 6,
+            (15.0,) * 6,
+        )
     return JointCommand(
         stamp=seq * PERIOD if stamp is None else stamp,
         seq=seq,
         position=tuple(float(v) for v in position),
-        velocity=(0.0,) * 6,
+        velocity=velocity,
         acceleration=(0.0,) * 6,
         state_seq=seq,
+        stop=stop,
         period=PERIOD,
     )
 
@@ -61,9 +81,12 @@ class Stream:
     """A planner commanding a ramp of joint 0 at ``speed`` [rad/s] from START, one command per
     cycle, and an arm that follows exactly; the supervisor stepped on it."""
 
-    def __init__(self, supervisor: BridgeSupervisor, speed: float = 0.5) -> None:
+    def __init__(
+        self, supervisor: BridgeSupervisor, speed: float = 0.5, stops: bool = False
+    ) -> None:
         self.supervisor = supervisor
         self.speed = speed
+        self.stops = stops
         self.seq = 0
         self.now = 0.0
         self.q = START.copy()
@@ -73,7 +96,7 @@ class Stream:
         self.seq += 1
         target = self.q.copy()
         target[0] += self.speed * PERIOD + offset
-        return command(self.seq, target, stamp=self.now)
+        return command(self.seq, target, self.now, self.speed if self.stops else None)
 
     def cycle(self, new: JointCommand | None = None, arm=None):
         self.now += PERIOD
@@ -88,9 +111,9 @@ class Stream:
         return decision
 
 
-def servoing(dry_run: bool = False, **changes) -> Stream:
+def servoing(dry_run: bool = False, stops: bool = False, **changes) -> Stream:
     supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=dry_run, **changes))
-    stream = Stream(supervisor)
+    stream = Stream(supervisor, stops=stops)
     assert stream.cycle().status.state == RobotSideState.READY
     for _ in range(5):
         decision = stream.cycle(stream.next_command())
@@ -134,6 +157,57 @@ def test_a_stale_stream_stops_the_arm_never_keeps_the_last_command_then_ready_at
     assert decelerating.action == Action.STOP  # not at rest yet: the stop goes on
     rest = stream.cycle(arm=reading(stream.q))
     assert rest.status.state == "ready" and rest.action == Action.NONE
+
+
+def test_a_late_command_is_not_held_the_arm_goes_on_along_its_stop_then_back_on_the_stream():
+    """No newer command a period after one arrived: the target is the planner's stop from
+    that command, ``late`` seconds on (moving on, slower), not the command's position; the
+    next command is followed again."""
+    stream = servoing(stops=True)
+    assert stream.received is not None
+    held = np.array(stream.received.command.position)
+    stop = PlannedStop(stream.received.command.stop)  # type: ignore[arg-type]
+    for _ in range(3):
+        decision = stream.cycle()
+        late = stream.now - stream.received.arrived
+        assert decision.action == Action.SERVO and decision.status.state == "servoing"
+        assert decision.target == pytest.approx(stop.at(late).position)
+        assert decision.target[0] > held[0]  # on, not held
+    assert stream.q[0] < held[0] + 3 * 0.5 * PERIOD  # and slowing down
+    follow = stream.next_command()
+    assert stream.cycle(follow).target == pytest.approx(follow.position)
+
+
+def test_a_stale_stream_follows_the_last_commands_stop_to_its_end_then_ready():
+    """The stream goes stale while the arm moves at 0.5 rad/s: stopping, with servoJ along
+    the last command's stop (verified by the planner) every cycle, never servoStop, until the
+    stop has ended and the arm is at rest; then ready."""
+    stream = servoing(stops=True)
+    assert stream.received is not None
+    stop = PlannedStop(stream.received.command.stop)  # type: ignore[arg-type]
+    actions, positions, reasons = [], [], set()
+    while (decision := stream.cycle()).status.state != "ready":
+        actions.append(decision.action)
+        positions.append(stream.q[0])
+        reasons.add(decision.status.reason)
+        assert len(actions) < 200
+    assert set(actions) == {Action.SERVO}
+    assert all(b >= a for a, b in itertools.pairwise(positions))  # onwards, never back
+    end = stop.at(10.0).position
+    assert stream.q == pytest.approx(end)
+    assert any("following the planner's stop" in r for r in reasons), reasons
+    assert "at rest after" in decision.status.reason
+
+
+def test_an_arm_off_the_commands_stop_is_stopped_by_the_controller():
+    stream = servoing(stops=True)
+    while stream.supervisor.state == RobotSideState.SERVOING:
+        stream.cycle()
+    assert stream.supervisor.state == RobotSideState.STOPPING
+    off = stream.q + np.array([0.06, 0.0, 0.0, 0.0, 0.0, 0.0])
+    decision = stream.cycle(arm=reading(off, [0.3, 0, 0, 0, 0, 0]))
+    assert decision.action == Action.STOP
+    assert "off the planner's stop: servoStop" in decision.status.reason
 
 
 @pytest.mark.parametrize("offset", [0.05, -0.05, 0.5])

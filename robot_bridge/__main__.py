@@ -1,13 +1,16 @@
 """``python -m robot_bridge`` / ``aapf-bridge``: a real UR5 on the wire contract, through ur_rtde.
 
-Built so far: ``--dry-run``, which connects to the controller's RTDE interface and publishes
-the measured joint states (``actual_q``, ``actual_qd``) on ``{ns}/joint_states`` at the
-controller's rate, with the ``{ns}/alive/robot`` token, and the bridge's state on
-``{ns}/robot_status`` (:mod:`robot_bridge.supervisor`: ready, or error with the controller's
-robot and safety mode in words), and never commands motion: joint commands are not even
-subscribed to. Commanding motion (servoJ through ur_rtde's control interface, driven by the
-supervisor's decisions) is not built yet, and the bridge refuses to start without
-``--dry-run``.
+Every cycle of the controller (125 Hz CB3, 500 Hz e-series) the bridge publishes the measured
+joint states (``actual_q``, ``actual_qd``) on ``{ns}/joint_states``, with the
+``{ns}/alive/robot`` token, and its state on ``{ns}/robot_status``
+(:mod:`robot_bridge.supervisor`); it takes the newest ``{ns}/joint_command`` (a latest-value
+channel, decoded in the cycle; a malformed one is counted, logged and ignored) and servos the
+arm to it with servoJ when the supervisor says so, or stops it with servoStop (a stale stream,
+a jump, a joint outside its limits, the arm not following). The controller's watchdog stops the
+arm if the bridge stops kicking it (:class:`robot_bridge.ur_rtde.URControl`).
+
+``--dry-run`` connects the receive interface only: joint states and status, no control script
+uploaded, joint commands not even subscribed to; nothing can move the arm.
 """
 
 from __future__ import annotations
@@ -19,10 +22,18 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 
+import zenoh
+
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
-from aapf_service.protocol import RobotStatus, encode_joint_state, encode_robot_status
+from aapf_service.protocol import (
+    ProtocolError,
+    RobotStatus,
+    decode_joint_command,
+    encode_joint_state,
+    encode_robot_status,
+)
 from aapf_service.rate import Rate
 from aapf_service.session import (
     ZenohOptions,
@@ -31,8 +42,8 @@ from aapf_service.session import (
     zenoh_options_from_args,
 )
 from robot_bridge.bridge import BridgeLoop
-from robot_bridge.supervisor import BridgeSupervisor, SupervisorParams
-from robot_bridge.ur_rtde import URReceiver
+from robot_bridge.supervisor import BridgeSupervisor, Received, SupervisorParams
+from robot_bridge.ur_rtde import ServoParams, URControl, URReceiver
 
 log = logging.getLogger("robot_bridge")
 STATUS_PERIOD = 0.1
@@ -47,12 +58,16 @@ class BridgeConfig:
         robot: The controller's address (its RTDE interface listens on port 30004).
         rate: The controller's rate [Hz]: 125 (CB3, the UR5) or 500 (e-series).
         dry_run: Publish joint states only, never command motion.
+        command_timeout: A command that arrived longer ago than this is stale: stop [s].
+        servo: servoJ's parameters and the controller's watchdog.
         zenoh: Network options.
     """
 
     robot: str
     rate: float = 125.0
     dry_run: bool = True
+    command_timeout: float = 0.1
+    servo: ServoParams = field(default_factory=ServoParams)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:
@@ -60,26 +75,51 @@ class BridgeConfig:
             raise ConfigError("robot-ip", self.robot, "the controller's address")
         if self.rate not in (125.0, 500.0):
             raise ConfigError("rate", self.rate, "125 (CB3) or 500 (e-series) Hz")
+        if not (math.isfinite(self.command_timeout) and 0.0 < self.command_timeout <= 1.0):
+            raise ConfigError("command-timeout", self.command_timeout, "in (0, 1] s")
+
+
+class CommandInbox:
+    """The newest joint command off the wire (a latest-value channel), decoded once per cycle;
+    a malformed one is counted and logged, and the last good one stays."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._subscriber = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self.received: Received | None = None
+        self.rejected = 0
+
+    def take(self, now: float) -> Received | None:
+        sample = self._subscriber.try_recv()
+        if sample is not None:
+            try:
+                command = decode_joint_command(str(sample.key_expr), sample.payload.to_bytes())
+            except ProtocolError as error:
+                self.rejected += 1
+                log.warning("rejected: %s", error)
+            else:
+                self.received = Received(command, now)
+        return self.received
 
 
 def main(config: BridgeConfig) -> int:
-    if not config.dry_run:
-        log.error(
-            "commanding motion through ur_rtde is not built yet: run with --dry-run "
-            "(joint states only)"
-        )
-        return 2
     stop = stop_on_signals()
     keys = config.zenoh.keys
     session = client_options(config.zenoh).open()
     robot: URReceiver | None = None
+    control: URControl | None = None
     try:
         states = session.declare_publisher(keys.joint_states, express=True)
         statuses = session.declare_publisher(keys.robot_status)
         rate = Rate(1.0 / config.rate)
         lower, upper = urdf_joint_limits()
         supervisor = BridgeSupervisor(
-            SupervisorParams(lower, upper, period=1.0 / config.rate, dry_run=True)
+            SupervisorParams(
+                lower,
+                upper,
+                period=1.0 / config.rate,
+                command_timeout=config.command_timeout,
+                dry_run=config.dry_run,
+            )
         )
         last: tuple[RobotStatus | None, float] = (None, -math.inf)
 
@@ -90,6 +130,8 @@ def main(config: BridgeConfig) -> int:
             changed = previous is None or replace(previous, stamp=status.stamp) != status
             if changed and status.state == "error":
                 log.error("robot status: error: %s", status.reason)
+            elif changed and status.state == "stopping":
+                log.warning("robot status: stopping: %s", status.reason)
             if changed or status.stamp - sent >= STATUS_PERIOD:
                 statuses.put(encode_robot_status(status))
                 last = (status, status.stamp)
@@ -98,20 +140,39 @@ def main(config: BridgeConfig) -> int:
         publish(supervisor.step(None, None, time.monotonic()).status)
         try:
             robot = URReceiver(config.robot, config.rate)
+            if not config.dry_run:
+                control = URControl(config.robot, config.rate, config.servo)
         except RobotError as error:
             publish(supervisor.fail(str(error), time.monotonic()).status)
             return 1
+        inbox = CommandInbox(session, keys.joint_command) if control is not None else None
         token = session.liveliness().declare_token(keys.alive_robot)
-        log.info(
-            "bridge to %s at %.0f Hz (dry run: joint states only, no motion) on namespace %s",
-            config.robot,
-            config.rate,
-            keys.ns,
-        )
-        loop = BridgeLoop(supervisor, robot, None)
+        if control is None:
+            log.info(
+                "bridge to %s at %.0f Hz (dry run: joint states only, no motion) on namespace %s",
+                config.robot,
+                config.rate,
+                keys.ns,
+            )
+        else:
+            servo = config.servo
+            log.info(
+                "bridge to %s at %.0f Hz on namespace %s: servoJ lookahead %.3f s, gain %.0f, "
+                "controller watchdog %.0f Hz, command timeout %.3f s",
+                config.robot,
+                config.rate,
+                keys.ns,
+                servo.lookahead_time,
+                servo.gain,
+                servo.watchdog_frequency,
+                config.command_timeout,
+            )
+        loop = BridgeLoop(supervisor, robot, control)
         modes = ("", "")
         while not stop.is_set():
-            output = loop.cycle(None, rate.tick_started())
+            now = rate.tick_started()
+            received = inbox.take(now) if inbox is not None else None
+            output = loop.cycle(received, now)
             publish(output.status)
             if output.joint_state is None:
                 log.error("lost the RTDE connection to %s: stopping", config.robot)
@@ -124,9 +185,13 @@ def main(config: BridgeConfig) -> int:
             rate.sleep()
         token.undeclare()
     finally:
-        session.close()
-        if robot is not None:
-            robot.close()
+        try:
+            if control is not None:
+                control.close()
+        finally:
+            session.close()
+            if robot is not None:
+                robot.close()
     return 0
 
 
@@ -137,6 +202,34 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--dry-run", action="store_true", help="publish joint states only, never move"
     )
+    defaults = ServoParams()
+    parser.add_argument(
+        "--lookahead-time",
+        type=float,
+        default=defaults.lookahead_time,
+        help="servoJ look-ahead in [0.03, 0.2] s (the arm lags about this much) [s]",
+    )
+    parser.add_argument(
+        "--gain", type=float, default=defaults.gain, help="servoJ gain in [100, 2000]"
+    )
+    parser.add_argument(
+        "--stop-deceleration",
+        type=float,
+        default=defaults.stop_deceleration,
+        help="servoStop deceleration [m/s^2]",
+    )
+    parser.add_argument(
+        "--watchdog-frequency",
+        type=float,
+        default=defaults.watchdog_frequency,
+        help="the controller stops the arm if the bridge is silent for one period [Hz]",
+    )
+    parser.add_argument(
+        "--command-timeout",
+        type=float,
+        default=BridgeConfig.command_timeout,
+        help="a command older than this is stale: stop [s]",
+    )
     add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
@@ -146,6 +239,13 @@ def cli(argv: list[str] | None = None) -> int:
             robot=args.robot_ip,
             rate=args.rate,
             dry_run=args.dry_run,
+            command_timeout=args.command_timeout,
+            servo=ServoParams(
+                lookahead_time=args.lookahead_time,
+                gain=args.gain,
+                stop_deceleration=args.stop_deceleration,
+                watchdog_frequency=args.watchdog_frequency,
+            ),
             zenoh=zenoh_options_from_args(args),
         )
     except AapfError as error:

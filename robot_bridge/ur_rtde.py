@@ -1,21 +1,24 @@
-"""The UR controller through ur_rtde: what the bridge reads from the robot.
+"""The UR controller through ur_rtde: what the bridge reads from the robot, and how it moves it.
 
 ur_rtde (``pip install 'aapf[ur]'``) is imported only here and only when a bridge starts, so
 the rest of the project runs without it. The receive interface asks the controller for the
-few variables the bridge needs (``VARIABLES``) at the controller's rate.
+few variables the bridge needs (``VARIABLES``) at the controller's rate; the control interface
+(:class:`URControl`) servos the arm (servoJ, servoStop) and keeps the controller's watchdog on.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from aapf_service.errors import RobotError
+from aapf_service.errors import ConfigError, RobotError
 
 FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger("robot_bridge")
 
 VARIABLES = ("actual_q", "actual_qd", "robot_mode", "safety_mode")
 """The RTDE output variables the bridge reads."""
@@ -99,3 +102,99 @@ class URReceiver:
 
     def close(self) -> None:
         self._interface.disconnect()
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    """How the bridge servos the arm through ur_rtde's control interface.
+
+    Attributes:
+        lookahead_time: servoJ's look-ahead [s], in ur_rtde's range [0.03, 0.2]: the
+            controller smooths the target over this long, and the arm lags the commands by
+            about as much (0.1 s: smooth, a tenth of a second late; 0.03 s: follows closely,
+            rougher).
+        gain: servoJ's proportional gain, in [100, 2000] (higher follows more stiffly).
+        stop_deceleration: servoStop's deceleration, in ur_rtde's units [m/s^2 of the tool].
+        watchdog_frequency: The controller's watchdog on the bridge [Hz]: if no input update
+            arrives for longer than its period, the control script stops and the arm with it
+            (the bridge process died or hangs).
+    """
+
+    lookahead_time: float = 0.1
+    gain: float = 300.0
+    stop_deceleration: float = 4.0
+    watchdog_frequency: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not 0.03 <= self.lookahead_time <= 0.2:
+            raise ConfigError("lookahead-time", self.lookahead_time, "in [0.03, 0.2] s")
+        if not 100.0 <= self.gain <= 2000.0:
+            raise ConfigError("gain", self.gain, "in [100, 2000]")
+        if not (0.0 < self.stop_deceleration <= 40.0):
+            raise ConfigError("stop-deceleration", self.stop_deceleration, "in (0, 40] m/s^2")
+        if not (1.0 <= self.watchdog_frequency <= 500.0):
+            raise ConfigError("watchdog-frequency", self.watchdog_frequency, "in [1, 500] Hz")
+
+
+class URControl:
+    """ur_rtde's control interface as the bridge's ``Motion``: servoJ, servoStop and the
+    controller-side watchdog.
+
+    Connecting uploads ur_rtde's control script to the controller (the arm does not move) and
+    turns the watchdog on. A servo after a stop first checks that the script still runs (a
+    watchdog that expired, or someone on the pendant, stops it) and uploads it again if not;
+    the arm is at rest then, since servoing starts only from rest. A call the controller
+    refuses raises :class:`RobotError`, which the bridge turns into ``error`` and a stop.
+    """
+
+    def __init__(self, address: str, rate: float, params: ServoParams) -> None:
+        try:
+            import rtde_control
+        except ImportError as error:
+            raise RobotError(address, "ur_rtde is not installed: pip install 'aapf[ur]'") from error
+        self.address, self.params, self.period = address, params, 1.0 / rate
+        try:
+            self._interface: Any = rtde_control.RTDEControlInterface(address, rate)
+        except RuntimeError as error:
+            raise RobotError(address, f"no control interface: {error}") from error
+        self._watch()
+        self._servoing = False
+
+    def _watch(self) -> None:
+        if not self._interface.setWatchdog(self.params.watchdog_frequency):
+            raise RobotError(self.address, "the controller refused to set the watchdog")
+
+    def servo(self, target: FloatArray) -> None:
+        """servoJ to ``target`` [rad] for one period."""
+        i = self._interface
+        if not self._servoing and not i.isProgramRunning():
+            log.warning("the control script is not running on %s: uploading it", self.address)
+            if not i.reuploadScript():
+                raise RobotError(self.address, "the control script could not be uploaded again")
+            self._watch()
+        p = self.params
+        if not i.servoJ(
+            [float(v) for v in target], 0.0, 0.0, self.period, p.lookahead_time, p.gain
+        ):
+            raise RobotError(self.address, "servoJ refused (is the control script running?)")
+        self._servoing = True
+
+    def stop(self) -> None:
+        """servoStop, once per stop (later calls while stopped do nothing)."""
+        if not self._servoing:
+            return
+        self._servoing = False
+        if not self._interface.servoStop(self.params.stop_deceleration):
+            raise RobotError(self.address, "servoStop refused")
+
+    def kick(self) -> None:
+        if not self._interface.kickWatchdog():
+            raise RobotError(self.address, "the watchdog kick was refused")
+
+    def close(self) -> None:
+        """Stop servoing and the control script, and disconnect."""
+        try:
+            self.stop()
+            self._interface.stopScript()
+        finally:
+            self._interface.disconnect()

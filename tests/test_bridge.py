@@ -11,14 +11,26 @@ import subprocess
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from support import ROOT, endpoint, free_port, running
 
-from aapf_service.protocol import Keys, decode_joint_state, decode_robot_status
+from aapf_service.protocol import (
+    CommandStop,
+    JointCommand,
+    JointState,
+    Keys,
+    RobotStatus,
+    decode_joint_state,
+    decode_robot_status,
+    encode_joint_command,
+)
 from aapf_service.session import ZenohOptions
+from robot_bridge.command_stop import PlannedStop
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
 
@@ -160,13 +172,199 @@ def test_the_robot_status_reports_a_protective_stop_in_words_and_ready_once_it_i
     )
 
 
-def test_without_a_dry_run_the_bridge_refuses_to_start(emulator, tmp_path):
+class Listener:
+    """The bridge's joint states and statuses, heard by the test."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.lock = threading.Lock()
+        self.states: list[tuple[float, JointState]] = []
+        self.statuses: list[RobotStatus] = []
+        self._seen = 0
+
+        def on_state(sample: zenoh.Sample) -> None:
+            state = decode_joint_state(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.states.append((time.monotonic(), state))
+
+        def on_status(sample: zenoh.Sample) -> None:
+            status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.statuses.append(status)
+
+        self._subscribers = [
+            session.declare_subscriber(keys.joint_states, on_state),
+            session.declare_subscriber(keys.robot_status, on_status),
+        ]
+
+    def wait_for(self, state: str, timeout: float = 20.0) -> RobotStatus:
+        """The first status in ``state`` heard since the last one this returned."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                for k in range(self._seen, len(self.statuses)):
+                    if self.statuses[k].state == state:
+                        self._seen = k + 1
+                        return self.statuses[k]
+            time.sleep(0.01)
+        with self.lock:
+            raise AssertionError(f"never {state}: {[s.state for s in self.statuses][-10:]}")
+
+    @property
+    def position(self) -> np.ndarray:
+        """The newest measured position (waiting for the first: the status may come first)."""
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            with self.lock:
+                if self.states:
+                    return np.array(self.states[-1][1].position)
+            time.sleep(0.01)
+        raise AssertionError("no joint state from the bridge")
+
+
+LIMITS = ((1.0,) * 6, (2.0,) * 6, (15.0,) * 6)
+"""The planner's default limits [rad/s, rad/s^2, rad/s^3]: those of the stops in a stream."""
+
+
+def stream(
+    session: zenoh.Session, keys: Keys, start: np.ndarray, duration: float, stops: bool = True
+) -> JointCommand:
+    """Commands at 125 Hz for ``duration`` [s]: the base joint from ``start`` speeding up to
+    0.5 rad/s over 0.5 s, then at that speed (a stream cut mid-motion), each with its stop
+    as the planner sends it (``stops``). Returns the last."""
+    publisher = session.declare_publisher(keys.joint_command)
+    t0 = time.monotonic()
+    seq = 0
+    command = None
+    try:
+        while (t := time.monotonic() - t0) < duration:
+            speed = 0.5 * min(t / 0.5, 1.0)
+            offset = 0.5 * t * t / 2.0 if t < 0.5 else 0.0625 + 0.5 * (t - 0.5)
+            position = tuple(start + np.array([offset, 0.0, 0.0, 0.0, 0.0, 0.0]))
+            velocity = (speed, 0.0, 0.0, 0.0, 0.0, 0.0)
+            acceleration = (1.0 if t < 0.5 else 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            seq += 1
+            stop = CommandStop(position, velocity, acceleration, 0.0, *LIMITS) if stops else None
+            command = JointCommand(
+                time.monotonic(), seq, -1, position, velocity, acceleration, stop, 0.008
+            )
+            publisher.put(encode_joint_command(command))
+            time.sleep(0.008 - (time.monotonic() - t0) % 0.008)
+    finally:
+        publisher.undeclare()
+    assert command is not None
+    return command
+
+
+def start_bridge(
+    host: str, port: int, keys: Keys, log: Path
+) -> AbstractContextManager[subprocess.Popen[bytes]]:
+    args = ["-m", "robot_bridge", "--robot-ip", host, "--connect", endpoint(port)]
+    return running([*args, "--ns", keys.ns], log)
+
+
+@pytest.mark.parametrize("stops", [True, False], ids=["with-stops", "without-stops"])
+def test_a_command_stream_is_servoed_and_a_stream_cut_mid_motion_ends_at_rest(
+    emulator, tmp_path, stops
+):
+    """Without ``--dry-run`` the bridge uploads ur_rtde's control script (the emulator plays
+    its part), turns the controller's watchdog on and goes ready; a command stream that starts
+    at the arm is servoed (the arm follows it). Cut while the arm moves at 0.5 rad/s: with the
+    planner's stops in the commands, the arm goes on along the last one's stop (servoJ, no
+    servoStop) and comes to rest at its end; without them, the bridge holds the last command
+    until it is stale (0.1 s) and sends servoStop. Stopping, then ready; no error."""
     host, emulator_log, _ = emulator
-    log = tmp_path / "bridge.log"
-    with running(["-m", "robot_bridge", "--robot-ip", host], log) as bridge:
-        assert bridge.wait(timeout=30) == 2
-    assert "not built yet" in log.read_text()
-    assert "RTDE client connected" not in emulator_log.read_text()
+    port = free_port()
+    keys = Keys("bridge_servo")
+    bridge_log = tmp_path / "bridge.log"
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard = Listener(session, keys)
+        with start_bridge(host, port, keys, bridge_log) as bridge:
+            heard.wait_for("ready")
+            assert "watchdog set: 10 Hz" in emulator_log.read_text()
+            start = heard.position
+            last = stream(session, keys, start, 1.5, stops)
+            moving = heard.position
+            stopping = heard.wait_for("stopping", timeout=5.0)
+            ready = heard.wait_for("ready", timeout=5.0)
+            time.sleep(0.2)
+            rest = heard.position
+            text = emulator_log.read_text()  # before the bridge's own stop on leaving
+            with heard.lock:
+                states = [s.state for s in heard.statuses]
+                speeds = [abs(s.velocity[0]) for _, s in heard.states]
+            assert bridge.poll() is None, bridge_log.read_text()
+    assert "servoJ started" in text
+    # the arm followed the stream: at the cut it was within a period or two of the command
+    assert abs(moving[0] - last.position[0]) < 0.03, (moving[0], last.position[0])
+    assert np.allclose(moving[1:], start[1:], atol=1e-9)
+    assert "servoing" in states and "error" not in states, states
+    assert speeds[-1] == 0.0  # at rest
+    assert "no fresh command" in stopping.reason and "at rest after" in ready.reason
+    if stops:
+        assert "following the planner's stop" in stopping.reason
+        assert "servoStop" not in text  # the verified stop, not the controller's
+        assert last.stop is not None
+        end = PlannedStop(last.stop).at(10.0).position
+        assert rest == pytest.approx(end, abs=2e-3)
+        assert end[0] - last.position[0] > 0.05  # it did go on past the last command
+    else:
+        assert "servoStop" in text
+        assert rest[0] == pytest.approx(last.position[0], abs=2e-3)
+
+
+def test_a_bridge_killed_mid_motion_is_stopped_by_the_controllers_watchdog(emulator, tmp_path):
+    """The bridge process dies (SIGKILL) while the arm moves: nothing kicks the controller's
+    watchdog any more, the control script stops within its period (0.1 s at 10 Hz) and the
+    arm decelerates to rest."""
+    host, emulator_log, _ = emulator
+    port = free_port()
+    keys = Keys("bridge_kill")
+    bridge_log = tmp_path / "bridge.log"
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard = Listener(session, keys)
+        with start_bridge(host, port, keys, bridge_log) as bridge:
+            heard.wait_for("ready")
+            publisher = threading.Thread(
+                target=stream, args=(session, keys, heard.position, 3.0), daemon=True
+            )
+            publisher.start()
+            heard.wait_for("servoing", timeout=5.0)
+            time.sleep(0.8)
+            bridge.kill()
+            bridge.wait(timeout=10)
+            killed = time.monotonic()
+            wait_for_line(emulator_log, "watchdog expired", timeout=5.0)
+            expired_after = time.monotonic() - killed
+            wait_for_line(emulator_log, "arm at rest", timeout=5.0)
+            publisher.join()
+    text = emulator_log.read_text()
+    assert "servoJ started" in text and "servoStop" not in text  # the watchdog, no one else
+    assert text.index("watchdog expired") < text.index("arm at rest")
+    assert expired_after < 1.0, expired_after
+
+
+def test_a_first_command_away_from_the_arm_is_never_servoed(emulator, tmp_path):
+    """Commands that start 0.05 rad from the measured position (the planner thinks the arm is
+    elsewhere) are refused and counted; the arm never moves; the status says why."""
+    host, emulator_log, _ = emulator
+    port = free_port()
+    keys = Keys("bridge_far")
+    bridge_log = tmp_path / "bridge.log"
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard = Listener(session, keys)
+        with start_bridge(host, port, keys, bridge_log) as bridge:
+            heard.wait_for("ready")
+            away = heard.position + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+            stream(session, keys, away, 0.5)
+            time.sleep(0.3)
+            assert bridge.poll() is None, bridge_log.read_text()
+            with heard.lock:
+                last = heard.statuses[-1]
+                positions = [s.position for _, s in heard.states]
+    assert last.state == "ready" and last.refused > 0, last
+    assert "starts" in last.reason and "from the measured position" in last.reason
+    assert all(p == pytest.approx(START) for p in positions)
+    assert "servoJ started" not in emulator_log.read_text()
 
 
 def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp_path):

@@ -17,8 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ROOT, endpoint, free_port, running
+from support import ROOT, endpoint, free_port, open_session, running
+from test_service_integration import GOAL
 
+from aapf_service.client import PlannerClient
+from aapf_service.kinematics import RobotModel
 from aapf_service.protocol import (
     CommandStop,
     JointCommand,
@@ -414,3 +417,37 @@ def test_a_controller_that_goes_away_ends_the_bridge_with_an_error(emulator, tmp
         os.killpg(controller.pid, signal.SIGKILL)
         assert bridge.wait(timeout=30) == 1
     assert f"lost the RTDE connection to {host}" in log.read_text()
+
+
+def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulator, tmp_path):
+    """The whole real-robot chain on one machine: the planner process, the bridge (servoJ
+    through ur_rtde) and the controller emulator. A free-space goal converges on the arm's
+    measured joint states, and the bridge never leaves servoing for an error on the way."""
+    host, emulator_log, _ = emulator
+    port = free_port()
+    keys = Keys("ur5")
+    planner_args = ["-m", "aapf_service", "--listen", endpoint(port), "--log-level", "INFO"]
+    with running(planner_args, tmp_path / "planner.log"), open_session(port) as session:
+        heard = Listener(session, keys)
+        client = PlannerClient(session, keys)
+        with start_bridge(host, port, keys, tmp_path / "bridge.log") as bridge:
+            heard.wait_for("ready", timeout=30.0)
+            assert client.deliver_goal(GOAL) is not None, client.last_status
+            status = client.wait_for(
+                lambda s: (
+                    s["state"] in ("converged", "stalled", "fault") and s.get("goal_id") == GOAL.id
+                ),
+                90.0,
+            )
+            assert status is not None, client.last_status
+            assert status["state"] == "converged", status
+            time.sleep(0.5)
+            measured = heard.position
+            assert bridge.poll() is None
+            with heard.lock:
+                states = [s.state for s in heard.statuses]
+    assert "servoing" in states and "error" not in states, states
+    # the controller's own measurement puts the grasp point at the goal
+    grasp = RobotModel().configuration(tuple(measured), jacobians=False).grasp_position
+    assert np.linalg.norm(grasp - np.array(GOAL.position)) < 0.015, grasp
+    assert "servoJ started" in emulator_log.read_text()

@@ -25,7 +25,7 @@ from aapf_service.protocol import (
 from robot_bridge.bridge import BridgeLoop
 from robot_bridge.command_stop import PlannedStop
 from robot_bridge.supervisor import Action, BridgeSupervisor, Received, SupervisorParams
-from robot_bridge.ur_rtde import ControllerState
+from robot_bridge.ur_rtde import ControllerState, ServoParams
 
 PERIOD = 0.008
 LOWER, UPPER = urdf_joint_limits()  # the UR5's, from example-robot-data's URDF
@@ -440,3 +440,29 @@ def test_a_bridge_that_can_move_nothing_must_be_a_dry_run():
     supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
     with pytest.raises(ConfigError):
         BridgeLoop(supervisor, controller, None)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"lookahead_time": 0.02},
+        {"lookahead_time": 0.25},
+        {"gain": 99.0},
+        {"gain": 2001.0},
+        {"stop_deceleration": 0.0},
+        {"watchdog_frequency": 0.5},
+    ],
+)
+def test_servo_parameters_outside_ur_rtdes_ranges_are_config_errors(changes):
+    ServoParams()  # the defaults are valid
+    with pytest.raises(ConfigError):
+        ServoParams(**changes)
+
+
+def test_the_bridge_command_line_refuses_servo_parameters_out_of_range(capsys):
+    from robot_bridge.__main__ import cli
+
+    with pytest.raises(SystemExit) as exited:
+        cli(["--robot-ip", "127.0.0.1", "--lookahead-time", "0.5"])
+    assert exited.value.code == 2
+    assert "lookahead-time" in capsys.readouterr().err

@@ -13,7 +13,8 @@ against ur_rtde:
   nothing can move the arm.
 
 An exception from either is never the end of the process: a failed reading counts as no
-connection, a failed motion call is an ``error`` with its reason, followed by a stop.
+connection, a failed motion call is an ``error`` with its reason, followed by a stop. While the
+connection is down no motion call is made (the controller's watchdog stops the arm).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
-from aapf_service.protocol import JointState, RobotStatus
+from aapf_service.protocol import JointState, RobotSideState, RobotStatus
 from robot_bridge.supervisor import Action, BridgeSupervisor, Received
 from robot_bridge.ur_rtde import ControllerState
 
@@ -92,10 +93,14 @@ class BridgeLoop:
 
     def cycle(self, received: Received | None, now: float) -> BridgeOutput:
         """One controller cycle at ``now`` [s] with the newest command received so far."""
-        reading = self._read()
+        connected = self._connected()
+        reading = self._read() if connected else None
         decision = self.supervisor.step(reading, received, now)
         action = decision.action
-        if self.motion is not None:
+        # With the connection down nothing reaches the controller (ur_rtde would try to
+        # connect again inside every call, each attempt blocking the cycle): its watchdog
+        # stops the arm, and the process reconnects.
+        if self.motion is not None and connected:
             try:
                 if action == Action.SERVO:
                     assert decision.target is not None
@@ -105,6 +110,13 @@ class BridgeLoop:
                 self.motion.kick()
                 self._failure = ""
             except Exception as error:  # any failure ends in a stop
+                if action == Action.STOP and decision.status.state == RobotSideState.ERROR:
+                    # stopping because the controller stopped the arm itself (a protective
+                    # stop...): it refuses the stop too; its reason stays the error's
+                    log.warning(
+                        "the controller refused the stop (%s): %s", decision.status.reason, error
+                    )
+                    return self._output(reading, decision.status, action, now)
                 reason = f"the controller refused a command: {type(error).__name__}: {error}"
                 if reason != self._failure:
                     log.exception("%s", reason)
@@ -115,6 +127,11 @@ class BridgeLoop:
                     self.motion.stop()
                 except Exception:  # the controller's watchdog is left
                     log.exception("the stop failed too: the controller's watchdog stops the arm")
+        return self._output(reading, decision.status, action, now)
+
+    def _output(
+        self, reading: ControllerState | None, status: RobotStatus, action: Action, now: float
+    ) -> BridgeOutput:
         state = None
         if reading is not None:
             self.seq += 1
@@ -124,11 +141,18 @@ class BridgeLoop:
                 tuple(float(v) for v in reading.position),
                 tuple(float(v) for v in reading.velocity),
             )
-        return BridgeOutput(state, decision.status, action)
+        return BridgeOutput(state, status, action)
+
+    def _connected(self) -> bool:
+        try:
+            return self.receiver.connected
+        except Exception:  # a connection that cannot say is not one
+            log.exception("asking the controller's connection failed")
+            return False
 
     def _read(self) -> ControllerState | None:
         try:
-            return self.receiver.read() if self.receiver.connected else None
+            return self.receiver.read()
         except Exception:  # a reading that fails is no reading
             log.exception("reading the controller failed")
             return None

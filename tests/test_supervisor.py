@@ -357,12 +357,14 @@ class FakeController:
         self.calls: list[str] = []
         self.fail_servo: Exception | None = None
         self.fail_read: Exception | None = None
+        self.fail_stop: Exception | None = None
+        self.safety_mode = "normal"
         self.connected = True
 
     def read(self) -> ControllerState:
         if self.fail_read is not None:
             raise self.fail_read
-        return reading(self.q)
+        return reading(self.q, safety_mode=self.safety_mode)
 
     def servo(self, target: np.ndarray) -> None:
         self.calls.append("servo")
@@ -372,6 +374,8 @@ class FakeController:
 
     def stop(self) -> None:
         self.calls.append("stop")
+        if self.fail_stop is not None:
+            raise self.fail_stop
 
     def kick(self) -> None:
         self.calls.append("kick")
@@ -466,3 +470,28 @@ def test_the_bridge_command_line_refuses_servo_parameters_out_of_range(capsys):
         cli(["--robot-ip", "127.0.0.1", "--lookahead-time", "0.5"])
     assert exited.value.code == 2
     assert "lookahead-time" in capsys.readouterr().err
+
+
+def test_with_the_connection_down_nothing_is_sent_to_the_controller():
+    """A dropped connection: error, no joint state, and no servo, stop or kick (each would
+    block on ur_rtde's own reconnection attempts; the controller's watchdog stops the arm)."""
+    loop, controller = bridge_loop()
+    ramp(loop, controller, 3)
+    controller.connected = False
+    controller.calls.clear()
+    output = loop.cycle(None, 1.0)
+    assert output.joint_state is None
+    assert output.status.state == "error" and "no connection" in output.status.reason
+    assert controller.calls == []
+
+
+def test_a_stop_refused_during_a_protective_stop_keeps_the_protective_stop_as_the_reason():
+    """The controller protective-stops the arm mid-servo and refuses the bridge's stop too
+    (ur_rtde returns false): the error says protective stop, not "refused a command"."""
+    loop, controller = bridge_loop()
+    ramp(loop, controller, 3)
+    controller.safety_mode = "protective stop"
+    controller.fail_stop = RuntimeError("servoStop refused")
+    output = ramp(loop, controller, 1, start_seq=4)[0]
+    assert output.action == Action.STOP and output.status.state == "error"
+    assert output.status.reason == "the controller stopped the arm: protective stop"

@@ -9,6 +9,11 @@ arm to it with servoJ when the supervisor says so, or stops it with servoStop (a
 a jump, a joint outside its limits, the arm not following). The controller's watchdog stops the
 arm if the bridge stops kicking it (:class:`robot_bridge.ur_rtde.URControl`).
 
+When the connection to the controller drops, the bridge says so (``error``, no connection),
+publishes no joint states, and tries to connect again every ``RECONNECT_PERIOD``; the arm
+moves again only on fresh commands that start where it is (the supervisor's ``ready``). At
+start, an address where no controller answers is an error and exit status 1.
+
 ``--dry-run`` connects the receive interface only: joint states and status, no control script
 uploaded, joint commands not even subscribed to; nothing can move the arm.
 """
@@ -48,6 +53,8 @@ from robot_bridge.ur_rtde import ServoParams, URControl, URReceiver
 log = logging.getLogger("robot_bridge")
 STATUS_PERIOD = 0.1
 """``{ns}/robot_status`` goes out this often [s], and at once on every change."""
+RECONNECT_PERIOD = 1.0
+"""After the connection to the controller dropped, try again this often [s]."""
 
 
 @dataclass(frozen=True)
@@ -169,14 +176,32 @@ def main(config: BridgeConfig) -> int:
             )
         loop = BridgeLoop(supervisor, robot, control)
         modes = ("", "")
+        lost, next_attempt = False, -math.inf
         while not stop.is_set():
             now = rate.tick_started()
             received = inbox.take(now) if inbox is not None else None
             output = loop.cycle(received, now)
             publish(output.status)
-            if output.joint_state is None:
-                log.error("lost the RTDE connection to %s: stopping", config.robot)
-                return 1
+            if output.joint_state is None and not robot.connected:
+                if not lost:
+                    lost = True
+                    log.error(
+                        "lost the RTDE connection to %s: reconnecting every %.0f s",
+                        config.robot,
+                        RECONNECT_PERIOD,
+                    )
+                if now >= next_attempt:
+                    next_attempt = now + RECONNECT_PERIOD
+                    # the control interface first: readings alone would let the supervisor
+                    # servo through a control interface that is not there
+                    if (control is None or control.reconnect()) and robot.reconnect():
+                        log.info("reconnected to %s", config.robot)
+                        lost = False
+                rate.sleep()
+                continue
+            if output.joint_state is None:  # connected, but the reading failed (logged)
+                rate.sleep()
+                continue
             status = output.status
             if (status.robot_mode, status.safety_mode) != modes:
                 modes = (status.robot_mode, status.safety_mode)

@@ -100,6 +100,14 @@ class URReceiver:
             safety_mode=SAFETY_MODES.get(int(i.getSafetyMode()), f"unknown ({i.getSafetyMode()})"),
         )
 
+    def reconnect(self) -> bool:
+        """Try once to connect again after the connection dropped."""
+        try:
+            return bool(self._interface.reconnect()) and self.connected
+        except RuntimeError as error:
+            log.debug("reconnecting the receive interface: %s", error)
+            return False
+
     def close(self) -> None:
         self._interface.disconnect()
 
@@ -153,24 +161,32 @@ class URControl:
         except ImportError as error:
             raise RobotError(address, "ur_rtde is not installed: pip install 'aapf[ur]'") from error
         self.address, self.params, self.period = address, params, 1.0 / rate
+        self._module: Any = rtde_control
         try:
-            self._interface: Any = rtde_control.RTDEControlInterface(address, rate)
+            self._interface: Any = self._connect()
         except RuntimeError as error:
             raise RobotError(address, f"no control interface: {error}") from error
         self._watch()
         self._servoing = False
+
+    def _connect(self) -> Any:
+        return self._module.RTDEControlInterface(self.address, 1.0 / self.period)
 
     def _watch(self) -> None:
         if not self._interface.setWatchdog(self.params.watchdog_frequency):
             raise RobotError(self.address, "the controller refused to set the watchdog")
 
     def servo(self, target: FloatArray) -> None:
-        """servoJ to ``target`` [rad] for one period."""
+        """servoJ to ``target`` [rad] for one period. Servoing starts (the first servo after
+        connecting or a stop) only with the control script running and the watchdog set:
+        a protective stop, the pendant or an expired watchdog stops the script, and a
+        reconnection starts a new one without the watchdog."""
         i = self._interface
-        if not self._servoing and not i.isProgramRunning():
-            log.warning("the control script is not running on %s: uploading it", self.address)
-            if not i.reuploadScript():
-                raise RobotError(self.address, "the control script could not be uploaded again")
+        if not self._servoing:
+            if not i.isProgramRunning():
+                log.warning("the control script is not running on %s: uploading it", self.address)
+                if not i.reuploadScript():
+                    raise RobotError(self.address, "the control script could not be uploaded")
             self._watch()
         p = self.params
         if not i.servoJ(
@@ -180,16 +196,40 @@ class URControl:
         self._servoing = True
 
     def stop(self) -> None:
-        """servoStop, once per stop (later calls while stopped do nothing)."""
+        """servoStop, once per stop (later calls while stopped do nothing; so does a stop
+        after the controller stopped the script itself, e.g. in a protective stop)."""
         if not self._servoing:
             return
         self._servoing = False
-        if not self._interface.servoStop(self.params.stop_deceleration):
+        i = self._interface
+        if i.isProgramRunning() and not i.servoStop(self.params.stop_deceleration):
             raise RobotError(self.address, "servoStop refused")
 
     def kick(self) -> None:
-        if not self._interface.kickWatchdog():
+        """Kick the watchdog (of the running script; with none there is nothing to keep
+        alive, and :meth:`servo` starts one with its watchdog before the arm moves)."""
+        i = self._interface
+        if i.isProgramRunning() and not i.kickWatchdog():
             raise RobotError(self.address, "the watchdog kick was refused")
+
+    def reconnect(self) -> bool:
+        """Try once to connect again after the connection dropped: a new control interface,
+        as at the start (ur_rtde's own ``reconnect`` failed against our emulator's
+        dashboard, "PolyScopeVersion::parse failed", where a new connection succeeds), which
+        uploads the control script; the watchdog set again. The arm moves only when the
+        supervisor servos from ``ready``."""
+        self._servoing = False
+        try:
+            self._interface.disconnect()
+        except RuntimeError as error:
+            log.debug("closing the dropped control interface: %s", error)
+        try:
+            self._interface = self._connect()
+            self._watch()
+        except (RuntimeError, RobotError) as error:
+            log.debug("reconnecting the control interface: %s", error)
+            return False
+        return True
 
     def close(self) -> None:
         """Stop servoing and the control script, and disconnect."""

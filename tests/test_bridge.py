@@ -407,16 +407,97 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp
     assert f"robot {host}: no RTDE connection" in states[1][1]
 
 
-def test_a_controller_that_goes_away_ends_the_bridge_with_an_error(emulator, tmp_path):
+def test_a_controller_that_goes_away_and_comes_back_is_reconnected_without_motion(
+    emulator, tmp_path
+):
+    """The controller dies under a running bridge: ``error`` (no connection), no joint
+    states, the bridge keeps running and tries again; the controller comes back on its
+    address: the bridge reconnects, goes ``ready`` without moving the arm, and a stream that
+    starts at the arm is servoed again (a new control script, its watchdog set)."""
     host, _, controller = emulator
-    log = tmp_path / "bridge.log"
-    args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run", "--listen"]
-    with running([*args, endpoint(free_port())], log) as bridge:
-        wait_for_line(log, "dry run")
-        time.sleep(0.5)
-        os.killpg(controller.pid, signal.SIGKILL)
-        assert bridge.wait(timeout=30) == 1
-    assert f"lost the RTDE connection to {host}" in log.read_text()
+    port = free_port()
+    keys = Keys("bridge_back")
+    bridge_log = tmp_path / "bridge.log"
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard = Listener(session, keys)
+        with start_bridge(host, port, keys, bridge_log) as bridge:
+            heard.wait_for("ready")
+            heard.position  # noqa: B018 (states flow)
+            os.killpg(controller.pid, signal.SIGKILL)
+            lost = heard.wait_for("error", timeout=10.0)
+            assert "no connection" in lost.reason
+            time.sleep(1.5)
+            with heard.lock:
+                silent_from = len(heard.states)
+            time.sleep(0.5)
+            with heard.lock:
+                assert len(heard.states) == silent_from  # no joint states while away
+            assert bridge.poll() is None, bridge_log.read_text()
+            again_log = tmp_path / "emulator-again.log"
+            again_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
+            with running(again_args, again_log):
+                back = heard.wait_for("ready", timeout=30.0)
+                assert "no connection" not in back.reason or "at rest" in back.reason
+                time.sleep(0.5)
+                with heard.lock:
+                    assert len(heard.states) > silent_from + 20  # joint states again
+                assert "servoJ started" not in again_log.read_text()  # nothing moved
+                last = stream(session, keys, heard.position, 0.6)
+                heard.wait_for("servoing", timeout=5.0)
+                text = again_log.read_text()
+                moved = heard.position
+            assert bridge.poll() is None, bridge_log.read_text()
+    log = bridge_log.read_text()
+    assert f"lost the RTDE connection to {host}: reconnecting" in log
+    assert f"reconnected to {host}" in log
+    assert "control script running" in text and "watchdog set" in text
+    assert "servoJ started" in text
+    assert moved[0] - START[0] > 0.01 and abs(moved[0] - last.position[0]) < 0.05
+
+
+def test_a_protective_stop_mid_motion_is_an_error_and_the_goal_completes_after_it_clears(
+    tmp_path,
+):
+    """The controller protective-stops the arm 1 s into the planner's motion, for 1.5 s (and
+    stops the control script, as a real one does): the bridge reports the error in words and
+    sends nothing; once it clears, servoing resumes from where the arm stopped (the script
+    uploaded again, its watchdog set), and the goal converges."""
+    host = next_host()
+    emulator_log = tmp_path / "emulator.log"
+    emulator_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
+    emulator_args += ["--protective-stop", "1.0", "2.5", "--after-servo"]
+    port = free_port()
+    keys = Keys("ur5")
+    planner_args = ["-m", "aapf_service", "--listen", endpoint(port), "--log-level", "INFO"]
+    with (
+        running(emulator_args, emulator_log),
+        running(planner_args, tmp_path / "planner.log"),
+        open_session(port) as session,
+    ):
+        wait_for_line(emulator_log, "listening")
+        heard = Listener(session, keys)
+        client = PlannerClient(session, keys)
+        with start_bridge(host, port, keys, tmp_path / "bridge.log") as bridge:
+            heard.wait_for("ready", timeout=30.0)
+            assert client.deliver_goal(GOAL) is not None, client.last_status
+            stopped = heard.wait_for("error", timeout=30.0)
+            heard.wait_for("servoing", timeout=30.0)
+            status = client.wait_for(
+                lambda s: (
+                    s["state"] in ("converged", "stalled", "fault") and s.get("goal_id") == GOAL.id
+                ),
+                90.0,
+            )
+            assert status is not None and status["state"] == "converged", status
+            time.sleep(0.5)
+            measured = heard.position
+            assert bridge.poll() is None
+    assert "protective stop" in stopped.reason and stopped.safety_mode == "protective stop"
+    text = emulator_log.read_text()
+    assert "protective stop: control script stopped" in text
+    assert text.count("control script received") == 2  # uploaded again after the stop
+    grasp = RobotModel().configuration(tuple(measured), jacobians=False).grasp_position
+    assert np.linalg.norm(grasp - np.array(GOAL.position)) < 0.015, grasp
 
 
 def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulator, tmp_path):

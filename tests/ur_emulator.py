@@ -115,6 +115,8 @@ class Controller:
         self.period = 0.002 if major > 3 else 0.008
         self.started = time.monotonic()
         self.protective_stop = protective_stop
+        self.after_servo = False
+        self.first_servo: float | None = None
         self.inputs: dict[str, float] = {}
         self.output_int = [0] * 48
         self.program_running = False
@@ -126,9 +128,11 @@ class Controller:
         self._moving = False
 
     def safety_mode(self) -> int:
-        """Protective stop within the ``--protective-stop`` window, else normal."""
+        """Protective stop within the ``--protective-stop`` window (seconds after the start,
+        or after the first servoJ that moves the arm with ``--after-servo``), else normal."""
         if self.protective_stop is not None:
-            since = time.monotonic() - self.started
+            origin = self.first_servo if self.after_servo else self.started
+            since = time.monotonic() - origin if origin is not None else -math.inf
             if self.protective_stop[0] <= since < self.protective_stop[1]:
                 return SAFETY_MODE_PROTECTIVE_STOP
         return SAFETY_MODE_NORMAL
@@ -208,6 +212,10 @@ class Controller:
             target = [float(self.inputs.get(f"input_double_register_{k}", 0.0)) for k in range(6)]
             if self.servo_target is None:
                 print("servoJ started", flush=True)
+            moves = max(abs(a - b) for a, b in zip(target, self.q, strict=True)) > 1e-3
+            if self.first_servo is None and moves:
+                self.first_servo = time.monotonic()
+                print("servoJ moves the arm", flush=True)
             self.servo_target = target
             self.servoj_count += 1
         elif cmd != KICK_WATCHDOG:
@@ -234,8 +242,11 @@ class Controller:
                 self.program_running, self.servo_target, self.watchdog_period = False, None, None
                 self.output_int[0] = 0
                 print("watchdog expired: control script stopped", flush=True)
-            if self.safety_mode() == SAFETY_MODE_PROTECTIVE_STOP:
-                self.servo_target = None
+            if self.safety_mode() == SAFETY_MODE_PROTECTIVE_STOP and self.program_running:
+                # the controller stops the arm and the program; it must be started again
+                self.program_running, self.servo_target, self.watchdog_period = False, None, None
+                self.output_int[0] = 0
+                print("protective stop: control script stopped", flush=True)
             dt = self.period
             for k in range(6):
                 if self.servo_target is not None:
@@ -451,9 +462,15 @@ def main() -> None:
         metavar=("FROM", "UNTIL"),
         help="report a protective stop from FROM until UNTIL seconds after the start",
     )
+    parser.add_argument(
+        "--after-servo",
+        action="store_true",
+        help="count the --protective-stop window from the first servoJ that moves the arm",
+    )
     args = parser.parse_args()
     window = tuple(args.protective_stop) if args.protective_stop else None
     controller = Controller(START, args.major, window)  # type: ignore[arg-type]
+    controller.after_servo = args.after_servo
     server = socket.create_server((args.host, RTDE_PORT), reuse_port=False)
     server.settimeout(0.2)
     stop = threading.Event()

@@ -149,12 +149,18 @@ def _minimax_kmeans(
 ) -> tuple[FloatArray, FloatArray]:
     """Lloyd iterations with the bounding-box centre as the cluster centre; radii cover all."""
     for _ in range(iterations):
-        owner = np.argmin(np.linalg.norm(points[:, None] - centers[None], axis=2), axis=1)
+        # the nearest centre by squared distance (the same order as the distance, cheaper)
+        offsets = points[:, None] - centers[None]
+        owner = np.argmin(np.einsum("ijk,ijk->ij", offsets, offsets), axis=1)
+        # each centre to the middle of its members' bounding box (a centre with none stays)
+        order = np.argsort(owner, kind="stable")
+        owners, starts = np.unique(owner[order], return_index=True)
+        ordered = points[order]
         updated = centers.copy()
-        for k in range(len(centers)):
-            members = points[owner == k]
-            if len(members):
-                updated[k] = (members.min(axis=0) + members.max(axis=0)) / 2.0
+        updated[owners] = (
+            np.minimum.reduceat(ordered, starts, axis=0)
+            + np.maximum.reduceat(ordered, starts, axis=0)
+        ) / 2.0
         centers = updated
     distances = np.linalg.norm(points[:, None] - centers[None], axis=2)
     owner = np.argmin(distances, axis=1)

@@ -44,6 +44,7 @@ from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.method import Goal
 from aapf_service.obstacles import ObstacleArrays
+from aapf_service.orientation import angle_between
 from aapf_service.perception import ObstacleStore
 from aapf_service.planner import FieldPlanner
 from aapf_service.protocol import (
@@ -74,6 +75,8 @@ path is looked for first (the robot side follows the stop of the last command it
 while commands are late, or while its host paused it)."""
 REJOIN_TOLERANCE = 0.005
 """A measured position this close to a recent command's stop, on every joint [rad], is on it."""
+WAITING_FOR_ARM = "the commanded state is at the goal: waiting for the arm to get there"
+"""The status message while the fields have converged and the measured arm has not yet."""
 RESUME_TOLERANCE = 0.005
 """After a stale joint-state stream, the first measurement re-seeds the commanded state if it
 is further than this from every recent command [rad] (one tick at 0.6 rad/s)."""
@@ -543,6 +546,7 @@ class PlannerLoop:
                     goal.rotation is not None
                     and evaluation.orientation_error > 2 * goal.orientation_tolerance
                 )
+                or self._arm_off_goal(measured, goal, 2.0)
             )
             if not drifted:
                 # Keep following the field: near the goal it is a well, so the arm settles at
@@ -552,7 +556,11 @@ class PlannerLoop:
             self._set_state(PlannerState.MOVING, f"{reason}: moving back")
             self._progress.clear()
         elif step.converged and clear:
-            self._set_state(PlannerState.CONVERGED, "")
+            if not self._arm_off_goal(measured, goal, 1.0):
+                self._set_state(PlannerState.CONVERGED, "")
+                return self._track(result.velocity, result), evaluation
+            # the commanded state is there, the arm not yet: hold on the goal (no stall count)
+            self._set_state(PlannerState.MOVING, WAITING_FOR_ARM)
             return self._track(result.velocity, result), evaluation
         if self.state == PlannerState.STALLED:
             if self.obstacles.version == self._stalled_obstacles_version:
@@ -854,6 +862,23 @@ class PlannerLoop:
                 self._recent_count = 0
                 return True
         return False
+
+    def _arm_off_goal(self, measured: FloatArray, goal: Goal, factor: float) -> str:
+        """Why the measured arm is not at ``goal`` within ``factor`` times its tolerances
+        (``""`` if it is). The fields run on the commanded state: an arm that lags it (a
+        loaded host, a robot side stopping on its own) must not be reported converged where
+        it is not."""
+        if self.config.loop.plan_from == "measured":
+            return ""  # the evaluation is of the measured state already
+        config = self.robot.configuration(tuple(float(v) for v in measured), jacobians=False)
+        error = float(np.linalg.norm(config.grasp_position - goal.position))
+        if error > factor * goal.position_tolerance:
+            return f"the arm is {1000 * error:.1f} mm from the goal"
+        if goal.rotation is not None:
+            angle = angle_between(config.grasp_rotation, goal.rotation)
+            if angle > factor * goal.orientation_tolerance:
+                return f"the arm is {angle:.3f} rad from the goal's orientation"
+        return ""
 
     def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
         """No progress over the stall window; ``now`` is the planner's motion time [s]."""

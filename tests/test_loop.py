@@ -10,7 +10,7 @@ from test_rate_and_smoothing import check_limits
 
 from aapf_service.config import LoopParams, ServiceConfig
 from aapf_service.inbox import DecodedSet
-from aapf_service.loop import NO_INPUTS, PlannerLoop, TickInputs
+from aapf_service.loop import NO_INPUTS, WAITING_FOR_ARM, PlannerLoop, TickInputs
 from aapf_service.method import PROJECT_METHOD
 from aapf_service.perception import pack_set
 from aapf_service.protocol import (
@@ -274,6 +274,43 @@ def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
     assert np.max(np.abs(moved[-1].position - moved[0].position)) > 0.3
     assert "re-seeding" not in caplog.text
     check_limits(moved, bench.period, bench.config.limits)
+
+
+def test_converged_is_said_of_the_measured_arm_not_only_of_the_commanded_state(dense_robot):
+    """The arm follows the commands 0.04 rad off on the base joint (inside the 0.05 rad the
+    loop counts as on its path, so it never re-seeds): the fields converge on the commanded
+    state, but with the measured grasp point about 2 cm away the status says moving, waiting
+    for the arm, not converged. Once the arm is where it was commanded: converged. (As seen
+    in CI with two robots on one loaded host: converged, and the arm 4.3 cm off a second
+    later.)"""
+    lag = np.array([0.04, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    class ShortBench(Bench):
+        def run(self, seconds, until=None):
+            for _ in range(round(seconds / self.period)):
+                self.seq += 1
+                state = JointState(self.t, self.seq, tuple(self.q + self.lag), tuple(self.v))
+                output = self.loop.tick(TickInputs(state), self.t)
+                self.outputs.append((self.t, output))
+                if output.command is not None:
+                    self.q = np.array(output.command.position)
+                    self.v = np.array(output.command.velocity)
+                self.t += self.period
+            return self.outputs[-1][1]
+
+    bench = ShortBench(dense_robot)
+    bench.lag = np.zeros(6)
+    bench.run(0.1)
+    bench.lag = lag
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    output = bench.run(8.0)
+    assert "converged" not in bench.states()
+    assert output.state == "moving" and output.status.message == WAITING_FOR_ARM
+    measured = dense_robot.configuration(tuple(bench.q + lag), jacobians=False).grasp_position
+    assert np.linalg.norm(measured - np.array(FREE_GOAL.position)) > 0.01  # really off
+    assert output.status.evaluation.position_error < 0.01  # the commanded state is there
+    bench.lag = np.zeros(6)
+    assert bench.run(0.5).state == "converged"
 
 
 def test_a_robot_found_on_the_stop_of_a_recent_command_is_rejoined_on_it(dense_robot, caplog):

@@ -11,7 +11,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -265,6 +265,22 @@ def start_bridge(
     return running([*args, "--ns", keys.ns], log)
 
 
+@contextmanager
+def servo_cell(
+    host: str, tmp_path: Path, ns: str
+) -> Iterator[tuple[zenoh.Session, Keys, Listener, subprocess.Popen[bytes], Path]]:
+    """A session listening, the bridge with motion connected to it and ready: the session,
+    the keys, what the test hears, the bridge process and its log. All stopped on leaving."""
+    port = free_port()
+    keys = Keys(ns)
+    bridge_log = tmp_path / "bridge.log"
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard = Listener(session, keys)
+        with start_bridge(host, port, keys, bridge_log) as bridge:
+            heard.wait_for("ready")
+            yield session, keys, heard, bridge, bridge_log
+
+
 @pytest.mark.parametrize("stops", [True, False], ids=["with-stops", "without-stops"])
 def test_a_command_stream_is_servoed_and_a_stream_cut_mid_motion_ends_at_rest(
     emulator, tmp_path, stops
@@ -276,26 +292,20 @@ def test_a_command_stream_is_servoed_and_a_stream_cut_mid_motion_ends_at_rest(
     servoStop) and comes to rest at its end; without them, the bridge holds the last command
     until it is stale (0.1 s) and sends servoStop. Stopping, then ready; no error."""
     host, emulator_log, _ = emulator
-    port = free_port()
-    keys = Keys("bridge_servo")
-    bridge_log = tmp_path / "bridge.log"
-    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
-        heard = Listener(session, keys)
-        with start_bridge(host, port, keys, bridge_log) as bridge:
-            heard.wait_for("ready")
-            assert "watchdog set: 10 Hz" in emulator_log.read_text()
-            start = heard.position
-            last = stream(session, keys, start, 1.5, stops)
-            moving = heard.position
-            stopping = heard.wait_for("stopping", timeout=5.0)
-            ready = heard.wait_for("ready", timeout=5.0)
-            time.sleep(0.2)
-            rest = heard.position
-            text = emulator_log.read_text()  # before the bridge's own stop on leaving
-            with heard.lock:
-                states = [s.state for s in heard.statuses]
-                speeds = [abs(s.velocity[0]) for _, s in heard.states]
-            assert bridge.poll() is None, bridge_log.read_text()
+    with servo_cell(host, tmp_path, "bridge_servo") as (session, keys, heard, bridge, bridge_log):
+        assert "watchdog set: 10 Hz" in emulator_log.read_text()
+        start = heard.position
+        last = stream(session, keys, start, 1.5, stops)
+        moving = heard.position
+        stopping = heard.wait_for("stopping", timeout=5.0)
+        ready = heard.wait_for("ready", timeout=5.0)
+        time.sleep(0.2)
+        rest = heard.position
+        text = emulator_log.read_text()  # before the bridge's own stop on leaving
+        with heard.lock:
+            states = [s.state for s in heard.statuses]
+            speeds = [abs(s.velocity[0]) for _, s in heard.states]
+        assert bridge.poll() is None, bridge_log.read_text()
     assert "servoJ started" in text
     # the arm followed the stream: at the cut it was within a period or two of the command
     assert abs(moving[0] - last.position[0]) < 0.03, (moving[0], last.position[0])
@@ -320,26 +330,20 @@ def test_a_bridge_killed_mid_motion_is_stopped_by_the_controllers_watchdog(emula
     watchdog any more, the control script stops within its period (0.1 s at 10 Hz) and the
     arm decelerates to rest."""
     host, emulator_log, _ = emulator
-    port = free_port()
-    keys = Keys("bridge_kill")
-    bridge_log = tmp_path / "bridge.log"
-    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
-        heard = Listener(session, keys)
-        with start_bridge(host, port, keys, bridge_log) as bridge:
-            heard.wait_for("ready")
-            publisher = threading.Thread(
-                target=stream, args=(session, keys, heard.position, 3.0), daemon=True
-            )
-            publisher.start()
-            heard.wait_for("servoing", timeout=5.0)
-            time.sleep(0.8)
-            bridge.kill()
-            bridge.wait(timeout=10)
-            killed = time.monotonic()
-            wait_for_line(emulator_log, "watchdog expired", timeout=5.0)
-            expired_after = time.monotonic() - killed
-            wait_for_line(emulator_log, "arm at rest", timeout=5.0)
-            publisher.join()
+    with servo_cell(host, tmp_path, "bridge_kill") as (session, keys, heard, bridge, _):
+        publisher = threading.Thread(
+            target=stream, args=(session, keys, heard.position, 3.0), daemon=True
+        )
+        publisher.start()
+        heard.wait_for("servoing", timeout=5.0)
+        time.sleep(0.8)
+        bridge.kill()
+        bridge.wait(timeout=10)
+        killed = time.monotonic()
+        wait_for_line(emulator_log, "watchdog expired", timeout=5.0)
+        expired_after = time.monotonic() - killed
+        wait_for_line(emulator_log, "arm at rest", timeout=5.0)
+        publisher.join()
     text = emulator_log.read_text()
     assert "servoJ started" in text and "servoStop" not in text  # the watchdog, no one else
     assert text.index("watchdog expired") < text.index("arm at rest")
@@ -350,20 +354,14 @@ def test_a_first_command_away_from_the_arm_is_never_servoed(emulator, tmp_path):
     """Commands that start 0.05 rad from the measured position (the planner thinks the arm is
     elsewhere) are refused and counted; the arm never moves; the status says why."""
     host, emulator_log, _ = emulator
-    port = free_port()
-    keys = Keys("bridge_far")
-    bridge_log = tmp_path / "bridge.log"
-    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
-        heard = Listener(session, keys)
-        with start_bridge(host, port, keys, bridge_log) as bridge:
-            heard.wait_for("ready")
-            away = heard.position + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
-            stream(session, keys, away, 0.5)
-            time.sleep(0.3)
-            assert bridge.poll() is None, bridge_log.read_text()
-            with heard.lock:
-                last = heard.statuses[-1]
-                positions = [s.position for _, s in heard.states]
+    with servo_cell(host, tmp_path, "bridge_far") as (session, keys, heard, bridge, bridge_log):
+        away = heard.position + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+        stream(session, keys, away, 0.5)
+        time.sleep(0.3)
+        assert bridge.poll() is None, bridge_log.read_text()
+        with heard.lock:
+            last = heard.statuses[-1]
+            positions = [s.position for _, s in heard.states]
     assert last.state == "ready" and last.refused > 0, last
     assert "starts" in last.reason and "from the measured position" in last.reason
     assert all(p == pytest.approx(START) for p in positions)
@@ -415,38 +413,32 @@ def test_a_controller_that_goes_away_and_comes_back_is_reconnected_without_motio
     address: the bridge reconnects, goes ``ready`` without moving the arm, and a stream that
     starts at the arm is servoed again (a new control script, its watchdog set)."""
     host, _, controller = emulator
-    port = free_port()
-    keys = Keys("bridge_back")
-    bridge_log = tmp_path / "bridge.log"
-    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
-        heard = Listener(session, keys)
-        with start_bridge(host, port, keys, bridge_log) as bridge:
-            heard.wait_for("ready")
-            heard.position  # noqa: B018 (states flow)
-            os.killpg(controller.pid, signal.SIGKILL)
-            lost = heard.wait_for("error", timeout=10.0)
-            assert "no connection" in lost.reason
-            time.sleep(1.5)
-            with heard.lock:
-                silent_from = len(heard.states)
+    with servo_cell(host, tmp_path, "bridge_back") as (session, keys, heard, bridge, bridge_log):
+        heard.position  # noqa: B018 (states flow)
+        os.killpg(controller.pid, signal.SIGKILL)
+        lost = heard.wait_for("error", timeout=10.0)
+        assert "no connection" in lost.reason
+        time.sleep(1.5)
+        with heard.lock:
+            silent_from = len(heard.states)
+        time.sleep(0.5)
+        with heard.lock:
+            assert len(heard.states) == silent_from  # no joint states while away
+        assert bridge.poll() is None, bridge_log.read_text()
+        again_log = tmp_path / "emulator-again.log"
+        again_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
+        with running(again_args, again_log):
+            back = heard.wait_for("ready", timeout=30.0)
+            assert "no connection" not in back.reason or "at rest" in back.reason
             time.sleep(0.5)
             with heard.lock:
-                assert len(heard.states) == silent_from  # no joint states while away
-            assert bridge.poll() is None, bridge_log.read_text()
-            again_log = tmp_path / "emulator-again.log"
-            again_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
-            with running(again_args, again_log):
-                back = heard.wait_for("ready", timeout=30.0)
-                assert "no connection" not in back.reason or "at rest" in back.reason
-                time.sleep(0.5)
-                with heard.lock:
-                    assert len(heard.states) > silent_from + 20  # joint states again
-                assert "servoJ started" not in again_log.read_text()  # nothing moved
-                last = stream(session, keys, heard.position, 0.6)
-                heard.wait_for("servoing", timeout=5.0)
-                text = again_log.read_text()
-                moved = heard.position
-            assert bridge.poll() is None, bridge_log.read_text()
+                assert len(heard.states) > silent_from + 20  # joint states again
+            assert "servoJ started" not in again_log.read_text()  # nothing moved
+            last = stream(session, keys, heard.position, 0.6)
+            heard.wait_for("servoing", timeout=5.0)
+            text = again_log.read_text()
+            moved = heard.position
+        assert bridge.poll() is None, bridge_log.read_text()
     log = bridge_log.read_text()
     assert f"lost the RTDE connection to {host}: reconnecting" in log
     assert f"reconnected to {host}" in log

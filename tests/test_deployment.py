@@ -419,9 +419,13 @@ def test_cutting_the_planners_link_mid_motion_stops_the_robot_and_a_new_goal_com
             lambda s: s["state"] == "moving" and s.get("goal_id") == GOAL.id, TIMEOUT
         )
         assert moving is not None
-        time.sleep(1.5)  # well into the motion
-        with watcher.observer.lock:
-            speed = float(np.max(np.abs(watcher.observer.joint_states[-1][2])))
+        time.sleep(1.0)  # well into the motion, and moving: on a loaded host the robot side
+        # sometimes rests on a stop for a moment (docs/safety.md), so wait for it to move
+        deadline, speed = time.monotonic() + 5.0, 0.0
+        while time.monotonic() < deadline and speed <= 0.05:
+            with watcher.observer.lock:
+                speed = float(np.max(np.abs(watcher.observer.joint_states[-1][2])))
+            time.sleep(0.01)
         assert speed > 0.05, "the arm was not moving when the link went down"
         planner_link = ["ip", "-n", network.namespaces["planner"], "link", "set", "v1h"]
         subprocess.run([*planner_link, "down"], check=True)

@@ -546,7 +546,7 @@ class PlannerLoop:
                     goal.rotation is not None
                     and evaluation.orientation_error > 2 * goal.orientation_tolerance
                 )
-                or self._arm_off_goal(measured, goal, 2.0)
+                or not self._arm_at_goal(measured, goal, 2.0)
             )
             if not drifted:
                 # Keep following the field: near the goal it is a well, so the arm settles at
@@ -556,7 +556,7 @@ class PlannerLoop:
             self._set_state(PlannerState.MOVING, f"{reason}: moving back")
             self._progress.clear()
         elif step.converged and clear:
-            if not self._arm_off_goal(measured, goal, 1.0):
+            if self._arm_at_goal(measured, goal, 1.0):
                 self._set_state(PlannerState.CONVERGED, "")
                 return self._track(result.velocity, result), evaluation
             # the commanded state is there, the arm not yet: hold on the goal (no stall count)
@@ -863,22 +863,19 @@ class PlannerLoop:
                 return True
         return False
 
-    def _arm_off_goal(self, measured: FloatArray, goal: Goal, factor: float) -> str:
-        """Why the measured arm is not at ``goal`` within ``factor`` times its tolerances
-        (``""`` if it is). The fields run on the commanded state: an arm that lags it (a
-        loaded host, a robot side stopping on its own) must not be reported converged where
-        it is not."""
+    def _arm_at_goal(self, measured: FloatArray, goal: Goal, factor: float) -> bool:
+        """Whether the measured arm is at ``goal`` within ``factor`` times its tolerances.
+        The fields run on the commanded state: an arm that lags it (a loaded host, a robot
+        side stopping on its own) must not be reported converged where it is not."""
         if self.config.loop.plan_from == "measured":
-            return ""  # the evaluation is of the measured state already
-        config = self.robot.configuration(tuple(float(v) for v in measured), jacobians=False)
-        error = float(np.linalg.norm(config.grasp_position - goal.position))
-        if error > factor * goal.position_tolerance:
-            return f"the arm is {1000 * error:.1f} mm from the goal"
-        if goal.rotation is not None:
-            angle = angle_between(config.grasp_rotation, goal.rotation)
-            if angle > factor * goal.orientation_tolerance:
-                return f"the arm is {angle:.3f} rad from the goal's orientation"
-        return ""
+            return True  # the evaluation is of the measured state already
+        config = self.robot.configuration(measured, jacobians=False)
+        if np.linalg.norm(config.grasp_position - goal.position) > factor * goal.position_tolerance:
+            return False
+        return goal.rotation is None or (
+            angle_between(config.grasp_rotation, goal.rotation)
+            <= factor * goal.orientation_tolerance
+        )
 
     def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
         """No progress over the stall window; ``now`` is the planner's motion time [s]."""

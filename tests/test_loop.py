@@ -41,6 +41,7 @@ class Bench:
         self.v = np.zeros(6)
         self.seq = 0
         self.robot_alive = True
+        self.offset = np.zeros(6)  # what the robot reports minus where it was commanded [rad]
         self.outputs = []
 
     def disconnect(self) -> None:
@@ -53,7 +54,8 @@ class Bench:
             inputs = NO_INPUTS
             if self.robot_alive:
                 self.seq += 1
-                inputs = TickInputs(JointState(self.t, self.seq, tuple(self.q), tuple(self.v)))
+                measured = tuple(self.q + self.offset)
+                inputs = TickInputs(JointState(self.t, self.seq, measured, tuple(self.v)))
             output = self.loop.tick(inputs, self.t)
             self.outputs.append((self.t, output))
             if output.command is not None and self.robot_alive:
@@ -285,23 +287,9 @@ def test_converged_is_said_of_the_measured_arm_not_only_of_the_commanded_state(d
     later.)"""
     lag = np.array([0.04, 0.0, 0.0, 0.0, 0.0, 0.0])
 
-    class ShortBench(Bench):
-        def run(self, seconds, until=None):
-            for _ in range(round(seconds / self.period)):
-                self.seq += 1
-                state = JointState(self.t, self.seq, tuple(self.q + self.lag), tuple(self.v))
-                output = self.loop.tick(TickInputs(state), self.t)
-                self.outputs.append((self.t, output))
-                if output.command is not None:
-                    self.q = np.array(output.command.position)
-                    self.v = np.array(output.command.velocity)
-                self.t += self.period
-            return self.outputs[-1][1]
-
-    bench = ShortBench(dense_robot)
-    bench.lag = np.zeros(6)
+    bench = Bench(dense_robot)
     bench.run(0.1)
-    bench.lag = lag
+    bench.offset = lag
     bench.loop.on_goal(FREE_GOAL, bench.t)
     output = bench.run(8.0)
     assert "converged" not in bench.states()
@@ -309,7 +297,7 @@ def test_converged_is_said_of_the_measured_arm_not_only_of_the_commanded_state(d
     measured = dense_robot.configuration(tuple(bench.q + lag), jacobians=False).grasp_position
     assert np.linalg.norm(measured - np.array(FREE_GOAL.position)) > 0.01  # really off
     assert output.status.evaluation.position_error < 0.01  # the commanded state is there
-    bench.lag = np.zeros(6)
+    bench.offset = np.zeros(6)
     assert bench.run(0.5).state == "converged"
 
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from aapf_service import kernels
+
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
@@ -84,11 +86,25 @@ def pair_geometry(
 def surface_distance_matrix(
     points: FloatArray, point_radii: FloatArray, centers: FloatArray, radii: FloatArray
 ) -> FloatArray:
-    """Surface distances of every (point, obstacle) pair, shape (N, M) [m].
+    """Surface distances of every (point, obstacle) pair, shape (N, M) [m] (compiled:
+    :func:`aapf_service.kernels.surface_distances`; :func:`surface_distance_matrix_reference`
+    is its NumPy twin). For screening pairs and for clearances; the fields recompute the pairs
+    they use with :func:`pair_geometry`."""
+    return np.asarray(
+        kernels.surface_distances(
+            np.asarray(points, dtype=np.float64),
+            np.asarray(point_radii, dtype=np.float64),
+            np.asarray(centers, dtype=np.float64),
+            np.asarray(radii, dtype=np.float64),
+        )
+    )
 
-    Fast (one matrix product) and accurate to about 1e-8 m: for screening pairs and for
-    clearances; the fields recompute the pairs they use with :func:`pair_geometry`.
-    """
+
+def surface_distance_matrix_reference(
+    points: FloatArray, point_radii: FloatArray, centers: FloatArray, radii: FloatArray
+) -> FloatArray:
+    """:func:`surface_distance_matrix` in NumPy, as one matrix product (accurate to about
+    1e-8 m)."""
     squared = (
         np.einsum("nd,nd->n", points, points)[:, None]
         + np.einsum("md,md->m", centers, centers)[None, :]

@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from aapf_service import JOINT_NAMES
+from aapf_service import JOINT_NAMES, kernels
 from aapf_service.collision_model import (
     BASE_BODY,
     SELF_COLLISION_CHAIN_DISTANCE,
@@ -224,6 +224,10 @@ class RobotModel:
         self.grasp_frame_id = self.model.addFrame(
             pin.Frame(GRASP_FRAME, tool0.parentJoint, grasp_placement, pin.FrameType.OP_FRAME)
         )
+        self.grasp_parent_joint = int(tool0.parentJoint)
+        """The joint the grasp frame is fixed to (Pinocchio joint index)."""
+        self.grasp_in_parent: FloatArray = grasp_placement.homogeneous.copy()
+        """The grasp frame's placement in that joint's frame, homogeneous (4, 4) [m]."""
         self.base_centers: FloatArray = np.zeros((0, 3))
         self.base_radii: FloatArray = np.zeros(0)
         self.control_points = self._add_control_points(path)
@@ -238,6 +242,9 @@ class RobotModel:
         self.radii: FloatArray = np.array([p.radius for p in self.control_points])
         """Control point radii [m], in the order of ``control_points``."""
         self._axes = self._joint_axes()
+        self._parents = np.array(self.model.parents, dtype=np.int64)
+        self._joint_rotations = np.array([p.rotation for p in self.model.jointPlacements])
+        self._joint_translations = np.array([p.translation for p in self.model.jointPlacements])
         self._recent: deque[Configuration] = deque(maxlen=RECENT_CONFIGURATIONS)
         self.self_pairs = self._self_collision_pairs()
         self.near_pairs: NearPairs | None = (
@@ -276,26 +283,32 @@ class RobotModel:
         return bounds
 
     def point_positions_batch(self, qs: FloatArray) -> FloatArray:
-        """Control point centres at K configurations, shape (K, N, 3) [m]; vectorised forward
-        kinematics of the serial chain (checked against Pinocchio in the tests)."""
-        stacked_rotations, stacked_translations = self._joint_poses_batch(qs)
-        return np.asarray(
-            (stacked_rotations[:, self.point_joints] @ self.point_local[..., None])[..., 0]
-            + stacked_translations[:, self.point_joints],
-            dtype=np.float64,
-        )
+        """Control point centres at K configurations, shape (K, N, 3) [m]; batched forward
+        kinematics of the serial chain (compiled; checked against Pinocchio in the tests)."""
+        return self.point_positions_at(self.joint_placements_batch(qs))
 
     def point_positions_at(self, joint_placements: FloatArray) -> FloatArray:
         """Control point centres from joint placements (K, njoints, 4, 4), shape (K, N, 3)."""
-        rows = joint_placements[:, self.point_joints]
         return np.asarray(
-            (rows[..., :3, :3] @ self.point_local[..., None])[..., 0] + rows[..., :3, 3],
-            dtype=np.float64,
+            kernels.points_at(
+                np.ascontiguousarray(joint_placements), self.point_joints, self.point_local
+            )
         )
 
     def joint_placements_batch(self, qs: FloatArray) -> FloatArray:
         """Every joint's placement in the world at K configurations, shape (K, njoints, 4, 4)
-        (homogeneous; what Pinocchio's ``data.oMi`` holds)."""
+        (homogeneous; what Pinocchio's ``data.oMi`` holds). Compiled
+        (:func:`aapf_service.kernels.chain_placements`); :meth:`joint_placements_reference`
+        is its NumPy twin."""
+        qs = np.ascontiguousarray(qs, dtype=np.float64).reshape(-1, self.model.nq)
+        return np.asarray(
+            kernels.chain_placements(
+                qs, self._parents, self._joint_rotations, self._joint_translations, self._axes
+            )
+        )
+
+    def joint_placements_reference(self, qs: FloatArray) -> FloatArray:
+        """:meth:`joint_placements_batch` in NumPy (the reference the tests compare with)."""
         rotations, translations = self._joint_poses_batch(qs)
         placements = np.zeros((*rotations.shape[:2], 4, 4))
         placements[..., :3, :3] = rotations
@@ -496,19 +509,18 @@ class Configuration:
         model, data = robot.model, robot.data
         if jacobians:
             pin.computeJointJacobians(model, data, q_array)
-        else:
-            pin.forwardKinematics(model, data, q_array)
+            placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
+        else:  # the compiled chain (equal to Pinocchio's to round-off; tested)
+            placements = robot.joint_placements_batch(q_array[None])[0]
+        self.joint_placements: FloatArray = placements
         # Each control point frame is a fixed translation in its parent joint's frame, so its
         # position is that joint's placement applied to it (what updateFramePlacements does),
-        # here for all of them in one step.
-        placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
-        self.joint_placements: FloatArray = placements
-        rows = placements[robot.point_joints]
-        positions = (rows[:, :3, :3] @ robot.point_local[..., None])[..., 0] + rows[:, :3, 3]
+        # here for all of them in one step; the grasp frame likewise.
+        positions = robot.point_positions_at(placements[None])[0]
         self.point_positions: FloatArray = positions
-        grasp = pin.updateFramePlacement(model, data, robot.grasp_frame_id)
-        self.grasp_position: FloatArray = grasp.translation.copy()
-        self.grasp_rotation: FloatArray = grasp.rotation.copy()
+        grasp = placements[robot.grasp_parent_joint] @ robot.grasp_in_parent
+        self.grasp_position: FloatArray = grasp[:3, 3].copy()
+        self.grasp_rotation: FloatArray = grasp[:3, :3].copy()
         self.point_jacobians: FloatArray | None = None
         self.grasp_jacobian: FloatArray | None = None
         self.joint_jacobian: FloatArray | None = None

@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from aapf_service import kernels
 from aapf_service.collision_model import (
     BODY_CHAIN,
     LINK_BODIES,
@@ -294,7 +295,25 @@ class NearPairs:
         With the second body's pose in the first's frame ``(R, t)`` and its bounding sphere
         ``(c, r)``: a point moves by at most ``|R c + t - (R0 c + t0)| + r |R - R0|``, and
         ``|R - R0| = 2 sin(theta / 2) = sqrt(3 - trace(R0^T R))`` for the rotation between.
+        Compiled (:func:`aapf_service.kernels.motion_bounds`); :meth:`motion_bound_reference`
+        is its NumPy twin.
         """
+        single = reference.ndim == 3
+        references = reference[None] if single else reference
+        bound = kernels.motion_bounds(
+            np.ascontiguousarray(references),
+            np.ascontiguousarray(joint_placements),
+            self.joints[pairs, 0],
+            self.joints[pairs, 1],
+            self._second_center[pairs],
+            self._second_radius[pairs],
+        )
+        return np.asarray(bound[0] if single else bound)
+
+    def motion_bound_reference(
+        self, reference: FloatArray, joint_placements: FloatArray, pairs: IntArray
+    ) -> FloatArray:
+        """:meth:`motion_bound` in NumPy (the reference the tests compare with)."""
         single = reference.ndim == 3
         if len(pairs) == 0:
             shape = (

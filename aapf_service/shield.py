@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 from ruckig import Trajectory
 
+from aapf_service import kernels
 from aapf_service.clearance import ArmClearance, PairDistances
 from aapf_service.errors import PlannerError
 from aapf_service.obstacles import ObstacleArrays
@@ -104,7 +105,7 @@ class StopShield:
         self._verified_origin: SmoothedState | None = None
         self._verified_time = 0.0
         self.interventions = 0
-        self._sampled: dict[tuple[int, float], FloatArray] = {}
+        self._sampled: dict[tuple[int, float], tuple[Trajectory, FloatArray]] = {}
         pairs = len(clearance.near) if clearance.near is not None else 0
         joints = self.robot.model.njoints
         self._anchor_placements = np.zeros((NEAR_ANCHORS, joints, 4, 4))
@@ -120,13 +121,16 @@ class StopShield:
         return self._stops.plan(state)
 
     def _sample(self, trajectory: Trajectory, start: float) -> FloatArray:
-        """Positions of ``trajectory`` at ``start + k period`` until it ends, then its end
-        (remembered during one :meth:`choose`: the reach check and the check itself both
-        sample the candidate's stop)."""
+        """Positions of ``trajectory`` at ``start + k period`` until it ends, then its end.
+
+        Remembered while the trajectory is this tick's candidate or the verified stop: the
+        reach check and the check itself both sample the candidate's stop, and the next tick's
+        reach check samples it again as the verified stop. (The entry holds the trajectory, so
+        its ``id`` cannot be reused while the entry lives.)"""
         key = (id(trajectory), start)
         if key not in self._sampled:
-            self._sampled[key] = sample_every(trajectory, start, self.period)[1]
-        return self._sampled[key]
+            self._sampled[key] = (trajectory, sample_every(trajectory, start, self.period)[1])
+        return self._sampled[key][1]
 
     def violation(
         self,
@@ -188,33 +192,45 @@ class StopShield:
             return 0.0, 0
         placements = self.robot.joint_placements_batch(samples)
         positions = self.robot.point_positions_at(placements)  # (K, N, 3)
-        moved = np.linalg.norm(positions - start_positions[None], axis=2).max(axis=0)
+        moved = kernels.largest_displacements(positions, start_positions)
         obstacle_pairs, self_pairs = doubtful(
             np.concatenate((moved, np.zeros(len(self.robot.base_radii))))
         )
         worst = 0.0
         if obstacle_pairs.size:
             spheres, columns = np.divmod(obstacle_pairs, len(obstacles))
-            distance = (
-                np.linalg.norm(positions[:, spheres] - obstacles.centers[columns][None], axis=2)
-                - arm.radii[spheres][None]
-                - obstacles.radii[columns][None]
+            allowed = p.safety_distance - allowance.obstacles.ravel()[obstacle_pairs]
+            worst = max(
+                worst,
+                kernels.deepest_incursion(
+                    positions,
+                    spheres,
+                    obstacles.centers[None],
+                    columns,
+                    arm.radii[spheres],
+                    obstacles.radii[columns],
+                    allowed,
+                ),
             )
-            depth = p.safety_distance - distance - allowance.obstacles.ravel()[obstacle_pairs][None]
-            worst = max(worst, float(depth.max()))
         if self_pairs.size:
             base = np.broadcast_to(
                 self.robot.base_centers, (len(positions), *self.robot.base_centers.shape)
             )
             centres = np.concatenate((positions, base), axis=1)
             first_sphere, second_sphere = a[self_pairs], b[self_pairs]
-            distance = (
-                np.linalg.norm(centres[:, first_sphere] - centres[:, second_sphere], axis=2)
-                - arm.all_radii[first_sphere][None]
-                - arm.all_radii[second_sphere][None]
+            allowed = p.self_safety_distance - allowance.self[self_pairs]
+            worst = max(
+                worst,
+                kernels.deepest_incursion(
+                    centres,
+                    first_sphere,
+                    centres,
+                    second_sphere,
+                    arm.all_radii[first_sphere],
+                    arm.all_radii[second_sphere],
+                    allowed,
+                ),
             )
-            depth = p.self_safety_distance - distance - allowance.self[self_pairs][None]
-            worst = max(worst, float(depth.max()))
         if near_pairs.size:
             assert near_reference is not None
             worst = max(
@@ -312,7 +328,7 @@ class StopShield:
         """
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0, candidate)
-        self._sampled.clear()
+        self._sampled = {k: v for k, v in self._sampled.items() if v[0] is self._verified}
         candidate_stop = self.stop_trajectory(candidate)
         if math.isfinite(omitted_clearance):
             stops = [candidate_stop] + ([self._verified] if self._verified is not None else [])

@@ -87,10 +87,31 @@ def test_grasp_point_is_tool0_plus_offset_along_z(offset, rng):
 
 
 def test_batched_forward_kinematics_equals_pinocchio(rng, dense_robot):
+    """The compiled chain, its NumPy twin and a configuration built without Jacobians (which
+    uses the compiled chain) all give Pinocchio's own joint and frame placements, over turns
+    beyond one revolution."""
+    model = dense_robot.model
+    data = model.createData()
     qs = rng.uniform(-2 * np.pi, 2 * np.pi, (40, 6))
-    batch = dense_robot.point_positions_batch(qs)
-    expected = np.array([dense_robot.configuration(q, jacobians=False).point_positions for q in qs])
-    np.testing.assert_allclose(batch, expected, atol=1e-12)
+    compiled = dense_robot.joint_placements_batch(qs)
+    reference = dense_robot.joint_placements_reference(qs)
+    points = dense_robot.point_positions_batch(qs)
+    for k, q in enumerate(qs):
+        pin.framesForwardKinematics(model, data, q)
+        joints = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
+        np.testing.assert_allclose(compiled[k], joints, atol=1e-12)
+        np.testing.assert_allclose(reference[k], joints, atol=1e-12)
+        frames = np.array([data.oMf[p.frame_id].translation for p in dense_robot.control_points])
+        np.testing.assert_allclose(points[k], frames, atol=1e-12)
+        plain = Configuration(dense_robot, q, jacobians=False)
+        np.testing.assert_allclose(plain.joint_placements, joints, atol=1e-12)
+        np.testing.assert_allclose(plain.point_positions, frames, atol=1e-12)
+        grasp = data.oMf[dense_robot.grasp_frame_id]
+        np.testing.assert_allclose(plain.grasp_position, grasp.translation, atol=1e-12)
+        np.testing.assert_allclose(plain.grasp_rotation, grasp.rotation, atol=1e-12)
+    # one configuration, and a strided (non-contiguous) batch, take the same path
+    np.testing.assert_allclose(dense_robot.joint_placements_batch(qs[0]), compiled[:1])
+    np.testing.assert_allclose(dense_robot.joint_placements_batch(qs[::2]), compiled[::2])
 
 
 def test_lever_bounds_bound_every_sphere_displacement(rng, dense_robot):

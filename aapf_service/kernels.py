@@ -1,0 +1,235 @@
+"""Compiled kernels for the tick's batched geometry (numba), each the twin of a NumPy reference.
+
+The shield checks every candidate command's stop tick by tick: forward kinematics of the stop's
+K sampled configurations, the control spheres placed there, the pair depths along it and the
+near body pairs' motion bounds. In NumPy each of those is tens of small array operations whose
+per-call cost, not their arithmetic, made up most of the tick (``docs/performance.md``). Here
+each is one compiled loop. The NumPy forms stay where they were (``RobotModel``,
+``NearPairs.motion_bound``, ``StopShield``) as the references the tests compare these against.
+
+Each kernel is compiled for one declared signature when this module is imported, never inside
+a tick (an argument of another dtype or dimension is a ``TypeError``, not a new compilation),
+and cached on disk next to this module (``cache=True``): the first import on a machine compiles
+for a few seconds, later ones load the cache (about 0.3 s here, plus numba's own import).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@njit(
+    "f8[:, :, :, ::1](f8[:, ::1], i8[::1], f8[:, :, ::1], f8[:, ::1], i8[::1])",
+    cache=True,
+    nogil=True,
+)
+def chain_placements(
+    qs: FloatArray,
+    parents: IntArray,
+    joint_rotations: FloatArray,
+    joint_translations: FloatArray,
+    axes: IntArray,
+) -> FloatArray:
+    """Every joint's placement in the world at K configurations of a chain of revolute joints,
+    shape (K, njoints, 4, 4), homogeneous (what Pinocchio's ``data.oMi`` holds; joint 0 is the
+    universe).
+
+    ``qs`` (K, nq) [rad]; ``parents`` (njoints,); ``joint_rotations`` (njoints, 3, 3) and
+    ``joint_translations`` (njoints, 3) [m]: each joint's placement in its parent's frame;
+    ``axes`` (njoints - 1,): 0, 1, 2 for a revolute joint about x, y, z.
+    """
+    count, joints = qs.shape[0], parents.shape[0]
+    out = np.zeros((count, joints, 4, 4))
+    local = np.empty((3, 3))
+    for k in range(count):
+        for r in range(4):
+            out[k, 0, r, r] = 1.0
+        for i in range(1, joints):
+            a = axes[i - 1]
+            b, d = (a + 1) % 3, (a + 2) % 3
+            c, s = math.cos(qs[k, i - 1]), math.sin(qs[k, i - 1])
+            # the joint's placement times its rotation about its axis: columns b and d turn
+            for r in range(3):
+                local[r, a] = joint_rotations[i, r, a]
+                local[r, b] = c * joint_rotations[i, r, b] + s * joint_rotations[i, r, d]
+                local[r, d] = c * joint_rotations[i, r, d] - s * joint_rotations[i, r, b]
+            p = parents[i]
+            for r in range(3):
+                translation = out[k, p, r, 3]
+                for m in range(3):
+                    translation += out[k, p, r, m] * joint_translations[i, m]
+                    value = 0.0
+                    for n in range(3):
+                        value += out[k, p, r, n] * local[n, m]
+                    out[k, i, r, m] = value
+                out[k, i, r, 3] = translation
+            out[k, i, 3, 3] = 1.0
+    return out
+
+
+@njit("f8[:, :, ::1](f8[:, :, :, :], i8[::1], f8[:, ::1])", cache=True, nogil=True)
+def points_at(
+    placements: FloatArray, point_joints: IntArray, point_local: FloatArray
+) -> FloatArray:
+    """Points fixed in joint frames, placed by ``placements`` (K, njoints, 4, 4): shape (K, N, 3)
+    [m], point ``n`` at ``point_local[n]`` in joint ``point_joints[n]``'s frame."""
+    count, points = placements.shape[0], point_joints.shape[0]
+    out = np.empty((count, points, 3))
+    for k in range(count):
+        for n in range(points):
+            j = point_joints[n]
+            for r in range(3):
+                value = placements[k, j, r, 3]
+                for m in range(3):
+                    value += placements[k, j, r, m] * point_local[n, m]
+                out[k, n, r] = value
+    return out
+
+
+@njit("f8[:, ::1](f8[:, :], f8[:], f8[:, :], f8[:])", cache=True, nogil=True)
+def surface_distances(
+    points: FloatArray, point_radii: FloatArray, centers: FloatArray, radii: FloatArray
+) -> FloatArray:
+    """Surface distances of every (point, obstacle) pair, shape (N, M) [m]: centre distance
+    minus both radii, for ``points`` (N, 3) of ``point_radii`` and ``centers`` (M, 3) of
+    ``radii``."""
+    count, obstacles = points.shape[0], centers.shape[0]
+    out = np.empty((count, obstacles))
+    for n in range(count):
+        x, y, z, own = points[n, 0], points[n, 1], points[n, 2], point_radii[n]
+        for m in range(obstacles):
+            dx, dy, dz = x - centers[m, 0], y - centers[m, 1], z - centers[m, 2]
+            out[n, m] = math.sqrt(dx * dx + dy * dy + dz * dz) - own - radii[m]
+    return out
+
+
+@njit("f8[::1](f8[:, :, :], f8[:, :])", cache=True, nogil=True)
+def largest_displacements(positions: FloatArray, start: FloatArray) -> FloatArray:
+    """Each point's largest distance from ``start`` (N, 3) over ``positions`` (K, N, 3) [m]."""
+    count, points = positions.shape[0], positions.shape[1]
+    out = np.zeros(points)
+    for k in range(count):
+        for n in range(points):
+            dx = positions[k, n, 0] - start[n, 0]
+            dy = positions[k, n, 1] - start[n, 1]
+            dz = positions[k, n, 2] - start[n, 2]
+            distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if distance > out[n]:
+                out[n] = distance
+    return out
+
+
+@njit(
+    "f8(f8[:, :, :], i8[::1], f8[:, :, :], i8[::1], f8[::1], f8[::1], f8[::1])",
+    cache=True,
+    nogil=True,
+)
+def deepest_incursion(
+    positions: FloatArray,
+    first: IntArray,
+    second_centres: FloatArray,
+    second: IntArray,
+    first_radii: FloatArray,
+    second_radii: FloatArray,
+    allowed: FloatArray,
+) -> float:
+    """Deepest incursion of sphere pairs over K ticks [m]: ``max_k,q allowed[q] - gap_kq``.
+
+    Pair ``q`` is sphere ``first[q]`` of ``positions`` (K, N, 3) and sphere ``second[q]`` of
+    ``second_centres``: (K, S, 3) when the second spheres move too, (1, S, 3) when they stand
+    still (obstacles). ``gap`` is the centre distance minus both radii; ``allowed[q]`` the
+    smallest gap that keeps the pair clear. ``-inf`` for no pairs.
+    """
+    count, pairs = positions.shape[0], first.shape[0]
+    moving = second_centres.shape[0] > 1
+    worst = -np.inf
+    for k in range(count):
+        row = k if moving else 0
+        for q in range(pairs):
+            i, j = first[q], second[q]
+            dx = positions[k, i, 0] - second_centres[row, j, 0]
+            dy = positions[k, i, 1] - second_centres[row, j, 1]
+            dz = positions[k, i, 2] - second_centres[row, j, 2]
+            gap = math.sqrt(dx * dx + dy * dy + dz * dz) - first_radii[q] - second_radii[q]
+            depth = allowed[q] - gap
+            if depth > worst:
+                worst = depth
+    return worst
+
+
+@njit(
+    "Tuple((f8[:, :, :, ::1], f8[:, :, ::1]))(f8[:, :, :, :], i8[::1], i8[::1], f8[:, ::1])",
+    cache=True,
+    nogil=True,
+)
+def _relative_poses(
+    placements: FloatArray, first: IntArray, second: IntArray, centre: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """For each configuration (K, njoints, 4, 4) and pair: the second joint's rotation in the
+    first's frame (K, P, 3, 3), and the second body's bounding-sphere centre there (K, P, 3)."""
+    count, pairs = placements.shape[0], first.shape[0]
+    rotation = np.empty((count, pairs, 3, 3))
+    moved = np.empty((count, pairs, 3))
+    offset = np.empty(3)
+    for k in range(count):
+        for q in range(pairs):
+            a, b = first[q], second[q]
+            for r in range(3):
+                value = placements[k, b, r, 3] - placements[k, a, r, 3]
+                for m in range(3):
+                    value += placements[k, b, r, m] * centre[q, m]
+                offset[r] = value
+            for r in range(3):
+                value = 0.0
+                for m in range(3):
+                    value += placements[k, a, m, r] * offset[m]
+                    entry = 0.0
+                    for n in range(3):
+                        entry += placements[k, a, n, r] * placements[k, b, n, m]
+                    rotation[k, q, r, m] = entry
+                moved[k, q, r] = value
+    return rotation, moved
+
+
+@njit(
+    "f8[:, :, ::1](f8[:, :, :, :], f8[:, :, :, :], i8[::1], i8[::1], f8[:, ::1], f8[::1])",
+    cache=True,
+    nogil=True,
+)
+def motion_bounds(
+    references: FloatArray,
+    placements: FloatArray,
+    first: IntArray,
+    second: IntArray,
+    centre: FloatArray,
+    radius: FloatArray,
+) -> FloatArray:
+    """How far each pair's second body moved relative to its first from each of ``references``
+    (A, njoints, 4, 4) to each of ``placements`` (K, njoints, 4, 4), shape (A, K, P) [m]:
+    ``|m - m0| + r sqrt(3 - trace(R0^T R))`` (``NearPairs.motion_bound`` says why), for pairs
+    of joints ``first``/``second`` (P,) and the second body's bounding sphere ``centre`` (P, 3)
+    in its joint's frame, ``radius`` (P,)."""
+    rotation_0, moved_0 = _relative_poses(references, first, second, centre)
+    rotation, moved = _relative_poses(placements, first, second, centre)
+    anchors, count, pairs = references.shape[0], placements.shape[0], first.shape[0]
+    out = np.empty((anchors, count, pairs))
+    for a in range(anchors):
+        for k in range(count):
+            for q in range(pairs):
+                trace = 0.0
+                for r in range(3):
+                    for m in range(3):
+                        trace += rotation_0[a, q, r, m] * rotation[k, q, r, m]
+                dx = moved[k, q, 0] - moved_0[a, q, 0]
+                dy = moved[k, q, 1] - moved_0[a, q, 1]
+                dz = moved[k, q, 2] - moved_0[a, q, 2]
+                turn = math.sqrt(max(3.0 - trace, 0.0))
+                out[a, k, q] = math.sqrt(dx * dx + dy * dy + dz * dz) + radius[q] * turn
+    return out

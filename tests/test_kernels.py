@@ -1,0 +1,111 @@
+"""The compiled kernels against their NumPy twins and the formulas they stand for (seeded)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aapf_service import kernels
+from aapf_service.fields import surface_distance_matrix, surface_distance_matrix_reference
+
+
+def test_surface_distances_equal_the_numpy_matrix_and_the_plain_formula(rng):
+    points, centers = rng.uniform(-1, 1, (9, 3)), rng.uniform(-1, 1, (13, 3))
+    point_radii, radii = rng.uniform(0, 0.1, 9), rng.uniform(0, 0.3, 13)
+    compiled = surface_distance_matrix(points, point_radii, centers, radii)
+    plain = (
+        np.linalg.norm(points[:, None] - centers[None], axis=2)
+        - point_radii[:, None]
+        - radii[None, :]
+    )
+    np.testing.assert_allclose(compiled, plain, atol=1e-14)
+    np.testing.assert_allclose(
+        surface_distance_matrix_reference(points, point_radii, centers, radii), plain, atol=1e-8
+    )
+    assert np.any(compiled < 0.0) and np.any(compiled > 0.0)  # overlapping and apart pairs
+    # strided views and no obstacles take the same path
+    np.testing.assert_allclose(
+        surface_distance_matrix(points[::2], point_radii[::2], centers, radii), plain[::2]
+    )
+    assert surface_distance_matrix(points, point_radii, centers[:0], radii[:0]).shape == (9, 0)
+
+
+def test_largest_displacements_are_the_largest_distances_from_the_start(rng):
+    positions = rng.normal(0.0, 0.2, (17, 8, 3))
+    start = rng.normal(0.0, 0.2, (8, 3))
+    expected = np.linalg.norm(positions - start[None], axis=2).max(axis=0)
+    np.testing.assert_allclose(kernels.largest_displacements(positions, start), expected)
+
+
+def test_deepest_incursion_against_moving_and_standing_spheres(rng):
+    """Pairs with a moving second sphere (self pairs) and a standing one (obstacles): the
+    deepest ``allowed - gap`` over every tick and pair, as a plain NumPy expression."""
+    ticks, spheres = 11, 6
+    positions = rng.normal(0.0, 0.3, (ticks, spheres, 3))
+    first = rng.integers(0, spheres, 20)
+    second = rng.integers(0, spheres, 20)
+    first_radii, second_radii = rng.uniform(0, 0.1, 20), rng.uniform(0, 0.1, 20)
+    allowed = rng.uniform(0.0, 0.05, 20)
+
+    def plain(second_centres: np.ndarray) -> float:
+        gap = (
+            np.linalg.norm(positions[:, first] - second_centres[:, second], axis=2)
+            - first_radii[None]
+            - second_radii[None]
+        )
+        return float((allowed[None] - gap).max())
+
+    moving = kernels.deepest_incursion(
+        positions, first, positions, second, first_radii, second_radii, allowed
+    )
+    assert moving == np.float64(plain(positions))
+    obstacles = rng.normal(0.0, 0.3, (1, spheres, 3))
+    standing = kernels.deepest_incursion(
+        positions, first, obstacles, second, first_radii, second_radii, allowed
+    )
+    np.testing.assert_allclose(standing, plain(np.repeat(obstacles, ticks, axis=0)), atol=1e-15)
+    empty = np.zeros(0, dtype=np.int64)
+    none = kernels.deepest_incursion(
+        positions, empty, positions, empty, np.zeros(0), np.zeros(0), np.zeros(0)
+    )
+    assert none == -np.inf
+
+
+def test_compiled_motion_bounds_equal_their_numpy_twin(rng, dense_robot):
+    near = dense_robot.near_pairs
+    references = dense_robot.joint_placements_batch(rng.uniform(-np.pi, np.pi, (5, 6)))
+    moved = dense_robot.joint_placements_batch(rng.uniform(-np.pi, np.pi, (9, 6)))
+    every = np.arange(len(near))
+    subset = rng.choice(every, size=max(1, len(near) // 2), replace=False)
+    for pairs in (every, subset):
+        np.testing.assert_allclose(
+            near.motion_bound(references, moved, pairs),
+            near.motion_bound_reference(references, moved, pairs),
+            rtol=0.0,
+            atol=1e-12,
+        )
+        np.testing.assert_allclose(
+            near.motion_bound(references[2], moved, pairs),
+            near.motion_bound_reference(references[2], moved, pairs),
+            rtol=0.0,
+            atol=1e-12,
+        )
+    # the same anchor and tick: no motion at all
+    same = near.motion_bound(references[1], references[1:2], every)
+    np.testing.assert_allclose(same, 0.0, atol=1e-7)
+
+
+def test_kernels_are_compiled_at_import_and_refuse_other_types():
+    """No tick waits for a compiler: one signature each, compiled when imported; another dtype
+    is refused rather than compiled."""
+    for kernel in (
+        kernels.chain_placements,
+        kernels.points_at,
+        kernels.surface_distances,
+        kernels.largest_displacements,
+        kernels.deepest_incursion,
+        kernels.motion_bounds,
+    ):
+        assert len(kernel.signatures) == 1, kernel
+    with pytest.raises(TypeError):
+        kernels.largest_displacements(np.zeros((2, 3, 3), dtype=np.float32), np.zeros((3, 3)))

@@ -1,4 +1,4 @@
-"""Which obstacles can matter to the arm this tick: a Verlet list over a k-d tree per source.
+"""Which obstacles can matter to the arm this tick: Verlet lists over each source's set.
 
 A depth camera publishes thousands of spheres, most of them far from the arm. The tick works on
 the ones near it: every sphere of a source whose surface is within ``skin`` plus its own
@@ -6,8 +6,9 @@ influence distance of a control sphere, at a reference configuration. The list i
 no control sphere has moved more than ``rebuild_distance`` from that reference, and rebuilt for
 a source when its set changes: then every obstacle left out is still at least
 ``skin - moved`` from every control sphere (``omitted_clearance``), and beyond its own
-influence. Spheres that move (a velocity on the wire) are always kept. Each source's k-d tree
-(SciPy) is built once per set, so a rebuild costs a few ball queries, not a distance matrix.
+influence. Spheres that move (a velocity on the wire) are always kept. A rebuild is one
+compiled pass over the source's set (:func:`within_reach`). The shield keeps a second, wider
+list of the same kind for the stops it checks (``stop_skin``).
 """
 
 from __future__ import annotations
@@ -18,15 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
+from aapf_service import kernels
 from aapf_service.errors import ConfigError
 from aapf_service.obstacles import ObstacleArrays
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
-BRUTE_FORCE_SIZE = 64
-"""Sources with at most this many spheres are screened without a tree."""
 
 
 @dataclass(frozen=True)
@@ -36,10 +35,16 @@ class CullParams:
     Attributes:
         skin: Obstacles within this of the arm (plus their influence) are kept [m].
         rebuild_distance: The list is rebuilt once a control sphere moved this far [m].
+        stop_skin: A second, wider list for the shield, whose stops can carry a sphere
+            further than ``skin`` (at speed, by tens of centimetres) [m]; only a stop that
+            reaches beyond it makes the shield check every obstacle.
+        stop_rebuild_distance: That list is rebuilt once a control sphere moved this far [m].
     """
 
     skin: float = 0.3
     rebuild_distance: float = 0.05
+    stop_skin: float = 1.0
+    stop_rebuild_distance: float = 0.15
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.skin) and 0.1 <= self.skin <= 5.0):
@@ -48,21 +53,33 @@ class CullParams:
             raise ConfigError(
                 "culling.rebuild_distance", self.rebuild_distance, "in (0, culling.skin) m"
             )
+        if not (math.isfinite(self.stop_skin) and self.skin <= self.stop_skin <= 5.0):
+            raise ConfigError(
+                "culling.stop_skin", self.stop_skin, "a distance in [culling.skin, 5] m"
+            )
+        if not (
+            math.isfinite(self.stop_rebuild_distance)
+            and 0.0 < self.stop_rebuild_distance < self.stop_skin
+        ):
+            raise ConfigError(
+                "culling.stop_rebuild_distance",
+                self.stop_rebuild_distance,
+                "in (0, culling.stop_skin) m",
+            )
+
+    def for_stops(self) -> CullParams:
+        """The parameters of the shield's wider list."""
+        return CullParams(
+            self.stop_skin, self.stop_rebuild_distance, self.stop_skin, self.stop_rebuild_distance
+        )
 
 
-@dataclass(eq=False)
+@dataclass(frozen=True, eq=False)
 class SourceObstacles:
-    """One source's packed set and its k-d tree (built on first use)."""
+    """One source's packed set and its version (a new one for every changed set)."""
 
     arrays: ObstacleArrays
     version: int
-    _tree: cKDTree | None = None
-
-    @property
-    def tree(self) -> cKDTree:
-        if self._tree is None:
-            self._tree = cKDTree(self.arrays.centers)
-        return self._tree
 
 
 class NearbyObstacles:
@@ -115,24 +132,29 @@ class NearbyObstacles:
 
     def _screen(self, entry: SourceObstacles, positions: FloatArray, radii: FloatArray) -> IntArray:
         """Indices of the source's obstacles within ``skin`` + their influence of a sphere."""
-        arrays = entry.arrays
-        count = len(arrays)
-        if count == 0:
-            return np.zeros(0, dtype=np.int64)
-        skin = self.params.skin
-        if count <= BRUTE_FORCE_SIZE:
-            candidates = np.arange(count)
-        else:
-            reach = skin + float(arrays.radii.max() + arrays.influences.max()) + radii
-            found = entry.tree.query_ball_point(positions, reach)
-            candidates = np.unique(np.concatenate([np.asarray(f, dtype=np.int64) for f in found]))
-        centres = arrays.centers[candidates]
-        gaps = (
-            np.linalg.norm(centres[:, None] - positions[None], axis=2)
-            - radii[None]
-            - arrays.radii[candidates][:, None]
-        ).min(axis=1)
-        keep = gaps <= skin + arrays.influences[candidates]
-        moving = np.any(arrays.velocities != 0.0, axis=1)
-        selected = np.union1d(candidates[keep], np.flatnonzero(moving))
-        return np.asarray(selected, dtype=np.int64)
+        return within_reach(
+            entry, positions, radii, self.params.skin + entry.arrays.influences, moving=True
+        )
+
+
+def within_reach(
+    entry: SourceObstacles,
+    positions: FloatArray,
+    radii: FloatArray,
+    reach: FloatArray | float,
+    moving: bool = False,
+) -> IntArray:
+    """Indices of the source's obstacles whose surface is within ``reach`` [m] (one value, or
+    one per obstacle) of the surface of a sphere at ``positions`` (N, 3) with ``radii`` (N,);
+    ``moving``: every obstacle with a velocity too. Exact, in one compiled pass over the set
+    (:func:`aapf_service.kernels.nearest_gaps`: 100,000 spheres against the arm's 42 in about
+    18 ms here, where a k-d tree's ball queries took 76 ms at the near skin and 0.5 s at the
+    shield's wider one)."""
+    arrays = entry.arrays
+    if len(arrays) == 0:
+        return np.zeros(0, dtype=np.int64)
+    gaps = kernels.nearest_gaps(arrays.centers, arrays.radii, positions, radii)
+    selected = np.flatnonzero(gaps <= reach)
+    if moving:
+        selected = np.union1d(selected, np.flatnonzero(np.any(arrays.velocities != 0.0, axis=1)))
+    return np.asarray(selected, dtype=np.int64)

@@ -110,6 +110,27 @@ def surface_distances(
     return out
 
 
+@njit("f8[::1](f8[:, :], f8[:], f8[:, :], f8[:])", cache=True, nogil=True)
+def nearest_gaps(
+    centers: FloatArray, radii: FloatArray, points: FloatArray, point_radii: FloatArray
+) -> FloatArray:
+    """Each obstacle's smallest surface distance to any of the spheres, shape (M,) [m]: the
+    column minima of :func:`surface_distances`, without the matrix (obstacles ``centers``
+    (M, 3) of ``radii``, spheres ``points`` (N, 3) of ``point_radii``)."""
+    obstacles, count = centers.shape[0], points.shape[0]
+    out = np.empty(obstacles)
+    for m in range(obstacles):
+        x, y, z = centers[m, 0], centers[m, 1], centers[m, 2]
+        best = np.inf
+        for n in range(count):
+            dx, dy, dz = x - points[n, 0], y - points[n, 1], z - points[n, 2]
+            gap = math.sqrt(dx * dx + dy * dy + dz * dz) - point_radii[n]
+            if gap < best:
+                best = gap
+        out[m] = best - radii[m]
+    return out
+
+
 @njit("f8[::1](f8[:, :, :], f8[:, :])", cache=True, nogil=True)
 def largest_displacements(positions: FloatArray, start: FloatArray) -> FloatArray:
     """Each point's largest distance from ``start`` (N, 3) over ``positions`` (K, N, 3) [m]."""

@@ -759,7 +759,7 @@ class PlannerLoop:
             distances,
             self._periods,
             self._omitted_clearance,
-            lambda: self.obstacles.arrays,
+            lambda positions, reach: self.obstacles.within(positions, self.robot.radii, reach),
         )
         if decision.intervened:
             self.smoother.set_state(decision.state)

@@ -75,6 +75,7 @@ class ObstacleStore:
         self._entries: dict[str, _Entry] = {}
         self._merged: tuple[int, ObstacleArrays] | None = None
         self._near = NearbyObstacles(cull)
+        self._near_stops = NearbyObstacles((cull if cull is not None else CullParams()).for_stops())
         self.version = 0
         """Incremented whenever the merged set changes."""
 
@@ -122,6 +123,15 @@ class ObstacleStore:
         :class:`~aapf_service.culling.NearbyObstacles`)."""
         sources = {name: entry.source for name, entry in self._entries.items()}
         return self._near.select(sources, positions, radii)
+
+    def within(self, positions: FloatArray, radii: FloatArray, reach: float) -> ObstacleArrays:
+        """A set holding every obstacle whose surface is within ``reach`` [m] of a control
+        sphere at ``positions`` (N, 3) with ``radii`` (N,): the wider list kept for the
+        shield's stops (``culling.stop_skin``) when that reaches far enough, else everything.
+        The same object is returned while the selection holds."""
+        sources = {name: entry.source for name, entry in self._entries.items()}
+        wider, omitted = self._near_stops.select(sources, positions, radii)
+        return wider if reach < omitted else self.arrays
 
     @property
     def sources(self) -> tuple[str, ...]:

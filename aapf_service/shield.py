@@ -316,7 +316,7 @@ class StopShield:
         current_distances: PairDistances | None = None,
         periods: int = 1,
         omitted_clearance: float = math.inf,
-        everything: Callable[[], ObstacleArrays] | None = None,
+        within: Callable[[FloatArray, float], ObstacleArrays] | None = None,
     ) -> ShieldDecision:
         """The candidate if its stop keeps every clearance, else the verified stop's state
         ``periods`` periods on (the candidate is that far from ``current`` too).
@@ -324,21 +324,24 @@ class StopShield:
         ``current_distances``: the pair distances at ``current`` when the caller has them.
         ``obstacles`` may be the ones near the arm (:mod:`aapf_service.culling`): every other
         one is at least ``omitted_clearance`` [m] from every control sphere at ``current``;
-        when a stop could move a sphere that far, the check takes ``everything()`` instead.
+        when a stop could move a sphere that far, the check takes ``within(positions,
+        reach)`` instead: every obstacle within ``reach`` [m] of the control spheres at
+        ``positions`` (those at ``current``), asked for as far as the stops can carry a sphere
+        plus the safety distance (any obstacle further stays clear along every stop).
         """
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0, candidate)
         self._sampled = {k: v for k, v in self._sampled.items() if v[0] is self._verified}
         candidate_stop = self.stop_trajectory(candidate)
+        config = self.robot.configuration(current.position, jacobians=False)
         if math.isfinite(omitted_clearance):
             stops = [candidate_stop] + ([self._verified] if self._verified is not None else [])
-            if self._reach(current.position, stops) >= (
-                omitted_clearance - self.clearance.params.safety_distance
-            ):
-                if everything is None:
+            reach = self._reach(current.position, stops) + self.clearance.params.safety_distance
+            if reach >= omitted_clearance:
+                if within is None:
                     raise PlannerError("shield", "the stop reaches obstacles it was not given")
-                obstacles, current_distances = everything(), None
-        config = self.robot.configuration(current.position, jacobians=False)
+                obstacles = within(config.point_positions, reach)
+                current_distances = None
         if current_distances is None:
             current_distances = self.clearance.distances(config, obstacles)
         allowance = self.allowance(current_distances)

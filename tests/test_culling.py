@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from aapf_service.bench.scenes import surface_cloud
-from aapf_service.culling import CullParams, NearbyObstacles, SourceObstacles
+from aapf_service.culling import CullParams, NearbyObstacles, SourceObstacles, within_reach
 from aapf_service.errors import ConfigError
 from aapf_service.fields import surface_distance_matrix
-from aapf_service.perception import pack_set
+from aapf_service.perception import ObstacleStore, pack_set
 from aapf_service.protocol import ObstacleSet, Sphere
 
 
@@ -80,6 +80,10 @@ def test_cull_parameters_are_checked():
         CullParams(skin=0.05)
     with pytest.raises(ConfigError):
         CullParams(skin=0.3, rebuild_distance=0.3)
+    with pytest.raises(ConfigError):
+        CullParams(skin=0.3, stop_skin=0.2)
+    with pytest.raises(ConfigError):
+        CullParams(stop_skin=1.0, stop_rebuild_distance=1.0)
 
 
 def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(dense_robot):
@@ -99,15 +103,68 @@ def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(
     ahead = np.array(stop.at_time(stop.duration)[0])
     tip = dense_robot.configuration(ahead, jacobians=False).grasp_position
     blocker = ObstacleArrays.pack((Obstacle("wall", tuple(tip), 0.05, 0.02),), 1e-4)
-    asked = []
+    asked: list[float] = []
 
-    def everything() -> ObstacleArrays:
-        asked.append(True)
-        return blocker
+    def within(positions: np.ndarray, reach: float) -> ObstacleArrays:
+        """The blocker if it is within ``reach`` of the spheres at ``positions``."""
+        np.testing.assert_allclose(
+            positions, dense_robot.configuration(q, jacobians=False).point_positions
+        )
+        asked.append(reach)
+        gap = surface_distance_matrix(
+            positions, dense_robot.radii, blocker.centers, blocker.radii
+        ).min()
+        return blocker if gap <= reach else empty
 
     empty = ObstacleArrays.pack((), 1e-4)
-    decision = shield.choose(current, candidate, empty, None, 1, 0.02, everything)
-    assert asked and decision.intervened
+    decision = shield.choose(current, candidate, empty, None, 1, 0.02, within)
+    # asked for as far as the stop can carry a sphere, which is past the blocker
+    assert asked and asked[0] > 0.02 and decision.intervened
     shield.reset()
-    unchecked = shield.choose(current, candidate, empty, None, 1, np.inf, everything)
+    unchecked = shield.choose(current, candidate, empty, None, 1, np.inf, within)
     assert len(asked) == 1 and not unchecked.intervened
+
+
+def test_obstacles_within_reach_are_exactly_those_that_close(dense_robot):
+    """``within_reach`` on tree-screened and small sources, scalar and per-obstacle reach:
+    it keeps every obstacle whose surface gap to a control sphere is at most the reach, and
+    no other (checked against the full distance matrix)."""
+    rng = np.random.default_rng(5)
+    kept_some = left_some = 0
+    for trial in range(6):
+        positions = dense_robot.configuration(
+            rng.uniform(-np.pi, np.pi, 6), jacobians=False
+        ).point_positions
+        for source in (cloud_source(3000, trial), cloud_source(40, 50 + trial)):
+            arrays = source.arrays
+            gaps = surface_distance_matrix(
+                positions, dense_robot.radii, arrays.centers, arrays.radii
+            ).min(axis=0)
+            for reach in (0.3, rng.uniform(0.0, 0.6, len(arrays))):
+                kept = within_reach(source, positions, dense_robot.radii, reach)
+                expected = np.flatnonzero(gaps <= np.broadcast_to(reach, gaps.shape))
+                np.testing.assert_array_equal(kept, expected)
+                kept_some += int(kept.size > 0)
+                left_some += int(kept.size < len(arrays))
+    assert kept_some > 6 and left_some > 6
+
+
+def test_the_store_gives_the_shield_every_obstacle_within_reach_of_every_source(dense_robot):
+    """Within the wider list's skin the store answers with that list (all it needs, and the
+    same object while the arm stays near its reference); beyond it, with everything."""
+    store = ObstacleStore(1e-4, cull=CullParams(stop_skin=0.6, stop_rebuild_distance=0.1))
+    store.update("camera", ObstacleSet(0.0, 1.0, surface_cloud(3000, 1)), 0.0)
+    store.update("table", ObstacleSet(0.0, 1.0, surface_cloud(30, 2)), 0.0)
+    q = np.array([0.0, -1.2, 1.0, -1.4, -1.57, 0.0])
+    positions = dense_robot.configuration(q, jacobians=False).point_positions
+    merged = store.arrays
+    gaps = surface_distance_matrix(positions, dense_robot.radii, merged.centers, merged.radii).min(
+        axis=0
+    )
+    for reach in (0.1, 0.4):
+        needed = {i for i, gap in zip(merged.ids, gaps, strict=True) if gap <= reach}
+        given = store.within(positions, dense_robot.radii, reach)
+        assert needed <= set(given.ids) and len(needed) > 0 and len(given) < len(merged)
+    moved = dense_robot.configuration(q + 0.01, jacobians=False).point_positions
+    assert store.within(moved, dense_robot.radii, 0.4) is given
+    assert store.within(positions, dense_robot.radii, 0.7) is merged

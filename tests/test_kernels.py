@@ -30,6 +30,16 @@ def test_surface_distances_equal_the_numpy_matrix_and_the_plain_formula(rng):
     assert surface_distance_matrix(points, point_radii, centers[:0], radii[:0]).shape == (9, 0)
 
 
+def test_nearest_gaps_are_the_column_minima_of_the_distance_matrix(rng):
+    points, centers = rng.uniform(-1, 1, (9, 3)), rng.uniform(-1, 1, (300, 3))
+    point_radii, radii = rng.uniform(0, 0.1, 9), rng.uniform(0, 0.3, 300)
+    expected = surface_distance_matrix(points, point_radii, centers, radii).min(axis=0)
+    np.testing.assert_allclose(
+        kernels.nearest_gaps(centers, radii, points, point_radii), expected, atol=1e-15
+    )
+    assert kernels.nearest_gaps(centers[:0], radii[:0], points, point_radii).shape == (0,)
+
+
 def test_largest_displacements_are_the_largest_distances_from_the_start(rng):
     positions = rng.normal(0.0, 0.2, (17, 8, 3))
     start = rng.normal(0.0, 0.2, (8, 3))
@@ -102,6 +112,7 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         kernels.chain_placements,
         kernels.points_at,
         kernels.surface_distances,
+        kernels.nearest_gaps,
         kernels.largest_displacements,
         kernels.deepest_incursion,
         kernels.motion_bounds,

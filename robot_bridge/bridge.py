@@ -121,7 +121,8 @@ class BridgeLoop:
                 if reason != self._failure:
                     log.exception("%s", reason)
                     self._failure = reason
-                decision = self.supervisor.fail(reason, now)
+                # read again: a protective stop between the reading and the call is the reason
+                decision = self.supervisor.fail(reason, now, self._read())
                 action = Action.STOP
                 try:
                     self.motion.stop()

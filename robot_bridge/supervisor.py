@@ -166,10 +166,9 @@ class BridgeSupervisor:
                 return self._decide(Action.NONE)
             return self._fault("no connection to the controller")
         self._modes = (reading.robot_mode, reading.safety_mode)
-        if reading.robot_mode != "running":
-            return self._fault(f"the robot is not running (robot mode: {reading.robot_mode})")
-        if reading.safety_mode not in SERVING_SAFETY_MODES:
-            return self._fault(f"the controller stopped the arm: {reading.safety_mode}")
+        problem = self._controller_problem(reading)
+        if problem:
+            return self._fault(problem)
         if self.state in (RobotSideState.CONNECTING, RobotSideState.ERROR):
             self._enter(RobotSideState.READY, "")
         fresh = self._fresh(received, now)
@@ -234,12 +233,28 @@ class BridgeSupervisor:
             return self._servo(fresh, target, late_stop.at(late).position)
         return self._servo(fresh, target)
 
-    def fail(self, reason: str, now: float) -> SupervisorDecision:
+    def fail(
+        self, reason: str, now: float, reading: ControllerState | None = None
+    ) -> SupervisorDecision:
         """Something outside the rules went wrong this cycle (the controller refused a call):
-        ``error`` with ``reason``, and a stop."""
+        ``error`` with ``reason``, and a stop. ``reading``: the controller read again after
+        the failure; when it shows that the controller stopped the arm itself (a protective
+        stop between the cycle's reading and the call), that is the error's reason."""
         self._now = now
+        if reading is not None:
+            self._modes = (reading.robot_mode, reading.safety_mode)
+            reason = self._controller_problem(reading) or reason
         self._enter(RobotSideState.ERROR, reason)
         return self._decide(Action.STOP)
+
+    @staticmethod
+    def _controller_problem(reading: ControllerState) -> str:
+        """Why the controller cannot be servoed now, in words (``""``: it can)."""
+        if reading.robot_mode != "running":
+            return f"the robot is not running (robot mode: {reading.robot_mode})"
+        if reading.safety_mode not in SERVING_SAFETY_MODES:
+            return f"the controller stopped the arm: {reading.safety_mode}"
+        return ""
 
     # -- rules -------------------------------------------------------------------------------
     def _fresh(self, received: Received | None, now: float) -> JointCommand | None:

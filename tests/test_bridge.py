@@ -473,7 +473,14 @@ def test_a_protective_stop_mid_motion_is_an_error_and_the_goal_completes_after_i
             heard.wait_for("ready", timeout=30.0)
             assert client.deliver_goal(GOAL) is not None, client.last_status
             stopped = heard.wait_for("error", timeout=30.0)
-            heard.wait_for("servoing", timeout=30.0)
+            resumed = heard.wait_for("servoing", timeout=30.0)
+            with heard.lock:
+                # the error's statuses up to servoing again: a servoJ that reached the
+                # controller just after it stopped (before its data said so) may be reported
+                # refused for a cycle, then the protective stop is named
+                during = heard.statuses[
+                    heard.statuses.index(stopped) : heard.statuses.index(resumed)
+                ]
             status = client.wait_for(
                 lambda s: (
                     s["state"] in ("converged", "stalled", "fault") and s.get("goal_id") == GOAL.id
@@ -484,7 +491,10 @@ def test_a_protective_stop_mid_motion_is_an_error_and_the_goal_completes_after_i
             time.sleep(0.5)
             measured = heard.position
             assert bridge.poll() is None
-    assert "protective stop" in stopped.reason and stopped.safety_mode == "protective stop"
+    assert all(s.state != "servoing" for s in during)
+    assert any(
+        "protective stop" in s.reason and s.safety_mode == "protective stop" for s in during
+    ), [s.reason for s in during]
     text = emulator_log.read_text()
     assert "protective stop: control script stopped" in text
     assert text.count("control script received") == 2  # uploaded again after the stop

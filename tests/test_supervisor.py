@@ -495,3 +495,29 @@ def test_a_stop_refused_during_a_protective_stop_keeps_the_protective_stop_as_th
     output = ramp(loop, controller, 1, start_seq=4)[0]
     assert output.action == Action.STOP and output.status.state == "error"
     assert output.status.reason == "the controller stopped the arm: protective stop"
+
+
+def test_a_servo_refused_by_a_protective_stop_after_the_reading_says_protective_stop():
+    """The controller protective-stops the arm between the cycle's reading (still normal) and
+    the servoJ, which it refuses: the bridge reads again, and the error names the protective
+    stop, not the refusal; a refusal with the controller still normal stays a refusal."""
+
+    class StopsOnServo(FakeController):
+        def servo(self, target: np.ndarray) -> None:
+            self.calls.append("servo")
+            self.safety_mode = "protective stop"
+            raise RuntimeError("servoJ refused (is the control script running?)")
+
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
+    controller = StopsOnServo()
+    loop = BridgeLoop(supervisor, controller, controller)
+    output = ramp(loop, controller, 1)[0]
+    assert output.action == Action.STOP and output.status.state == "error"
+    assert output.status.reason == "the controller stopped the arm: protective stop"
+    assert output.status.safety_mode == "protective stop"
+    assert controller.calls == ["servo", "stop"]
+
+    loop, controller = bridge_loop()
+    controller.fail_servo = RuntimeError("servoJ refused (is the control script running?)")
+    output = ramp(loop, controller, 1)[0]
+    assert output.status.state == "error" and "refused a command" in output.status.reason

@@ -110,6 +110,11 @@ class BridgeLoop:
                 self.motion.kick()
                 self._failure = ""
             except Exception as error:  # any failure ends in a stop
+                if not self._connected():
+                    # the connection went down during the call: that is the error, and
+                    # nothing more is sent (the controller's watchdog stops the arm)
+                    decision = self.supervisor.step(None, received, now)
+                    return self._output(reading, decision.status, decision.action, now)
                 if action == Action.STOP and decision.status.state == RobotSideState.ERROR:
                     # stopping because the controller stopped the arm itself (a protective
                     # stop...): it refuses the stop too; its reason stays the error's

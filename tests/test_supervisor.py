@@ -521,3 +521,21 @@ def test_a_servo_refused_by_a_protective_stop_after_the_reading_says_protective_
     controller.fail_servo = RuntimeError("servoJ refused (is the control script running?)")
     output = ramp(loop, controller, 1)[0]
     assert output.status.state == "error" and "refused a command" in output.status.reason
+
+
+def test_a_call_that_fails_because_the_connection_went_down_is_no_connection():
+    """The controller goes away between the cycle's connection check and the call (ur_rtde
+    then fails inside the call): the error is the lost connection, and nothing more is sent."""
+
+    class DiesOnServo(FakeController):
+        def servo(self, target: np.ndarray) -> None:
+            self.calls.append("servo")
+            self.connected = False
+            raise RuntimeError("Timeout connecting to UR dashboard server.")
+
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
+    controller = DiesOnServo()
+    loop = BridgeLoop(supervisor, controller, controller)
+    output = ramp(loop, controller, 1)[0]
+    assert output.status.state == "error" and "no connection" in output.status.reason
+    assert controller.calls == ["servo"]

@@ -132,29 +132,21 @@ class NearbyObstacles:
 
     def _screen(self, entry: SourceObstacles, positions: FloatArray, radii: FloatArray) -> IntArray:
         """Indices of the source's obstacles within ``skin`` + their influence of a sphere."""
-        return within_reach(
-            entry, positions, radii, self.params.skin + entry.arrays.influences, moving=True
-        )
+        return within_reach(entry, positions, radii, self.params.skin + entry.arrays.influences)
 
 
 def within_reach(
-    entry: SourceObstacles,
-    positions: FloatArray,
-    radii: FloatArray,
-    reach: FloatArray | float,
-    moving: bool = False,
+    entry: SourceObstacles, positions: FloatArray, radii: FloatArray, reach: FloatArray | float
 ) -> IntArray:
     """Indices of the source's obstacles whose surface is within ``reach`` [m] (one value, or
-    one per obstacle) of the surface of a sphere at ``positions`` (N, 3) with ``radii`` (N,);
-    ``moving``: every obstacle with a velocity too. Exact, in one compiled pass over the set
-    (:func:`aapf_service.kernels.nearest_gaps`: 100,000 spheres against the arm's 42 in about
-    18 ms here, where a k-d tree's ball queries took 76 ms at the near skin and 0.5 s at the
+    one per obstacle) of the surface of a sphere at ``positions`` (N, 3) with ``radii`` (N,),
+    and every obstacle with a velocity. Exact, in one compiled pass over the set
+    (:func:`aapf_service.kernels.nearest_gaps`: 100,000 spheres against 42 in about 18 ms
+    here, where a rebuild with SciPy's k-d tree took 76 ms at the near skin and 0.5 s at the
     shield's wider one)."""
     arrays = entry.arrays
     if len(arrays) == 0:
         return np.zeros(0, dtype=np.int64)
     gaps = kernels.nearest_gaps(arrays.centers, arrays.radii, positions, radii)
-    selected = np.flatnonzero(gaps <= reach)
-    if moving:
-        selected = np.union1d(selected, np.flatnonzero(np.any(arrays.velocities != 0.0, axis=1)))
-    return np.asarray(selected, dtype=np.int64)
+    moving = np.flatnonzero(np.any(arrays.velocities != 0.0, axis=1))
+    return np.asarray(np.union1d(np.flatnonzero(gaps <= reach), moving), dtype=np.int64)

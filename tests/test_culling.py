@@ -126,7 +126,7 @@ def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(
 
 
 def test_obstacles_within_reach_are_exactly_those_that_close(dense_robot):
-    """``within_reach`` on tree-screened and small sources, scalar and per-obstacle reach:
+    """``within_reach`` on large and small sources, scalar and per-obstacle reach:
     it keeps every obstacle whose surface gap to a control sphere is at most the reach, and
     no other (checked against the full distance matrix)."""
     rng = np.random.default_rng(5)

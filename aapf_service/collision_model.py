@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from aapf_service import kernels
 from aapf_service.errors import ConfigError, ModelError
 
 FloatArray = npt.NDArray[np.float64]
@@ -144,28 +145,56 @@ def geometry_surface_points(geometry: object, step: float) -> FloatArray:
     raise ModelError(type(geometry).__name__, "unsupported collision geometry (mesh or box)")
 
 
-def _minimax_kmeans(
+def minimax_kmeans(
     points: FloatArray, centers: FloatArray, iterations: int
 ) -> tuple[FloatArray, FloatArray]:
-    """Lloyd iterations with the bounding-box centre as the cluster centre; radii cover all."""
+    """Lloyd iterations with the bounding-box centre as the cluster centre; radii cover all.
+    The nearest centres come from :func:`aapf_service.kernels.nearest_centers` (compiled);
+    :func:`minimax_kmeans_reference` is its NumPy twin."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    for _ in range(iterations):
+        owner, _ = kernels.nearest_centers(points, np.ascontiguousarray(centers))
+        centers = _bounding_box_centers(points, owner, centers)
+    owner, distance = kernels.nearest_centers(points, np.ascontiguousarray(centers))
+    return _covering_radii(centers, owner, distance)
+
+
+def minimax_kmeans_reference(
+    points: FloatArray, centers: FloatArray, iterations: int
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`minimax_kmeans` in NumPy (the reference the tests compare with)."""
     for _ in range(iterations):
         # the nearest centre by squared distance (the same order as the distance, cheaper)
         offsets = points[:, None] - centers[None]
         owner = np.argmin(np.einsum("ijk,ijk->ij", offsets, offsets), axis=1)
-        # each centre to the middle of its members' bounding box (a centre with none stays)
-        order = np.argsort(owner, kind="stable")
-        owners, starts = np.unique(owner[order], return_index=True)
-        ordered = points[order]
-        updated = centers.copy()
-        updated[owners] = (
-            np.minimum.reduceat(ordered, starts, axis=0)
-            + np.maximum.reduceat(ordered, starts, axis=0)
-        ) / 2.0
-        centers = updated
+        centers = _bounding_box_centers(points, owner, centers)
     distances = np.linalg.norm(points[:, None] - centers[None], axis=2)
     owner = np.argmin(distances, axis=1)
+    return _covering_radii(centers, owner, distances[np.arange(len(points)), owner])
+
+
+def _bounding_box_centers(
+    points: FloatArray, owner: npt.NDArray[np.int64], centers: FloatArray
+) -> FloatArray:
+    """Each centre moved to the middle of its members' bounding box (one with none stays)."""
+    order = np.argsort(owner, kind="stable")
+    owners, starts = np.unique(owner[order], return_index=True)
+    ordered = points[order]
+    updated = centers.copy()
+    updated[owners] = (
+        np.minimum.reduceat(ordered, starts, axis=0) + np.maximum.reduceat(ordered, starts, axis=0)
+    ) / 2.0
+    return updated
+
+
+def _covering_radii(
+    centers: FloatArray, owner: npt.NDArray[np.int64], distance: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The centres that own a point, each with the radius that covers its points."""
+    order = np.argsort(owner, kind="stable")
+    owners, starts = np.unique(owner[order], return_index=True)
     radii = np.zeros(len(centers))
-    np.maximum.at(radii, owner, distances[np.arange(len(points)), owner])
+    radii[owners] = np.maximum.reduceat(distance[order], starts)
     used = radii > 0.0
     return centers[used], radii[used]
 
@@ -205,8 +234,8 @@ def fit_spheres(
         distance = np.minimum(distance, np.linalg.norm(sample - farthest[-1], axis=1))
     best: tuple[FloatArray, FloatArray] | None = None
     for start in (slabs, np.array(farthest)):
-        centers, _ = _minimax_kmeans(sample, start, iterations)
-        centers, radii = _minimax_kmeans(points, centers, 0)
+        centers, _ = minimax_kmeans(sample, start, iterations)
+        centers, radii = minimax_kmeans(points, centers, 0)
         key = (round(float(radii.max()), 4), float(np.sum(radii**3)))
         if best is None or key < (round(float(best[1].max()), 4), float(np.sum(best[1] ** 3))):
             best = (centers, radii)

@@ -47,12 +47,16 @@ def sampled_reach(robot: RobotModel, samples: int = 2048, seed: int = 0) -> Reac
     height = float(model.jointPlacements[model.getJointId("shoulder_pan_joint")].translation[2])
     centre = np.array([0.0, 0.0, height])
     wrist = model.getFrameId(WRIST_FRAME)
-    grasp_radius = wrist_radius = 0.0
-    for q in rng.uniform(robot.lower_limits, robot.upper_limits, size=(samples, 6)):
-        config = robot.configuration(q, jacobians=False)
-        grasp_radius = max(grasp_radius, float(np.linalg.norm(config.grasp_position - centre)))
-        wrist_position = config.frame_position(wrist)
-        wrist_radius = max(wrist_radius, float(np.linalg.norm(wrist_position - centre)))
+    qs = rng.uniform(robot.lower_limits, robot.upper_limits, size=(samples, 6))
+    placements = robot.joint_placements_batch(qs)  # compiled, all samples at once
+    grasp = placements[:, robot.grasp_parent_joint] @ robot.grasp_in_parent
+    frame = model.frames[wrist]
+    wrist_positions = (
+        placements[:, frame.parentJoint, :3, :3] @ frame.placement.translation
+        + placements[:, frame.parentJoint, :3, 3]
+    )
+    grasp_radius = float(np.max(np.linalg.norm(grasp[:, :3, 3] - centre, axis=1)))
+    wrist_radius = float(np.max(np.linalg.norm(wrist_positions - centre, axis=1)))
     config = robot.configuration(np.zeros(6), jacobians=False)
     wrist_position = config.frame_position(wrist)
     offset = float((config.grasp_position - wrist_position) @ config.grasp_rotation[:, 2])

@@ -1,4 +1,5 @@
-"""Compiled kernels for the tick's batched geometry (numba), each the twin of a NumPy reference.
+"""Compiled kernels for the tick's batched geometry (numba), each the twin of a NumPy reference;
+and one for the model's sphere fit at start-up.
 
 The shield checks every candidate command's stop tick by tick: forward kinematics of the stop's
 K sampled configurations, the control spheres placed there, the pair depths along it and the
@@ -108,6 +109,28 @@ def surface_distances(
             dx, dy, dz = x - centers[m, 0], y - centers[m, 1], z - centers[m, 2]
             out[n, m] = math.sqrt(dx * dx + dy * dy + dz * dz) - own - radii[m]
     return out
+
+
+@njit("Tuple((i8[::1], f8[::1]))(f8[:, ::1], f8[:, ::1])", cache=True, nogil=True)
+def nearest_centers(points: FloatArray, centers: FloatArray) -> tuple[IntArray, FloatArray]:
+    """Each of ``points`` (N, 3) with the nearest of ``centers`` (K, 3) and its distance [m]:
+    ``(owner (N,), distance (N,))``, the first centre on a tie (NumPy's ``argmin``). The sphere
+    fit's assignment step (:func:`aapf_service.collision_model.fit_spheres`), run once per model
+    at start-up: in NumPy the (N, K, 3) offsets made it most of a planner's start."""
+    count, candidates = points.shape[0], centers.shape[0]
+    owner = np.zeros(count, dtype=np.int64)
+    distance = np.empty(count)
+    for n in range(count):
+        x, y, z = points[n, 0], points[n, 1], points[n, 2]
+        best, at = np.inf, 0
+        for k in range(candidates):
+            dx, dy, dz = x - centers[k, 0], y - centers[k, 1], z - centers[k, 2]
+            squared = dx * dx + dy * dy + dz * dz
+            if squared < best:
+                best, at = squared, k
+        owner[n] = at
+        distance[n] = math.sqrt(best)
+    return owner, distance
 
 
 @njit("f8[::1](f8[:, :], f8[:], f8[:, :], f8[:])", cache=True, nogil=True)

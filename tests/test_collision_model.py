@@ -17,6 +17,8 @@ from aapf_service.collision_model import (
     fit_spheres,
     geometry_surface_points,
     load_collision_geometry,
+    minimax_kmeans,
+    minimax_kmeans_reference,
     tool_spheres,
 )
 from aapf_service.errors import ConfigError
@@ -110,6 +112,19 @@ def test_fit_spheres_contains_every_point_and_is_deterministic(rng):
     np.testing.assert_array_equal(centres, again[0])
     # tighter than one bounding sphere
     assert radii.max() < np.linalg.norm(points - points.mean(axis=0), axis=1).max()
+
+
+@pytest.mark.parametrize("iterations", [0, 1, 15])
+def test_the_compiled_kmeans_equals_its_numpy_twin(rng, iterations):
+    """The fit's assignment step is compiled; the spheres it gives are the NumPy form's."""
+    points = rng.normal(size=(2000, 3)) * (0.3, 0.05, 0.08)
+    start = points[rng.choice(len(points), 8, replace=False)]
+    start[-1] = (5.0, 5.0, 5.0)  # a centre no point is nearest: dropped by both
+    centres, radii = minimax_kmeans(points, start, iterations)
+    reference = minimax_kmeans_reference(points, start, iterations)
+    assert len(radii) == 7
+    np.testing.assert_allclose(centres, reference[0], atol=1e-15)
+    np.testing.assert_allclose(radii, reference[1], atol=1e-15)
 
 
 def test_self_collision_pairs_follow_their_rule(dense_robot):

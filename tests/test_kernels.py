@@ -40,6 +40,16 @@ def test_nearest_gaps_are_the_column_minima_of_the_distance_matrix(rng):
     assert kernels.nearest_gaps(centers[:0], radii[:0], points, point_radii).shape == (0,)
 
 
+def test_nearest_centers_are_numpys_argmin_and_its_distance(rng):
+    points, centers = rng.uniform(-1, 1, (500, 3)), rng.uniform(-1, 1, (7, 3))
+    centers[3] = centers[1]  # a duplicate centre: the first of a tie owns, as argmin says
+    owner, distance = kernels.nearest_centers(points, centers)
+    matrix = np.linalg.norm(points[:, None] - centers[None], axis=2)
+    np.testing.assert_array_equal(owner, np.argmin(matrix, axis=1))
+    np.testing.assert_allclose(distance, matrix.min(axis=1), atol=1e-15)
+    assert 3 not in owner and 1 in owner
+
+
 def test_largest_displacements_are_the_largest_distances_from_the_start(rng):
     positions = rng.normal(0.0, 0.2, (17, 8, 3))
     start = rng.normal(0.0, 0.2, (8, 3))
@@ -116,6 +126,7 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         kernels.largest_displacements,
         kernels.deepest_incursion,
         kernels.motion_bounds,
+        kernels.nearest_centers,
     ):
         assert len(kernel.signatures) == 1, kernel
     with pytest.raises(TypeError):

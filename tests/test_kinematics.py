@@ -166,3 +166,25 @@ def test_bad_inputs_raise_clear_errors(dense_robot):
         ModelParams(tcp_offset=-1)
     with pytest.raises(ModelError, match="not found"):
         RobotModel(ModelParams(urdf_path="/nonexistent/ur5.urdf"))
+
+
+def test_the_sampled_reach_is_the_farthest_sampled_grasp_and_wrist_position(dense_robot):
+    """The goal validator's reach comes from batched (compiled) kinematics; Pinocchio at each
+    of the same samples gives the same radii."""
+    from aapf_service.goals import WRIST_FRAME, sampled_reach
+
+    reach = sampled_reach(dense_robot, samples=64, seed=3)
+    qs = np.random.default_rng(3).uniform(
+        dense_robot.lower_limits, dense_robot.upper_limits, (64, 6)
+    )
+    data = dense_robot.model.createData()
+    wrist = dense_robot.model.getFrameId(WRIST_FRAME)
+    grasp_radius = wrist_radius = 0.0
+    for q in qs:
+        pin.framesForwardKinematics(dense_robot.model, data, q)
+        tip = data.oMf[dense_robot.grasp_frame_id].translation
+        grasp_radius = max(grasp_radius, float(np.linalg.norm(tip - reach.centre)))
+        wrist_position = data.oMf[wrist].translation
+        wrist_radius = max(wrist_radius, float(np.linalg.norm(wrist_position - reach.centre)))
+    assert reach.grasp_radius == pytest.approx(grasp_radius, abs=1e-12)
+    assert reach.wrist_radius == pytest.approx(wrist_radius, abs=1e-12)

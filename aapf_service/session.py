@@ -33,6 +33,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the planner listens, and where the other processes connect, by default."""
 CLIENT_CONNECT_TIMEOUT = 30.0
 """How long a client waits for the planner when it starts [s]."""
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2.0}
+"""How often a process retries an endpoint that is not up yet (built-in configuration): within
+a quarter of a second of the planner listening, not Zenoh's default up to four seconds later
+(its first retry after one second, then two: a client started beside a planner that listens
+after its two seconds of imports connected after three)."""
 
 Mode = Literal["peer", "client", "router"]
 
@@ -110,6 +115,7 @@ class ZenohOptions:
             config.insert_json5(
                 "connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": timeout_ms})
             )
+            config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         if self.connect:
             config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.listen:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -295,3 +296,34 @@ def test_the_planner_exits_cleanly_on_a_storm_of_signals(tmp_path):
                 process.send_signal(signum)
         assert process.wait(timeout=10) == 0
     assert "planner stopped" in (tmp_path / "p.log").read_text()
+
+
+def test_a_client_started_before_the_planner_listens_joins_it_within_a_moment():
+    """Processes are started side by side, the planner listening only after its imports: a
+    client retries every quarter of a second at most (Zenoh's default retries after one
+    second, then two, then four)."""
+    from aapf_service.session import ZenohOptions
+
+    port = free_port()
+    listening_at: list[float] = []
+    peers: list[zenoh.Session] = []
+
+    def listen_later() -> None:
+        time.sleep(1.2)
+        peers.append(ZenohOptions(listen=(endpoint(port),), mode="peer").open())
+        listening_at.append(time.monotonic())
+
+    listener = threading.Thread(target=listen_later)
+    listener.start()
+    try:
+        session = open_session(port)  # blocks until it is connected
+        joined = time.monotonic()
+        session.close()
+    finally:
+        listener.join()
+        for peer in peers:
+            peer.close()
+    assert listening_at, "the listener never opened"
+    # (the default schedule would join at 3 s, 1.8 s after the listener; generous for a
+    # shared machine, where opening the peer itself takes a moment)
+    assert joined - listening_at[0] < 1.0

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from aapf_service import kernels
 from aapf_service.errors import PlannerError
 from aapf_service.fields import (
     adaptive_repulsion,
@@ -102,10 +103,15 @@ class FieldTerms:
         self._goal_points: FloatArray | None = None
         self._aapf_mask_grasp = np.zeros(len(robot.control_points), dtype=np.bool_)
         self._aapf_mask_grasp[self._grasp_index] = True
+        self.set_obstacles(self.obstacles)
+        self.set_goal(None)
 
     def set_obstacles(self, obstacles: ObstacleArrays) -> None:
         """Replace the obstacle set (packed once, used every tick)."""
         self.obstacles = obstacles
+        self._obstacle_adaptive = np.asarray(
+            obstacles.adaptive | (self.method.adaptive_obstacles == "all"), dtype=np.bool_
+        )
 
     def set_goal(self, goal: Goal | None) -> None:
         """Replace the goal; with whole-arm AAPF and a goal configuration every control
@@ -115,6 +121,12 @@ class FieldTerms:
         if goal is not None and goal.configuration is not None and self.method.whole_arm:
             at_goal = self.robot.configuration(goal.configuration, jacobians=False)
             self._goal_points = at_goal.point_positions
+        count = len(self.robot.control_points)
+        self._point_adaptive = np.zeros(count, dtype=np.bool_)
+        self._point_goal_positions = np.zeros((count, 3))
+        if goal is not None and self.method.adaptive:
+            self._point_adaptive = self._aapf_mask().copy()
+            self._point_goal_positions = np.ascontiguousarray(self._point_goals())
 
     def evaluate(self, config: Configuration, target: FloatArray) -> FieldEvaluation:
         """All fields at ``config`` with the grasp point attracted to ``target`` [m] (the goal
@@ -213,8 +225,34 @@ class FieldTerms:
         """Repulsive forces on the control points, total potential, clearance, closest pair.
 
         Only pairs inside their influence distance contribute (the fields are exactly zero
-        beyond it), so the pairs are screened first and the forces computed for those alone.
+        beyond it). One compiled pass over the pairs (:func:`aapf_service.kernels.repulsion`);
+        :meth:`repulsion_reference` is its NumPy twin.
         """
+        obstacles = self.obstacles
+        if len(obstacles) == 0:
+            return np.zeros_like(config.point_positions), 0.0, math.inf, None
+        f = self.fields
+        forces, potential, clearance, n, m = kernels.repulsion(
+            config.point_positions,
+            self._radii,
+            obstacles.centers,
+            obstacles.radii,
+            obstacles.influences,
+            obstacles.gains,
+            self._point_adaptive,
+            self._obstacle_adaptive,
+            self._point_goal_positions,
+            f.adaptive_exponent,
+            f.adaptive_length_scale,
+            f.min_distance,
+        )
+        return forces, potential, clearance, (self._names[n], obstacles.ids[m])
+
+    def repulsion_reference(
+        self, config: Configuration
+    ) -> tuple[FloatArray, float, float, tuple[str, str] | None]:
+        """:meth:`_repulsion` in NumPy (the reference the tests compare with): the pairs
+        screened on the distance matrix, the forces computed for those inside alone."""
         obstacles = self.obstacles
         points = config.point_positions
         forces = np.zeros_like(points)

@@ -111,6 +111,93 @@ def surface_distances(
     return out
 
 
+@njit(
+    "Tuple((f8[:, ::1], f8, f8, i8, i8))(f8[:, :], f8[:], f8[:, :], f8[:], f8[:], f8[:], "
+    "b1[:], b1[:], f8[:, :], f8, f8, f8)",
+    cache=True,
+    nogil=True,
+)
+def repulsion(
+    points: FloatArray,
+    point_radii: FloatArray,
+    centers: FloatArray,
+    radii: FloatArray,
+    influences: FloatArray,
+    gains: FloatArray,
+    point_adaptive: npt.NDArray[np.bool_],
+    obstacle_adaptive: npt.NDArray[np.bool_],
+    point_goals: FloatArray,
+    exponent: float,
+    length_scale: float,
+    min_distance: float,
+) -> tuple[FloatArray, float, float, int, int]:
+    """The repulsive field on every control sphere from every obstacle, in one pass over the
+    pairs: ``(forces (N, 3) [N], total potential [J], clearance [m], n, m)``, with ``(n, m)``
+    the closest (sphere, obstacle) pair (the first of a tie, row by row) and ``clearance`` its
+    surface distance.
+
+    A pair inside its obstacle's influence contributes classic APF
+    (:func:`aapf_service.fields.classic_repulsion`), or AAPF
+    (:func:`aapf_service.fields.adaptive_repulsion`) where both ``point_adaptive[n]`` and
+    ``obstacle_adaptive[m]`` hold, toward ``point_goals[n]``; a sphere centred on an obstacle's
+    centre is pushed along +z. :meth:`aapf_service.field_terms.FieldTerms.repulsion_reference`
+    is the NumPy form."""
+    count, obstacles = points.shape[0], centers.shape[0]
+    forces = np.zeros((count, 3))
+    potential, clearance, closest_n, closest_m = 0.0, np.inf, -1, -1
+    for n in range(count):
+        x, y, z, own = points[n, 0], points[n, 1], points[n, 2], point_radii[n]
+        adaptive_point = point_adaptive[n]
+        goal_distance, gx, gy, gz = 0.0, 0.0, 0.0, 0.0
+        if adaptive_point:
+            gx, gy, gz = point_goals[n, 0] - x, point_goals[n, 1] - y, point_goals[n, 2] - z
+            goal_distance = math.sqrt(gx * gx + gy * gy + gz * gz)
+            if goal_distance > 1e-12:
+                gx, gy, gz = gx / goal_distance, gy / goal_distance, gz / goal_distance
+            else:
+                gx, gy, gz = 0.0, 0.0, 0.0
+        for m in range(obstacles):
+            dx, dy, dz = x - centers[m, 0], y - centers[m, 1], z - centers[m, 2]
+            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            distance = norm - own - radii[m]
+            if distance < clearance:
+                clearance, closest_n, closest_m = distance, n, m
+            influence = influences[m]
+            if distance > influence:
+                continue
+            if norm > 1e-12:
+                ux, uy, uz = dx / norm, dy / norm, dz / norm
+            else:
+                ux, uy, uz = 0.0, 0.0, 1.0
+            rho = max(distance, min_distance)
+            excess = 1.0 / rho - 1.0 / influence
+            gain = gains[m]
+            if adaptive_point and obstacle_adaptive[m]:
+                scaled = goal_distance / length_scale
+                power = scaled**exponent
+                weight = power / (1.0 + power)
+                if exponent == 1.0:
+                    below = 1.0
+                elif scaled > 0.0:
+                    below = scaled ** (exponent - 1.0)
+                else:
+                    below = 0.0
+                slope = exponent * below / (length_scale * (1.0 + power) ** 2)
+                potential += 0.5 * gain * excess * excess * weight
+                away = gain * excess / (rho * rho) * weight
+                toward = 0.5 * gain * excess * excess * slope
+                forces[n, 0] += away * ux + toward * gx
+                forces[n, 1] += away * uy + toward * gy
+                forces[n, 2] += away * uz + toward * gz
+            else:
+                potential += 0.5 * gain * excess * excess
+                magnitude = gain * excess / (rho * rho)
+                forces[n, 0] += magnitude * ux
+                forces[n, 1] += magnitude * uy
+                forces[n, 2] += magnitude * uz
+    return forces, potential, clearance, closest_n, closest_m
+
+
 @njit("Tuple((i8[::1], f8[::1]))(f8[:, ::1], f8[:, ::1])", cache=True, nogil=True)
 def nearest_centers(points: FloatArray, centers: FloatArray) -> tuple[IntArray, FloatArray]:
     """Each of ``points`` (N, 3) with the nearest of ``centers`` (K, 3) and its distance [m]:

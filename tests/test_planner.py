@@ -80,6 +80,39 @@ def test_torque_is_minus_gradient_of_total_potential(method, dense_robot, rng):
     assert checked_inside >= 3, "the sample must exercise the repulsive fields"
 
 
+@pytest.mark.parametrize(
+    ("method", "whole_arm"),
+    [(PROJECT, False), (PROJECT, True), (replace(PROJECT, adaptive=False), False)],
+    ids=["aapf-tool", "aapf-whole-arm", "classic"],
+)
+def test_the_compiled_repulsion_equals_its_numpy_twin(method, whole_arm, dense_robot, rng):
+    """One compiled pass over the pairs gives the NumPy form's forces, potential and closest
+    pair, on samples that reach classic pairs, adaptive pairs and the distance floor."""
+    planner = make_planner(dense_robot, method)
+    if whole_arm:
+        planner.set_goal_configuration(goal_configuration(dense_robot))
+    terms = planner.terms
+    reached = {"inside": 0, "adaptive": 0, "floor": 0}
+    for q in near_obstacles(rng, dense_robot, planner, 40):
+        config = dense_robot.configuration(q, jacobians=False)
+        forces, potential, clearance, closest = terms._repulsion(config)
+        expected = terms.repulsion_reference(config)
+        np.testing.assert_allclose(forces, expected[0], rtol=1e-12, atol=1e-9)
+        assert potential == pytest.approx(expected[1], rel=1e-12, abs=1e-15)
+        assert clearance == pytest.approx(expected[2], abs=1e-12)
+        assert closest == expected[3]
+        matrix = config.obstacle_distances(terms.obstacles)
+        inside = matrix <= terms.obstacles.influences[None, :]
+        reached["inside"] += int(np.any(inside))
+        adaptive = terms._point_adaptive[:, None] & terms._obstacle_adaptive[None, :]
+        reached["adaptive"] += int(np.any(inside & adaptive))
+        reached["floor"] += int(np.any(matrix < planner.fields.min_distance))
+    assert reached["inside"] >= 10
+    if method.adaptive:
+        assert reached["adaptive"] >= 3
+    assert reached["floor"] >= 1, "no sample reached the distance floor"
+
+
 def test_orientation_torque_is_minus_gradient_of_orientation_potential(dense_robot, rng):
     planner = make_planner(dense_robot, replace(PROJECT, pregrasp_distance=0.0), obstacles=())
     h = 1e-6

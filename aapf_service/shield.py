@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -341,7 +341,12 @@ class StopShield:
                 if within is None:
                     raise PlannerError("shield", "the stop reaches obstacles it was not given")
                 obstacles = within(config.point_positions, reach)
-                current_distances = None
+                if current_distances is not None:
+                    # Only the obstacle pairs change with the set: the arm's own pairs (and
+                    # their costly mesh distances) stay as measured at ``current``.
+                    current_distances = replace(
+                        current_distances, obstacles=config.obstacle_distances(obstacles)
+                    )
         if current_distances is None:
             current_distances = self.clearance.distances(config, obstacles)
         allowance = self.allowance(current_distances)

@@ -120,9 +120,17 @@ def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(
     decision = shield.choose(current, candidate, empty, None, 1, 0.02, within)
     # asked for as far as the stop can carry a sphere, which is past the blocker
     assert asked and asked[0] > 0.02 and decision.intervened
+    # the caller's distances at the current state (the arm's own pairs) are kept, the obstacle
+    # pairs taken against the wider set: the same decision
+    shield.reset()
+    arm = shield.clearance
+    given = arm.distances(dense_robot.configuration(q, jacobians=False), empty)
+    again = shield.choose(current, candidate, empty, given, 1, 0.02, within)
+    assert again.intervened and len(asked) == 2
+    np.testing.assert_array_equal(again.state.position, decision.state.position)
     shield.reset()
     unchecked = shield.choose(current, candidate, empty, None, 1, np.inf, within)
-    assert len(asked) == 1 and not unchecked.intervened
+    assert len(asked) == 2 and not unchecked.intervened
 
 
 def test_obstacles_within_reach_are_exactly_those_that_close(dense_robot):

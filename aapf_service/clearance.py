@@ -15,9 +15,10 @@ all; inside it, it must separate at ``xi (d_s - d_p) / (d_i - d_s)`` (capped at
 ``max_separation_speed``): an arm that finds an obstacle on it moves out. (The layer puts
 ``d_s`` a ``damper_margin`` of half a millimetre further out than the shield does, so that the
 smoothing's small departures from its direction stay clear of the shield's limit.) The QP is
-solved by proxsuite; when the dampers cannot all be met (the arm squeezed, or an obstacle
-faster than the arm can move away), the layer takes the velocity that violates them least
-(weighted slacks), so it always has an answer, and the arm moves away as fast as it can.
+solved by DAQP (a dual active-set solver for small dense QPs); when the dampers cannot all be
+met (the arm squeezed, or an obstacle faster than the arm can move away), the layer takes the
+velocity that violates them least (weighted slacks), so it always has an answer, and the arm
+moves away as fast as it can.
 
 No field gain changes the constraints: they are the last word on the joint velocity. Ruckig's
 smoothing comes after; :mod:`aapf_service.shield` checks that the commanded positions keep the
@@ -29,9 +30,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import daqp
 import numpy as np
 import numpy.typing as npt
-import proxsuite
 
 from aapf_service.errors import ConfigError
 from aapf_service.fields import surface_distance_matrix
@@ -45,6 +46,10 @@ IntArray = npt.NDArray[np.int64]
 SLACK_WEIGHT = 1e4
 """Weight of a damper's violation against the velocity change, when not all can be met
 [(rad/s)^2 per (m/s)^2]."""
+UNBOUNDED = 1e30
+"""A bound that does not bind."""
+DAQP_OPTIMAL = 1
+"""DAQP's exit flag for an optimal solution (every constraint met)."""
 
 
 @dataclass(frozen=True)
@@ -440,51 +445,64 @@ class ClearanceLayer:
         if the solver fails even so."""
         n, k = len(desired), len(b)
         hessian = np.diag(np.concatenate((np.ones(n), np.full(k, SLACK_WEIGHT))))
-        qp = proxsuite.proxqp.dense.QP(n + k, 0, k, True)
-        qp.settings.eps_abs = 1e-9
-        qp.settings.verbose = False
-        qp.init(
+        solution = _dense_qp(
             hessian,
             np.concatenate((-desired, np.zeros(k))),
-            None,
-            None,
             np.hstack((A, -np.eye(k))),
-            np.full(k, -1e20),
             b,
             np.concatenate((lower, np.zeros(k))),
-            np.concatenate((upper, np.full(k, 1e20))),
+            np.concatenate((upper, np.full(k, UNBOUNDED))),
         )
-        qp.solve()
-        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        if solution is None:
             return np.zeros(n)
-        return np.clip(np.asarray(qp.results.x[:n], dtype=np.float64), lower, upper)
+        return np.clip(solution[:n], lower, upper)
 
     @staticmethod
     def _solve(
         desired: FloatArray, A: FloatArray, b: FloatArray, lower: FloatArray, upper: FloatArray
     ) -> FloatArray | None:
         n = len(desired)
-        qp = proxsuite.proxqp.dense.QP(n, 0, len(b), True)
-        qp.settings.eps_abs = 1e-9
-        qp.settings.verbose = False
-        qp.init(
-            np.eye(n),
-            -desired,
-            None,
-            None,
-            A if len(b) else None,
-            np.full(len(b), -1e20) if len(b) else None,
-            b if len(b) else None,
-            lower,
-            upper,
-        )
-        qp.solve()
-        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        x = _dense_qp(np.eye(n), -desired, A, b, lower, upper)
+        if x is None:
             return None
-        x = np.asarray(qp.results.x, dtype=np.float64)
         # Accept only a solution that really meets the constraints (to round-off).
         if np.any(x < lower - 1e-6) or np.any(x > upper + 1e-6):
             return None
         if len(b) and np.any(A @ x > b + 1e-6):
             return None
         return np.clip(x, lower, upper)
+
+
+def _dense_qp(
+    hessian: FloatArray,
+    linear: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+) -> FloatArray | None:
+    """``argmin 1/2 x^T H x + g^T x`` subject to ``A x <= b`` and ``lower <= x <= upper``, or
+    ``None`` when infeasible or not solved.
+
+    DAQP (a dual active-set solver for small dense QPs, as in real-time MPC): some ten to
+    three hundred damper rows on six joints. It replaced proxsuite's dense ProxQP, which took
+    about 2 ms a tick on the printer approach (DAQP 0.08 ms) and reported 11 of 1,069 feasible
+    problems there as unsolved, sending them to the slack QP (60-77 ms each); where both solved,
+    the solutions agree to 1e-6 rad/s.
+    """
+    n = len(linear)
+    rows = np.ascontiguousarray(A, dtype=np.float64).reshape(-1, n)
+    upper_bounds = np.concatenate((upper, b))
+    lower_bounds = np.concatenate((lower, np.full(len(b), -UNBOUNDED)))
+    sense = np.zeros(len(upper_bounds), dtype=np.int32)
+    x, _, exitflag, _ = daqp.solve(
+        np.ascontiguousarray(hessian, dtype=np.float64),
+        np.ascontiguousarray(linear, dtype=np.float64),
+        rows,
+        upper_bounds,
+        lower_bounds,
+        sense,
+    )
+    if exitflag != DAQP_OPTIMAL:
+        return None
+    return np.asarray(x, dtype=np.float64)

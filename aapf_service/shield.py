@@ -140,6 +140,7 @@ class StopShield:
         allowance: PairDistances,
         near_reference: NearReference | None = None,
         near: bool = True,
+        first_found: bool = False,
     ) -> tuple[float, int]:
         """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
         ticks checked.
@@ -148,7 +149,8 @@ class StopShield:
         :meth:`allowance`): that much is not counted again. ``near_reference``: where the near
         body pairs were last measured (else they are measured at the stop's start). ``near``:
         check the near body pairs (a stop verified before needs no new check of them: the
-        arm's own geometry does not change).
+        arm's own geometry does not change). ``first_found``: return as soon as an incursion is
+        found, with the deepest found so far (a lower bound of the stop's; 0 still means none).
 
         Three stages, each exact for what it lets pass: the joint excursions of the stop bound
         how far each sphere can move (``lever_bounds``); where that bound leaves a pair in
@@ -231,10 +233,13 @@ class StopShield:
                     allowed,
                 ),
             )
-        if near_pairs.size:
+        if near_pairs.size and not (first_found and worst > TOLERANCE):
             assert near_reference is not None
             worst = max(
-                worst, self._near_violation(placements, near_reference, allowance, near_pairs)
+                worst,
+                self._near_violation(
+                    placements, near_reference, allowance, near_pairs, first_found
+                ),
             )
         return (worst if worst > TOLERANCE else 0.0), len(samples)
 
@@ -244,6 +249,7 @@ class StopShield:
         reference: NearReference,
         allowance: PairDistances,
         pairs: IntArray,
+        first_found: bool = False,
     ) -> float:
         """Deepest incursion of the near body ``pairs`` along the stop's ticks [m] (joint
         placements (K, njoints, 4, 4)).
@@ -253,7 +259,10 @@ class StopShield:
         far its second body moved relative to its first (``NearPairs.motion_bound``). The
         arm's own geometry does not change, so anchors stay true: the current configuration
         and the last ``NEAR_ANCHORS`` measured ticks. A tick no anchor vouches for is measured
-        and becomes one. A stop much like the previous tick's needs no new measurement.
+        and becomes one, the latest first: a stop that goes too deep is deepest near its end
+        (on benchmark 1's returns home, measuring the earliest first took some 40 measurements
+        to find the incursion that the last tick shows at once). A stop much like the previous
+        tick's needs no new measurement.
         """
         near = self.clearance.near
         assert near is not None
@@ -270,10 +279,12 @@ class StopShield:
             open_ticks = np.flatnonzero(~np.all(covered, axis=1))
             if open_ticks.size == 0:
                 return worst
-            k = int(open_ticks[0])
+            k = int(open_ticks[-1])
             measured = near.measure(placements[k], influence, only=pairs).distance
             worst = max(worst, float(np.max(allowed - measured[pairs])))
             self._remember(placements[k], measured)
+            if first_found and worst > TOLERANCE:
+                return worst
             fresh = near.motion_bound(placements[k], placements, pairs)
             covered |= measured[pairs][None] - fresh >= allowed[None]
             covered[k] = True
@@ -355,8 +366,10 @@ class StopShield:
             if current_distances.near.size
             else None
         )
+        # The candidate's check stops at its first incursion: the backup is taken unless it
+        # goes deeper, and only then is the candidate's deepest incursion needed.
         candidate_violation, ticks = self.violation(
-            candidate_stop, 0.0, obstacles, allowance, near_reference
+            candidate_stop, 0.0, obstacles, allowance, near_reference, first_found=True
         )
         if candidate_violation == 0.0:
             self._verify(candidate_stop, candidate, 0.0)
@@ -372,6 +385,11 @@ class StopShield:
             backup, backup_time, obstacles, allowance, near_reference, near=self._verified is None
         )
         ticks += more
+        if backup_violation > candidate_violation:
+            candidate_violation, more = self.violation(
+                candidate_stop, 0.0, obstacles, allowance, near_reference
+            )
+            ticks += more
         if backup_violation <= candidate_violation:
             state = state_at(backup, backup_time)
             self._verify(backup, backup_origin, backup_time)

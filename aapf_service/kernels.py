@@ -364,3 +364,84 @@ def motion_bounds(
                 turn = math.sqrt(max(3.0 - trace, 0.0))
                 out[a, k, q] = math.sqrt(dx * dx + dy * dy + dz * dz) + radius[q] * turn
     return out
+
+
+@njit(
+    "Tuple((f8[::1], i8[::1], f8[::1], i8[::1], f8[:, :, ::1], f8[:, ::1]))(f8[:, :, :], "
+    "i8[::1], f8[:, ::1], f8[::1], f8[:, :, ::1], i8[::1], i8[::1], i8[::1], f8, i8)",
+    cache=True,
+    nogil=True,
+)
+def piece_screen(
+    joint_placements: FloatArray,
+    piece_joints: IntArray,
+    piece_centers: FloatArray,
+    piece_radii: FloatArray,
+    piece_placements: FloatArray,
+    first: IntArray,
+    second: IntArray,
+    owner: IntArray,
+    cutoff: float,
+    body_pairs: int,
+) -> tuple[FloatArray, IntArray, FloatArray, IntArray, FloatArray, FloatArray]:
+    """The bounding-sphere screen of the near body pairs' piece pairs, with the joints at
+    ``joint_placements`` (njoints, 4, 4).
+
+    Piece pair ``i`` joins pieces ``first[i]`` and ``second[i]`` of body pair ``owner[i]``;
+    pieces sit on joints ``piece_joints`` with bounding spheres ``piece_centers`` (joint frame)
+    and ``piece_radii`` [m], and frames ``piece_placements`` (P, 4, 4) in their joints' frames.
+    Returns: per body pair the smallest bounding gap of its piece pairs at least ``cutoff``
+    apart (``inf`` if none), shape (body_pairs,); the piece pairs closer than that, nearest
+    first (stable order), and their gaps; the pieces those need, ascending, with their world
+    rotations (C, 3, 3) and translations (C, 3).
+    """
+    pieces = piece_joints.shape[0]
+    centres = np.empty((pieces, 3))
+    for p in range(pieces):
+        j = piece_joints[p]
+        for r in range(3):
+            value = joint_placements[j, r, 3]
+            for m in range(3):
+                value += joint_placements[j, r, m] * piece_centers[p, m]
+            centres[p, r] = value
+    count = first.shape[0]
+    distance = np.full(body_pairs, np.inf)
+    gaps = np.empty(count)
+    close_mask = np.zeros(count, dtype=np.bool_)
+    for i in range(count):
+        a, b = first[i], second[i]
+        dx = centres[a, 0] - centres[b, 0]
+        dy = centres[a, 1] - centres[b, 1]
+        dz = centres[a, 2] - centres[b, 2]
+        gap = math.sqrt(dx * dx + dy * dy + dz * dz) - piece_radii[a] - piece_radii[b]
+        gaps[i] = gap
+        if gap >= cutoff:
+            if gap < distance[owner[i]]:
+                distance[owner[i]] = gap
+        else:
+            close_mask[i] = True
+    close = np.flatnonzero(close_mask)
+    close_gaps = gaps[close]
+    order = np.argsort(close_gaps, kind="mergesort")
+    close = close[order]
+    close_gaps = close_gaps[order]
+    needed = np.zeros(pieces, dtype=np.bool_)
+    for i in close:
+        needed[first[i]] = True
+        needed[second[i]] = True
+    used = np.flatnonzero(needed)
+    rotations = np.empty((used.shape[0], 3, 3))
+    translations = np.empty((used.shape[0], 3))
+    for row in range(used.shape[0]):
+        p = used[row]
+        j = piece_joints[p]
+        for r in range(3):
+            translation = joint_placements[j, r, 3]
+            for m in range(3):
+                translation += joint_placements[j, r, m] * piece_placements[p, m, 3]
+                value = 0.0
+                for n in range(3):
+                    value += joint_placements[j, r, n] * piece_placements[p, n, m]
+                rotations[row, r, m] = value
+            translations[row, r] = translation
+    return distance, close, close_gaps, used, rotations, translations

@@ -346,6 +346,39 @@ class NearPairs:
         bound = np.linalg.norm(moved[None] - centre_0[:, None], axis=3) + radius * turn
         return np.asarray(bound[0] if single else bound, dtype=np.float64)
 
+    def _subset(self, only: IntArray | None) -> IntArray:
+        """The piece pairs of the body pairs ``only`` (all: ``None``)."""
+        if only is None:
+            return self._all
+        key = tuple(int(k) for k in only)
+        if key not in self._subsets:
+            self._subsets[key] = np.flatnonzero(np.isin(self._owner, only))
+        return self._subsets[key]
+
+    def screen_reference(
+        self, joint_placements: FloatArray, cutoff: float, only: IntArray | None = None
+    ) -> tuple[FloatArray, IntArray, FloatArray, IntArray, FloatArray, FloatArray]:
+        """:func:`aapf_service.kernels.piece_screen` in NumPy (the reference the tests compare
+        with), on the piece pairs of the body pairs ``only``."""
+        index = self._subset(only)
+        first, second, owner = self._first[index], self._second[index], self._owner[index]
+        rotations = joint_placements[self._piece_joint, :3, :3]
+        translations = joint_placements[self._piece_joint, :3, 3]
+        centres = (rotations @ self._piece_center[..., None])[..., 0] + translations
+        gaps = (
+            np.linalg.norm(centres[first] - centres[second], axis=1)
+            - self._piece_radius[first]
+            - self._piece_radius[second]
+        )
+        distance = np.full(len(self.body_pairs), math.inf)
+        far = gaps >= cutoff
+        np.minimum.at(distance, owner[far], gaps[far])
+        close = np.flatnonzero(~far)
+        close = close[np.argsort(gaps[close], kind="stable")]
+        pieces = np.unique(np.concatenate((first[close], second[close])))
+        placed = joint_placements[self._piece_joint[pieces]] @ self._piece_placement[pieces]
+        return distance, close, gaps[close], pieces, placed[:, :3, :3], placed[:, :3, 3]
+
     def measure(
         self, joint_placements: FloatArray, cutoff: float, only: IntArray | None = None
     ) -> NearDistances:
@@ -356,44 +389,29 @@ class NearPairs:
         (the others are ``inf``).
         """
         count = len(self.body_pairs)
-        distance = np.full(count, math.inf)
         measured = np.zeros(count, dtype=bool)
         point_a = np.zeros((count, 3))
         point_b = np.zeros((count, 3))
         normal = np.zeros((count, 3))
-        rotations = joint_placements[self._piece_joint, :3, :3]
-        translations = joint_placements[self._piece_joint, :3, 3]
-        centres = (rotations @ self._piece_center[..., None])[..., 0] + translations
-        if only is None:
-            index = self._all
-        else:
-            key = tuple(int(k) for k in only)
-            if key not in self._subsets:
-                self._subsets[key] = np.flatnonzero(np.isin(self._owner, only))
-            index = self._subsets[key]
-        first, second, owner = self._first[index], self._second[index], self._owner[index]
-        gaps = (
-            np.linalg.norm(centres[first] - centres[second], axis=1)
-            - self._piece_radius[first]
-            - self._piece_radius[second]
+        index = self._subset(only)
+        first, second = self._first[index], self._second[index]
+        distance, close, gaps, pieces, rotations, translations = kernels.piece_screen(
+            joint_placements,
+            self._piece_joint,
+            self._piece_center,
+            self._piece_radius,
+            self._piece_placement,
+            first,
+            second,
+            self._owner[index],
+            cutoff,
+            count,
         )
-        far = gaps >= cutoff
-        np.minimum.at(distance, owner[far], gaps[far])
-        close = np.flatnonzero(~far)
-        # Nearest bounding spheres first; a piece pair whose bounding distance is already no
-        # less than its body pair's measured distance cannot lower it (branch and bound).
-        close = close[np.argsort(gaps[close])]
-        if close.size:
-            # Every piece a close pair may need, placed in one stacked product (per-piece
-            # 4x4 products and new coal objects cost more than the GJK calls themselves).
-            pieces = np.unique(np.concatenate((first[close], second[close])))
-            placed = joint_placements[self._piece_joint[pieces]] @ self._piece_placement[pieces]
-            rotations_placed = np.ascontiguousarray(placed[:, :3, :3])
-            translations_placed = np.ascontiguousarray(placed[:, :3, 3])
-            for row, piece in enumerate(pieces.tolist()):
-                self._transforms[piece].setTransform(
-                    rotations_placed[row], translations_placed[row]
-                )
+        # Every piece a close pair may need, placed in one compiled pass (per-piece 4x4
+        # products and new coal objects cost more than the GJK calls themselves).
+        for row, piece in enumerate(pieces.tolist()):
+            self._transforms[piece].setTransform(rotations[row], translations[row])
+        owner = self._owner[index]
         # The loop works on Python lists: numpy scalars cost more than the GJK calls do.
         best = distance.tolist()
         nearest: dict[int, tuple[FloatArray, FloatArray, FloatArray]] = {}
@@ -403,7 +421,7 @@ class NearPairs:
             first[close].tolist(),
             second[close].tolist(),
             owner[close].tolist(),
-            gaps[close].tolist(),
+            gaps.tolist(),
             index[close].tolist(),
             strict=True,
         ):

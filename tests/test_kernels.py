@@ -115,6 +115,39 @@ def test_compiled_motion_bounds_equal_their_numpy_twin(rng, dense_robot):
     np.testing.assert_allclose(same, 0.0, atol=1e-7)
 
 
+def test_compiled_piece_screen_equals_its_numpy_twin(rng, dense_robot):
+    """The near pairs' bounding-sphere screen: the far pairs' bounds, the close piece pairs in
+    order with their gaps, and the placed pieces, at cutoffs that leave pairs on both sides,
+    for every body pair and a subset."""
+    near = dense_robot.near_pairs
+    subset = np.array([1, len(near) - 2])
+    sides = np.zeros(2, dtype=int)
+    for q in rng.uniform(-np.pi, np.pi, (30, 6)):
+        placements = dense_robot.joint_placements_batch(q)[0]
+        for cutoff in (0.012, 0.05, 0.2):
+            for only in (None, subset):
+                index = near._subset(only)
+                compiled = kernels.piece_screen(
+                    placements,
+                    near._piece_joint,
+                    near._piece_center,
+                    near._piece_radius,
+                    near._piece_placement,
+                    near._first[index],
+                    near._second[index],
+                    near._owner[index],
+                    cutoff,
+                    len(near),
+                )
+                reference = near.screen_reference(placements, cutoff, only)
+                np.testing.assert_array_equal(compiled[1], reference[1])
+                np.testing.assert_array_equal(compiled[3], reference[3])
+                for got, expected in zip(compiled, reference, strict=True):
+                    np.testing.assert_allclose(got, expected, rtol=0.0, atol=1e-12)
+                sides += (len(compiled[1]) > 0, np.isfinite(compiled[0]).any())
+    assert np.all(sides > 10), sides  # close pairs and far pairs both met, often
+
+
 def test_kernels_are_compiled_at_import_and_refuse_other_types():
     """No tick waits for a compiler: one signature each, compiled when imported; another dtype
     is refused rather than compiled."""
@@ -127,6 +160,7 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         kernels.deepest_incursion,
         kernels.motion_bounds,
         kernels.nearest_centers,
+        kernels.piece_screen,
     ):
         assert len(kernel.signatures) == 1, kernel
     with pytest.raises(TypeError):

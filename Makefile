@@ -5,7 +5,17 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format experiment bench scenarios soak clean
+.PHONY: demo test lint format experiment bench scenarios soak clean system-tools
+
+# Debian tools the tests use: iptables (random packet loss on a test host's link, tests/netns.py;
+# this kernel has no netem). Installed when missing and permitted (root); without root the
+# network-namespace tests say why they skip.
+DEBIAN_TOOLS := iptables
+system-tools:
+	@missing=""; for tool in $(DEBIAN_TOOLS); do command -v $$tool >/dev/null || missing="$$missing $$tool"; done; \
+	if [ -n "$$missing" ] && [ "$$(id -u)" = 0 ]; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	fi
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -33,7 +43,7 @@ scenarios: $(STAMP)
 
 # The integration tests (processes, Zenoh, end to end, deployment) ten times in a row (they must
 # never flake).
-soak: $(STAMP)
+soak: $(STAMP) system-tools
 	for i in 1 2 3 4 5 6 7 8 9 10; do $(BIN)/python -m pytest -q -m integration || exit 1; done
 
 lint: $(STAMP)
@@ -43,7 +53,7 @@ lint: $(STAMP)
 
 # In-process tests (simulated clocks) on both cores, then the real-time integration tests alone:
 # processes sharing the cores with other tests would measure the machine, not the product.
-test: lint
+test: lint system-tools
 	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not integration"
 	$(BIN)/python -m pytest -m integration
 

@@ -155,3 +155,121 @@ def cell_network(hosts: Sequence[str], subnet: int | None = None) -> Iterator[Ce
         subprocess.run(["ip", "link", "del", root_link], capture_output=True)
         for namespace in made:
             subprocess.run(["ip", "netns", "del", namespace], capture_output=True)
+
+
+def drop_at_random(namespace: str, probability: float) -> None:
+    """Drop that fraction of the packets into and out of ``namespace``, at random (iptables'
+    ``statistic`` match; this kernel has no ``netem`` qdisc). Removed with the namespace."""
+    for chain in ("INPUT", "OUTPUT"):
+        command = [
+            "ip",
+            "netns",
+            "exec",
+            namespace,
+            "iptables",
+            "-A",
+            chain,
+            "-m",
+            "statistic",
+            "--mode",
+            "random",
+            "--probability",
+            str(probability),
+            "-j",
+            "DROP",
+        ]
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(command)}: {done.stderr.strip()}")
+
+
+@contextlib.contextmanager
+def delayed_link(
+    listen: tuple[str, int], target: tuple[str, int], delay: float
+) -> Iterator[list[int]]:
+    """A TCP relay from ``listen`` to ``target`` that holds every chunk ``delay`` seconds in
+    each direction, in order (this kernel has no ``netem`` qdisc to delay a link). Yields the
+    count of chunks relayed per direction (to the target, back); closed on leaving."""
+    import queue
+    import socket
+    import threading
+    import time
+
+    server = socket.create_server(listen)
+    server.settimeout(0.2)
+    stop = threading.Event()
+    relayed = [0, 0]
+    threads: list[threading.Thread] = []
+    sockets: list[socket.socket] = []
+
+    def pump(source: socket.socket, sink: socket.socket, direction: int) -> None:
+        held: queue.Queue[tuple[float, bytes] | None] = queue.Queue()
+
+        def send() -> None:
+            while (item := held.get()) is not None:
+                due, data = item
+                time.sleep(max(0.0, due - time.monotonic()))
+                try:
+                    sink.sendall(data)
+                except OSError:
+                    break
+            with contextlib.suppress(OSError):
+                sink.shutdown(socket.SHUT_WR)
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        while not stop.is_set():
+            try:
+                data = source.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            if not data:
+                break
+            relayed[direction] += 1
+            held.put((time.monotonic() + delay, data))
+        held.put(None)
+        sender.join(timeout=2.0)
+
+    def accept() -> None:
+        while not stop.is_set():
+            try:
+                client, _ = server.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            upstream = socket.create_connection(target, timeout=5.0)
+            sockets.extend((client, upstream))
+            for sock in (client, upstream):
+                sock.settimeout(0.2)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            for source, sink, direction in ((client, upstream, 0), (upstream, client, 1)):
+                thread = threading.Thread(target=pump, args=(source, sink, direction), daemon=True)
+                thread.start()
+                threads.append(thread)
+
+    acceptor = threading.Thread(target=accept, daemon=True)
+    acceptor.start()
+    try:
+        yield relayed
+    finally:
+        stop.set()
+        acceptor.join(timeout=2.0)
+        server.close()
+        for thread in threads:
+            thread.join(timeout=2.0)
+        for sock in sockets:
+            sock.close()
+
+
+def dropped(namespace: str) -> int:
+    """Packets :func:`drop_at_random` dropped in ``namespace`` so far."""
+    done = subprocess.run(
+        ["ip", "netns", "exec", namespace, "iptables", "-L", "-v", "-n", "-x"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return sum(int(line.split()[0]) for line in done.stdout.splitlines() if "DROP" in line)

@@ -14,7 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from netns import CellNetwork, cell_network, skip_reason
+from netns import (
+    CellNetwork,
+    cell_network,
+    delayed_link,
+    drop_at_random,
+    dropped,
+    skip_reason,
+)
 from support import ROOT
 from test_end_to_end import TIMEOUT, Observer, grasp_errors, send_scene_goal, wait_state
 from test_service_integration import GOAL
@@ -114,9 +121,21 @@ def start_robot(host: Host, router: str, ns: str, scene: str) -> None:
 class Watcher:
     """The test's own client of the router (from its own namespace), for one robot."""
 
-    def __init__(self, stack: ExitStack, router: str, ns: str) -> None:
+    def __init__(
+        self, stack: ExitStack, router: str, ns: str, config: zenoh.Config | None = None
+    ) -> None:
+        """``config``: a Zenoh configuration to connect with (its endpoints replaced by
+        ``router``), else the built-in client configuration."""
+        import json
+
         keys = Keys(ns)
-        session = stack.enter_context(ZenohOptions(connect=(router,), mode="client", ns=ns).open())
+        if config is None:
+            opened = ZenohOptions(connect=(router,), mode="client", ns=ns).open()
+        else:
+            config.insert_json5("connect/endpoints", json.dumps([router]))
+            opened = zenoh.open(config)
+        session = stack.enter_context(opened)
+        self.session = session
         self.observer = Observer()
         subscribers = self.observer.subscribe(session, keys)
         stack.callback(lambda: [s.undeclare() for s in subscribers])
@@ -232,8 +251,8 @@ SECURE = DEPLOY / "zenoh" / "secure"
 ROLES = ("planner", "robot", "perception", "operator")
 
 
-def make_certificates(directory: Path) -> None:
-    """A certificate authority and the router's certificate for 127.0.0.1 (openssl)."""
+def make_certificates(directory: Path, address: str = "127.0.0.1") -> None:
+    """A certificate authority and the router's certificate for ``address`` (openssl)."""
     import subprocess
 
     def run(*args: str) -> None:
@@ -263,7 +282,7 @@ def make_certificates(directory: Path) -> None:
     run("req", "-new", "-key", "router.key", "-subj", "/CN=router", "-out", "router.csr")
     (directory / "ext.cnf").write_text(
         "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
-        "extendedKeyUsage=serverAuth\nsubjectAltName=IP:127.0.0.1\n"
+        f"extendedKeyUsage=serverAuth\nsubjectAltName=IP:{address}\n"
     )
     run(
         "x509",
@@ -573,3 +592,228 @@ def psutil_children_named(module: str) -> list[list[str]]:
         if "-m" in text and module in text:
             found.append([entry.name, *text])
     return found
+
+
+def write_secure_file(directory: Path, role: str) -> Path:
+    """The deploy file of ``role`` with the test's certificates and passwords, as a process
+    reads it (its endpoints come from the command line)."""
+    if role == "router":
+        overrides = {
+            "transport/link/tls/listen_certificate": str(directory / "router.pem"),
+            "transport/link/tls/listen_private_key": str(directory / "router.key"),
+            "transport/auth/usrpwd/dictionary_file": str(directory / "credentials.txt"),
+        }
+    else:
+        overrides = {
+            "transport/link/tls/root_ca_certificate": str(directory / "ca.pem"),
+            "transport/auth/usrpwd/password": f"pw-{role}",
+        }
+    path = directory / f"{role}.json5"
+    path.write_text(str(secure_config(role, **overrides)))
+    return path
+
+
+class CommandStream:
+    """A client that streams joint commands to the robot, as a planner would: smooth, from
+    where the arm is, with the elbow driven at 0.3 rad/s."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.publisher = session.declare_publisher(keys.joint_command)
+        self.seq = 0
+
+    def drive(self, start: np.ndarray, seconds: float) -> None:
+        from aapf_service.protocol import JointCommand, encode_joint_command
+        from aapf_service.smoothing import MotionLimits, MotionSmoother
+
+        smoother = MotionSmoother(MotionLimits(), 0.008, -np.full(6, 6.0), np.full(6, 6.0))
+        smoother.reset(start)
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            state = smoother.track(np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.0]))
+            command = JointCommand(
+                time.monotonic(),
+                self.seq,
+                -1,
+                tuple(state.position),
+                tuple(state.velocity),
+                (0.0,) * 6,
+                period=0.008,
+            )
+            self.publisher.put(encode_joint_command(command))
+            self.seq += 1
+            time.sleep(0.008)
+
+
+def joint_motion(watcher: Watcher, since: float) -> float:
+    """How far the arm's joints went since ``since`` (monotonic) [rad], largest joint."""
+    with watcher.observer.lock:
+        positions = [q for t, q, _ in watcher.observer.joint_states if t > since]
+    assert positions, "no joint state since then"
+    return float(np.max(np.ptp(np.array(positions), axis=0)))
+
+
+@pytest.fixture()
+def secure_hosts(tmp_path) -> Iterator[tuple[Host, str, Path]]:
+    """Hosts ``router``, ``planner`` and ``robot`` as :func:`cell`, with the router on the
+    secure deploy file: TLS on its address, user/password authentication, access control."""
+    import shutil
+
+    if NETNS_SKIP:
+        pytest.skip(NETNS_SKIP)
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl to make the test's certificates")
+    with ExitStack() as stack:
+        network = stack.enter_context(cell_network(["router", "planner", "robot"]))
+        address = network.addresses["router"]
+        make_certificates(tmp_path, address)
+        (tmp_path / "credentials.txt").write_text("".join(f"{role}:pw-{role}\n" for role in ROLES))
+        router = f"tls/{address}:{free_port()}"
+        host = Host(stack, network, tmp_path)
+        host.run(
+            "router",
+            "router",
+            [
+                "-m",
+                "aapf_service.router",
+                "--zenoh-config",
+                str(write_secure_file(tmp_path, "router")),
+                "--listen",
+                router,
+            ],
+        )
+        yield host, router, tmp_path
+
+
+def secure_watcher(stack: ExitStack, router: str, directory: Path, role: str) -> Watcher:
+    """The test's own client of the secure router, authenticated as ``role``."""
+    config = zenoh.Config.from_file(str(write_secure_file(directory, role)))
+    return Watcher(stack, router, "ur5", config)
+
+
+def test_across_hosts_with_tls_and_access_control_only_the_planners_commands_move_the_robot(
+    secure_hosts,
+):
+    """The secure deploy files with the real processes on their own hosts: the sim robot
+    authenticates as the robot side; a client with the planner's identity drives the arm; the
+    same commands from the operator's identity do not reach it; then the planner process,
+    authenticated as the planner, takes a goal from the operator and completes it."""
+    host, router, directory = secure_hosts
+    with ExitStack() as stack:
+        host.run(
+            "robot",
+            "sim",
+            [
+                "-m",
+                "sim_robot",
+                "--zenoh-config",
+                str(write_secure_file(directory, "robot")),
+                "--connect",
+                router,
+            ],
+        )
+        operator = secure_watcher(stack, router, directory, "operator")
+        deadline = time.monotonic() + TIMEOUT
+        while time.monotonic() < deadline and not operator.observer.joint_states:
+            time.sleep(0.1)
+        assert operator.observer.joint_states, "no joint state through the secure router"
+        planner_identity = secure_watcher(stack, router, directory, "planner")
+        time.sleep(0.5)
+
+        # The planner's identity: its commands move the arm (the commands are good ones).
+        started = time.monotonic()
+        CommandStream(planner_identity.session, Keys("ur5")).drive(operator.last_joint_state, 1.5)
+        time.sleep(1.0)
+        moved = joint_motion(operator, started)
+        assert moved > 0.1, f"the planner's identity moved the arm only {moved} rad"
+
+        # The operator's identity: the same kind of commands, from where the arm now is.
+        time.sleep(1.0)
+        started = time.monotonic()
+        CommandStream(operator.session, Keys("ur5")).drive(operator.last_joint_state, 1.5)
+        time.sleep(1.0)
+        moved = joint_motion(operator, started)
+        assert moved < 1e-3, f"commands without the planner's identity moved the arm {moved} rad"
+
+        host.run(
+            "planner",
+            "planner",
+            [
+                "-m",
+                "aapf_service",
+                "--zenoh-config",
+                str(write_secure_file(directory, "planner")),
+                "--connect",
+                router,
+            ],
+        )
+        wait_state(operator.client, ["idle"], timeout=TIMEOUT)
+        operator.client.send_goal(GOAL)
+        status = wait_state(
+            operator.client, ["converged", "stalled", "fault"], goal_id=GOAL.id, timeout=120.0
+        )
+        assert status["state"] == "converged", status["message"]
+    log = (host.logs / "sim.log").read_text()
+    assert "tls/" in log  # the sim said where it connected
+
+
+def test_a_link_with_delay_and_loss_still_reaches_the_goal_within_the_limits(cell):
+    """The planner host's link delays every byte by 5 ms each way and loses 1 % of the packets
+    both ways (iptables' random drop, and a relay that holds the bytes: this kernel has no
+    netem); the free-space goal is still reached and the commands keep the motion limits."""
+    from test_service_integration import check_command_stream
+
+    from aapf_service.protocol import decode_joint_command
+
+    host, router = cell
+    network = host.network
+    address, port = router.removeprefix("tcp/").rsplit(":", 1)
+    relay_port = free_port()
+    with ExitStack() as stack:
+        relayed = stack.enter_context(
+            delayed_link((network.own_address, relay_port), (address, int(port)), 0.005)
+        )
+        drop_at_random(network.namespaces["planner"], 0.01)
+        host.run(
+            "planner",
+            "planner",
+            [
+                "-m",
+                "aapf_service",
+                "--zenoh-config",
+                str(DEPLOY / "zenoh/planner.json5"),
+                "--connect",
+                f"tcp/{network.own_address}:{relay_port}",
+            ],
+        )
+        host.run(
+            "robot",
+            "sim",
+            [
+                "-m",
+                "sim_robot",
+                "--zenoh-config",
+                str(DEPLOY / "zenoh/robot.json5"),
+                "--connect",
+                router,
+            ],
+        )
+        watcher = Watcher(stack, router, "ur5")
+        commands: list = []
+
+        def on_command(sample: zenoh.Sample) -> None:
+            payload = sample.payload.to_bytes()
+            commands.append((time.monotonic(), decode_joint_command(str(sample.key_expr), payload)))
+
+        subscriber = watcher.session.declare_subscriber(Keys("ur5").joint_command, on_command)
+        stack.callback(subscriber.undeclare)
+        wait_state(watcher.client, ["idle"], timeout=TIMEOUT)
+        watcher.client.send_goal(GOAL)
+        status = wait_state(
+            watcher.client, ["converged", "stalled", "fault"], goal_id=GOAL.id, timeout=120.0
+        )
+        assert status["state"] == "converged", status["message"]
+        assert status["position_error"] <= 0.01 and status["orientation_error"] <= 0.05
+        assert relayed[0] > 100 and relayed[1] > 100  # the planner's traffic went through it
+        assert dropped(network.namespaces["planner"]) > 0  # and some of it was lost
+    check_command_stream(commands)
+    assert len(commands) > 200

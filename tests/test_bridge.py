@@ -67,8 +67,9 @@ def emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes
         yield host, log, process
 
 
+@pytest.mark.parametrize("rate", [125.0, 500.0], ids=["cb3-125hz", "e-series-500hz"])
 def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_moves(
-    emulator, tmp_path
+    emulator, tmp_path, rate
 ):
     host, emulator_log, _ = emulator
     port = free_port()
@@ -83,7 +84,7 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
                 received.append((time.monotonic(), state))
 
         session.declare_subscriber(keys.joint_states, on_state)
-        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run"]
+        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run", "--rate", f"{rate:g}"]
         args += ["--connect", endpoint(port), "--ns", keys.ns]
         bridge_log = tmp_path / "bridge.log"
         with running(args, bridge_log) as bridge:
@@ -96,7 +97,7 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
                 window = received[first:]
             alive = list(session.liveliness().get(keys.alive_robot, timeout=5.0))
             assert bridge.poll() is None, bridge_log.read_text()
-        assert 2.0 * 125 * 0.9 <= len(window) <= 2.0 * 125 * 1.1, len(window)
+        assert 2.0 * rate * 0.9 <= len(window) <= 2.0 * rate * 1.1, len(window)
         last = window[-1][1]
         assert last.position == pytest.approx(START) and last.velocity == pytest.approx((0.0,) * 6)
         seqs = [s.seq for _, s in window]
@@ -259,10 +260,10 @@ def stream(
 
 
 def start_bridge(
-    host: str, port: int, keys: Keys, log: Path
+    host: str, port: int, keys: Keys, log: Path, rate: float = 125.0
 ) -> AbstractContextManager[subprocess.Popen[bytes]]:
     args = ["-m", "robot_bridge", "--robot-ip", host, "--connect", endpoint(port)]
-    return running([*args, "--ns", keys.ns], log)
+    return running([*args, "--ns", keys.ns, "--rate", f"{rate:g}"], log)
 
 
 @contextmanager
@@ -502,18 +503,21 @@ def test_a_protective_stop_mid_motion_is_an_error_and_the_goal_completes_after_i
     assert np.linalg.norm(grasp - np.array(GOAL.position)) < 0.015, grasp
 
 
-def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulator, tmp_path):
+@pytest.mark.parametrize("rate", [125.0, 500.0], ids=["cb3-125hz", "e-series-500hz"])
+def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulator, tmp_path, rate):
     """The whole real-robot chain on one machine: the planner process, the bridge (servoJ
-    through ur_rtde) and the controller emulator. A free-space goal converges on the arm's
+    through ur_rtde) and the controller emulator, at a CB3's 125 Hz and an e-series' 500 Hz
+    (planner and bridge at the controller's rate). A free-space goal converges on the arm's
     measured joint states, and the bridge never leaves servoing for an error on the way."""
     host, emulator_log, _ = emulator
     port = free_port()
     keys = Keys("ur5")
     planner_args = ["-m", "aapf_service", "--listen", endpoint(port), "--log-level", "INFO"]
+    planner_args += ["--rate", f"{rate:g}"]
     with running(planner_args, tmp_path / "planner.log"), open_session(port) as session:
         heard = Listener(session, keys)
         client = PlannerClient(session, keys)
-        with start_bridge(host, port, keys, tmp_path / "bridge.log") as bridge:
+        with start_bridge(host, port, keys, tmp_path / "bridge.log", rate) as bridge:
             heard.wait_for("ready", timeout=30.0)
             assert client.deliver_goal(GOAL) is not None, client.last_status
             status = client.wait_for(

@@ -426,22 +426,22 @@ def piece_screen(
     close = close[order]
     close_gaps = close_gaps[order]
     needed = np.zeros(pieces, dtype=np.bool_)
-    for i in close:
-        needed[first[i]] = True
-        needed[second[i]] = True
+    for k in range(close.shape[0]):
+        needed[first[close[k]]] = True
+        needed[second[close[k]]] = True
     used = np.flatnonzero(needed)
     rotations = np.empty((used.shape[0], 3, 3))
     translations = np.empty((used.shape[0], 3))
     for row in range(used.shape[0]):
-        p = used[row]
-        j = piece_joints[p]
+        piece = used[row]
+        j = piece_joints[piece]
         for r in range(3):
             translation = joint_placements[j, r, 3]
             for m in range(3):
-                translation += joint_placements[j, r, m] * piece_placements[p, m, 3]
+                translation += joint_placements[j, r, m] * piece_placements[piece, m, 3]
                 value = 0.0
                 for n in range(3):
-                    value += joint_placements[j, r, n] * piece_placements[p, n, m]
+                    value += joint_placements[j, r, n] * piece_placements[piece, n, m]
                 rotations[row, r, m] = value
             translations[row, r] = translation
     return distance, close, close_gaps, used, rotations, translations

@@ -55,6 +55,8 @@ STATUS_PERIOD = 0.1
 """``{ns}/robot_status`` goes out this often [s], and at once on every change."""
 RECONNECT_PERIOD = 1.0
 """After the connection to the controller dropped, try again this often [s]."""
+PACINGS = ("deadline", "rtde")
+"""How the bridge may pace its cycle (``BridgeConfig.pacing``)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,13 @@ class BridgeConfig:
         dry_run: Publish joint states only, never command motion.
         command_timeout: A command that arrived longer ago than this is stale: stop [s].
         servo: servoJ's parameters and the controller's watchdog.
+        pacing: How the cycle keeps the rate: ``"deadline"``, the project's absolute
+            deadlines (``aapf_service.rate.Rate``, as the planner); ``"rtde"``, ur_rtde's
+            ``initPeriod``/``waitPeriod`` (with motion only: it needs the control interface).
+            The default measured better against the emulator at 500 Hz
+            (``docs/robot-bridge.md``): ``waitPeriod`` waits a period from each cycle's start,
+            so the cycles drift (2.014-2.017 ms against 2.000), and under a busy Python
+            thread its cycles were longer (p50 7.1 ms, p99 12.3, against 6.0 and 7.0).
         zenoh: Network options.
     """
 
@@ -75,11 +84,14 @@ class BridgeConfig:
     dry_run: bool = True
     command_timeout: float = 0.1
     servo: ServoParams = field(default_factory=ServoParams)
+    pacing: str = "deadline"
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:
         if not self.robot:
             raise ConfigError("robot-ip", self.robot, "the controller's address")
+        if self.pacing not in PACINGS:
+            raise ConfigError("pacing", self.pacing, " or ".join(PACINGS))
         if self.rate not in (125.0, 500.0):
             raise ConfigError("rate", self.rate, "125 (CB3) or 500 (e-series) Hz")
         if not (math.isfinite(self.command_timeout) and 0.0 < self.command_timeout <= 1.0):
@@ -106,6 +118,23 @@ class CommandInbox:
             else:
                 self.received = Received(command, now)
         return self.received
+
+
+class RtdePacer:
+    """The cycle paced by ur_rtde's ``initPeriod``/``waitPeriod`` (``pacing = "rtde"``), with
+    :class:`Rate`'s two calls."""
+
+    def __init__(self, control: URControl) -> None:
+        self.control = control
+        self._started: object | None = None
+
+    def tick_started(self) -> float:
+        self._started = self.control.init_period()
+        return time.monotonic()
+
+    def sleep(self) -> None:
+        if self._started is not None:
+            self.control.wait_period(self._started)
 
 
 def main(config: BridgeConfig) -> int:
@@ -174,11 +203,20 @@ def main(config: BridgeConfig) -> int:
                 servo.watchdog_frequency,
                 config.command_timeout,
             )
+        pacer: Rate | RtdePacer = rate
+        if config.pacing == "rtde":
+            if control is None:
+                log.info("dry run: paced by deadlines (ur_rtde's waitPeriod needs control)")
+            else:
+                pacer = RtdePacer(control)
+        log.info(
+            "paced by %s", "ur_rtde's initPeriod/waitPeriod" if pacer is not rate else "deadlines"
+        )
         loop = BridgeLoop(supervisor, robot, control)
         modes = ("", "")
         lost, next_attempt = False, -math.inf
         while not stop.is_set():
-            now = rate.tick_started()
+            now = pacer.tick_started()
             received = inbox.take(now) if inbox is not None else None
             output = loop.cycle(received, now)
             publish(output.status)
@@ -197,17 +235,17 @@ def main(config: BridgeConfig) -> int:
                     if (control is None or control.reconnect()) and robot.reconnect():
                         log.info("reconnected to %s", config.robot)
                         lost = False
-                rate.sleep()
+                pacer.sleep()
                 continue
             if output.joint_state is None:  # connected, but the reading failed (logged)
-                rate.sleep()
+                pacer.sleep()
                 continue
             status = output.status
             if (status.robot_mode, status.safety_mode) != modes:
                 modes = (status.robot_mode, status.safety_mode)
                 log.info("robot mode %s, safety mode %s", *modes)
             states.put(encode_joint_state(output.joint_state))
-            rate.sleep()
+            pacer.sleep()
         token.undeclare()
     finally:
         try:
@@ -255,6 +293,13 @@ def cli(argv: list[str] | None = None) -> int:
         default=BridgeConfig.command_timeout,
         help="a command older than this is stale: stop [s]",
     )
+    parser.add_argument(
+        "--pacing",
+        choices=PACINGS,
+        default=BridgeConfig.pacing,
+        help="deadline: absolute deadlines (the default, measured better); rtde: ur_rtde's "
+        "initPeriod/waitPeriod",
+    )
     add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
@@ -265,6 +310,7 @@ def cli(argv: list[str] | None = None) -> int:
             rate=args.rate,
             dry_run=args.dry_run,
             command_timeout=args.command_timeout,
+            pacing=args.pacing,
             servo=ServoParams(
                 lookahead_time=args.lookahead_time,
                 gain=args.gain,

@@ -212,6 +212,15 @@ class URControl:
         if i.isProgramRunning() and not i.kickWatchdog():
             raise RobotError(self.address, "the watchdog kick was refused")
 
+    def init_period(self) -> object:
+        """ur_rtde's ``initPeriod``: the start of a control cycle (its steady clock)."""
+        return self._interface.initPeriod()
+
+    def wait_period(self, started: object) -> None:
+        """ur_rtde's ``waitPeriod``: wait until one period after ``started`` (it sleeps, then
+        spins the last part; other threads run meanwhile)."""
+        self._interface.waitPeriod(started)
+
     def reconnect(self) -> bool:
         """Try once to connect again after the connection dropped: a new control interface,
         as at the start (ur_rtde's own ``reconnect`` failed against our emulator's

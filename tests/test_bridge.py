@@ -260,10 +260,10 @@ def stream(
 
 
 def start_bridge(
-    host: str, port: int, keys: Keys, log: Path, rate: float = 125.0
+    host: str, port: int, keys: Keys, log: Path, rate: float = 125.0, extra: list[str] | None = None
 ) -> AbstractContextManager[subprocess.Popen[bytes]]:
     args = ["-m", "robot_bridge", "--robot-ip", host, "--connect", endpoint(port)]
-    return running([*args, "--ns", keys.ns, "--rate", f"{rate:g}"], log)
+    return running([*args, "--ns", keys.ns, "--rate", f"{rate:g}", *(extra or [])], log)
 
 
 @contextmanager
@@ -517,7 +517,8 @@ def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulat
     with running(planner_args, tmp_path / "planner.log"), open_session(port) as session:
         heard = Listener(session, keys)
         client = PlannerClient(session, keys)
-        with start_bridge(host, port, keys, tmp_path / "bridge.log", rate) as bridge:
+        bridge_log = tmp_path / "bridge.log"
+        with start_bridge(host, port, keys, bridge_log, rate) as bridge:
             heard.wait_for("ready", timeout=30.0)
             assert client.deliver_goal(GOAL) is not None, client.last_status
             status = client.wait_for(
@@ -538,3 +539,37 @@ def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulat
     grasp = RobotModel().configuration(tuple(measured), jacobians=False).grasp_position
     assert np.linalg.norm(grasp - np.array(GOAL.position)) < 0.015, grasp
     assert "servoJ started" in emulator_log.read_text()
+    assert "paced by deadlines" in bridge_log.read_text()
+
+
+def test_paced_by_ur_rtdes_wait_period_the_bridge_keeps_an_e_series_rate(emulator, tmp_path):
+    """``--pacing rtde``: the cycle runs on ur_rtde's initPeriod/waitPeriod of the control
+    interface, and the joint states still come at the controller's 500 Hz (within 10 % over
+    2 s, consecutive sequence numbers). (Not the default: docs/robot-bridge.md.)"""
+    host, _, _ = emulator
+    port = free_port()
+    keys = Keys("bridge_pacing")
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard = Listener(session, keys)
+        bridge_log = tmp_path / "bridge.log"
+        with start_bridge(host, port, keys, bridge_log, 500.0, ["--pacing", "rtde"]) as bridge:
+            heard.wait_for("ready", timeout=30.0)
+            time.sleep(0.5)
+            with heard.lock:
+                first = len(heard.states)
+            time.sleep(2.0)
+            with heard.lock:
+                window = list(heard.states[first:])
+            assert bridge.poll() is None, bridge_log.read_text()
+    assert 2.0 * 500 * 0.9 <= len(window) <= 2.0 * 500 * 1.1, len(window)
+    seqs = [state.seq for _, state in window]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert "paced by ur_rtde's initPeriod/waitPeriod" in bridge_log.read_text()
+
+
+def test_a_pacing_the_bridge_does_not_have_is_a_clear_error():
+    from aapf_service.errors import ConfigError
+    from robot_bridge.__main__ import BridgeConfig
+
+    with pytest.raises(ConfigError, match="pacing"):
+        BridgeConfig(robot="127.0.0.1", pacing="busy-wait")

@@ -73,6 +73,11 @@ class Host:
 ROUTER_ARGS = ["-m", "aapf_service.router", "--zenoh-config", str(DEPLOY / "zenoh/router.json5")]
 
 
+def joined(module: str, config: Path, endpoint: str) -> list[str]:
+    """``python -m module`` with a Zenoh file and the endpoint to connect to."""
+    return ["-m", module, "--zenoh-config", str(config), "--connect", endpoint]
+
+
 @pytest.fixture()
 def cell(tmp_path) -> Iterator[tuple[Host, str]]:
     """Hosts ``router``, ``planner`` and ``robot``; the router listening on its address."""
@@ -702,14 +707,7 @@ def test_across_hosts_with_tls_and_access_control_only_the_planners_commands_mov
         host.run(
             "robot",
             "sim",
-            [
-                "-m",
-                "sim_robot",
-                "--zenoh-config",
-                str(write_secure_file(directory, "robot")),
-                "--connect",
-                router,
-            ],
+            joined("sim_robot", write_secure_file(directory, "robot"), router),
         )
         operator = secure_watcher(stack, router, directory, "operator")
         deadline = time.monotonic() + TIMEOUT
@@ -737,14 +735,7 @@ def test_across_hosts_with_tls_and_access_control_only_the_planners_commands_mov
         host.run(
             "planner",
             "planner",
-            [
-                "-m",
-                "aapf_service",
-                "--zenoh-config",
-                str(write_secure_file(directory, "planner")),
-                "--connect",
-                router,
-            ],
+            joined("aapf_service", write_secure_file(directory, "planner"), router),
         )
         wait_state(operator.client, ["idle"], timeout=TIMEOUT)
         operator.client.send_goal(GOAL)
@@ -776,26 +767,16 @@ def test_a_link_with_delay_and_loss_still_reaches_the_goal_within_the_limits(cel
         host.run(
             "planner",
             "planner",
-            [
-                "-m",
+            joined(
                 "aapf_service",
-                "--zenoh-config",
-                str(DEPLOY / "zenoh/planner.json5"),
-                "--connect",
+                DEPLOY / "zenoh/planner.json5",
                 f"tcp/{network.own_address}:{relay_port}",
-            ],
+            ),
         )
         host.run(
             "robot",
             "sim",
-            [
-                "-m",
-                "sim_robot",
-                "--zenoh-config",
-                str(DEPLOY / "zenoh/robot.json5"),
-                "--connect",
-                router,
-            ],
+            joined("sim_robot", DEPLOY / "zenoh/robot.json5", router),
         )
         watcher = Watcher(stack, router, "ur5")
         commands: list = []

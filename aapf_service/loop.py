@@ -535,7 +535,9 @@ class PlannerLoop:
         velocity = step.velocity
         if self._escape.following:
             velocity = self._escape_velocity(step.config, now)
-        result = self.clearance.filter(step.config, velocity, self.near_obstacles)
+        result = self.clearance.filter(
+            step.config, velocity, self.near_obstacles, self._commanded_velocity()
+        )
         self.last_clearance = result
         clear = self.clearance.pairs.clear(result.clearance)
         if self.state == PlannerState.CONVERGED:
@@ -774,10 +776,17 @@ class PlannerLoop:
             return stopped
         config = self.robot.configuration(self.smoother.state().position)
         result = self.clearance.filter(
-            config, np.zeros(len(self.robot.joint_names)), self.near_obstacles
+            config,
+            np.zeros(len(self.robot.joint_names)),
+            self.near_obstacles,
+            self._commanded_velocity(),
         )
         self.last_clearance = result
         return self._track(result.velocity, result)
+
+    def _commanded_velocity(self) -> FloatArray | None:
+        """The joint velocity commanded last [rad/s] (``None`` before the first command)."""
+        return self.smoother.state().velocity if self.smoother.seeded else None
 
     def _stop(self) -> SmoothedState | None:
         if not self.smoother.seeded:

@@ -68,9 +68,14 @@ def test_no_commanded_position_comes_closer_than_the_safety_distance_whatever_th
     seed, dense_robot
 ):
     rng = np.random.default_rng(seed)
-    # Absurd attraction, tiny repulsion: the fields alone would drive straight through.
+    # Absurd attraction, tiny repulsion: the fields alone would drive straight through. The
+    # dampers do not predict the arm's own motion here, so that the shield has to brake it
+    # (with the prediction they mostly brake it themselves, and the shield's stops would go
+    # untested: the next test).
     fields = FieldParams(attractive_gain=float(rng.uniform(5e3, 5e4)), repulsive_gain=1e-7)
-    config = ServiceConfig(fields=fields)
+    base = ServiceConfig()
+    clearance = replace(base.clearance, arm_prediction_horizon=0.0)
+    config = ServiceConfig(fields=fields, clearance=clearance)
     bench = Bench(dense_robot, config)
     bench.run(0.1)
     goal = np.array([rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.4)])
@@ -86,6 +91,91 @@ def test_no_commanded_position_comes_closer_than_the_safety_distance_whatever_th
     bound = [o.clearance.binding for _, o in bench.outputs if o.clearance is not None]
     assert max(bound) > 0, "no damper ever bound: the scene never tested the layer"
     assert_stops_keep_the_clearance(bench)
+
+
+def test_predicting_the_arms_motion_the_dampers_brake_it_before_the_shield_has_to(dense_robot):
+    """Without the prediction a sphere enters a damper's influence at the joint speed cap,
+    faster than the arm can brake in the band left to the safety distance, and the shield
+    brakes it at full deceleration (stop and go); with it the dampers slow the arm first."""
+    interventions = {}
+    for horizon in (0.0, 0.4):
+        count = 0
+        for seed in (0, 3):
+            rng = np.random.default_rng(seed)
+            base = ServiceConfig()
+            clearance = replace(base.clearance, arm_prediction_horizon=horizon)
+            bench = Bench(dense_robot, replace(base, clearance=clearance))
+            bench.run(0.1)
+            goal = np.array([rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.4)])
+            spheres = spheres_on_the_way(rng, goal, 12, bench.loop)
+            bench.loop.on_obstacles("random", ObstacleSet(0.0, 1e9, spheres), bench.t)
+            bench.loop.on_goal(GoalRequest("g", tuple(goal), rpy=TOOL_DOWN), bench.t)
+            bench.run(4.0, until=lambda o: o.state in ("converged", "stalled", "fault"))
+            assert bench.loop.state != "fault", bench.loop.message
+            worst_obstacle, worst_self = commanded_clearance(bench)
+            assert worst_obstacle >= clearance.safety_distance - 1e-5
+            assert worst_self >= clearance.self_safety_distance - 1e-5
+            count += bench.loop.shield.interventions
+        interventions[horizon] = count
+    assert interventions[0.0] >= 50, f"the scenes never made the shield brake: {interventions}"
+    assert interventions[0.4] <= interventions[0.0] / 10, interventions
+
+
+def matching(A: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """Indices of the rows of ``A`` equal to ``row``."""
+    return np.flatnonzero(np.all(np.isclose(A, row[None], atol=1e-9), axis=1))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_sphere_closing_on_an_obstacle_is_damped_by_its_predicted_distance(seed, dense_robot):
+    """An obstacle just beyond the influence distance, ahead of a control sphere that moves at
+    the commanded velocity: at rest it has no damper; moving, it has one whose row is the
+    pair's approach speed (finite differences along the velocity) and whose bound is the
+    damper's at the distance predicted ``arm_prediction_horizon`` ahead."""
+    from aapf_service.clearance import ArmClearance, ClearanceParams
+    from aapf_service.obstacles import Obstacle, ObstacleArrays
+
+    rng = np.random.default_rng(seed)
+    params = ClearanceParams()
+    arm = ArmClearance(dense_robot, params)
+    checked = 0
+    while checked < 5:
+        q = rng.uniform(dense_robot.lower_limits, dense_robot.upper_limits)
+        velocity = rng.uniform(-1.0, 1.0, 6)
+        config = dense_robot.configuration(q)
+        k = int(rng.integers(len(dense_robot.radii)))
+        sphere_velocity = config.point_jacobians[k] @ velocity
+        speed = float(np.linalg.norm(sphere_velocity))
+        if speed < 0.05:
+            continue
+        ahead = sphere_velocity / speed
+        gap = params.influence_distance + 0.5 * params.arm_prediction_horizon * speed
+        radius = 0.03
+        centre = config.point_positions[k] + ahead * (dense_robot.radii[k] + radius + gap)
+        obstacles = ObstacleArrays.pack((Obstacle("o", tuple(centre), 0.08, radius),), 1e-4)
+        distance = arm.distances(config, obstacles, near=False).obstacles[k, 0]
+        assert distance == pytest.approx(gap)
+        normal = -ahead
+        row = -normal @ config.point_jacobians[k]
+        step = 1e-6
+        moved = dense_robot.configuration(q + step * velocity, jacobians=False)
+        later = arm.distances(moved, obstacles, near=False).obstacles[k, 0]
+        assert row @ velocity == pytest.approx((distance - later) / step, rel=1e-4, abs=1e-6)
+        predicted = distance - params.arm_prediction_horizon * row @ velocity
+        rest = params.safety_distance + params.damper_margin
+        expected = max(
+            params.approach_speed * (predicted - rest) / (params.influence_distance - rest),
+            -params.max_separation_speed,
+        )
+
+        A_rest, _, _ = arm.damper_rows(config, obstacles)
+        assert matching(A_rest, row).size == 0, "a pair beyond the influence was damped at rest"
+        A, b, _ = arm.damper_rows(config, obstacles, velocity)
+        rows = matching(A, row)
+        assert rows.size == 1
+        assert b[rows[0]] == pytest.approx(expected)
+        assert b[rows[0]] < params.approach_speed
+        checked += 1
 
 
 def assert_stops_keep_the_clearance(bench: Bench) -> None:

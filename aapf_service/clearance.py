@@ -84,11 +84,12 @@ class ClearanceParams:
             separation monitoring).
         arm_prediction_horizon: The same for the arm's own motion: a control sphere closing on
             an obstacle, or two spheres of the arm closing on each other, at the commanded
-            joint velocity count as closer by their approach over this time [s] (0: off). Without it a sphere entered the influence distance at the
-            joint speed cap, faster than the arm can brake in the band left to the safety
-            distance, and the shield had to brake the arm at full deceleration: on benchmark
-            1's printer approaches it replaced 551 of 10,000 commands (stop and go); with
-            0.4 s, none, and the approaches took no longer.
+            joint velocity count as closer by their approach over this time [s] (0: off).
+            Without it a sphere entered the influence distance at the joint speed cap, faster
+            than the arm can brake in the band left to the safety distance, and the shield had
+            to brake the arm at full deceleration: on benchmark 1's printer approaches it
+            replaced 551 of 10,000 commands (stop and go); with 0.4 s, none, and the
+            approaches were no slower (687 ticks on average against 713).
         joint_limit_distance: Joint-limit damper: within this of a limit (after the motion
             limits' position margin), the speed toward it falls linearly to zero [rad].
         damper_margin: The dampers bring a pair to rest this far outside its safety distance

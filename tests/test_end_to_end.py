@@ -7,6 +7,7 @@ ten times in a row).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -407,3 +408,24 @@ def test_a_window_in_a_side_wall_is_reached_without_touching_it_by_a_sim_paused_
         f"{worst and worst.get('min_clearance')}"
     )
     judge_on_meshes(cell, "side_window")
+
+
+def test_the_demo_reaches_the_printer_goal_and_logs_plain_lines_with_units(tmp_path):
+    """``make demo`` as a newcomer runs it, its output piped into a log: every process up, the
+    goal reached without contact, the live status as plain lines (no carriage returns), the
+    summary rounded with units, and its files written."""
+    out = tmp_path / "demo"
+    log = tmp_path / "demo.log"
+    with running(["-m", "aapf_service.demo", "--out", str(out)], log) as demo:
+        code = demo.wait(timeout=3 * TIMEOUT)
+    text = log.read_text()
+    assert code == 0, text[-3000:]
+    assert "\r" not in text
+    status_lines = [line for line in text.splitlines() if " s  " in line and "goal=" in line]
+    assert 2 <= len(status_lines) <= 200, len(status_lines)
+    assert any("converged" in line for line in status_lines)
+    assert "goal reached: yes, after" in text
+    assert " mm, " in text or " cm, " in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reached"] and summary["contact_steps"] == 0
+    assert (out / "errors_and_forces.png").stat().st_size > 10_000

@@ -13,11 +13,13 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from aapf_service.client import PlannerClient, status_line
+from aapf_service.console import LiveLine
 from aapf_service.kinematics import RobotModel
 from aapf_service.orientation import quaternion_from_rotation, rotation_from_quaternion
 from aapf_service.processes import child_process, free_port
@@ -133,6 +135,45 @@ def summarize(recording: Recording, reached_at: float | None, started: float) ->
     }
 
 
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """The run's figures for people: rounded, with units (``summary.json`` keeps them all)."""
+
+    def metres(value: Any) -> str:
+        if value is None or not math.isfinite(float(value)):
+            return "-"
+        value = float(value)
+        if abs(value) < 0.001:
+            return f"{1000 * value:.3f} mm"
+        return f"{1000 * value:.1f} mm" if abs(value) < 0.01 else f"{100 * value:.1f} cm"
+
+    def radians(value: Any) -> str:
+        if value is None:
+            return "-"
+        value = float(value)
+        return f"{1000 * value:.2f} mrad" if abs(value) < 0.01 else f"{value:.3f} rad"
+
+    time_to_goal = summary.get("time_to_goal")
+    reached = "no" if time_to_goal is None else f"yes, after {float(time_to_goal):.2f} s"
+    lines = [
+        f"goal reached: {reached} (final state {summary.get('final_state')})",
+        f"final error: {metres(summary.get('final_position_error'))}, "
+        f"{radians(summary.get('final_orientation_error'))}",
+        f"least clearance: {metres(summary.get('min_clearance_planner'))} (planner's model), "
+        f"{metres(summary.get('min_distance_sim'))} (sim's meshes)",
+        f"contacts: {summary.get('contact_steps')} steps",
+    ]
+    speeds = summary.get("max_joint_velocity")
+    if speeds:
+        limit = summary.get("joint_velocity_limit") or []
+        shown = " ".join(f"{float(v):.2f}" for v in speeds)
+        caps = " ".join(f"{float(v):.2f}" for v in limit)
+        lines.append(f"peak measured joint speeds: {shown} rad/s (limits {caps})")
+    lines.append(
+        f"overruns: {summary.get('overruns')}, rejected messages: {summary.get('rejected')}"
+    )
+    return lines
+
+
 def write_plots(recording: Recording, started: float, out: Path) -> list[Path]:
     """Distance, orientation error, forces and joint angles against time (PNG)."""
     import matplotlib
@@ -231,6 +272,7 @@ def main(config: DemoConfig) -> int:
         started = time.monotonic()
         client.send_goal(goal)
         deadline = started + config.timeout
+        live = LiveLine()
         while time.monotonic() < deadline:
             status = client.poll_status()
             if status is None:
@@ -238,7 +280,7 @@ def main(config: DemoConfig) -> int:
                 continue
             recording.status.append(status)
             line = f"{time.monotonic() - started:6.2f} s  " + status_line(status)
-            print("\r" + line[:170].ljust(170), end="", flush=True)
+            live.show(line, str(status["state"]))
             if status["state"] == "converged" and status.get("goal_id") == goal.id:
                 reached_at = reached_at or time.monotonic()
                 if time.monotonic() - reached_at >= config.settle:
@@ -247,7 +289,7 @@ def main(config: DemoConfig) -> int:
                 if status["state"] in ("stalled", "fault"):
                     break
                 reached_at = None
-        print()
+        live.close()
         for subscriber in subscribers:
             subscriber.undeclare()
     summary = summarize(recording, reached_at, started)
@@ -255,8 +297,8 @@ def main(config: DemoConfig) -> int:
     (out / "status.json").write_text(json.dumps(recording.status, default=str) + "\n")
     plots = write_plots(recording, started, out)
     print("summary:")
-    for key, value in summary.items():
-        print(f"  {key}: {value}")
+    for line in summary_lines(summary):
+        print(f"  {line}")
     print("wrote " + ", ".join(str(p) for p in [out / "summary.json", *plots]))
     success = bool(summary["reached"]) and summary["contact_steps"] == 0
     return 0 if success else 1

@@ -15,6 +15,7 @@ import uuid
 from dataclasses import dataclass
 
 from aapf_service.client import PlannerClient, status_line
+from aapf_service.console import LiveLine
 from aapf_service.protocol import GoalRequest
 from aapf_service.session import (
     ZenohOptions,
@@ -59,12 +60,11 @@ def send_goal(config: GoalConfig) -> int:
             done = status.get("goal_id") == config.goal.id and status["state"] in TERMINAL
             return rejected or done
 
+        live = LiveLine()
         status = client.wait_for(
-            ended,
-            config.wait,
-            on_status=lambda s: print("\r" + status_line(s)[:160].ljust(160), end="", flush=True),
+            ended, config.wait, on_status=lambda s: live.show(status_line(s), str(s["state"]))
         )
-        print()
+        live.close()
         if status is None:
             print(f"goal {config.goal.id}: no end within {config.wait} s", file=sys.stderr)
             return 2
@@ -98,22 +98,24 @@ def watch(zenoh: ZenohOptions, once: bool, show_config: bool) -> int:
                 return 2
             print(json.dumps(parameters, indent=2, default=str))
             return 0
+        live = LiveLine()
         try:
             while True:
                 status = client.wait_for(lambda s: True, 5.0)
                 if status is None:
-                    print("\rno status from the planner".ljust(160), end="", flush=True)
                     if once:
-                        print()
+                        print("no status from the planner", file=sys.stderr)
                         return 2
+                    live.show("no status from the planner", "silent")
                     continue
                 if once:
                     print(status_line(status))
                     return 0
-                print("\r" + status_line(status)[:160].ljust(160), end="", flush=True)
+                live.show(status_line(status), str(status["state"]))
         except KeyboardInterrupt:
-            print()
             return 0
+        finally:
+            live.close()
 
 
 def _zenoh(args: argparse.Namespace) -> ZenohOptions:

@@ -76,21 +76,31 @@ def test_no_commanded_position_comes_closer_than_the_safety_distance_whatever_th
     base = ServiceConfig()
     clearance = replace(base.clearance, arm_prediction_horizon=0.0)
     config = ServiceConfig(fields=fields, clearance=clearance)
-    bench = Bench(dense_robot, config)
+    bench = approach_among_spheres(dense_robot, config, rng, 8.0)
+    bound = [o.clearance.binding for _, o in bench.outputs if o.clearance is not None]
+    assert max(bound) > 0, "no damper ever bound: the scene never tested the layer"
+    assert_stops_keep_the_clearance(bench)
+
+
+def approach_among_spheres(
+    robot, config: ServiceConfig, rng: np.random.Generator, seconds: float
+) -> Bench:
+    """``seconds`` of an approach to a random goal with 12 spheres on the way (drawn from
+    ``rng``), until it ends; no fault, and every commanded position keeps the safety
+    distances."""
+    bench = Bench(robot, config)
     bench.run(0.1)
     goal = np.array([rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.4)])
     spheres = spheres_on_the_way(rng, goal, 12, bench.loop)
     bench.loop.on_obstacles("random", ObstacleSet(0.0, 1e9, spheres), bench.t)
     bench.loop.on_goal(GoalRequest("g", tuple(goal), rpy=TOOL_DOWN), bench.t)
-    bench.run(8.0, until=lambda o: o.state in ("converged", "stalled", "fault"))
+    bench.run(seconds, until=lambda o: o.state in ("converged", "stalled", "fault"))
     assert bench.loop.state != "fault", bench.loop.message
     worst_obstacle, worst_self = commanded_clearance(bench)
     p = config.clearance
     assert worst_obstacle >= p.safety_distance - 1e-5
     assert worst_self >= p.self_safety_distance - 1e-5
-    bound = [o.clearance.binding for _, o in bench.outputs if o.clearance is not None]
-    assert max(bound) > 0, "no damper ever bound: the scene never tested the layer"
-    assert_stops_keep_the_clearance(bench)
+    return bench
 
 
 def test_predicting_the_arms_motion_the_dampers_brake_it_before_the_shield_has_to(dense_robot):
@@ -101,20 +111,10 @@ def test_predicting_the_arms_motion_the_dampers_brake_it_before_the_shield_has_t
     for horizon in (0.0, 0.4):
         count = 0
         for seed in (0, 3):
-            rng = np.random.default_rng(seed)
             base = ServiceConfig()
             clearance = replace(base.clearance, arm_prediction_horizon=horizon)
-            bench = Bench(dense_robot, replace(base, clearance=clearance))
-            bench.run(0.1)
-            goal = np.array([rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.4)])
-            spheres = spheres_on_the_way(rng, goal, 12, bench.loop)
-            bench.loop.on_obstacles("random", ObstacleSet(0.0, 1e9, spheres), bench.t)
-            bench.loop.on_goal(GoalRequest("g", tuple(goal), rpy=TOOL_DOWN), bench.t)
-            bench.run(4.0, until=lambda o: o.state in ("converged", "stalled", "fault"))
-            assert bench.loop.state != "fault", bench.loop.message
-            worst_obstacle, worst_self = commanded_clearance(bench)
-            assert worst_obstacle >= clearance.safety_distance - 1e-5
-            assert worst_self >= clearance.self_safety_distance - 1e-5
+            config = replace(base, clearance=clearance)
+            bench = approach_among_spheres(dense_robot, config, np.random.default_rng(seed), 4.0)
             count += bench.loop.shield.interventions
         interventions[horizon] = count
     assert interventions[0.0] >= 50, f"the scenes never made the shield brake: {interventions}"

@@ -10,10 +10,10 @@ for every pair of a control sphere and an obstacle sphere, and of two spheres of
 bodies (self-collision), as in NEO (Haviland and Corke): ``d_p`` is the distance between the two
 surfaces, ``d_i`` the influence distance, ``d_s`` the safety distance, ``xi`` the approach speed
 allowed at ``d_i`` [m/s]; the approach speed is ``-n^T (J_a - J_b) v + n^T v_obstacle`` with
-``n`` the unit vector from the other sphere to the arm's. An obstacle pair's ``d_p`` is the
-distance predicted a short horizon ahead, at the obstacle's velocity and at the arm's commanded
-one (speed and separation monitoring), so the dampers brake a fast arm before it is inside a
-band too narrow to brake in. At ``d_s`` the pair may not approach at
+``n`` the unit vector from the other sphere to the arm's. For the sphere pairs (obstacle and
+self), ``d_p`` is the distance predicted a short horizon ahead, at the obstacle's velocity and
+at the arm's commanded one (speed and separation monitoring), so the dampers brake a fast arm
+before it is inside a band too narrow to brake in. At ``d_s`` the pair may not approach at
 all; inside it, it must separate at ``xi (d_s - d_p) / (d_i - d_s)`` (capped at
 ``max_separation_speed``): an arm that finds an obstacle on it moves out. (The layer puts
 ``d_s`` a ``damper_margin`` of half a millimetre further out than the shield does, so that the
@@ -85,11 +85,11 @@ class ClearanceParams:
         arm_prediction_horizon: The same for the arm's own motion: a control sphere closing on
             an obstacle, or two spheres of the arm closing on each other, at the commanded
             joint velocity count as closer by their approach over this time [s] (0: off).
-            Without it a sphere entered the influence distance at the joint speed cap, faster
-            than the arm can brake in the band left to the safety distance, and the shield had
-            to brake the arm at full deceleration: on benchmark 1's printer approaches it
-            replaced 551 of 10,000 commands (stop and go); with 0.4 s, none, and the
-            approaches were no slower (687 ticks on average against 713).
+            Without it a sphere entered the influence distance near the joint speed cap,
+            faster than the arm can brake in the band left to the safety distance, and the
+            shield had to brake the arm at full deceleration: on benchmark 1's printer
+            approaches it replaced 551 of 10,000 commands (stop and go); with 0.4 s, none, and
+            the approaches were no slower (687 ticks on average against 713).
         joint_limit_distance: Joint-limit damper: within this of a limit (after the motion
             limits' position margin), the speed toward it falls linearly to zero [rad].
         damper_margin: The dampers bring a pair to rest this far outside its safety distance
@@ -345,8 +345,9 @@ class ArmClearance:
         obstacles: ObstacleArrays,
         arm_velocity: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, PairDistances]:
-        """Constraint rows ``A v <= b`` of the pairs inside their influence distance, and every
-        pair's distance. ``A`` has the approach speed of each pair per joint velocity, ``b``
+        """Constraint rows ``A v <= b`` of the pairs inside their influence distance (sphere
+        pairs: at their predicted distance, see ``arm_prediction_horizon``), and every pair's
+        distance. ``A`` has the approach speed of each pair per joint velocity, ``b``
         the speed allowed. ``arm_velocity``: the joint velocity the arm is commanded at now
         [rad/s], for ``arm_prediction_horizon`` (``None``: at rest)."""
         p = self.params
@@ -365,9 +366,7 @@ class ArmClearance:
             matrix = distances.obstacles
             speeds = np.linalg.norm(obstacles.velocities, axis=1)
             reach = (p.influence_distance + speeds * p.prediction_horizon)[None, :]
-            if horizon > 0.0:
-                reach = reach + horizon * sphere_speeds[:, None]
-            n, m = np.nonzero(matrix < reach)
+            n, m = np.nonzero(matrix < reach + horizon * sphere_speeds[:, None])
             if n.size:
                 offsets = positions[n] - obstacles.centers[m]
                 normals = offsets / np.maximum(np.linalg.norm(offsets, axis=1), 1e-12)[:, None]
@@ -375,10 +374,11 @@ class ArmClearance:
                 approach = -np.einsum("kd,kdj->kj", normals, jacobians[n])
                 rows.append(approach)
                 toward = np.einsum("kd,kd->k", normals, obstacles.velocities[m])
-                predicted = matrix[n, m] - np.maximum(toward, 0.0) * p.prediction_horizon
-                if horizon > 0.0:
-                    closing = approach @ arm_velocity
-                    predicted = predicted - np.maximum(closing, 0.0) * horizon
+                predicted = (
+                    matrix[n, m]
+                    - np.maximum(toward, 0.0) * p.prediction_horizon
+                    - np.maximum(approach @ arm_velocity, 0.0) * horizon
+                )
                 bounds.append(
                     self._allowed(predicted, p.safety_distance, p.influence_distance) - toward
                 )

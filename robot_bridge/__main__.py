@@ -220,24 +220,25 @@ def main(config: BridgeConfig) -> int:
             received = inbox.take(now) if inbox is not None else None
             output = loop.cycle(received, now)
             publish(output.status)
-            if output.joint_state is None and not robot.connected:
+            if not loop.connected:
                 if not lost:
                     lost = True
                     log.error(
-                        "lost the RTDE connection to %s: reconnecting every %.0f s",
+                        "lost the RTDE connection to %s (%s): reconnecting every %.0f s",
                         config.robot,
+                        output.status.reason,
                         RECONNECT_PERIOD,
                     )
                 if now >= next_attempt:
                     next_attempt = now + RECONNECT_PERIOD
                     # the control interface first: readings alone would let the supervisor
                     # servo through a control interface that is not there
-                    if (control is None or control.reconnect()) and robot.reconnect():
+                    if (control is None or control.connected or control.reconnect()) and (
+                        robot.connected or robot.reconnect()
+                    ):
                         log.info("reconnected to %s", config.robot)
                         lost = False
-                pacer.sleep()
-                continue
-            if output.joint_state is None:  # connected, but the reading failed (logged)
+            if output.joint_state is None:  # no connection, or the reading failed (logged)
                 pacer.sleep()
                 continue
             status = output.status

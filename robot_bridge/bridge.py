@@ -13,8 +13,11 @@ against ur_rtde:
   nothing can move the arm.
 
 An exception from either is never the end of the process: a failed reading counts as no
-connection, a failed motion call is an ``error`` with its reason, followed by a stop. While the
-connection is down no motion call is made (the controller's watchdog stops the arm).
+connection, a failed motion call is an ``error`` with its reason, followed by a stop. While
+either connection is down no motion call is made (the controller's watchdog stops the arm);
+with only the motion's down, the readings are still reported, and the error says which
+connection is missing. A call that fails because a connection went down during it is that lost
+connection, not a refusal.
 """
 
 from __future__ import annotations
@@ -48,6 +51,12 @@ class Receiver(Protocol):
 
 class Motion(Protocol):
     """What moves the arm (joint positions in :data:`aapf_service.JOINT_NAMES` order)."""
+
+    @property
+    def connected(self) -> bool:
+        """Whether the connection that carries the motion calls is up (ur_rtde's control
+        interface is a connection of its own, which can drop while readings still arrive)."""
+        ...
 
     def servo(self, target: FloatArray) -> None:
         """Servo to ``target`` [rad] within this cycle."""
@@ -91,16 +100,23 @@ class BridgeLoop:
         self.seq = 0
         self._failure = ""
 
+    @property
+    def connected(self) -> bool:
+        """Both connections up: the readings' and (unless a dry run) the motion's."""
+        return self._receiving() and self._controlling()
+
     def cycle(self, received: Received | None, now: float) -> BridgeOutput:
         """One controller cycle at ``now`` [s] with the newest command received so far."""
-        connected = self._connected()
-        reading = self._read() if connected else None
+        receiving = self._receiving()
+        reading = self._read() if receiving else None
+        if receiving and not self._controlling():
+            return self._lost_control(reading, now)
         decision = self.supervisor.step(reading, received, now)
         action = decision.action
-        # With the connection down nothing reaches the controller (ur_rtde would try to
+        # With a connection down nothing reaches the controller (ur_rtde would try to
         # connect again inside every call, each attempt blocking the cycle): its watchdog
         # stops the arm, and the process reconnects.
-        if self.motion is not None and connected:
+        if self.motion is not None and receiving:
             try:
                 if action == Action.SERVO:
                     assert decision.target is not None
@@ -110,11 +126,13 @@ class BridgeLoop:
                 self.motion.kick()
                 self._failure = ""
             except Exception as error:  # any failure ends in a stop
-                if not self._connected():
-                    # the connection went down during the call: that is the error, and
-                    # nothing more is sent (the controller's watchdog stops the arm)
+                # a connection that went down during the call is the error, and nothing
+                # more is sent (the controller's watchdog stops the arm)
+                if not self._receiving():
                     decision = self.supervisor.step(None, received, now)
                     return self._output(reading, decision.status, decision.action, now)
+                if not self._controlling():
+                    return self._lost_control(self._read(), now)
                 if action == Action.STOP and decision.status.state == RobotSideState.ERROR:
                     # stopping because the controller stopped the arm itself (a protective
                     # stop...): it refuses the stop too; its reason stays the error's
@@ -135,6 +153,14 @@ class BridgeLoop:
                     log.exception("the stop failed too: the controller's watchdog stops the arm")
         return self._output(reading, decision.status, action, now)
 
+    def _lost_control(self, reading: ControllerState | None, now: float) -> BridgeOutput:
+        """The motion's connection is down while readings arrive: ``error``, no call made,
+        the readings still reported."""
+        decision = self.supervisor.lost(
+            "the controller's control interface (its readings still arrive)", now, reading
+        )
+        return self._output(reading, decision.status, decision.action, now)
+
     def _output(
         self, reading: ControllerState | None, status: RobotStatus, action: Action, now: float
     ) -> BridgeOutput:
@@ -149,11 +175,20 @@ class BridgeLoop:
             )
         return BridgeOutput(state, status, action)
 
-    def _connected(self) -> bool:
+    def _receiving(self) -> bool:
         try:
             return self.receiver.connected
         except Exception:  # a connection that cannot say is not one
             log.exception("asking the controller's connection failed")
+            return False
+
+    def _controlling(self) -> bool:
+        if self.motion is None:
+            return True
+        try:
+            return self.motion.connected
+        except Exception:  # a connection that cannot say is not one
+            log.exception("asking the controller's control connection failed")
             return False
 
     def _read(self) -> ControllerState | None:

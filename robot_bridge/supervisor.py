@@ -247,6 +247,17 @@ class BridgeSupervisor:
         self._enter(RobotSideState.ERROR, reason)
         return self._decide(Action.STOP)
 
+    def lost(
+        self, what: str, now: float, reading: ControllerState | None = None
+    ) -> SupervisorDecision:
+        """No connection to ``what`` (one of the controller's interfaces) this cycle:
+        ``error``, and nothing can be sent. ``reading``: the controller's modes, when its
+        readings still arrive."""
+        self._now = now
+        if reading is not None:
+            self._modes = (reading.robot_mode, reading.safety_mode)
+        return self._fault(f"no connection to {what}")
+
     @staticmethod
     def _controller_problem(reading: ControllerState) -> str:
         """Why the controller cannot be servoed now, in words (``""``: it can)."""

@@ -172,6 +172,17 @@ class URControl:
     def _connect(self) -> Any:
         return self._module.RTDEControlInterface(self.address, 1.0 / self.period)
 
+    @property
+    def connected(self) -> bool:
+        """Whether the control interface's own RTDE connection is up (it can drop while the
+        receive interface still reads: then every call would block in ur_rtde's attempts to
+        connect again)."""
+        try:
+            return bool(self._interface.isConnected())
+        except RuntimeError as error:  # a connection that cannot say is not one
+            log.debug("asking the control interface's connection: %s", error)
+            return False
+
     def _watch(self) -> None:
         if not self._interface.setWatchdog(self.params.watchdog_frequency):
             raise RobotError(self.address, "the controller refused to set the watchdog")

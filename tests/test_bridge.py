@@ -461,7 +461,7 @@ def test_a_controller_that_goes_away_and_comes_back_is_reconnected_without_motio
             moved = heard.position
         assert bridge.poll() is None, bridge_log.read_text()
     log = bridge_log.read_text()
-    assert f"lost the RTDE connection to {host}: reconnecting" in log
+    assert f"lost the RTDE connection to {host} (no connection" in log
     assert f"reconnected to {host}" in log
     assert "control script running" in text and "watchdog set" in text
     assert "servoJ started" in text

@@ -539,3 +539,76 @@ def test_a_call_that_fails_because_the_connection_went_down_is_no_connection():
     output = ramp(loop, controller, 1)[0]
     assert output.status.state == "error" and "no connection" in output.status.reason
     assert controller.calls == ["servo"]
+
+
+class Readings:
+    """The receive interface alone, reading the arm of a :class:`FakeController`."""
+
+    def __init__(self, arm: FakeController) -> None:
+        self.arm = arm
+        self.connected = True
+
+    def read(self) -> ControllerState:
+        return self.arm.read()
+
+
+def test_a_control_connection_lost_while_readings_arrive_is_no_connection_until_it_is_back():
+    """ur_rtde's control interface drops while its receive interface still reads (a call
+    then fails with "Timeout connecting to UR dashboard server"): the error is the lost
+    control connection, not a refusal; nothing more is sent while it is down, the readings
+    are still published, fresh commands do not bring it back to ``ready``; once the control
+    connection is back, a stream from the arm is servoed again."""
+
+    class LosesControlOnServo(FakeController):
+        def servo(self, target: np.ndarray) -> None:
+            if self.fail_servo is not None:
+                self.calls.append("servo")
+                self.connected = False
+                raise self.fail_servo
+            super().servo(target)
+
+    controller = LosesControlOnServo()
+    readings = Readings(controller)
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
+    loop = BridgeLoop(supervisor, readings, controller)
+    ramp(loop, controller, 3)
+    assert loop.connected
+    controller.fail_servo = RuntimeError("Timeout connecting to UR dashboard server.")
+    controller.calls.clear()
+    failed = ramp(loop, controller, 1, start_seq=4)[0]
+    assert failed.status.state == "error"
+    assert "no connection to the controller's control interface" in failed.status.reason
+    assert "refused" not in failed.status.reason
+    assert failed.joint_state is not None  # the readings still go out
+    assert not loop.connected
+    controller.calls.clear()
+    later = ramp(loop, controller, 20, start_seq=5)
+    assert controller.calls == []  # nothing sent through the dropped connection
+    assert all(o.status.state == "error" and o.action != Action.SERVO for o in later)
+    assert all(o.joint_state is not None for o in later)
+    assert [o.joint_state.seq for o in later] == sorted(  # type: ignore[union-attr]
+        {o.joint_state.seq for o in later}  # type: ignore[union-attr]
+    )
+
+    controller.fail_servo = None
+    controller.connected = True  # reconnected
+    back = ramp(loop, controller, 3, start_seq=25)
+    assert loop.connected
+    assert back[-1].status.state == "servoing" and back[-1].action == Action.SERVO
+    assert "servo" in controller.calls
+
+
+def test_a_receive_connection_lost_with_the_control_still_up_sends_nothing_either():
+    loop_controller = FakeController()
+    readings = Readings(loop_controller)
+    supervisor = BridgeSupervisor(params(period=PERIOD, dry_run=False))
+    loop = BridgeLoop(supervisor, readings, loop_controller)
+    ramp(loop, loop_controller, 3)
+    readings.connected = False
+    loop_controller.calls.clear()
+    output = loop.cycle(None, 1.0)
+    assert output.joint_state is None and not loop.connected
+    assert output.status.state == "error" and "no connection to the controller" in (
+        output.status.reason
+    )
+    assert loop_controller.calls == []

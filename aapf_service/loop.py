@@ -133,6 +133,9 @@ class StatusSnapshot:
         near_obstacles: Of those, the ones near the arm this tick (culling).
         escape: ``""``, or where the goal's escape from a local minimum stands
             (``"retrace"``, ``"reapproach"``; ``aapf_service.escape``).
+        target: Where the grasp point is attracted to now, in the world [m]: the pre-grasp
+            point, then the goal (``None``: no goal).
+        phase: ``"pregrasp"`` or ``"grasp"`` (``""``: no goal).
     """
 
     state: PlannerState
@@ -147,6 +150,8 @@ class StatusSnapshot:
     obstacles: int
     near_obstacles: int
     escape: str = ""
+    target: tuple[float, float, float] | None = None
+    phase: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -438,6 +443,10 @@ class PlannerLoop:
         message = self.message
         if not message and now - self.last_rejection_time < REJECTION_DISPLAY_TIME:
             message = f"rejected: {self.last_rejection}"
+        target, phase = None, ""
+        if self.goal is not None and self.planner is not None and self.planner.goal is not None:
+            x, y, z = (float(v) for v in self.planner.target_position())
+            target, phase = (x, y, z), self.planner.phase
         return StatusSnapshot(
             state=self.state,
             message=message,
@@ -451,6 +460,8 @@ class PlannerLoop:
             obstacles=self.obstacles.count(),
             near_obstacles=len(self.near_obstacles),
             escape=self._escape.phase,
+            target=target,
+            phase=phase,
         )
 
     def _fail(self, error: Exception) -> SmoothedState | None:

@@ -156,6 +156,8 @@ class PlannerService:
                 "trigger": self.config.loop.trigger,
                 "last_rejection": status.last_rejection,
                 "escape": status.escape,
+                "target": list(status.target) if status.target is not None else None,
+                "phase": status.phase,
             },
         )
 

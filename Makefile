@@ -20,12 +20,13 @@ system-tools:
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,ur,bench]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ur,bench,view]'
 	touch $(STAMP)
 
-# The main job: sim robot, planner and perception over loopback Zenoh, the printer approach.
+# The main job: sim robot, planner and perception over loopback Zenoh, the printer approach, and
+# the live view in a browser (its address is printed); the cell stays up for it until Ctrl-C.
 demo: $(STAMP)
-	$(BIN)/python -m aapf_service.demo --out results/demo
+	$(BIN)/python -m aapf_service.demo --out results/demo --stay
 
 # The paper's experiment, offline (figures and tables in results/paper).
 experiment: $(STAMP)

@@ -11,8 +11,10 @@ import json
 import math
 import os
 import signal
+import socket
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -411,15 +413,30 @@ def test_a_window_in_a_side_wall_is_reached_without_touching_it_by_a_sim_paused_
 
 
 def test_the_demo_reaches_the_printer_goal_and_logs_plain_lines_with_units(tmp_path):
-    """``make demo`` as a newcomer runs it, its output piped into a log: every process up, the
-    goal reached without contact, the live status as plain lines (no carriage returns), the
-    summary rounded with units, and its files written."""
+    """``make demo`` as a newcomer runs it (``--stay``), its output piped into a log: every
+    process up, the view's address printed, the goal reached without contact, the live status
+    as plain lines (no carriage returns), the summary rounded with units, its files written;
+    then the cell stays up with the view's page served until SIGINT, which stops it all."""
     out = tmp_path / "demo"
     log = tmp_path / "demo.log"
-    with running(["-m", "aapf_service.demo", "--out", str(out)], log) as demo:
-        code = demo.wait(timeout=3 * TIMEOUT)
+    view_port = free_port()
+    args = ["-m", "aapf_service.demo", "--out", str(out), "--stay", "--view-port", str(view_port)]
+    with running(args, log) as demo:
+        deadline = time.monotonic() + 3 * TIMEOUT
+        while "the cell keeps running" not in log.read_text():
+            assert demo.poll() is None, log.read_text()[-3000:]
+            assert time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.5)
+        page = urllib.request.urlopen(f"http://127.0.0.1:{view_port}/", timeout=10).read()
+        assert b"<html" in page.lower()
+        os.killpg(demo.pid, signal.SIGINT)
+        code = demo.wait(timeout=60)
     text = log.read_text()
     assert code == 0, text[-3000:]
+    assert f"view: http://127.0.0.1:{view_port}" in text
+    with pytest.raises(OSError):  # the view stopped with the demo
+        socket.create_connection(("127.0.0.1", view_port), timeout=2).close()
+    assert "redrawing the view failed" not in (out / "view.log").read_text()
     assert "\r" not in text
     status_lines = [line for line in text.splitlines() if " s  " in line and "goal=" in line]
     assert 2 <= len(status_lines) <= 200, len(status_lines)

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +24,7 @@ from aapf_service.client import PlannerClient, status_line
 from aapf_service.console import LiveLine
 from aapf_service.kinematics import RobotModel
 from aapf_service.orientation import quaternion_from_rotation, rotation_from_quaternion
-from aapf_service.processes import child_process, free_port
+from aapf_service.processes import Stoppable, child_process, free_port, stop_on_signals
 from aapf_service.protocol import (
     GoalRequest,
     Keys,
@@ -58,6 +60,9 @@ class DemoConfig:
         timeout: Longest wait for the goal [s].
         settle: Converged for this long ends the run [s].
         startup_timeout: Longest wait for the processes to be up [s].
+        view: Start the live view (``aapf-view``) too and print its address.
+        view_port: Its port (taken: a free one instead).
+        stay: After the summary, keep the cell running (for the view) until SIGINT.
     """
 
     out: Path
@@ -65,6 +70,33 @@ class DemoConfig:
     timeout: float = 60.0
     settle: float = 1.0
     startup_timeout: float = 60.0
+    view: bool = True
+    view_port: int = 8080
+    stay: bool = False
+
+
+def port_or_free(preferred: int) -> int:
+    """``preferred`` if it is free on the loopback interface, else a free port."""
+    with socket.socket() as probe:
+        try:
+            probe.bind(("127.0.0.1", preferred))
+        except OSError:
+            return free_port()
+    return preferred
+
+
+def view_available() -> str:
+    """``""`` when the view extra is installed, else why not."""
+    try:
+        import viser  # noqa: F401
+    except ImportError as error:
+        return f"the view extra is not installed (pip install 'aapf[view]'): {error}"
+    return ""
+
+
+def wait_for_interrupt(stop: Stoppable) -> None:
+    while not stop.is_set():
+        time.sleep(0.2)
 
 
 def goal_of(scene_name: str, robot: RobotModel) -> GoalRequest:
@@ -247,17 +279,45 @@ def main(config: DemoConfig) -> int:
     recording = Recording()
     started = time.monotonic()
     reached_at: float | None = None
-    with (
-        child_process(["-m", "aapf_service", "--listen", endpoint], out / "planner.log"),
-        child_process(
-            ["-m", "sim_robot", "--scene", config.scene, "--connect", endpoint], out / "sim.log"
-        ),
-        child_process(
-            ["-m", "sim_robot.perception", "--scene", config.scene, "--connect", endpoint],
-            out / "perception.log",
-        ),
-        options.open() as session,
-    ):
+    with ExitStack() as cell:
+        cell.enter_context(
+            child_process(["-m", "aapf_service", "--listen", endpoint], out / "planner.log")
+        )
+        cell.enter_context(
+            child_process(
+                ["-m", "sim_robot", "--scene", config.scene, "--connect", endpoint],
+                out / "sim.log",
+            )
+        )
+        cell.enter_context(
+            child_process(
+                ["-m", "sim_robot.perception", "--scene", config.scene, "--connect", endpoint],
+                out / "perception.log",
+            )
+        )
+        view_address = ""
+        if config.view:
+            missing = view_available()
+            if missing:
+                print(f"no view: {missing}", flush=True)
+            else:
+                view_port = port_or_free(config.view_port)
+                view_address = f"http://127.0.0.1:{view_port}"
+                cell.enter_context(
+                    child_process(
+                        [
+                            "-m",
+                            "aapf_service.view",
+                            "--port",
+                            str(view_port),
+                            "--connect",
+                            endpoint,
+                        ],
+                        out / "view.log",
+                    )
+                )
+                print(f"view: {view_address} (open it in a browser)", flush=True)
+        session = cell.enter_context(options.open())
         client = PlannerClient(session, keys)
         subscribers = record(session, keys, recording)
         expected = len(load_scene(config.scene).obstacles)
@@ -292,13 +352,21 @@ def main(config: DemoConfig) -> int:
         live.close()
         for subscriber in subscribers:
             subscriber.undeclare()
-    summary = summarize(recording, reached_at, started)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    (out / "status.json").write_text(json.dumps(recording.status, default=str) + "\n")
-    plots = write_plots(recording, started, out)
-    print("summary:")
-    for line in summary_lines(summary):
-        print(f"  {line}")
-    print("wrote " + ", ".join(str(p) for p in [out / "summary.json", *plots]))
+        summary = summarize(recording, reached_at, started)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        (out / "status.json").write_text(json.dumps(recording.status, default=str) + "\n")
+        plots = write_plots(recording, started, out)
+        print("summary:")
+        for line in summary_lines(summary):
+            print(f"  {line}")
+        print("wrote " + ", ".join(str(p) for p in [out / "summary.json", *plots]), flush=True)
+        if config.stay:
+            where = f" for the view at {view_address}" if view_address else ""
+            print(
+                f"the cell keeps running{where}: drag the goal and send it from the page; "
+                "Ctrl-C stops everything",
+                flush=True,
+            )
+            wait_for_interrupt(stop_on_signals())
     success = bool(summary["reached"]) and summary["contact_steps"] == 0
     return 0 if success else 1

@@ -15,8 +15,22 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--scene", default="printer")
     parser.add_argument("--timeout", type=float, default=60.0, help="[s]")
+    parser.add_argument("--no-view", action="store_true", help="no live view (headless)")
+    parser.add_argument("--view-port", type=int, default=8080, help="the view's port")
+    parser.add_argument(
+        "--stay", action="store_true", help="keep the cell running after the run, until Ctrl-C"
+    )
     args = parser.parse_args(argv)
-    return main(DemoConfig(args.out, args.scene, args.timeout))
+    return main(
+        DemoConfig(
+            args.out,
+            args.scene,
+            args.timeout,
+            view=not args.no_view,
+            view_port=args.view_port,
+            stay=args.stay,
+        )
+    )
 
 
 if __name__ == "__main__":

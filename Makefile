@@ -7,12 +7,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint format experiment bench scenarios soak clean system-tools
 
-# Debian tools the tests use: iptables (random packet loss on a test host's link, tests/netns.py;
-# this kernel has no netem). Installed when missing and permitted (root); without root the
-# network-namespace tests say why they skip.
-DEBIAN_TOOLS := iptables
+# Debian tools the tests use, as command:package: iptables (random packet loss on a test host's
+# link, tests/netns.py; this kernel has no netem), chromium and its driver (the live view in a
+# real browser, tests/test_view_browser.py). Installed when missing and permitted (root); without
+# root the tests that need them say why they skip.
+DEBIAN_TOOLS := iptables:iptables chromium:chromium chromedriver:chromium-driver
 system-tools:
-	@missing=""; for tool in $(DEBIAN_TOOLS); do command -v $$tool >/dev/null || missing="$$missing $$tool"; done; \
+	@missing=""; for pair in $(DEBIAN_TOOLS); do command -v $${pair%%:*} >/dev/null || missing="$$missing $${pair#*:}"; done; \
 	if [ -n "$$missing" ] && [ "$$(id -u)" = 0 ]; then \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	fi

@@ -3,9 +3,8 @@ text, the clearance colours, the fading of obstacle sets."""
 
 from __future__ import annotations
 
+import itertools
 import math
-import os
-import signal
 import time
 import urllib.request
 from contextlib import ExitStack
@@ -22,7 +21,7 @@ from aapf_service.protocol import Keys, RobotStatus, decode_goal
 from aapf_service.view.arm_meshes import arm_meshes
 from aapf_service.view.feed import CellSnapshot, SourceSet
 from aapf_service.view.panel import status_markdown
-from aapf_service.view.scene3d import CLEARANCE_GREEN, clearance_colours
+from aapf_service.view.scene3d import CLEARANCE_GREEN, clearance_colours, fade
 
 
 @pytest.fixture(scope="module")
@@ -30,12 +29,13 @@ def robot() -> RobotModel:
     return RobotModel(ServiceConfig().model)
 
 
-def test_every_visual_mesh_lies_on_its_bodys_collision_spheres_at_random_configurations(robot):
-    """Posed through the project's kinematics, the UR5's visual meshes cover the same space as
+@pytest.mark.parametrize("kind", ["collision", "visual"])
+def test_every_mesh_lies_on_its_bodys_collision_spheres_at_random_configurations(robot, kind):
+    """Posed through the project's kinematics, the UR5's meshes (both sets) cover the same space as
     the planner's spheres of the same body (fitted to the collision meshes): nearly every
     vertex lies within 2 cm of one of them. A mesh on the wrong joint, or a placement applied
     the wrong way round, puts most of its vertices tens of centimetres away."""
-    meshes = {mesh.name: mesh for mesh in arm_meshes(robot)}
+    meshes = {mesh.name: mesh for mesh in arm_meshes(robot, kind)}
     bodies = {p.body for p in robot.control_points}
     assert {"shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3", "tool"} <= bodies
     body_of_mesh = {f"{body}_link_0": body for body in bodies} | {"tool": "tool"}
@@ -82,12 +82,17 @@ def test_clearance_colours_go_from_red_at_the_safety_distance_to_green():
     assert green[1] > 200 and green[0] < 60 and np.array_equal(green, far)
 
 
-def test_an_obstacle_set_fades_over_its_ttl():
+def test_an_obstacle_set_fades_over_the_second_half_of_its_ttl():
     arrays = ObstacleArrays.pack((), 1.0)
     entry = SourceSet(arrays, ttl=0.5, received=10.0)
     assert entry.remaining(10.0) == 1.0
     assert entry.remaining(10.25) == pytest.approx(0.5)
     assert entry.remaining(10.5) == 0.0 and entry.remaining(99.0) == 0.0
+    drawn = [fade(entry.remaining(10.0 + t)) for t in np.linspace(0.0, 0.6, 61)]
+    assert all(d == 1.0 for d in drawn[:26])  # refreshed within half its ttl: never fades
+    assert drawn[38] == pytest.approx(0.5) and drawn[50] == 0.0 and drawn[-1] == 0.0
+    assert all(a >= b for a, b in itertools.pairwise(drawn))
+    assert len(set(drawn)) <= 12  # in steps of a tenth: few changes sent to the browser
 
 
 def test_the_status_text_is_rounded_with_units_and_says_what_is_wrong():
@@ -112,7 +117,7 @@ def test_the_status_text_is_rounded_with_units_and_says_what_is_wrong():
         CellSnapshot(status=status, robot_status=robot, rejected=2, last_rejection="bad ttl")
     )
     assert "`halted`" in text and "goal `printer`" in text
-    assert "3.7 mm" in text and "0.003703" not in text
+    assert "3.70 mm" in text and "0.003703" not in text
     assert "orientation error -" in text and "clearance none" in text
     assert "1.2 cm" in text and "3.12 ms" in text and "6.12 ms" in text and "overruns 3" in text
     assert "no joint state for 0.210 s" in text
@@ -234,27 +239,6 @@ def test_the_view_shows_the_live_cell_and_its_goal_controls_drive_the_arm(live_c
         heard.undeclare()
         view.close()
         server.stop()
-
-
-@pytest.mark.integration
-def test_aapf_view_serves_its_page_and_stops_on_sigint(live_cell):
-    port, _, tmp_path = live_cell
-    web_port = free_port()
-    log_path = tmp_path / "view.log"
-    args = ["-m", "aapf_service.view", "--port", str(web_port), "--connect", endpoint(port)]
-    with running(args, log_path) as view:
-        deadline = time.monotonic() + 60.0
-        while f"view: http://127.0.0.1:{web_port}" not in log_path.read_text():
-            assert view.poll() is None, log_path.read_text()
-            assert time.monotonic() < deadline, log_path.read_text()
-            time.sleep(0.2)
-        page = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10).read()
-        assert b"<html" in page.lower()
-        time.sleep(1.0)
-        assert view.poll() is None, log_path.read_text()
-        os.killpg(view.pid, signal.SIGINT)
-        assert view.wait(timeout=15) == 0, log_path.read_text()
-    assert "redrawing the view failed" not in log_path.read_text()
 
 
 def test_aapf_view_says_what_is_wrong_with_its_options(capsys):

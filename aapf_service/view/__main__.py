@@ -23,6 +23,12 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--config", default="", help="the planner's TOML file (its tool and safety distance)"
     )
+    parser.add_argument(
+        "--meshes",
+        choices=("collision", "visual"),
+        default="collision",
+        help="the arm's meshes (collision: light, for browsers without a GPU)",
+    )
     add_zenoh_arguments(parser)
     add_log_argument(parser)
     args = parser.parse_args(argv)
@@ -36,7 +42,7 @@ def cli(argv: list[str] | None = None) -> int:
         return 2
     try:
         config = ViewConfig(
-            zenoh_options_from_args(args), args.host, args.port, args.rate, args.config
+            zenoh_options_from_args(args), args.host, args.port, args.rate, args.config, args.meshes
         )
         return main(config, stop_on_signals())
     except AapfError as error:

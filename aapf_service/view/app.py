@@ -24,6 +24,7 @@ from aapf_service.processes import Stoppable
 from aapf_service.protocol import GoalRequest, Keys
 from aapf_service.rate import Rate
 from aapf_service.session import ZenohOptions, client_options
+from aapf_service.view.arm_meshes import MESH_KINDS, MeshKind
 from aapf_service.view.feed import CellFeed, CellSnapshot
 from aapf_service.view.panel import ViewPanel
 from aapf_service.view.scene3d import CellScene
@@ -46,6 +47,8 @@ class ViewConfig:
         rate: Redraws a second [Hz].
         planner_config: The planner's TOML file, for its model (the tool) and safety
             distance (``""``: the defaults).
+        meshes: The arm's meshes: ``"collision"`` (light: a browser without a GPU renders in
+            software) or ``"visual"``.
     """
 
     zenoh: ZenohOptions
@@ -53,8 +56,11 @@ class ViewConfig:
     port: int = 8080
     rate: float = 20.0
     planner_config: str = ""
+    meshes: MeshKind = "collision"
 
     def __post_init__(self) -> None:
+        if self.meshes not in MESH_KINDS:
+            raise ConfigError("meshes", self.meshes, f"one of {', '.join(MESH_KINDS)}")
         if not (0 < self.port < 65536):
             raise ConfigError("port", self.port, "a TCP port in 1..65535")
         if not (math.isfinite(self.rate) and 0.5 <= self.rate <= 60.0):
@@ -81,10 +87,11 @@ class CellView:
         keys: Keys,
         server: viser.ViserServer,
         planner: ServiceConfig,
+        meshes: MeshKind = "collision",
     ) -> None:
         self.robot = RobotModel(planner.model)
         self.feed = CellFeed(session, keys, planner.fields.repulsive_gain)
-        self.scene = CellScene(server, self.robot, planner.clearance.safety_distance)
+        self.scene = CellScene(server, self.robot, planner.clearance.safety_distance, meshes)
         self.client = PlannerClient(session, keys)
         self.panel = ViewPanel(
             server, self.client.send_goal, lambda: self.client.cancel("*"), scene_goals(self.robot)
@@ -115,7 +122,7 @@ def main(config: ViewConfig, stop: Stoppable) -> int:
     server = viser.ViserServer(host=config.host, port=config.port, label="aapf", verbose=False)
     try:
         with client_options(config.zenoh).open() as session:
-            view = CellView(session, config.zenoh.keys, server, planner)
+            view = CellView(session, config.zenoh.keys, server, planner, config.meshes)
             print(f"view: {config.address}", flush=True)
             log.info("serving the view of namespace %s on %s", config.zenoh.ns, config.address)
             rate = Rate(1.0 / config.rate)

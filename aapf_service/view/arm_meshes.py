@@ -1,16 +1,21 @@
-"""The arm as it looks: example-robot-data's visual meshes of the UR5 and the tool, posed at a
-joint state through the project's kinematics (:class:`~aapf_service.kinematics.Configuration`).
+"""The arm as the view draws it: example-robot-data's meshes of the UR5 and the tool, posed at
+a joint state through the project's kinematics (:class:`~aapf_service.kinematics.Configuration`).
 
-The meshes are read once (COLLADA through trimesh and pycollada, the ``view`` extra); each is
-rigid in its joint's frame, so a pose is that joint's placement times the mesh's placement in
-it. The tool is the planner's own (``model.tool_*``): a cylinder on ``tool0``'s z axis.
+Two sets: the collision meshes (STL, 5,300 triangles in all: what the planner's spheres and
+mesh pieces are fitted to, and light enough for a browser without a GPU, which renders in
+software) or the visual ones (COLLADA through trimesh and pycollada, 96,000 triangles). The
+meshes are read once; each is rigid in its joint's frame, so a pose is that joint's placement
+times the mesh's placement in it. The tool is the planner's own (``model.tool_*``): a cylinder
+on ``tool0``'s z axis.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
+import coal
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
@@ -21,6 +26,8 @@ from aapf_service.kinematics import Configuration, RobotModel, example_robot_dat
 
 FloatArray = npt.NDArray[np.float64]
 FLANGE_FRAME = "tool0"
+MeshKind = Literal["collision", "visual"]
+MESH_KINDS: tuple[MeshKind, ...] = ("collision", "visual")
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,17 +64,33 @@ def _load(path: str, scale: FloatArray) -> trimesh.Trimesh:
     return mesh
 
 
-def arm_meshes(robot: RobotModel) -> tuple[ArmMesh, ...]:
-    """The UR5's visual meshes and the planner's tool."""
+def _primitive(shape: object) -> trimesh.Trimesh | None:
+    """A URDF primitive (box, cylinder, sphere) as triangles; ``None`` for a mesh file."""
+    if isinstance(shape, coal.Box):
+        return trimesh.creation.box(extents=2.0 * np.asarray(shape.halfSide))
+    if isinstance(shape, coal.Cylinder):
+        return trimesh.creation.cylinder(shape.radius, 2.0 * shape.halfLength)
+    if isinstance(shape, coal.Sphere):
+        return trimesh.creation.icosphere(subdivisions=2, radius=shape.radius)
+    return None
+
+
+def arm_meshes(robot: RobotModel, kind: MeshKind = "collision") -> tuple[ArmMesh, ...]:
+    """The UR5's meshes of ``kind`` and the planner's tool."""
+    if kind not in MESH_KINDS:
+        raise ModelError("meshes", f"{kind!r} is not one of {', '.join(MESH_KINDS)}")
     package_root = str(example_robot_data_dir().parent.parent)
-    visual = pin.buildGeomFromUrdf(
-        robot.model, str(robot.urdf_path), pin.GeometryType.VISUAL, package_dirs=[package_root]
+    geometry_type = pin.GeometryType.VISUAL if kind == "visual" else pin.GeometryType.COLLISION
+    model = pin.buildGeomFromUrdf(
+        robot.model, str(robot.urdf_path), geometry_type, package_dirs=[package_root]
     )
     meshes = []
-    for geometry in visual.geometryObjects:
-        if not geometry.meshPath or not Path(geometry.meshPath).is_file():
-            raise ModelError(geometry.name, f"visual mesh {geometry.meshPath!r} not found")
-        mesh = _load(geometry.meshPath, np.asarray(geometry.meshScale, dtype=np.float64))
+    for geometry in model.geometryObjects:
+        mesh = _primitive(geometry.geometry)
+        if mesh is None:
+            if not geometry.meshPath or not Path(geometry.meshPath).is_file():
+                raise ModelError(geometry.name, f"{kind} mesh {geometry.meshPath!r} not found")
+            mesh = _load(geometry.meshPath, np.asarray(geometry.meshScale, dtype=np.float64))
         meshes.append(
             ArmMesh(
                 name=geometry.name,

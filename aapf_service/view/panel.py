@@ -45,7 +45,7 @@ def status_markdown(snapshot: CellSnapshot) -> str:
         lines += [
             f"**planner**: `{s['state']}`"
             + (f" (goal `{s['goal_id']}`)" if s.get("goal_id") else ""),
-            f"position error {_number(s.get('position_error'), 1e3, 'mm', 1)}, "
+            f"position error {_number(s.get('position_error'), 1e3, 'mm', 2)}, "
             f"orientation error {_number(s.get('orientation_error'), 1.0, 'rad', 3)}",
             f"forces: attractive {_number(s.get('attractive_force'), 1.0, 'N', 2)}, "
             f"repulsive {_number(s.get('repulsive_force'), 1.0, 'N', 2)}",
@@ -115,19 +115,18 @@ class ViewPanel:
 
         @self.scene_goal.on_update
         def _(_: object) -> None:
-            self.pick_scene_goal(self.scene_goal.value)
+            if self.pick_scene_goal(self.scene_goal.value) is not None:
+                # a list of commands, not a setting: picking the same scene again sends again
+                self.scene_goal.value = NO_SCENE  # type: ignore[misc]
 
         self._placed = False
+        self._shown: tuple[object, object, object] | None = None
 
     def update(
         self, snapshot: CellSnapshot, grasp_pose: tuple[np.ndarray, np.ndarray] | None
     ) -> None:
-        """Show ``snapshot``; the gizmo starts at the grasp frame (or the goal) once known."""
-        state = str(snapshot.status["state"]) if snapshot.status else "no status yet"
-        if self.state.value != state:
-            # viser's setter is on a base class its stubs do not show
-            self.state.value = state  # type: ignore[misc]
-        self.status.content = status_markdown(snapshot)
+        """Show ``snapshot`` (sent to the browser only when it changed); the gizmo starts at
+        the goal, or else the grasp frame, once one is known."""
         if not self._placed:
             if snapshot.goal is not None:
                 self._place(snapshot.goal)
@@ -137,6 +136,16 @@ class ViewPanel:
                 self.gizmo.wxyz = wxyz(rotation)
                 self.gizmo.visible = True
                 self._placed = True
+        shown = (snapshot.status, snapshot.robot_status, snapshot.rejected)
+        last = self._shown
+        if last is not None and shown[0] is last[0] and shown[1] is last[1] and shown[2] == last[2]:
+            return
+        self._shown = shown
+        state = str(snapshot.status["state"]) if snapshot.status else "no status yet"
+        if self.state.value != state:
+            # viser's setter is on a base class its stubs do not show
+            self.state.value = state  # type: ignore[misc]
+        self.status.content = status_markdown(snapshot)
 
     def _place(self, goal: GoalRequest) -> None:
         self.gizmo.position = goal.position

@@ -55,7 +55,9 @@ lint: $(STAMP)
 
 # In-process tests (simulated clocks) on both cores, then the real-time integration tests alone:
 # processes sharing the cores with other tests would measure the machine, not the product.
-test: lint system-tools
+# (The Debian tools install while pip sets up the environment and lint runs: -j2.)
+test:
+	$(MAKE) -j2 lint system-tools
 	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not integration"
 	$(BIN)/python -m pytest -m integration
 

@@ -52,6 +52,10 @@ class DecodedSet:
     ttl: float
     received: float
 
+    def remaining(self, now: float) -> float:
+        """Share of the ttl left at ``now`` [s, the same clock], in [0, 1] (0: expired)."""
+        return min(max(1.0 - (now - self.received) / self.ttl, 0.0), 1.0)
+
 
 @dataclass(frozen=True, eq=False)
 class RejectedSet:

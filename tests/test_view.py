@@ -15,11 +15,12 @@ from support import endpoint, free_port, open_session, running
 
 from aapf_service.config import ServiceConfig
 from aapf_service.demo import goal_of
+from aapf_service.inbox import DecodedSet
 from aapf_service.kinematics import RobotModel
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.protocol import Keys, RobotStatus, decode_goal
 from aapf_service.view.arm_meshes import arm_meshes
-from aapf_service.view.feed import CellSnapshot, SourceSet
+from aapf_service.view.feed import CellSnapshot
 from aapf_service.view.panel import status_markdown
 from aapf_service.view.scene3d import CLEARANCE_GREEN, clearance_colours, fade
 
@@ -84,7 +85,7 @@ def test_clearance_colours_go_from_red_at_the_safety_distance_to_green():
 
 def test_an_obstacle_set_fades_over_the_second_half_of_its_ttl():
     arrays = ObstacleArrays.pack((), 1.0)
-    entry = SourceSet(arrays, ttl=0.5, received=10.0)
+    entry = DecodedSet("perception", arrays, ttl=0.5, received=10.0)
     assert entry.remaining(10.0) == 1.0
     assert entry.remaining(10.25) == pytest.approx(0.5)
     assert entry.remaining(10.5) == 0.0 and entry.remaining(99.0) == 0.0

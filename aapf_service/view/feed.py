@@ -19,7 +19,6 @@ from typing import Any
 import zenoh
 
 from aapf_service.inbox import DecodedSet, ObstacleInbox
-from aapf_service.obstacles import ObstacleArrays
 from aapf_service.protocol import (
     GoalCancel,
     GoalRequest,
@@ -40,25 +39,6 @@ GOAL_QUEUE = 8
 
 
 @dataclass(frozen=True, eq=False)
-class SourceSet:
-    """One perception source's spheres as the view last received them.
-
-    Attributes:
-        arrays: The spheres (ids prefixed with the source).
-        ttl: They expire this long after ``received`` unless refreshed [s].
-        received: When they arrived [s, the feed's clock].
-    """
-
-    arrays: ObstacleArrays
-    ttl: float
-    received: float
-
-    def remaining(self, now: float) -> float:
-        """Share of the ttl left at ``now``, in [0, 1] (0: expired)."""
-        return min(max(1.0 - (now - self.received) / self.ttl, 0.0), 1.0)
-
-
-@dataclass(frozen=True, eq=False)
 class CellSnapshot:
     """The newest good data of every topic.
 
@@ -69,7 +49,7 @@ class CellSnapshot:
         robot_status: The robot side's newest status (``None``: none yet).
         goal: The goal the planner was last sent, by anyone (``None``: none, or cancelled).
         obstacles: Each source's last good set, expired ones included (see
-            :meth:`SourceSet.remaining`).
+            :meth:`~aapf_service.inbox.DecodedSet.remaining`).
         rejected: Messages the view could not decode since it started.
         last_rejection: Why the last one was refused (``""``: none).
     """
@@ -79,7 +59,7 @@ class CellSnapshot:
     status: dict[str, Any] | None = None
     robot_status: RobotStatus | None = None
     goal: GoalRequest | None = None
-    obstacles: dict[str, SourceSet] = field(default_factory=dict)
+    obstacles: dict[str, DecodedSet] = field(default_factory=dict)
     rejected: int = 0
     last_rejection: str = ""
 
@@ -111,7 +91,7 @@ class CellFeed:
         self._status_value: dict[str, Any] | None = None
         self._robot_status: RobotStatus | None = None
         self._goal: GoalRequest | None = None
-        self._sets: dict[str, SourceSet] = {}
+        self._sets: dict[str, DecodedSet] = {}
         self.rejected = 0
         self.last_rejection = ""
 
@@ -138,7 +118,7 @@ class CellFeed:
                 self._goal = goal
         for entry in self._inbox.take():
             if isinstance(entry, DecodedSet):
-                self._sets[entry.source] = SourceSet(entry.arrays, entry.ttl, entry.received)
+                self._sets[entry.source] = entry
             else:
                 self._reject(str(entry.error))
         return CellSnapshot(

@@ -24,6 +24,7 @@ from aapf_service.client import PlannerClient
 from aapf_service.demo import goal_of
 from aapf_service.kinematics import RobotModel
 from aapf_service.protocol import GoalRequest, Keys, decode_goal, decode_joint_state
+from aapf_service.scene import load_scene
 from aapf_service.view.scene3d import SOURCE_HUES
 
 CHROMIUM = shutil.which("chromium")
@@ -161,7 +162,11 @@ def test_the_view_in_a_browser_renders_the_cell_and_sends_a_scene_goal_the_arm_f
             session.declare_subscriber(keys.joint_states, on_state),
         ):
             stack.callback(subscriber.undeclare)
-        assert client.wait_for(lambda s: s["state"] == "idle", 60.0) is not None
+        spheres = len(load_scene("printer").obstacles)
+        ready = client.wait_for(
+            lambda s: s["state"] == "idle" and s.get("obstacles", 0) >= spheres, 60.0
+        )
+        assert ready is not None, client.last_status
         deadline = time.monotonic() + 60.0
         while f"view: http://127.0.0.1:{web_port}" not in view_log.read_text():
             assert view.poll() is None and time.monotonic() < deadline, view_log.read_text()
@@ -172,12 +177,12 @@ def test_the_view_in_a_browser_renders_the_cell_and_sends_a_scene_goal_the_arm_f
         driver.get(f"http://127.0.0.1:{web_port}/")
         shown = wait_page(
             driver,
-            lambda p: p["state"] == "idle" and "planner:" in p["text"],
+            lambda p: p["state"] == "idle" and f"obstacles {ready['obstacles']} (" in p["text"],
             PAGE_TIMEOUT,
-            "the planner's idle state",
+            "the planner's idle state with the scene's obstacles",
         )
         assert client.last_status is not None and client.last_status["state"] == "idle"
-        assert f"obstacles {client.last_status['obstacles']} (" in shown["text"]
+        assert "planner: idle" in shown["text"]
         # software WebGL takes a while to compile and draw everything: look until it has
         deadline = time.monotonic() + PAGE_TIMEOUT
         while True:

@@ -19,6 +19,7 @@ from aapf_service.inbox import DecodedSet
 from aapf_service.kinematics import RobotModel
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.protocol import Keys, RobotStatus, decode_goal
+from aapf_service.scene import load_scene
 from aapf_service.view.arm_meshes import arm_meshes
 from aapf_service.view.feed import CellSnapshot
 from aapf_service.view.panel import status_markdown
@@ -128,7 +129,7 @@ def test_the_status_text_is_rounded_with_units_and_says_what_is_wrong():
 
 
 # -- the view on a live cell (integration) -----------------------------------------------------
-PRINTER_SPHERES = 180
+PRINTER_SPHERES = len(load_scene("printer").obstacles)
 
 
 @pytest.fixture()
@@ -195,7 +196,7 @@ def test_the_view_shows_the_live_cell_and_its_goal_controls_drive_the_arm(live_c
                 and s.joint_state is not None
                 and set(view.scene.sources_drawn) == set(s.status["obstacle_sources"])
                 and sum(view.scene.sources_drawn.values()) == s.status["obstacles"]
-                and s.status["obstacles"] >= PRINTER_SPHERES
+                and s.status["obstacles"] == PRINTER_SPHERES
             ),
             60.0,
             "status, joint state and obstacles",
@@ -233,8 +234,7 @@ def test_the_view_shows_the_live_cell_and_its_goal_controls_drive_the_arm(live_c
         assert np.linalg.norm(start - np.array(target.position)) > 0.1  # it did move there
         assert len(view.scene.trail) > 20
 
-        view.panel.cancel_button  # noqa: B018 (the cancel goes out as a cancel of "*")
-        view.client.cancel("*")
+        view.panel.cancel_goal()  # what the panel's Cancel button does
         refresh_until(view, lambda s: s.goal is None, 10.0, "the cancel")
     finally:
         heard.undeclare()

@@ -44,7 +44,6 @@ class CellSnapshot:
 
     Attributes:
         joint_state: The newest joint state (``None``: none yet).
-        joint_state_received: When it arrived [s, the feed's clock].
         status: The planner's newest status, decoded (``None``: none yet).
         robot_status: The robot side's newest status (``None``: none yet).
         goal: The goal the planner was last sent, by anyone (``None``: none, or cancelled).
@@ -55,7 +54,6 @@ class CellSnapshot:
     """
 
     joint_state: JointState | None = None
-    joint_state_received: float = -1.0
     status: dict[str, Any] | None = None
     robot_status: RobotStatus | None = None
     goal: GoalRequest | None = None
@@ -74,7 +72,6 @@ class CellFeed:
         default_gain: float,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self._clock = clock
         ring = zenoh.handlers.RingChannel
         self._states = session.declare_subscriber(keys.joint_states, ring(1))
         self._status = session.declare_subscriber(keys.status, ring(1))
@@ -87,7 +84,6 @@ class CellFeed:
             lambda sample: inbox.put(str(sample.key_expr), sample.payload.to_bytes()),
         )
         self._joint_state: JointState | None = None
-        self._joint_state_received = -1.0
         self._status_value: dict[str, Any] | None = None
         self._robot_status: RobotStatus | None = None
         self._goal: GoalRequest | None = None
@@ -97,12 +93,11 @@ class CellFeed:
 
     def poll(self) -> CellSnapshot:
         """Decode what arrived since the last call; the newest good data of every topic."""
-        now = self._clock()
         sample = self._states.try_recv()
         if sample is not None:
             state = self._decode(decode_joint_state, sample)
             if state is not None:
-                self._joint_state, self._joint_state_received = state, now
+                self._joint_state = state
         sample = self._status.try_recv()
         if sample is not None:
             self._status_value = self._decode(decode_status, sample) or self._status_value
@@ -123,7 +118,6 @@ class CellFeed:
                 self._reject(str(entry.error))
         return CellSnapshot(
             joint_state=self._joint_state,
-            joint_state_received=self._joint_state_received,
             status=self._status_value,
             robot_status=self._robot_status,
             goal=self._goal,

@@ -111,7 +111,7 @@ class ViewPanel:
 
         @self.cancel_button.on_click
         def _(_: object) -> None:
-            self._cancel()
+            self.cancel_goal()
 
         @self.scene_goal.on_update
         def _(_: object) -> None:
@@ -167,6 +167,10 @@ class ViewPanel:
         )
         self._send(goal)
         return goal
+
+    def cancel_goal(self) -> None:
+        """Cancel the active goal (what the Cancel button does)."""
+        self._cancel()
 
     def pick_scene_goal(self, name: str) -> GoalRequest | None:
         """Move the gizmo to a scene's named goal and send it."""

@@ -148,7 +148,6 @@ class CellScene:
             "/target", radius=0.008, color=(240, 200, 40), visible=False
         )
         self._trail: deque[FloatArray] = deque(maxlen=TRAIL_POINTS)
-        self._trail_handle: viser.LineSegmentsHandle | None = None
         self._sources: dict[str, _SourceDrawing] = {}
         self._show_control_spheres = True
         self._spheres_toggled = False
@@ -260,16 +259,14 @@ class CellScene:
             return
         points = np.array(self._trail)
         segments = np.stack((points[:-1], points[1:]), axis=1).astype(np.float32)
-        self._trail_handle = self.server.scene.add_line_segments(
+        self.server.scene.add_line_segments(
             "/trail", segments, colors=(240, 200, 40), thickness=0.003
         )
 
     def _draw_goal(self, snapshot: CellSnapshot) -> None:
         status = snapshot.status or {}
         drawn = (snapshot.goal, status.get("target"), status.get("phase"))
-        if self._drawn_goal is not None and all(
-            a == b for a, b in zip(drawn, self._drawn_goal, strict=True)
-        ):
+        if drawn == self._drawn_goal:
             return
         self._drawn_goal = drawn
         goal = snapshot.goal

@@ -21,7 +21,7 @@ system-tools:
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,ur,bench,view]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ur,bench,view,record]'
 	touch $(STAMP)
 
 # The main job: sim robot, planner and perception over loopback Zenoh, the printer approach, and

@@ -97,10 +97,16 @@ class PlannerClient:
 
     def config(self, timeout: float = 2.0) -> dict[str, Any] | None:
         """The planner's active parameters, or ``None`` if it does not answer."""
-        for reply in self.session.get(self.keys.config, timeout=timeout):
-            if reply.ok is not None:
-                return decode_map(self.keys.config, reply.ok.payload.to_bytes())
-        return None
+        return planner_config(self.session, self.keys, timeout)
+
+
+def planner_config(session: zenoh.Session, keys: Keys, timeout: float) -> dict[str, Any] | None:
+    """The planner's active parameters (its ``{ns}/config`` queryable), or ``None`` if it does
+    not answer within ``timeout`` [s]."""
+    for reply in session.get(keys.config, timeout=timeout):
+        if reply.ok is not None:
+            return decode_map(keys.config, reply.ok.payload.to_bytes())
+    return None
 
 
 def status_line(status: dict[str, Any]) -> str:

@@ -74,3 +74,17 @@ class RobotError(AapfError):
         super().__init__(f"robot {robot}: {detail}")
         self.robot = robot
         self.detail = detail
+
+
+class RecordingError(AapfError):
+    """A recording cannot be written, read or replayed.
+
+    Attributes:
+        path: The recording's file.
+        detail: What went wrong, in words.
+    """
+
+    def __init__(self, path: str, detail: str) -> None:
+        super().__init__(f"{path}: {detail}")
+        self.path = path
+        self.detail = detail

@@ -30,6 +30,16 @@ MAX_ID_LENGTH: Final = 128
 MAX_TEXT_LENGTH: Final = 1024
 """Longest text (a reason, a mode in words) a status may carry."""
 DEFAULT_NAMESPACE: Final = "ur5"
+MESSAGE_KINDS: Final = (
+    "joint_states",
+    "joint_command",
+    "obstacles",
+    "goal",
+    "status",
+    "robot_status",
+    "sim_contacts",
+)
+"""The messages published on the topics of a namespace (:meth:`Keys.kind_of`)."""
 
 
 class PlannerState(StrEnum):
@@ -129,12 +139,39 @@ class Keys:
         return f"{self.ns}/alive/robot"
 
     @property
+    def alive_recorder(self) -> str:
+        return f"{self.ns}/alive/recorder"
+
+    @property
     def robot_status(self) -> str:
         return f"{self.ns}/robot_status"
 
     @property
     def sim_contacts(self) -> str:
         return f"{self.ns}/sim/contacts"
+
+    @property
+    def everything(self) -> str:
+        """Every topic of the namespace (what a recording subscribes to)."""
+        return f"{self.ns}/**"
+
+    def kind_of(self, key: str) -> str:
+        """Which of :data:`MESSAGE_KINDS` the topic ``key`` of this namespace carries, ``""``
+        for a key the contract does not define."""
+        if key.startswith(self.obstacles_prefix):
+            return "obstacles"
+        return self._kinds.get(key, "")
+
+    @property
+    def _kinds(self) -> dict[str, str]:
+        return {
+            self.joint_states: "joint_states",
+            self.joint_command: "joint_command",
+            self.goal: "goal",
+            self.status: "status",
+            self.robot_status: "robot_status",
+            self.sim_contacts: "sim_contacts",
+        }
 
     def source_of(self, key: str) -> str:
         """The ``{source}`` of an obstacle key expression."""

@@ -41,6 +41,8 @@ from aapf_service.protocol import (
     decode_sim_contacts,
     decode_status,
 )
+from aapf_service.recording.__main__ import plot_cli
+from aapf_service.recording.mcap_file import RecordingFile
 from aapf_service.smoothing import MotionLimits
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
@@ -446,3 +448,53 @@ def test_the_demo_reaches_the_printer_goal_and_logs_plain_lines_with_units(tmp_p
     summary = json.loads((out / "summary.json").read_text())
     assert summary["reached"] and summary["contact_steps"] == 0
     assert (out / "errors_and_forces.png").stat().st_size > 10_000
+    assert f"recorded the run: {out / 'run.mcap'}" in text
+    check_the_demo_recording(out, tmp_path)
+
+
+def status_text(status: dict) -> str:
+    return json.dumps(status, sort_keys=True, default=str)
+
+
+def check_the_demo_recording(out: Path, tmp_path: Path) -> None:
+    """The demo's ``run.mcap``: the planner's parameters, every status the demo showed in the
+    same order, the same figures from ``aapf-plot``; replayed into another namespace it
+    publishes the recorded status sequence again, whole and in order."""
+    recording = RecordingFile(out / "run.mcap")
+    assert recording.config is not None and "loop" in recording.config
+    messages = list(recording.messages())
+    recorded = [
+        status_text(decode_status(m.key, m.payload))
+        for m in messages
+        if m.key == recording.keys.status
+    ]
+    shown = [status_text(s) for s in json.loads((out / "status.json").read_text())]
+    assert len(shown) >= 10
+    remaining = iter(recorded)
+    assert all(any(s == r for r in remaining) for s in shown), "a status the demo showed is missing"
+    assert plot_cli([str(out / "run.mcap"), "--out", str(tmp_path / "plots"), "--from-goal"]) == 0
+    for name in ("errors_and_forces.png", "joint_angles.png"):
+        assert (tmp_path / "plots" / name).stat().st_size > 10_000
+    port = free_port()
+    replayed: list[str] = []
+    args = [
+        "-m", "aapf_service.recording", "replay", str(out / "run.mcap"), "--ns", "replayed",
+        "--listen", endpoint(port), "--speed", "4", "--wait-for-subscriber", "60",
+    ]  # fmt: skip
+    with running(args, tmp_path / "replay.log") as replay:
+        session = open_session(port)
+        try:
+            session.declare_subscriber(
+                "replayed/status",
+                lambda s: replayed.append(
+                    status_text(decode_status(str(s.key_expr), s.payload.to_bytes()))
+                ),
+            )
+            code = replay.wait(timeout=3 * TIMEOUT)
+            deadline = time.monotonic() + 10.0
+            while len(replayed) < len(recorded) and time.monotonic() < deadline:
+                time.sleep(0.1)
+        finally:
+            session.close()
+    assert code == 0, (tmp_path / "replay.log").read_text()[-2000:]
+    assert replayed == recorded

@@ -3,7 +3,8 @@
 ``python -m aapf_service.demo`` (``make demo``) starts the three processes on an embedded
 loopback Zenoh (multicast scouting off, a free port), sends the paper's printer goal, shows the
 progress on one live line, stops everything when the goal is reached (or a timeout passes),
-prints a summary and writes plots of the run.
+prints a summary and writes plots of the run; ``aapf-record`` records every topic of the run
+to ``run.mcap`` beside them (replay it with ``aapf-replay``, plot it with ``aapf-plot``).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from aapf_service.protocol import (
     decode_joint_state,
     decode_sim_contacts,
 )
+from aapf_service.recording.plots import RunSeries
+from aapf_service.recording.plots import write_plots as write_plots_of
 from aapf_service.scene import load_scene
 from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
@@ -42,7 +45,7 @@ class Recording:
     """What the demo saw, per message."""
 
     status: list[dict[str, object]] = field(default_factory=list)
-    joint_time: list[float] = field(default_factory=list)
+    joint_stamp: list[float] = field(default_factory=list)
     joint_position: list[list[float]] = field(default_factory=list)
     joint_velocity: list[list[float]] = field(default_factory=list)
     contact_steps: int = 0
@@ -61,6 +64,7 @@ class DemoConfig:
         settle: Converged for this long ends the run [s].
         startup_timeout: Longest wait for the processes to be up [s].
         view: Start the live view (``aapf-view``) too and print its address.
+        record: Record the run's topics to ``out/run.mcap`` (``aapf-record``).
         view_port: Its port (taken: a free one instead).
         stay: After the summary, keep the cell running (for the view) until SIGINT.
     """
@@ -71,6 +75,7 @@ class DemoConfig:
     settle: float = 1.0
     startup_timeout: float = 60.0
     view: bool = True
+    record: bool = True
     view_port: int = 8080
     stay: bool = False
 
@@ -92,6 +97,26 @@ def view_available() -> str:
     except ImportError as error:
         return f"the view extra is not installed (pip install 'aapf[view]'): {error}"
     return ""
+
+
+def record_available() -> str:
+    """``""`` when the record extra is installed, else why not."""
+    try:
+        import mcap  # noqa: F401
+    except ImportError as error:
+        return f"the record extra is not installed (pip install 'aapf[record]'): {error}"
+    return ""
+
+
+def wait_for_token(session: zenoh.Session, key: str, timeout: float) -> bool:
+    """Whether the liveliness token ``key`` is held within ``timeout`` [s]."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        replies = session.liveliness().get(key, timeout=1.0)
+        if any(reply.ok is not None for reply in replies):
+            return True
+        time.sleep(0.1)
+    return False
 
 
 def wait_for_interrupt(stop: Stoppable) -> None:
@@ -120,7 +145,7 @@ def record(
             state = decode_joint_state(str(sample.key_expr), sample.payload.to_bytes())
         except ProtocolError:
             return
-        recording.joint_time.append(time.monotonic())
+        recording.joint_stamp.append(state.stamp)
         recording.joint_position.append(list(state.position))
         recording.joint_velocity.append(list(state.velocity))
 
@@ -206,63 +231,15 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
-def write_plots(recording: Recording, started: float, out: Path) -> list[Path]:
-    """Distance, orientation error, forces and joint angles against time (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from aapf_service import JOINT_NAMES
-
-    times = np.array([float(s["stamp"]) for s in recording.status])  # type: ignore[arg-type]
-    if times.size == 0:
-        return []
-    times = times - times[0]
-
-    def column(name: str) -> np.ndarray:
-        return np.array([float(s.get(name, math.nan)) for s in recording.status])  # type: ignore[arg-type]
-
-    written = []
-    figure, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
-    axes[0].plot(times, column("position_error"))
-    axes[0].axhline(0.01, color="grey", linestyle=":", label="tolerance")
-    axes[0].set_ylabel("grasp point to goal [m]")
-    axes[0].set_yscale("log")
-    axes[0].legend()
-    axes[1].plot(times, column("orientation_error"))
-    axes[1].axhline(0.05, color="grey", linestyle=":", label="tolerance")
-    axes[1].set_ylabel("orientation error [rad]")
-    axes[1].set_yscale("log")
-    axes[2].plot(times, column("attractive_force"), label="attractive")
-    axes[2].plot(times, column("repulsive_force"), label="repulsive")
-    axes[2].set_ylabel("force [N]")
-    axes[2].set_xlabel("time [s]")
-    axes[2].legend()
-    for a in axes:
-        a.grid(True, alpha=0.3)
-    figure.suptitle("Printer approach, end to end (planner status)")
-    figure.tight_layout()
-    path = out / "errors_and_forces.png"
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    written.append(path)
-    if recording.joint_position:
-        joint_times = np.array(recording.joint_time) - started
-        positions = np.array(recording.joint_position)
-        figure, axes = plt.subplots(figsize=(9, 5))
-        for index, name in enumerate(JOINT_NAMES):
-            axes.plot(joint_times, positions[:, index], label=name)
-        axes.set_xlabel("time [s]")
-        axes.set_ylabel("measured joint angle [rad]")
-        axes.grid(True, alpha=0.3)
-        axes.legend(fontsize=8)
-        figure.tight_layout()
-        path = out / "joint_angles.png"
-        figure.savefig(path, dpi=110)
-        plt.close(figure)
-        written.append(path)
-    return written
+def write_plots(recording: Recording, out: Path) -> list[Path]:
+    """The run's figures (:mod:`aapf_service.recording.plots`, as ``aapf-plot`` draws them)."""
+    series = RunSeries.of(
+        recording.status,
+        recording.joint_stamp,
+        recording.joint_position,
+        recording.joint_velocity,
+    )
+    return write_plots_of(series, out, "Printer approach, end to end")
 
 
 def main(config: DemoConfig) -> int:
@@ -317,9 +294,35 @@ def main(config: DemoConfig) -> int:
                     )
                 )
                 print(f"view: {view_address} (open it in a browser)", flush=True)
+        run_file: Path | None = out / "run.mcap"
+        if config.record:
+            missing = record_available()
+            if missing:
+                print(f"no recording: {missing}", flush=True)
+                run_file = None
+            else:
+                cell.enter_context(
+                    child_process(
+                        [
+                            "-m",
+                            "aapf_service.recording",
+                            "record",
+                            "--out",
+                            str(run_file),
+                            "--connect",
+                            endpoint,
+                        ],
+                        out / "record.log",
+                    )
+                )
         session = cell.enter_context(options.open())
         client = PlannerClient(session, keys)
         subscribers = record(session, keys, recording)
+        if config.record and run_file is not None:
+            if not wait_for_token(session, keys.alive_recorder, config.startup_timeout):
+                print(f"the recorder did not come up; logs in {out}")
+                return 2
+            print(f"recording: {run_file}", flush=True)
         expected = len(load_scene(config.scene).obstacles)
         ready = client.wait_for(
             lambda s: s["state"] == "idle" and int(s.get("obstacles", 0)) >= expected,
@@ -355,7 +358,7 @@ def main(config: DemoConfig) -> int:
         summary = summarize(recording, reached_at, started)
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         (out / "status.json").write_text(json.dumps(recording.status, default=str) + "\n")
-        plots = write_plots(recording, started, out)
+        plots = write_plots(recording, out)
         print("summary:")
         for line in summary_lines(summary):
             print(f"  {line}")
@@ -368,5 +371,7 @@ def main(config: DemoConfig) -> int:
                 flush=True,
             )
             wait_for_interrupt(stop_on_signals())
+    if run_file is not None:  # complete now: the recorder stopped with the cell
+        print(f"recorded the run: {run_file} (aapf-replay, aapf-plot)", flush=True)
     success = bool(summary["reached"]) and summary["contact_steps"] == 0
     return 0 if success else 1

@@ -16,6 +16,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene", default="printer")
     parser.add_argument("--timeout", type=float, default=60.0, help="[s]")
     parser.add_argument("--no-view", action="store_true", help="no live view (headless)")
+    parser.add_argument("--no-record", action="store_true", help="no recording of the run")
     parser.add_argument("--view-port", type=int, default=8080, help="the view's port")
     parser.add_argument(
         "--stay", action="store_true", help="keep the cell running after the run, until Ctrl-C"
@@ -27,6 +28,7 @@ def cli(argv: list[str] | None = None) -> int:
             args.scene,
             args.timeout,
             view=not args.no_view,
+            record=not args.no_record,
             view_port=args.view_port,
             stay=args.stay,
         )

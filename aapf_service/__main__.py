@@ -8,7 +8,7 @@ from dataclasses import replace
 
 from aapf_service.config import ServiceConfig, load_config
 from aapf_service.errors import AapfError
-from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.service import PlannerService
 from aapf_service.session import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_options_from_args
 
@@ -55,7 +55,7 @@ def cli(argv: list[str] | None = None) -> int:
         config = replace(config, zenoh=zenoh_options_from_args(args, config.zenoh))
     except AapfError as error:
         parser.error(str(error))
-    return main(config)
+    return exit_status("aapf-service", lambda: main(config))
 
 
 if __name__ == "__main__":

@@ -11,9 +11,13 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Protocol
+
+import zenoh
+
+from aapf_service.errors import AapfError
 
 STOP_TIMEOUT = 10.0
 """How long a process gets to exit after SIGINT before it is killed [s]."""
@@ -28,6 +32,24 @@ def add_log_argument(parser: argparse.ArgumentParser) -> None:
 def configure_logging(args: argparse.Namespace) -> None:
     """Log at ``args.log_level`` (see :func:`add_log_argument`), one line per record."""
     logging.basicConfig(level=args.log_level, format=LOG_FORMAT)
+
+
+def exit_status(prog: str, main: Callable[[], int]) -> int:
+    """``main()``'s exit status; an error of the project's or a Zenoh session that cannot be
+    opened (a client finding nothing at its endpoints within its timeout, a port to listen on
+    that is taken) is said in one line on stderr and gives status 2, not a traceback."""
+    try:
+        return main()
+    except AapfError as error:
+        print(f"{prog}: {error}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as error:
+        print(
+            f"{prog}: cannot open a Zenoh session ({error}): a client needs the planner or a "
+            "router at its --connect endpoints, a listener a free port",
+            file=sys.stderr,
+        )
+        return 2
 
 
 def free_port() -> int:

@@ -20,7 +20,13 @@ import time
 from dataclasses import replace
 
 from aapf_service.errors import AapfError
-from aapf_service.processes import Stoppable, add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import (
+    Stoppable,
+    add_log_argument,
+    configure_logging,
+    exit_status,
+    stop_on_signals,
+)
 from aapf_service.session import (
     DEFAULT_ENDPOINT,
     ZenohOptions,
@@ -56,8 +62,13 @@ def cli(argv: list[str] | None = None) -> int:
         options = zenoh_options_from_args(args)
     except AapfError as error:
         parser.error(str(error))
-    run(options, stop_on_signals())
-    return 0
+    stop = stop_on_signals()
+
+    def serve() -> int:
+        run(options, stop)
+        return 0
+
+    return exit_status("aapf-router", serve)
 
 
 if __name__ == "__main__":

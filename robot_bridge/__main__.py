@@ -31,7 +31,7 @@ import zenoh
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.kinematics import urdf_joint_limits
-from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import (
     ProtocolError,
     RobotStatus,
@@ -322,7 +322,7 @@ def cli(argv: list[str] | None = None) -> int:
         )
     except AapfError as error:
         parser.error(str(error))
-    return main(config)
+    return exit_status("aapf-bridge", lambda: main(config))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import numpy as np
 
 from aapf_service.errors import AapfError
 from aapf_service.kinematics import RobotModel
-from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import SimContacts, encode_sim_contacts
 from aapf_service.rate import Rate
 from aapf_service.scene import SceneFile, load_scene
@@ -123,7 +123,7 @@ def cli(argv: list[str] | None = None) -> int:
         )
     except AapfError as error:
         parser.error(str(error))
-    return main(config)
+    return exit_status("aapf-sim", lambda: main(config))
 
 
 if __name__ == "__main__":

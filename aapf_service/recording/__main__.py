@@ -9,10 +9,12 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-import zenoh
-
-from aapf_service.errors import AapfError
-from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import (
+    add_log_argument,
+    configure_logging,
+    exit_status,
+    stop_on_signals,
+)
 from aapf_service.session import add_zenoh_arguments, client_options, zenoh_options_from_args
 
 log = logging.getLogger("aapf_service.recording")
@@ -21,17 +23,11 @@ MISSING_EXTRA = "needs the record extra: pip install 'aapf[record]'"
 
 
 def _run(prog: str, body: Callable[[], int]) -> int:
-    """``body()``, with the project's errors, a missing extra and no network said in words."""
+    """``body()``, with a missing extra, the project's errors and no network said in words."""
     try:
-        return body()
+        return exit_status(prog, body)
     except ImportError as error:
         print(f"{prog} {MISSING_EXTRA} ({error})", file=sys.stderr)
-        return 2
-    except AapfError as error:
-        print(f"{prog}: {error}", file=sys.stderr)
-        return 2
-    except zenoh.ZError as error:  # nothing to connect to within the client's timeout
-        print(f"{prog}: no Zenoh connection (is the planner running?): {error}", file=sys.stderr)
         return 2
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from aapf_service.client import PlannerClient, status_line
 from aapf_service.console import LiveLine
+from aapf_service.processes import exit_status
 from aapf_service.protocol import GoalRequest
 from aapf_service.session import (
     ZenohOptions,
@@ -152,7 +153,7 @@ def goal_cli(argv: list[str] | None = None) -> int:
         position_tolerance=args.position_tolerance,
         orientation_tolerance=args.orientation_tolerance,
     )
-    return send_goal(GoalConfig(_zenoh(args), goal, args.wait))
+    return exit_status("aapf-goal", lambda: send_goal(GoalConfig(_zenoh(args), goal, args.wait)))
 
 
 def cancel_cli(argv: list[str] | None = None) -> int:
@@ -160,7 +161,7 @@ def cancel_cli(argv: list[str] | None = None) -> int:
     parser.add_argument("id", nargs="?", default="*", help="goal id (default: the active one)")
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    return cancel(_zenoh(args), args.id)
+    return exit_status("aapf-cancel", lambda: cancel(_zenoh(args), args.id))
 
 
 def status_cli(argv: list[str] | None = None) -> int:
@@ -169,7 +170,7 @@ def status_cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", action="store_true", help="print the active parameters")
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
-    return watch(_zenoh(args), args.once, args.config)
+    return exit_status("aapf-status", lambda: watch(_zenoh(args), args.once, args.config))
 
 
 def cli(argv: list[str] | None = None) -> int:

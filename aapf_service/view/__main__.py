@@ -6,10 +6,12 @@ import argparse
 import logging
 import sys
 
-import zenoh
-
-from aapf_service.errors import AapfError
-from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import (
+    add_log_argument,
+    configure_logging,
+    exit_status,
+    stop_on_signals,
+)
 from aapf_service.session import add_zenoh_arguments, zenoh_options_from_args
 
 log = logging.getLogger("aapf_service.view")
@@ -42,17 +44,15 @@ def cli(argv: list[str] | None = None) -> int:
             f"aapf-view needs the view extra: pip install 'aapf[view]' ({error})", file=sys.stderr
         )
         return 2
-    try:
+
+    def serve() -> int:
         config = ViewConfig(
             zenoh_options_from_args(args), args.host, args.port, args.rate, args.config, args.meshes
         )
         return main(config, stop_on_signals())
-    except AapfError as error:
-        print(f"aapf-view: {error}", file=sys.stderr)
-        return 2
-    except zenoh.ZError as error:  # nothing to connect to within the client's timeout
-        print(f"aapf-view: no Zenoh connection (is the planner running?): {error}", file=sys.stderr)
-        return 2
+
+    try:
+        return exit_status("aapf-view", serve)
     except OSError as error:  # the port is taken, the address is not ours...
         print(f"aapf-view: cannot serve on {args.host}:{args.port}: {error}", file=sys.stderr)
         return 2

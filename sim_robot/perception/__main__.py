@@ -8,7 +8,7 @@ import sys
 from dataclasses import dataclass
 
 from aapf_service.errors import AapfError
-from aapf_service.processes import add_log_argument, configure_logging, stop_on_signals
+from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.scene import load_scene
 from aapf_service.session import (
     ZenohOptions,
@@ -89,7 +89,7 @@ def cli(argv: list[str] | None = None) -> int:
         )
     except AapfError as error:
         parser.error(str(error))
-    return main(config)
+    return exit_status("aapf-perception", lambda: main(config))
 
 
 if __name__ == "__main__":

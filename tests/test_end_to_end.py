@@ -43,6 +43,7 @@ from aapf_service.protocol import (
 )
 from aapf_service.recording.__main__ import plot_cli
 from aapf_service.recording.mcap_file import RecordingFile
+from aapf_service.recording.plots import RunSeries
 from aapf_service.smoothing import MotionLimits
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
@@ -457,9 +458,10 @@ def status_text(status: dict) -> str:
 
 
 def check_the_demo_recording(out: Path, tmp_path: Path) -> None:
-    """The demo's ``run.mcap``: the planner's parameters, every status the demo showed in the
-    same order, the same figures from ``aapf-plot``; replayed into another namespace it
-    publishes the recorded status sequence again, whole and in order."""
+    """The demo's ``run.mcap``: the planner's parameters; over the demo's run the very statuses
+    the demo drew its figures from, in the same order; both figures from ``aapf-plot``; replayed
+    into another namespace it publishes the recorded status sequence again, whole and in
+    order."""
     recording = RecordingFile(out / "run.mcap")
     assert recording.config is not None and "loop" in recording.config
     messages = list(recording.messages())
@@ -468,10 +470,13 @@ def check_the_demo_recording(out: Path, tmp_path: Path) -> None:
         for m in messages
         if m.key == recording.keys.status
     ]
-    shown = [status_text(s) for s in json.loads((out / "status.json").read_text())]
+    shown = json.loads((out / "status.json").read_text())
     assert len(shown) >= 10
-    remaining = iter(recorded)
-    assert all(any(s == r for r in remaining) for s in shown), "a status the demo showed is missing"
+    first, last = float(shown[0]["stamp"]), float(shown[-1]["stamp"])
+    series = RunSeries.from_messages(messages, recording.keys).between(first, last)
+    # the demo's figures and the recording's over the same time: the same statuses
+    assert [status_text(s) for s in series.status] == [status_text(s) for s in shown]
+    assert series.joint_stamp.size >= 10 * len(shown) // 4  # robot at 125 Hz, status >= 25
     assert plot_cli([str(out / "run.mcap"), "--out", str(tmp_path / "plots"), "--from-goal"]) == 0
     for name in ("errors_and_forces.png", "joint_angles.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 10_000

@@ -32,6 +32,7 @@ from aapf_service.protocol import (
     ProtocolError,
     decode_joint_state,
     decode_sim_contacts,
+    decode_status,
 )
 from aapf_service.recording.plots import RunSeries
 from aapf_service.recording.plots import write_plots as write_plots_of
@@ -42,8 +43,10 @@ from aapf_service.smoothing import MotionLimits
 
 @dataclass
 class Recording:
-    """What the demo saw, per message."""
+    """What the demo saw, per message, from the moment the goal is sent (every status, from a
+    subscription of their own, not only those the live line showed)."""
 
+    capturing: bool = False
     status: list[dict[str, object]] = field(default_factory=list)
     joint_stamp: list[float] = field(default_factory=list)
     joint_position: list[list[float]] = field(default_factory=list)
@@ -138,9 +141,12 @@ def goal_of(scene_name: str, robot: RobotModel) -> GoalRequest:
 def record(
     session: zenoh.Session, keys: Keys, recording: Recording
 ) -> list[zenoh.Subscriber[None]]:
-    """Subscribe the recording to joint states and sim contacts (callbacks only append)."""
+    """Subscribe the recording to joint states, statuses and sim contacts (callbacks only
+    append)."""
 
     def on_state(sample: zenoh.Sample) -> None:
+        if not recording.capturing:
+            return
         try:
             state = decode_joint_state(str(sample.key_expr), sample.payload.to_bytes())
         except ProtocolError:
@@ -148,6 +154,15 @@ def record(
         recording.joint_stamp.append(state.stamp)
         recording.joint_position.append(list(state.position))
         recording.joint_velocity.append(list(state.velocity))
+
+    def on_status(sample: zenoh.Sample) -> None:
+        if not recording.capturing:
+            return
+        try:
+            status = decode_status(str(sample.key_expr), sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        recording.status.append(status)
 
     def on_contacts(sample: zenoh.Sample) -> None:
         try:
@@ -162,6 +177,7 @@ def record(
     return [
         session.declare_subscriber(keys.joint_states, on_state),
         session.declare_subscriber(keys.sim_contacts, on_contacts),
+        session.declare_subscriber(keys.status, on_status),
     ]
 
 
@@ -333,6 +349,7 @@ def main(config: DemoConfig) -> int:
             return 2
         print(f"up: {ready['obstacles']} obstacle spheres; sending goal {goal.id}", flush=True)
         started = time.monotonic()
+        recording.capturing = True
         client.send_goal(goal)
         deadline = started + config.timeout
         live = LiveLine()
@@ -341,7 +358,6 @@ def main(config: DemoConfig) -> int:
             if status is None:
                 time.sleep(0.01)
                 continue
-            recording.status.append(status)
             line = f"{time.monotonic() - started:6.2f} s  " + status_line(status)
             live.show(line, str(status["state"]))
             if status["state"] == "converged" and status.get("goal_id") == goal.id:

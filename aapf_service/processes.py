@@ -45,8 +45,8 @@ def exit_status(prog: str, main: Callable[[], int]) -> int:
         return 2
     except zenoh.ZError as error:
         print(
-            f"{prog}: cannot open a Zenoh session ({error}): a client needs the planner or a "
-            "router at its --connect endpoints, a listener a free port",
+            f"{prog}: Zenoh error: {error} (at the start: nothing answered at the --connect "
+            "endpoints within a client's timeout, or a --listen port is taken)",
             file=sys.stderr,
         )
         return 2

@@ -29,5 +29,6 @@ def test_a_session_that_cannot_listen_is_said_in_words_not_a_traceback(capsys):
         port = taken.getsockname()[1]
         assert cli(["--listen", endpoint(port), "--mode", "router"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("aapf-router: cannot open a Zenoh session (")
+    assert err.startswith("aapf-router: Zenoh error: ")
+    assert "--listen port is taken" in err
     assert "Traceback" not in err

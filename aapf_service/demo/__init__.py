@@ -310,8 +310,8 @@ def main(config: DemoConfig) -> int:
                     )
                 )
                 print(f"view: {view_address} (open it in a browser)", flush=True)
-        run_file: Path | None = out / "run.mcap"
-        if config.record:
+        run_file: Path | None = out / "run.mcap" if config.record else None
+        if run_file is not None:
             missing = record_available()
             if missing:
                 print(f"no recording: {missing}", flush=True)
@@ -334,7 +334,7 @@ def main(config: DemoConfig) -> int:
         session = cell.enter_context(options.open())
         client = PlannerClient(session, keys)
         subscribers = record(session, keys, recording)
-        if config.record and run_file is not None:
+        if run_file is not None:
             if not wait_for_token(session, keys.alive_recorder, config.startup_timeout):
                 print(f"the recorder did not come up; logs in {out}")
                 return 2

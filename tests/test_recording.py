@@ -276,3 +276,52 @@ def test_a_replay_into_a_live_cell_is_refused_and_into_another_namespace_goes_ou
         (retarget(m.key, KEYS, Keys("elsewhere")), m.payload)
         for m in sorted(messages, key=lambda m: m.log_time_ns)
     ]
+
+
+def test_a_split_recording_starts_a_new_complete_file_on_time_and_keeps_the_newest(tmp_path):
+    """``--split``: every file is a recording of its own (namespace, the planner's parameters
+    once known, the messages written while it was current), named by its UTC start so that
+    names sort by time; ``--keep`` removes the oldest, never the current one nor another
+    namespace's files."""
+    from aapf_service.recording.recorder import RecorderConfig, RecordingFiles
+
+    clock = FakeTime()
+    wall = [1_765_000_000.25]
+    foreign = tmp_path / "other-20000101T000000.000Z.mcap"
+    foreign.write_bytes(b"someone else's")
+    config = RecorderConfig(ZenohOptions(ns="cell"), tmp_path, split=10.0, keep=2)
+    files = RecordingFiles(config, KEYS, clock.clock, lambda: wall[0])
+    written = []
+    for index in range(4):
+        message = RecordedMessage(KEYS.status, status_payload(float(index)), T0 + index)
+        files.writer.write(message)
+        written.append((files.writer.path, message))
+        if index == 0:
+            files.add_config({"loop": {"rate": 125.0}})
+        clock.now += 9.0
+        wall[0] += 9.0
+        assert not files.rotate_if_due()  # 9 s old: not yet
+        clock.now += 1.0
+        wall[0] += 1.0
+        assert files.rotate_if_due()
+    files.close()
+    names = [path.name for path, _ in written]
+    assert names[0] == "cell-20251206T054640.250Z.mcap"
+    assert names == sorted(names) and len(set(names)) == 4
+    left = sorted(p.name for p in tmp_path.glob("cell-*.mcap"))
+    assert left == sorted([written[3][0].name, files.closed[-1].name])  # the newest two
+    assert foreign.exists()
+    for path, message in written[3:]:
+        recording = RecordingFile(path)
+        assert recording.namespace == "cell"
+        assert recording.config == {"loop": {"rate": 125.0}}  # carried into every new file
+        assert list(recording.messages()) == [message]
+    assert list(RecordingFile(files.closed[-1]).messages()) == []  # opened after the last
+
+
+def test_recorder_options_are_checked():
+    from aapf_service.recording.recorder import RecorderConfig
+
+    for bad in ({"split": 0.5}, {"keep": 3}, {"split": 5.0, "keep": -1}, {"duration": 0.0}):
+        with pytest.raises(Exception, match="invalid"):
+            RecorderConfig(ZenohOptions(), Path("x"), **bad)

@@ -35,9 +35,21 @@ def record_cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="aapf-record", description="record every topic of a namespace to an MCAP file"
     )
-    parser.add_argument("--out", type=Path, required=True, help="the MCAP file to write")
+    parser.add_argument(
+        "--out", type=Path, required=True, help="the MCAP file to write (with --split a directory)"
+    )
     parser.add_argument(
         "--duration", type=float, default=None, help="stop after this long [s] (default: Ctrl-C)"
+    )
+    parser.add_argument(
+        "--split",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="a new file every SECONDS: --out is then a directory of {ns}-{UTC time}.mcap files",
+    )
+    parser.add_argument(
+        "--keep", type=int, default=0, help="with --split, keep only the newest KEEP files"
     )
     add_zenoh_arguments(parser)
     add_log_argument(parser)
@@ -48,7 +60,8 @@ def record_cli(argv: list[str] | None = None) -> int:
         from aapf_service.recording.recorder import RecorderConfig, main
 
         options = client_options(zenoh_options_from_args(args))
-        return main(RecorderConfig(options, args.out, args.duration), stop_on_signals())
+        config = RecorderConfig(options, args.out, args.duration, args.split, args.keep)
+        return main(config, stop_on_signals())
 
     return _run("aapf-record", body)
 

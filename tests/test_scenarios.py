@@ -288,3 +288,32 @@ def test_a_static_scenario_exports_as_a_scene_file_that_loads_back(
         )
     with pytest.raises(ConfigError, match="static"):
         scene_toml(builder.build("moving_ball", 0))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_resized_printer_window_is_framed_by_the_rebuilt_panel(seed, builder):
+    """The four boards tile the 60 x 60 cm panel but for the window; the paper's twelve points
+    lie on the new frame; no sphere the planner sees reaches into the window further than its
+    radius from the frame (so the opening it sees is the body's, less the spheres' radius)."""
+    scenario = builder.build("printer_window", seed)
+    panel = {b.name: b for b in scenario.bodies if b.name in families.PRINTER_PANEL}
+    assert set(panel) == set(families.PRINTER_PANEL)
+    left, top, bottom = panel["panel_left"], panel["panel_top"], panel["panel_bottom"]
+    half_width = -(left.center[1] + left.half_extents[1])  # the left board's inner edge
+    sill = bottom.center[2] + bottom.half_extents[2]
+    lintel = top.center[2] - top.half_extents[2]
+    area = sum(4 * b.half_extents[1] * b.half_extents[2] for b in panel.values())
+    assert area == pytest.approx(0.36 - 2 * half_width * (lintel - sill))
+    assert 0.12 <= half_width <= 0.22 and sill < lintel
+    points = [s for s in scenario.spheres if s.id.startswith("front_")]
+    assert len(points) == 12
+    for s in points:
+        y, z = abs(s.center[1]), s.center[2]
+        on_sides = math.isclose(y, half_width) and sill <= z <= lintel
+        on_sill_or_lintel = (math.isclose(z, sill) or math.isclose(z, lintel)) and y <= half_width
+        assert on_sides or on_sill_or_lintel, s
+    for s in scenario.spheres:
+        if s.id.startswith("panel_"):
+            inside_y = half_width - abs(s.center[1])
+            inside_z = min(s.center[2] - sill, lintel - s.center[2])
+            assert min(inside_y, inside_z) <= 1e-9, s  # its centre on a board, not in the window

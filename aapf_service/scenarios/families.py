@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -238,6 +238,58 @@ def printer_moved(rng: np.random.Generator, robot: RobotModel) -> Draft:
     )
 
 
+PRINTER_PANEL = ("panel_left", "panel_right", "panel_bottom", "panel_top")
+"""The printer's front panel around its window (``scenes/printer.toml``): 1 cm thick at
+x = -0.76 m, from y = -0.3 to 0.3 m and z = 0.15 to 0.75 m."""
+
+
+def printer_window(rng: np.random.Generator, robot: RobotModel) -> Draft:
+    """The paper's printer with its window resized (half as wide as 12 to 22 cm against 18.5,
+    its sill 2.5 cm lower to 3 cm higher, its lintel 4 cm lower or higher): the panel rebuilt
+    around it and covered by spheres, the paper's twelve points on the new frame, the goal
+    within 2 cm of the nominal one, the tool turned by up to 0.2 rad."""
+    bodies, spheres, goal, rotation = _shipped("printer", robot)
+    half_width = rng.uniform(0.12, 0.22)
+    sill = 0.345 + rng.uniform(-0.025, 0.03)
+    lintel = 0.55 + rng.uniform(-0.04, 0.04)
+    x, thickness, edge, floor, top = -0.76, 0.005, 0.3, 0.15, 0.75
+    side = (edge - half_width) / 2.0
+    panel = (
+        board("panel_left", (x, -(edge + half_width) / 2.0, 0.45), (thickness, side, 0.3)),
+        board("panel_right", (x, (edge + half_width) / 2.0, 0.45), (thickness, side, 0.3)),
+        board(
+            "panel_bottom",
+            (x, 0.0, (floor + sill) / 2.0),
+            (thickness, half_width, (sill - floor) / 2.0),
+        ),
+        board(
+            "panel_top",
+            (x, 0.0, (lintel + top) / 2.0),
+            (thickness, half_width, (top - lintel) / 2.0),
+        ),
+    )
+    point = next(s for s in spheres if s.id == "front_0")
+    frame = [(y, lintel) for y in (0.0, 0.5, -0.5, 1.0, -1.0)]
+    frame += [(1.0, (sill + lintel) / 2.0), (-1.0, (sill + lintel) / 2.0)]
+    frame += [(y, sill) for y in (0.0, 0.5, -0.5, 1.0, -1.0)]
+    points = tuple(
+        replace(point, id=f"front_{k}", center=(x, y * half_width, z))
+        for k, (y, z) in enumerate(frame)
+    )
+    tray = tuple(s for s in spheres if s.id == "tray")
+    offset = rng.uniform([-0.01, -0.02, -0.02], [0.01, 0.02, 0.02])
+    return Draft(
+        _tuple3(goal + offset),
+        _turned(rotation, rng, 0.2),
+        tuple(b for b in bodies if b.name not in PRINTER_PANEL) + panel,
+        tray + points + _cover(panel),
+        description=(
+            f"printer window {200 * half_width:.0f} cm wide, from {100 * sill:.1f} to "
+            f"{100 * lintel:.1f} cm up; goal moved {np.round(offset, 3).tolist()} m"
+        ),
+    )
+
+
 def side_window(rng: np.random.Generator, robot: RobotModel) -> Draft:
     """The window in a wall at the robot's side, the goal anywhere within 6 cm of its centre
     line beyond the wall, the tool sideways through it, turned by up to 0.3 rad."""
@@ -400,6 +452,8 @@ FAMILIES: dict[str, Callable[[np.random.Generator, RobotModel], Draft]] = {
     "gnron": gnron,
     "reach_around": reach_around,
     "moving_ball": moving_ball,
+    # appended: a family's seeds depend on its place in this list
+    "printer_window": printer_window,
 }
 
 

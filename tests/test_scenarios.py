@@ -317,3 +317,25 @@ def test_a_resized_printer_window_is_framed_by_the_rebuilt_panel(seed, builder):
             inside_y = half_width - abs(s.center[1])
             inside_z = min(s.center[2] - sill, lintel - s.center[2])
             assert min(inside_y, inside_z) <= 1e-9, s  # its centre on a board, not in the window
+
+
+def test_the_apf_baseline_runs_classic_apf_and_the_papers_method_aapf(builder, robot):
+    """The planner takes AAPF or classic APF from each goal's ``method`` field: the ``apf``
+    baseline's goals must say ``apf`` (they said ``aapf`` by default, and the two baselines
+    ran the same method: identical results on all 33 scenes of a first run). On a GNRON goal,
+    with the adaptive ball inside its influence, their repulsion differs."""
+    from aapf_service.scenarios.runner import MethodRunner
+
+    runner = MethodRunner(robot)
+    scenario = builder.build("gnron", 0)
+    forces = {}
+    for method, adaptive in (("apf", False), ("aapf_orientation", True)):
+        driver = runner.driver(method)
+        driver.start(scenario, ())
+        driver.tick(np.array(scenario.start), 0.0, ())  # the planner takes the obstacles
+        loop = driver.loop  # type: ignore[attr-defined]
+        assert loop.goal is not None and loop.goal.method.adaptive is adaptive
+        assert loop.planner is not None
+        at_goal = robot.configuration(np.array(scenario.goal_configuration))
+        forces[method] = loop.planner.evaluate(at_goal).repulsive_forces
+    assert not np.allclose(forces["apf"], forces["aapf_orientation"])

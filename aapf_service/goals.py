@@ -130,7 +130,8 @@ class GoalValidator:
             position_tolerance=request.position_tolerance or self.position_tolerance,
             orientation_tolerance=request.orientation_tolerance or self.orientation_tolerance,
         )
-        method = replace(self.base_method, adaptive=request.method == "aapf")
+        adaptive = self.base_method.adaptive if request.method is None else request.method == "aapf"
+        method = replace(self.base_method, adaptive=adaptive)
         note = ""
         if rotation is not None and method.pregrasp_distance > 0.0:
             pregrasp = position - method.pregrasp_distance * rotation[:, 2]

@@ -304,7 +304,9 @@ class PlannerLoop:
         except AapfError as error:
             self.reject(error, now)
             return
-        log.info("goal %s accepted (%s)", accepted.id, message.method)
+        log.info(
+            "goal %s accepted (%s)", accepted.id, "aapf" if accepted.method.adaptive else "apf"
+        )
         self.goal = accepted
         self.last_goal_id = accepted.id
         self.planner = FieldPlanner(

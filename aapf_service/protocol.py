@@ -306,7 +306,7 @@ class GoalRequest:
         quaternion: Goal orientation ``[x, y, z, w]`` (normalised by the planner), or ``None``.
         rpy: Goal orientation as roll, pitch, yaw [rad], or ``None``.
         orientation_control: Whether the orientation attracts the grasp frame.
-        method: ``"aapf"`` or ``"apf"``.
+        method: ``"aapf"`` or ``"apf"``, or ``None`` for the planner's ``method.adaptive``.
         position_tolerance: [m], or ``None`` for the planner's default.
         orientation_tolerance: [rad], or ``None`` for the planner's default.
     """
@@ -316,7 +316,7 @@ class GoalRequest:
     quaternion: tuple[float, float, float, float] | None = None
     rpy: tuple[float, float, float] | None = None
     orientation_control: bool = True
-    method: str = "aapf"
+    method: str | None = None
     position_tolerance: float | None = None
     orientation_tolerance: float | None = None
 
@@ -494,8 +494,9 @@ def encode_goal(message: GoalRequest) -> bytes:
         "id": message.id,
         "position": list(message.position),
         "orientation_control": message.orientation_control,
-        "method": message.method,
     }
+    if message.method is not None:
+        body["method"] = message.method
     if message.quaternion is not None:
         body["orientation"] = {"quaternion": list(message.quaternion)}
     elif message.rpy is not None:
@@ -816,8 +817,8 @@ def decode_goal(topic: str, payload: bytes) -> GoalRequest | GoalCancel:
     orientation_control = r.boolean("orientation_control", has_orientation)
     if orientation_control and not has_orientation:
         raise r.error("orientation_control", "needs an orientation")
-    method = r.body.get("method", "aapf")
-    if method not in METHODS:
+    method = r.body.get("method")
+    if method is not None and method not in METHODS:
         raise r.error("method", f"expected one of {', '.join(METHODS)}, got {method!r}")
     position_tolerance = orientation_tolerance = None
     if "tolerance" in r.body:

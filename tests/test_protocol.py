@@ -115,7 +115,26 @@ def test_position_only_goal_has_no_orientation_control():
     goal = decode_goal("t", pack({"v": 1, "id": "g", "position": [0.1, 0.2, 0.3]}))
     assert isinstance(goal, GoalRequest)
     assert goal.quaternion is None and goal.rpy is None and not goal.orientation_control
-    assert goal.method == "aapf"
+    assert goal.method is None  # the planner's own method.adaptive decides
+    assert "method" not in msgpack.unpackb(encode_goal(GoalRequest("g", (0.1, 0.2, 0.3))))
+
+
+@pytest.mark.parametrize(
+    ("configured", "requested", "adaptive"),
+    [(True, None, True), (False, None, False), (False, "aapf", True), (True, "apf", False)],
+)
+def test_a_goal_without_a_method_runs_the_planners_configured_one(
+    configured, requested, adaptive, paper_robot
+):
+    """The goal's ``method`` chooses AAPF or classic APF for that goal; without one, the
+    planner's ``method.adaptive`` does (every goal said ``aapf`` before, so a planner
+    configured for classic APF ran AAPF anyway)."""
+    from aapf_service.goals import GoalValidator
+    from aapf_service.method import MethodParams
+
+    validator = GoalValidator(paper_robot, MethodParams(adaptive=configured), 0.01, 0.05, 0.97)
+    accepted = validator.accept(GoalRequest("g", (0.4, 0.1, 0.3), method=requested))
+    assert accepted.method.adaptive is adaptive
 
 
 @pytest.mark.parametrize(

@@ -320,10 +320,11 @@ def test_a_resized_printer_window_is_framed_by_the_rebuilt_panel(seed, builder):
 
 
 def test_the_apf_baseline_runs_classic_apf_and_the_papers_method_aapf(builder, robot):
-    """The planner takes AAPF or classic APF from each goal's ``method`` field: the ``apf``
-    baseline's goals must say ``apf`` (they said ``aapf`` by default, and the two baselines
-    ran the same method: identical results on all 33 scenes of a first run). On a GNRON goal,
-    with the adaptive ball inside its influence, their repulsion differs."""
+    """The ``apf`` baseline runs classic APF: its configuration says so, and its goals, which
+    carry no ``method``, leave it to the configuration (goals said ``aapf`` by default, which
+    overrode it: the two baselines ran the same method, identical on all 33 scenes of a first
+    run). On a GNRON goal, with the adaptive ball inside its influence, their repulsion
+    differs."""
     from aapf_service.scenarios.runner import MethodRunner
 
     runner = MethodRunner(robot)

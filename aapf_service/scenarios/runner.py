@@ -117,15 +117,10 @@ class Driver(Protocol):
 
 
 class PlannerDriver:
-    """The project's planner loop (``PlannerLoop``), fed the commanded state back.
+    """The project's planner loop (``PlannerLoop``), fed the commanded state back."""
 
-    ``goal_method``: the goals' ``method`` field (``"aapf"`` or ``"apf"``): the planner takes
-    the adaptive variant from each goal, over ``config.method.adaptive``.
-    """
-
-    def __init__(self, config: ServiceConfig, robot: RobotModel, goal_method: str = "aapf") -> None:
+    def __init__(self, config: ServiceConfig, robot: RobotModel) -> None:
         self.config, self.robot = config, robot
-        self.goal_method = goal_method
         self.loop = PlannerLoop(config, robot)
         self.seq = 0
         self.message = ""
@@ -143,7 +138,7 @@ class PlannerDriver:
         period = self.config.loop.period
         for k in (3, 2, 1):  # seed the loop with the start state, one period apart
             self.loop.tick(self._state(q, -k * period), -k * period)
-        self.loop.on_goal(replace(scenario.goal, method=self.goal_method), 0.0)
+        self.loop.on_goal(scenario.goal, 0.0)
 
     def tick(
         self, q: FloatArray, t: float, obstacles: tuple[Sphere, ...]
@@ -369,9 +364,7 @@ class MethodRunner:
                 self._drivers[method] = NeoDriver(self.robot, self.config.loop.period)
             else:
                 self._drivers[method] = PlannerDriver(
-                    method_config(method, self.config),
-                    self.robot,
-                    goal_method="apf" if method == "apf" else "aapf",
+                    method_config(method, self.config), self.robot
                 )
         return self._drivers[method]
 

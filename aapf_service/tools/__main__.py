@@ -132,7 +132,9 @@ def goal_cli(argv: list[str] | None = None) -> int:
     orientation.add_argument("--quaternion", nargs=4, type=float, metavar=("X", "Y", "Z", "W"))
     orientation.add_argument("--rpy", nargs=3, type=float, metavar=("R", "P", "Y"), help="[rad]")
     parser.add_argument("--no-orientation-control", action="store_true")
-    parser.add_argument("--method", choices=("aapf", "apf"), default="aapf")
+    parser.add_argument(
+        "--method", choices=("aapf", "apf"), default=None, help="default: the planner's own"
+    )
     parser.add_argument("--id", default="", help="goal id (default: random)")
     parser.add_argument("--position-tolerance", type=float, help="[m]")
     parser.add_argument("--orientation-tolerance", type=float, help="[rad]")

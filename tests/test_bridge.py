@@ -129,13 +129,15 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
 def test_the_robot_status_reports_a_protective_stop_in_words_and_ready_once_it_is_cleared(
     tmp_path,
 ):
-    """The controller reports a protective stop from 3 s to 5 s after its start: the bridge's
+    """The controller reports a protective stop from 3 s to 5 s after the bridge connected: its
     ``{ns}/robot_status`` goes connecting -> ready -> error (the safety mode in words) ->
     ready, at about 10 Hz, and the joint states never stop."""
     host = next_host()
     emulator_log = tmp_path / "emulator.log"
     emulator_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
-    emulator_args += ["--protective-stop", "3.0", "5.0"]
+    # counted from the bridge's connection: from the emulator's start, a bridge that took 3 s
+    # to start (a fresh environment's first imports) saw the stop before it saw ready
+    emulator_args += ["--protective-stop", "3.0", "5.0", "--after-connect"]
     port = free_port()
     keys = Keys("bridge_stop")
     with (

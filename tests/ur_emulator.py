@@ -117,6 +117,8 @@ class Controller:
         self.protective_stop = protective_stop
         self.after_servo = False
         self.first_servo: float | None = None
+        self.after_connect = False
+        self.first_connection: float | None = None
         self.inputs: dict[str, float] = {}
         self.output_int = [0] * 48
         self.program_running = False
@@ -129,9 +131,16 @@ class Controller:
 
     def safety_mode(self) -> int:
         """Protective stop within the ``--protective-stop`` window (seconds after the start,
-        or after the first servoJ that moves the arm with ``--after-servo``), else normal."""
+        after the first servoJ that moves the arm with ``--after-servo``, after the first RTDE
+        client connected with ``--after-connect``), else normal."""
         if self.protective_stop is not None:
-            origin = self.first_servo if self.after_servo else self.started
+            origin = (
+                self.first_servo
+                if self.after_servo
+                else self.first_connection
+                if self.after_connect
+                else self.started
+            )
             since = time.monotonic() - origin if origin is not None else -math.inf
             if self.protective_stop[0] <= since < self.protective_stop[1]:
                 return SAFETY_MODE_PROTECTIVE_STOP
@@ -467,10 +476,16 @@ def main() -> None:
         action="store_true",
         help="count the --protective-stop window from the first servoJ that moves the arm",
     )
+    parser.add_argument(
+        "--after-connect",
+        action="store_true",
+        help="count the --protective-stop window from the first RTDE client's connection",
+    )
     args = parser.parse_args()
     window = tuple(args.protective_stop) if args.protective_stop else None
     controller = Controller(START, args.major, window)  # type: ignore[arg-type]
     controller.after_servo = args.after_servo
+    controller.after_connect = args.after_connect
     server = socket.create_server((args.host, RTDE_PORT), reuse_port=False)
     server.settimeout(0.2)
     stop = threading.Event()
@@ -495,6 +510,9 @@ def main() -> None:
         except TimeoutError:
             continue
         connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with controller.lock:
+            if controller.first_connection is None:
+                controller.first_connection = time.monotonic()
         print("RTDE client connected", flush=True)
         threading.Thread(target=Session(connection, controller).serve, daemon=True).start()
     server.close()

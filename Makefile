@@ -20,8 +20,8 @@ system-tools:
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --no-compile --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev,ur,bench,view,record]'
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev,ur,bench,view,record]'
 	touch $(STAMP)
 
 # The main job: sim robot, planner and perception over loopback Zenoh, the printer approach, and

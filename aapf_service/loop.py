@@ -231,6 +231,9 @@ class PlannerLoop:
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
+        self._resynced = False
+        """The commanded state was set from the measured robot since the last command
+        (``JointCommand.resync``)."""
         self._progress: deque[tuple[float, float, float]] = deque()
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
@@ -720,6 +723,7 @@ class PlannerLoop:
         if state is None:
             return None
         self._command_seq += 1
+        resync, self._resynced = self._resynced, False
         self._recent_commands[self._recent_count % len(self._recent_commands)] = state.position
         self._recent_count += 1
         origin, elapsed = self._stop_origin if self._stop_origin is not None else (state, 0.0)
@@ -743,6 +747,7 @@ class PlannerLoop:
             acceleration=tuple(float(v) for v in state.acceleration),
             stop=stop,
             period=self.config.loop.period,
+            resync=resync,
         )
 
     def _set_state(self, state: PlannerState, message: str) -> None:
@@ -809,6 +814,7 @@ class PlannerLoop:
         return self._track(np.zeros(len(self.robot.joint_names)))
 
     def _reset_smoother(self, position: FloatArray, velocity: FloatArray | None) -> None:
+        self._resynced = self._command_seq > 0
         self.smoother.reset(position, velocity)
         self.shield.reset()
         self._recent_count = 0
@@ -882,6 +888,7 @@ class PlannerLoop:
                 self.smoother.set_state(state)
                 self.shield.adopt(stop, origin, float(fine[k]))
                 self._recent_count = 0
+                self._resynced = True
                 return True
         return False
 

@@ -217,6 +217,10 @@ class JointCommand:
         period: The planner's period [s]: the command is due this long after ``stamp``, and
             the next one comes a period later (``None``: the robot side's configured
             ``command_period``).
+        resync: The planner resynchronised with the measured robot before this command (it
+            re-seeded from the measured state, or went on along the stop the robot was found
+            on): the command does not continue the previous one, and its velocity and
+            acceleration may step against it (the robot's own motion does not).
     """
 
     stamp: float
@@ -227,6 +231,7 @@ class JointCommand:
     acceleration: tuple[float, ...]
     stop: CommandStop | None = None
     period: float | None = None
+    resync: bool = False
 
 
 @dataclass(frozen=True)
@@ -468,6 +473,8 @@ def encode_joint_command(message: JointCommand) -> bytes:
         }
     if message.period is not None:
         body["period"] = message.period
+    if message.resync:
+        body["resync"] = True
     return _pack(body)
 
 
@@ -698,6 +705,7 @@ def decode_joint_command(topic: str, payload: bytes) -> JointCommand:
         acceleration=r.vector("acceleration", n),
         stop=_command_stop(r) if r.has("stop") else None,
         period=_command_period(r) if r.has("period") else None,
+        resync=r.boolean("resync", False),
     )
 
 

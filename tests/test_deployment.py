@@ -796,5 +796,8 @@ def test_a_link_with_delay_and_loss_still_reaches_the_goal_within_the_limits(cel
         assert status["position_error"] <= 0.01 and status["orientation_error"] <= 0.05
         assert relayed[0] > 100 and relayed[1] > 100  # the planner's traffic went through it
         assert dropped(network.namespaces["planner"]) > 0  # and some of it was lost
-    check_command_stream(commands)
+    # A retransmission can hold the link past the planner's state timeout: it halts, and the
+    # robot, hearing no command, follows the last one's stop; the planner then goes on from
+    # that stop (a resync, where the stream may step). A few of those, not one a tick.
+    check_command_stream(commands, max_resyncs=5)
     assert len(commands) > 200

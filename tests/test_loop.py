@@ -247,6 +247,9 @@ def test_commanded_state_is_reseeded_when_the_robot_diverges(bench):
     bench.q = bench.q + np.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])  # pushed by hand
     output = bench.run(0.05)
     np.testing.assert_allclose(output.command.position, bench.q, atol=1e-9)
+    # the command after the re-seed says so (its stream steps there); the others do not
+    flags = [o.command.resync for _, o in bench.outputs if o.command is not None]
+    assert sum(flags) == 1 and flags.index(True) == round(0.2 / bench.period)
 
 
 def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
@@ -275,6 +278,7 @@ def test_a_robot_that_follows_late_is_not_reseeded(dense_robot, caplog):
     moved = bench.commands()
     assert np.max(np.abs(moved[-1].position - moved[0].position)) > 0.3
     assert "re-seeding" not in caplog.text
+    assert not any(o.command.resync for _, o in bench.outputs if o.command is not None)
     check_limits(moved, bench.period, bench.config.limits)
 
 
@@ -359,6 +363,10 @@ def test_a_robot_found_on_the_stop_of_a_recent_command_is_rejoined_on_it(dense_r
         bench.run(0.6)
     assert bench.rejoined, caplog.text[-400:]
     assert "re-seeding" not in caplog.text
+    # the commands after a rejoin, and only those, say that the stream was resynchronised
+    rejoined_seqs = {command.seq for _, command in bench.rejoined}
+    resynced = {o.command.seq for _, o in bench.outputs if o.command and o.command.resync}
+    assert resynced == rejoined_seqs
     limits, period = bench.config.limits, bench.period
     for robot, command in bench.rejoined:
         # one period on from the robot's full state, within the smoother's limits

@@ -74,6 +74,9 @@ def test_round_trips():
     assert decode_joint_command("t", encode_joint_command(with_stop)) == with_stop
     at_500_hz = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6, stop, period=0.002)
     assert decode_joint_command("t", encode_joint_command(at_500_hz)) == at_500_hz
+    resynced = JointCommand(2.0, 9, 7, (0.1,) * 6, (0.2,) * 6, (0.3,) * 6, stop, resync=True)
+    assert decode_joint_command("t", encode_joint_command(resynced)) == resynced
+    assert b"resync" not in encode_joint_command(at_500_hz)  # only said when it is so
     obstacles = ObstacleSet(
         3.0,
         0.5,
@@ -194,6 +197,7 @@ def command_body(**stop_changes) -> dict:
         ({**command_body(), "period": 2.0}, "period"),
         ({**command_body(), "period": math.nan}, "period"),
         ({**command_body(), "period": "8ms"}, "period"),
+        ({**command_body(), "resync": 1}, "resync"),
     ],
 )
 def test_malformed_command_stops_are_rejected(body, field):

@@ -78,10 +78,13 @@ def wait_state(client, states, timeout=TIMEOUT):
     return status
 
 
-def check_command_stream(commands, limits: MotionLimits | None = None, period=0.008):
+def check_command_stream(
+    commands, limits: MotionLimits | None = None, period=0.008, max_resyncs: int = 0
+):
     """Limits of the recorded stream. A command is the reference at its stamp: one Ruckig step
     of one period after the previous command, or several after missed ticks (as many whole
-    periods as its stamp is later, at most MAX_PERIODS_PER_TICK)."""
+    periods as its stamp is later, at most MAX_PERIODS_PER_TICK), except into one of at most
+    ``max_resyncs`` commands marked resync."""
     limits = limits if limits is not None else MotionLimits()
     commands = list(commands)  # the echo robot's thread may still be appending
     seqs = np.array([c.seq for _, c in commands])
@@ -95,7 +98,12 @@ def check_command_stream(commands, limits: MotionLimits | None = None, period=0.
     periods = np.clip(np.round(np.diff(stamps) / period), 1, MAX_PERIODS_PER_TICK)
     intervals = periods * period
     jerk = np.diff(accelerations, axis=0) / intervals[:, None]
-    assert np.all(np.abs(jerk) <= np.array(limits.max_jerk) * 1.001 + 1e-6)
+    # A command marked resync goes on from the measured robot (a re-seed, or the stop it was
+    # found on), not from the previous command: the stream may step there, the robot does not.
+    resynced = np.array([c.resync for _, c in commands])
+    assert np.count_nonzero(resynced) <= max_resyncs, np.flatnonzero(resynced)
+    continued = ~resynced[1:]
+    assert np.all(np.abs(jerk[continued]) <= np.array(limits.max_jerk) * 1.001 + 1e-6)
     robot = RobotModel()
     assert np.all(positions >= robot.lower_limits + limits.position_margin - 1e-9)
     assert np.all(positions <= robot.upper_limits - limits.position_margin + 1e-9)

@@ -115,8 +115,6 @@ class RecordingWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, int]] = {}
         self._sequence: dict[str, int] = {}
-        self.messages = 0
-        self.has_config = False
 
     def _channels_of(self, key: str) -> tuple[int, int]:
         channels = self._channels.get(key)
@@ -143,7 +141,6 @@ class RecordingWriter:
         as_json = json_of(message.payload)
         if as_json is not None:
             self._writer.add_message(mirror, t, as_json, t, sequence)
-        self.messages += 1
 
     def add_config(self, config: Mapping[str, Any]) -> None:
         """The planner's parameters (its ``{ns}/config`` reply)."""
@@ -151,7 +148,6 @@ class RecordingWriter:
             CONFIG_METADATA,
             {str(k): json.dumps(plain_json(v)) for k, v in config.items() if k != "v"},
         )
-        self.has_config = True
 
     def close(self) -> None:
         """Write the file's index and summary; the file is complete after this."""

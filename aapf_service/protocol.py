@@ -17,6 +17,8 @@ from enum import StrEnum
 from typing import Any, Final
 
 import msgpack
+import numpy as np
+import numpy.typing as npt
 
 from aapf_service import JOINT_NAMES
 from aapf_service.errors import AapfError
@@ -26,6 +28,15 @@ MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Larger payloads are rejected before they are decoded."""
 MAX_SPHERES: Final = 512
 """Most spheres one obstacle message may carry."""
+MAX_SENSOR_PAYLOAD_BYTES: Final = 16 * 1024 * 1024
+"""Larger depth images and point clouds are rejected before they are decoded."""
+MAX_IMAGE_PIXELS: Final = 2048 * 2048
+"""Most pixels a depth image may have."""
+MAX_POINTS: Final = 1_000_000
+"""Most points a point cloud may carry."""
+DEPTH_ENCODINGS: Final = {"16UC1": ("<u2", 1e-3), "32FC1": ("<f4", 1.0)}
+"""Depth image encodings (ROS's names): little-endian element type and metres per unit;
+0 (and, in ``32FC1``, NaN or inf) is a pixel with no return."""
 MAX_ID_LENGTH: Final = 128
 MAX_TEXT_LENGTH: Final = 1024
 """Longest text (a reason, a mode in words) a status may carry."""
@@ -38,6 +49,8 @@ MESSAGE_KINDS: Final = (
     "status",
     "robot_status",
     "sim_contacts",
+    "depth_image",
+    "point_cloud",
 )
 """The messages published on the topics of a namespace (:meth:`Keys.kind_of`)."""
 
@@ -150,6 +163,18 @@ class Keys:
     def sim_contacts(self) -> str:
         return f"{self.ns}/sim/contacts"
 
+    def camera_depth(self, camera: str) -> str:
+        """Depth images of the camera ``camera``."""
+        return f"{self.ns}/camera/{_chunk(camera, 'camera')}/depth"
+
+    @property
+    def camera_depth_all(self) -> str:
+        return f"{self.ns}/camera/*/depth"
+
+    def points(self, sensor: str) -> str:
+        """Point clouds of the sensor ``sensor``."""
+        return f"{self.ns}/points/{_chunk(sensor, 'sensor')}"
+
     @property
     def everything(self) -> str:
         """Every topic of the namespace (what a recording subscribes to)."""
@@ -160,6 +185,10 @@ class Keys:
         for a key the contract does not define."""
         if key.startswith(self.obstacles_prefix):
             return "obstacles"
+        if key.startswith(f"{self.ns}/camera/") and key.endswith("/depth"):
+            return "depth_image"
+        if key.startswith(f"{self.ns}/points/"):
+            return "point_cloud"
         return self._kinds.get(key, "")
 
     @property
@@ -181,6 +210,13 @@ class Keys:
         if not source or "/" in source or len(source) > MAX_ID_LENGTH:
             raise ProtocolError(key, "source", "must be one non-empty chunk of <= 128 characters")
         return source
+
+
+def _chunk(name: str, what: str) -> str:
+    """``name`` if it is one key chunk (no ``/`` or wildcard), else a :class:`ProtocolError`."""
+    if not name or len(name) > MAX_ID_LENGTH or any(c in name for c in "/*$?#"):
+        raise ProtocolError(what, "name", f"{name!r} must be one key chunk of 1 to 128 characters")
+    return name
 
 
 # -- messages -------------------------------------------------------------------------------------
@@ -434,6 +470,65 @@ class SimContacts:
     min_distance_ever: float
 
 
+@dataclass(frozen=True)
+class SensorPose:
+    """Where a sensor's frame is in the world frame.
+
+    Attributes:
+        position: Origin of the sensor frame in the world [m].
+        quaternion: Its orientation ``[x, y, z, w]`` (unit norm within 1e-3; normalised).
+    """
+
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class DepthImage:
+    """``{ns}/camera/{camera}/depth`` (camera -> perception): one depth image.
+
+    Pixels are in the camera's optical frame (OpenCV's: x right, y down, z forward): pixel
+    ``(u, v)`` (column, row) at depth ``z`` is the point
+    ``((u - cx) z / fx, (v - cy) z / fy, z)``. On the wire ``depth`` is the image's rows as
+    binary (``encoding``, :data:`DEPTH_ENCODINGS`), not a list of numbers.
+
+    Attributes:
+        stamp: Capture time, on the robot's clock (that of ``{ns}/joint_states``) [s].
+        seq: Increasing sequence number.
+        fx, fy, cx, cy: Pinhole intrinsics [px].
+        pose: The optical frame in the world.
+        depth: Depth along z [m], shape (height, width), float32; NaN where no return.
+    """
+
+    stamp: float
+    seq: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    pose: SensorPose
+    depth: npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True, eq=False)
+class PointCloud:
+    """``{ns}/points/{sensor}`` (any sensor driver -> perception): points in a sensor frame.
+
+    On the wire ``points`` is binary little-endian float32, x y z per point.
+
+    Attributes:
+        stamp: Capture time, on the robot's clock [s].
+        seq: Increasing sequence number.
+        pose: The frame the points are given in, in the world.
+        points: Shape (N, 3) float32 [m], finite (rows with NaN on the wire are dropped).
+    """
+
+    stamp: float
+    seq: int
+    pose: SensorPose
+    points: npt.NDArray[np.float32]
+
+
 # -- encoding -------------------------------------------------------------------------------------
 def _pack(body: dict[str, Any]) -> bytes:
     data: bytes = msgpack.packb({"v": VERSION, **body}, use_bin_type=True)
@@ -476,6 +571,50 @@ def encode_joint_command(message: JointCommand) -> bytes:
     if message.resync:
         body["resync"] = True
     return _pack(body)
+
+
+def _pose_body(pose: SensorPose) -> dict[str, Any]:
+    return {"position": list(pose.position), "quaternion": list(pose.quaternion)}
+
+
+def encode_depth_image(message: DepthImage, encoding: str = "16UC1") -> bytes:
+    """``encoding`` ``16UC1`` (millimetres, rounded; half the size) or ``32FC1`` (metres)."""
+    if encoding not in DEPTH_ENCODINGS:
+        raise ProtocolError("depth", "encoding", f"expected one of {', '.join(DEPTH_ENCODINGS)}")
+    dtype, scale = DEPTH_ENCODINGS[encoding]
+    depth = np.asarray(message.depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ProtocolError("depth", "depth", f"expected a 2-D image, got shape {depth.shape}")
+    if encoding == "16UC1":
+        units = np.where(np.isfinite(depth) & (depth > 0.0), np.rint(depth / scale), 0.0)
+        data = np.clip(units, 0, 65535).astype(dtype).tobytes()
+    else:
+        data = np.where(np.isfinite(depth), depth, np.nan).astype(dtype).tobytes()
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "seq": message.seq,
+            "width": int(depth.shape[1]),
+            "height": int(depth.shape[0]),
+            "intrinsics": [message.fx, message.fy, message.cx, message.cy],
+            "pose": _pose_body(message.pose),
+            "encoding": encoding,
+            "depth": data,
+        }
+    )
+
+
+def encode_point_cloud(message: PointCloud) -> bytes:
+    points = np.asarray(message.points, dtype="<f4").reshape(-1, 3)
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "seq": message.seq,
+            "pose": _pose_body(message.pose),
+            "count": len(points),
+            "points": points.tobytes(),
+        }
+    )
 
 
 def encode_obstacles(message: ObstacleSet) -> bytes:
@@ -599,12 +738,10 @@ class _Reader:
         """Put before every field name in errors (the map is nested in another)."""
 
     @classmethod
-    def decode(cls, topic: str, payload: bytes) -> _Reader:
+    def decode(cls, topic: str, payload: bytes, limit: int = MAX_PAYLOAD_BYTES) -> _Reader:
         """Check size, msgpack, map and version of a payload."""
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            raise ProtocolError(
-                topic, "", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}"
-            )
+        if len(payload) > limit:
+            raise ProtocolError(topic, "", f"payload of {len(payload)} bytes exceeds {limit}")
         try:
             body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
         except Exception as error:  # msgpack raises several unrelated types
@@ -920,3 +1057,71 @@ def decode_sim_contacts(topic: str, payload: bytes) -> SimContacts:
 def decode_map(topic: str, payload: bytes) -> dict[str, Any]:
     """Any versioned map (the config reply)."""
     return _Reader.decode(topic, payload).body
+
+
+def _sensor_pose(r: _Reader) -> SensorPose:
+    body = r.body.get("pose")
+    if not isinstance(body, dict):
+        raise r.error("pose", "expected a map with position and quaternion")
+    sub = _Reader(r.topic, body, prefix="pose.")
+    position = sub.vector("position", 3)
+    quaternion = sub.vector("quaternion", 4)
+    norm = math.sqrt(sum(q * q for q in quaternion))
+    if abs(norm - 1.0) > 1e-3:
+        raise sub.error("quaternion", f"must have unit norm (x, y, z, w), got norm {norm:.4f}")
+    unit = tuple(q / norm for q in quaternion)
+    return SensorPose(position, unit)  # type: ignore[arg-type]
+
+
+def _binary(r: _Reader, name: str, size: int) -> bytes:
+    data = r.body.get(name)
+    if not isinstance(data, bytes):
+        raise r.error(name, f"expected binary data, got {type(data).__name__}")
+    if len(data) != size:
+        raise r.error(name, f"expected {size} bytes, got {len(data)}")
+    return data
+
+
+def decode_depth_image(topic: str, payload: bytes) -> DepthImage:
+    """A depth image, validated (the pixels of no return become NaN)."""
+    r = _Reader.decode(topic, payload, MAX_SENSOR_PAYLOAD_BYTES)
+    width, height = r.integer("width"), r.integer("height")
+    if width < 1 or height < 1 or width * height > MAX_IMAGE_PIXELS:
+        raise r.error("width", f"{width} x {height}: expected 1 to {MAX_IMAGE_PIXELS} pixels")
+    fx, fy, cx, cy = r.vector("intrinsics", 4)
+    if fx <= 0.0 or fy <= 0.0:
+        raise r.error("intrinsics", f"focal lengths must be > 0 px, got {fx}, {fy}")
+    encoding = r.body.get("encoding")
+    if encoding not in DEPTH_ENCODINGS:
+        raise r.error("encoding", f"expected one of {', '.join(DEPTH_ENCODINGS)}, got {encoding!r}")
+    dtype, scale = DEPTH_ENCODINGS[str(encoding)]
+    data = _binary(r, "depth", width * height * np.dtype(dtype).itemsize)
+    raw = np.frombuffer(data, dtype=dtype).reshape(height, width)
+    depth = raw.astype(np.float32) * np.float32(scale)
+    depth[~np.isfinite(depth) | (depth <= 0.0)] = np.nan
+    return DepthImage(
+        stamp=r.number("stamp"),
+        seq=r.integer("seq"),
+        fx=fx,
+        fy=fy,
+        cx=cx,
+        cy=cy,
+        pose=_sensor_pose(r),
+        depth=depth,
+    )
+
+
+def decode_point_cloud(topic: str, payload: bytes) -> PointCloud:
+    """A point cloud, validated (rows that are not finite are dropped)."""
+    r = _Reader.decode(topic, payload, MAX_SENSOR_PAYLOAD_BYTES)
+    count = r.integer("count")
+    if not 0 <= count <= MAX_POINTS:
+        raise r.error("count", f"expected 0 to {MAX_POINTS} points, got {count}")
+    data = _binary(r, "points", count * 12)
+    points = np.frombuffer(data, dtype="<f4").reshape(count, 3)
+    return PointCloud(
+        stamp=r.number("stamp"),
+        seq=r.integer("seq"),
+        pose=_sensor_pose(r),
+        points=points[np.all(np.isfinite(points), axis=1)],
+    )

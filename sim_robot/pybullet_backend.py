@@ -185,6 +185,17 @@ class PyBulletUR5:
         self.bodies[body_id] = body.name
         return int(body_id)
 
+    @property
+    def client(self) -> int:
+        """The PyBullet client (physics server) of this world."""
+        return int(self._client)
+
+    def place(self, position: FloatArray) -> None:
+        """Put the arm at joint positions [rad] at rest, without simulating (a camera's world
+        shows the arm where the robot reported it)."""
+        for joint, q in zip(self.joints, position, strict=True):
+            pybullet.resetJointState(self.robot, joint, float(q), 0.0, physicsClientId=self._client)
+
     # -- RobotBackend -----------------------------------------------------------------------------
     def read(self) -> tuple[FloatArray, FloatArray]:
         states = pybullet.getJointStates(self.robot, self.joints, physicsClientId=self._client)

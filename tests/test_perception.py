@@ -5,6 +5,7 @@ spheres' coverage."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import coal
 import msgpack
@@ -453,3 +454,61 @@ def test_the_arm_seen_by_a_sensor_is_not_an_obstacle(dense_robot, surface, rng):
     assert [len(m.spheres) for _, m in messages] == [0]
     messages = frames.on_frame("t", cloud_payload(arm, 3.0))
     assert sum(len(m.spheres) for _, m in messages) > 5
+
+
+# -- the sim camera ---------------------------------------------------------------------------
+def test_the_sim_cameras_depth_gives_points_on_the_bodies_it_sees():
+    """PyBullet renders a sphere and a box whose geometry is known: every point lies on one of
+    them (the box within 3 mm, the sphere within its render's tessellation, 12 mm, and never
+    outside it); both are seen; noise and dropouts do what they say."""
+    import pybullet
+
+    from sim_robot.camera import CameraParams, DepthCamera
+
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+
+        def body(shape, position, **size):
+            collision = pybullet.createCollisionShape(shape, physicsClientId=client, **size)
+            visual = pybullet.createVisualShape(shape, physicsClientId=client, **size)
+            pybullet.createMultiBody(
+                0, collision, visual, basePosition=list(position), physicsClientId=client
+            )
+
+        centre, radius = np.array([0.5, 0.1, 0.4]), 0.12
+        box_centre, half = np.array([0.4, -0.35, 0.2]), np.array([0.1, 0.08, 0.2])
+        body(pybullet.GEOM_SPHERE, centre, radius=radius)
+        body(pybullet.GEOM_BOX, box_centre, halfExtents=list(half))
+        params = CameraParams(position=(1.5, -0.6, 1.0), target=(0.45, -0.1, 0.3))
+        image = DepthCamera(client, params).image(3.0, 7)
+        decoded = decode_depth_image("t", encode_depth_image(image, "32FC1"))
+        points = depth_points_in_world(decoded)
+        to_sphere = np.linalg.norm(points - centre, axis=1) - radius
+        q = np.abs(points - box_centre) - half
+        to_box = np.abs(np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0))
+        on_box = to_box < np.abs(to_sphere)
+        assert np.count_nonzero(on_box) > 1000 and np.count_nonzero(~on_box) > 300
+        assert np.max(to_box[on_box]) < 0.003
+        assert np.all((to_sphere[~on_box] > -0.012) & (to_sphere[~on_box] < 0.002))
+        assert np.isnan(image.depth).any()  # the background has no return
+
+        noisy = DepthCamera(client, replace(params, noise=0.01, dropout=0.2, seed=1)).render()
+        seen = ~np.isnan(image.depth)
+        dropped = np.isnan(noisy) & seen
+        assert 0.15 < np.count_nonzero(dropped) / np.count_nonzero(seen) < 0.25
+        both = seen & ~np.isnan(noisy)
+        spread = np.std((noisy[both] - image.depth[both]) / image.depth[both] ** 2)
+        assert 0.008 < spread < 0.012
+    finally:
+        pybullet.disconnect(client)
+
+
+def test_camera_parameters_are_checked():
+    from sim_robot.camera import CameraParams
+
+    with pytest.raises(ConfigError):
+        CameraParams(width=8)
+    with pytest.raises(ConfigError):
+        CameraParams(position=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))  # straight down
+    with pytest.raises(ConfigError):
+        CameraParams(near=2.0, far=1.0)

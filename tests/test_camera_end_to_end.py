@@ -1,0 +1,133 @@
+"""The printer approach with obstacles from the sim's depth camera: planner, sim robot, camera
+and perception as four processes over Zenoh (no scene file reaches the planner).
+
+Every process is stopped by the fixture, also when a test fails; the port is free per test.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+from support import endpoint, free_port, open_session, running
+
+from aapf_service.client import PlannerClient
+from aapf_service.demo import goal_of
+from aapf_service.kinematics import RobotModel
+from aapf_service.protocol import (
+    GoalRequest,
+    Keys,
+    decode_joint_state,
+    decode_obstacles,
+    decode_sim_contacts,
+)
+
+pytestmark = pytest.mark.integration
+
+TIMEOUT = 90.0
+SOURCE = "camera_front"
+
+
+def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts_the_arm(
+    tmp_path,
+):
+    port = free_port()
+    keys = Keys("ur5")
+    heard: dict[str, list] = {"obstacles": [], "contacts": [], "states": []}
+    lock = threading.Lock()
+
+    def keep(kind, decode):
+        def on_sample(sample):
+            message = decode(str(sample.key_expr), sample.payload.to_bytes())
+            with lock:
+                heard[kind].append((time.monotonic(), str(sample.key_expr), message))
+
+        return on_sample
+
+    planner_args = ["--set", f"loop.required_sources={SOURCE}"]
+    with (
+        running(
+            ["-m", "aapf_service", "--listen", endpoint(port), *planner_args],
+            tmp_path / "planner.log",
+        ),
+        open_session(port) as session,
+        running(
+            ["-m", "sim_robot", "--scene", "printer", "--connect", endpoint(port)],
+            tmp_path / "sim.log",
+        ),
+        running(
+            ["-m", "perception", "--from-camera", "front", "--connect", endpoint(port)],
+            tmp_path / "perception.log",
+        ),
+        running(
+            [
+                "-m",
+                "sim_robot.camera_node",
+                "--scene",
+                "printer",
+                "--noise",
+                "0.001",
+                "--connect",
+                endpoint(port),
+            ],
+            tmp_path / "camera.log",
+        ) as camera,
+    ):
+        subscribers = [
+            session.declare_subscriber(keys.obstacles_all, keep("obstacles", decode_obstacles)),
+            session.declare_subscriber(keys.sim_contacts, keep("contacts", decode_sim_contacts)),
+            session.declare_subscriber(keys.joint_states, keep("states", decode_joint_state)),
+        ]
+        try:
+            client = PlannerClient(session, keys)
+            # Broken frames on the camera's topic: rejected and counted, nothing lost.
+            garbage = session.declare_publisher(keys.camera_depth("front"))
+            idle = client.wait_for(
+                lambda s: s["state"] == "idle" and s.get("obstacles", 0) > 50, TIMEOUT
+            )
+            assert idle is not None, f"no idle planner seeing camera spheres: {client.last_status}"
+            for payload in (b"\x00garbage", b"\x81\xa1v\x01"):
+                garbage.put(payload)
+            robot = RobotModel()
+            goal = goal_of("printer", robot)
+            client.send_goal(goal)
+            status = client.wait_for(
+                lambda s: (
+                    s["state"] in ("converged", "stalled", "fault") and s.get("goal_id") == goal.id
+                ),
+                TIMEOUT,
+            )
+            assert status is not None and status["state"] == "converged", status
+            time.sleep(1.0)  # a few more contact reports
+            with lock:
+                obstacles = list(heard["obstacles"])
+                contacts = [m for _, _, m in heard["contacts"]]
+            assert {key for _, key, _ in obstacles} >= {keys.obstacles(SOURCE)}
+            assert all(key.startswith(keys.obstacles(SOURCE)) for _, key, _ in obstacles)
+            assert max(len(m.spheres) for _, _, m in obstacles) > 50
+            assert contacts and contacts[-1].contact_steps == 0, contacts[-1]
+            assert contacts[-1].min_distance_ever > 0.0
+            log = (tmp_path / "perception.log").read_text()
+            assert "rejected" in log  # the broken frames were said, and it went on
+
+            # On the way back the camera stops: its source expires, the arm halts.
+            client.send_goal(GoalRequest("back", (0.3, 0.2, 0.6), rpy=(np.pi, 0.0, 0.0)))
+            moving = client.wait_for(lambda s: s["state"] == "moving", TIMEOUT)
+            assert moving is not None
+            time.sleep(0.5)
+            os.killpg(camera.pid, signal.SIGKILL)
+            camera.wait(timeout=10)
+            halted = client.wait_for(lambda s: s["state"] == "halted", 10.0)
+            assert halted is not None, client.last_status
+            assert SOURCE in halted["message"], halted["message"]
+            time.sleep(1.5)
+            with lock:
+                states = [m for t, _, m in heard["states"] if t > time.monotonic() - 0.3]
+            assert states and np.max(np.abs([s.velocity for s in states])) < 0.01
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()

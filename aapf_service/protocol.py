@@ -53,6 +53,8 @@ MESSAGE_KINDS: Final = (
     "point_cloud",
 )
 """The messages published on the topics of a namespace (:meth:`Keys.kind_of`)."""
+SENSOR_KINDS: Final = ("depth_image", "point_cloud")
+"""Raw sensor data: megabytes a second per sensor (a recording leaves them out unless asked)."""
 
 
 class PlannerState(StrEnum):

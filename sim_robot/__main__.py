@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aapf_service.errors import AapfError
-from aapf_service.kinematics import RobotModel
+from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import SimContacts, encode_sim_contacts
 from aapf_service.rate import Rate
@@ -57,14 +57,12 @@ def main(config: SimConfig) -> int:
     scene: SceneFile | None = load_scene(config.scene) if config.scene else None
     start = config.start or (scene.scene.start if scene is not None else UPRIGHT)
     backend = PyBulletUR5(config.sim, np.array(start), scene.bodies if scene is not None else ())
-    model = RobotModel()
+    lower, upper = urdf_joint_limits()  # the limits only: no collision model to build
     stop = stop_on_signals()
     session = client_options(config.zenoh).open()
     keys = config.zenoh.keys
     try:
-        node = RobotNode(
-            backend, session, keys, config.node, model.lower_limits, model.upper_limits
-        )
+        node = RobotNode(backend, session, keys, config.node, np.array(lower), np.array(upper))
         contacts_publisher = session.declare_publisher(keys.sim_contacts)
         rate = Rate(1.0 / config.node.rate)
         every = max(1, round(config.node.rate / CONTACT_RATE))

@@ -325,3 +325,31 @@ def test_recorder_options_are_checked():
     for bad in ({"split": 0.5}, {"keep": 3}, {"split": 5.0, "keep": -1}, {"duration": 0.0}):
         with pytest.raises(Exception, match="invalid"):
             RecorderConfig(ZenohOptions(), Path("x"), **bad)
+
+
+def test_depth_images_and_point_clouds_are_left_out_unless_asked():
+    """A camera adds megabytes a second: the recorder keeps the obstacles made from it and
+    leaves the raw frames out (counted), unless ``sensors``."""
+    from types import SimpleNamespace
+
+    from aapf_service.recording.recorder import Recorder
+
+    class Session:
+        def declare_subscriber(self, key, callback):
+            self.callback = callback
+            return SimpleNamespace(undeclare=lambda: None)
+
+    def sample(key):
+        return SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: b"\x80"))
+
+    keys = Keys("ur5")
+    topics = ["ur5/camera/front/depth", "ur5/points/lidar", "ur5/obstacles/camera_front"]
+    for sensors, kept in ((False, ["ur5/obstacles/camera_front"]), (True, topics)):
+        session = Session()
+        recorder = Recorder(session, keys, 10, sensors=sensors)
+        for topic in topics:
+            session.callback(sample(topic))
+        written: list[str] = []
+        recorder.drain(SimpleNamespace(write=lambda m, out=written: out.append(m.key)), 0.0)
+        assert written == kept
+        assert recorder.sensor_messages == (0 if sensors else 2)

@@ -51,6 +51,9 @@ def record_cli(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--keep", type=int, default=0, help="with --split, keep only the newest KEEP files"
     )
+    parser.add_argument(
+        "--sensors", action="store_true", help="also record depth images and point clouds"
+    )
     add_zenoh_arguments(parser)
     add_log_argument(parser)
     args = parser.parse_args(argv)
@@ -60,7 +63,9 @@ def record_cli(argv: list[str] | None = None) -> int:
         from aapf_service.recording.recorder import RecorderConfig, main
 
         options = client_options(zenoh_options_from_args(args))
-        config = RecorderConfig(options, args.out, args.duration, args.split, args.keep)
+        config = RecorderConfig(
+            options, args.out, args.duration, args.split, args.keep, sensors=args.sensors
+        )
         return main(config, stop_on_signals())
 
     return _run("aapf-record", body)

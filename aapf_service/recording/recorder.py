@@ -23,7 +23,7 @@ import zenoh
 from aapf_service.client import planner_config
 from aapf_service.errors import ConfigError, RecordingError
 from aapf_service.processes import Stoppable
-from aapf_service.protocol import Keys
+from aapf_service.protocol import SENSOR_KINDS, Keys
 from aapf_service.recording.mcap_file import RecordedMessage, RecordingWriter
 from aapf_service.session import ZenohOptions
 
@@ -44,6 +44,8 @@ class RecorderConfig:
             (0: keep every file).
         queue_size: Most messages waiting to be written.
         config_retry: How often to ask an absent planner for its parameters [s].
+        sensors: Also record depth images and point clouds (left out by default: a camera
+            adds megabytes a second; the obstacles made from them are recorded).
     """
 
     zenoh: ZenohOptions
@@ -53,6 +55,7 @@ class RecorderConfig:
     keep: int = 0
     queue_size: int = 100_000
     config_retry: float = 2.0
+    sensors: bool = False
 
     def __post_init__(self) -> None:
         if self.duration is not None and not self.duration > 0.0:
@@ -148,13 +151,23 @@ class Recorder:
     """Queues every message of a namespace from Zenoh's callbacks and writes them on
     :meth:`drain` (from one thread)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, queue_size: int) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, queue_size: int, sensors: bool = False
+    ) -> None:
         self.dropped = 0
+        self.sensor_messages = 0
+        """Sensor messages left out (``sensors`` false)."""
+        self._keys = keys
+        self._sensors = sensors
         self._queue: queue.Queue[RecordedMessage] = queue.Queue(maxsize=queue_size)
         self._subscriber = session.declare_subscriber(keys.everything, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        message = RecordedMessage(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        key = str(sample.key_expr)
+        if not self._sensors and self._keys.kind_of(key) in SENSOR_KINDS:
+            self.sensor_messages += 1
+            return
+        message = RecordedMessage(key, sample.payload.to_bytes(), time.time_ns())
         try:
             self._queue.put_nowait(message)
         except queue.Full:
@@ -184,7 +197,7 @@ def main(config: RecorderConfig, stop: Stoppable) -> int:
     keys = config.zenoh.keys
     with config.zenoh.open() as session:
         files = RecordingFiles(config, keys)
-        recorder = Recorder(session, keys, config.queue_size)
+        recorder = Recorder(session, keys, config.queue_size, config.sensors)
         # Declared once the subscription is: whoever waits for it (the demo) knows that the
         # recording hears what comes after.
         token = session.liveliness().declare_token(keys.alive_recorder)
@@ -217,4 +230,9 @@ def main(config: RecorderConfig, stop: Stoppable) -> int:
             config.out,
             f" ({recorder.dropped} dropped: the disk was too slow)" if recorder.dropped else "",
         )
+        if recorder.sensor_messages:
+            log.info(
+                "left out %d depth images and point clouds (--sensors records them)",
+                recorder.sensor_messages,
+            )
     return 0

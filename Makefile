@@ -26,8 +26,10 @@ $(STAMP): pyproject.toml
 
 # The main job: sim robot, planner and perception over loopback Zenoh, the printer approach, and
 # the live view in a browser (its address is printed); the cell stays up for it until Ctrl-C.
+# DEMO_ARGS=--camera: the obstacles from the sim's depth camera instead of the scene file.
+DEMO_ARGS ?=
 demo: $(STAMP)
-	$(BIN)/python -m aapf_service.demo --out results/demo --stay
+	$(BIN)/python -m aapf_service.demo --out results/demo --stay $(DEMO_ARGS)
 
 # The paper's experiment, offline (figures and tables in results/paper).
 experiment: $(STAMP)

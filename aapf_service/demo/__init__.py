@@ -40,6 +40,9 @@ from aapf_service.scene import load_scene
 from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
 
+CAMERA = "front"
+CAMERA_SOURCE = "camera_front"
+
 
 @dataclass
 class Recording:
@@ -70,6 +73,9 @@ class DemoConfig:
         record: Record the run's topics to ``out/run.mcap`` (``aapf-record``).
         view_port: Its port (taken: a free one instead).
         stay: After the summary, keep the cell running (for the view) until SIGINT.
+        camera: The obstacles from the sim's depth camera (``aapf-sim-camera`` and
+            ``aapf-perception --from-camera``) instead of the scene's spheres; the planner
+            requires that source (a stopped camera halts the arm).
     """
 
     out: Path
@@ -81,6 +87,7 @@ class DemoConfig:
     record: bool = True
     view_port: int = 8080
     stay: bool = False
+    camera: bool = False
 
 
 def port_or_free(preferred: int) -> int:
@@ -273,8 +280,11 @@ def main(config: DemoConfig) -> int:
     started = time.monotonic()
     reached_at: float | None = None
     with ExitStack() as cell:
+        required = ["--set", f"loop.required_sources={CAMERA_SOURCE}"] if config.camera else []
         cell.enter_context(
-            child_process(["-m", "aapf_service", "--listen", endpoint], out / "planner.log")
+            child_process(
+                ["-m", "aapf_service", "--listen", endpoint, *required], out / "planner.log"
+            )
         )
         cell.enter_context(
             child_process(
@@ -282,12 +292,19 @@ def main(config: DemoConfig) -> int:
                 out / "sim.log",
             )
         )
-        cell.enter_context(
-            child_process(
-                ["-m", "sim_robot.perception", "--scene", config.scene, "--connect", endpoint],
-                out / "perception.log",
-            )
+        perception = (
+            [
+                (["sim_robot.camera_node", "--scene", config.scene], "camera.log"),
+                (
+                    ["perception", "--from-camera", CAMERA, "--source", CAMERA_SOURCE],
+                    "perception.log",
+                ),
+            ]
+            if config.camera
+            else [(["sim_robot.perception", "--scene", config.scene], "perception.log")]
         )
+        for args, log_name in perception:
+            cell.enter_context(child_process(["-m", *args, "--connect", endpoint], out / log_name))
         view_address = ""
         if config.view:
             missing = view_available()
@@ -339,7 +356,8 @@ def main(config: DemoConfig) -> int:
                 print(f"the recorder did not come up; logs in {out}")
                 return 2
             print(f"recording: {run_file}", flush=True)
-        expected = len(load_scene(config.scene).obstacles)
+        # the camera's spheres are whatever it sees: any will do
+        expected = 1 if config.camera else len(load_scene(config.scene).obstacles)
         ready = client.wait_for(
             lambda s: s["state"] == "idle" and int(s.get("obstacles", 0)) >= expected,
             config.startup_timeout,

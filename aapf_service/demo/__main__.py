@@ -21,6 +21,9 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--stay", action="store_true", help="keep the cell running after the run, until Ctrl-C"
     )
+    parser.add_argument(
+        "--camera", action="store_true", help="obstacles from the sim's depth camera"
+    )
     args = parser.parse_args(argv)
     return main(
         DemoConfig(
@@ -31,6 +34,7 @@ def cli(argv: list[str] | None = None) -> int:
             record=not args.no_record,
             view_port=args.view_port,
             stay=args.stay,
+            camera=args.camera,
         )
     )
 

@@ -81,7 +81,11 @@ RESUME_TOLERANCE = 0.005
 """After a stale joint-state stream, the first measurement re-seeds the commanded state if it
 is further than this from every recent command [rad] (one tick at 0.6 rad/s)."""
 IK_RETRY_INTERVAL = 1.0
-"""Whole-arm AAPF: least time between two IK solves after obstacle changes [s]."""
+"""Whole-arm AAPF: least time between two IK solves after obstacle changes [s]; it doubles
+after every solve that finds no clear configuration, up to ``IK_RETRY_MAX_INTERVAL`` (a solve
+takes some 60-120 ms inside a tick, and a camera's obstacles change every frame)."""
+IK_RETRY_MAX_INTERVAL = 16.0
+"""The longest wait between two such solves [s]."""
 IK_EXTRA_SEEDS = 4
 """Whole-arm AAPF: IK seeds tried besides the current state (deterministic perturbations)."""
 SEGMENT_CHECK_STEP = 0.01
@@ -227,6 +231,8 @@ class PlannerLoop:
         self._reseed = True
         """Seed Ruckig from the next measurement (at start, and after the robot was lost)."""
         self._ik_time = -math.inf
+        self._ik_interval = IK_RETRY_INTERVAL
+        """The wait before the next re-solve [s] (doubled after each one that finds nothing)."""
         """When the goal configuration was last solved [s, loop clock]."""
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
@@ -304,6 +310,7 @@ class PlannerLoop:
                 raise GoalError(f"goal {accepted.id} rejected: {problem}")
             accepted = self._with_goal_configuration(accepted)
             self._ik_time = now
+            self._ik_interval = IK_RETRY_INTERVAL
         except AapfError as error:
             self.reject(error, now)
             return
@@ -373,7 +380,8 @@ class PlannerLoop:
 
     def _refresh_goal_configuration(self, now: float) -> None:
         """The obstacles changed: a whole-arm goal configuration that is missing or collides now
-        is solved again (at most every ``IK_RETRY_INTERVAL``; the first try is at acceptance)."""
+        is solved again (at most every ``IK_RETRY_INTERVAL``, backing off while none is found;
+        the first try is at acceptance)."""
         accepted, planner = self.goal, self.planner
         if accepted is None or planner is None or not accepted.method.whole_arm:
             return
@@ -383,11 +391,16 @@ class PlannerLoop:
             at_goal = self.robot.configuration(current, jacobians=False)
             if pairs.clear(pairs.measure(at_goal, self.obstacles.arrays)):
                 return
-        if now - self._ik_time < IK_RETRY_INTERVAL:
+        if now - self._ik_time < self._ik_interval:
             return
         self._ik_time = now
         fresh = replace(accepted, goal=replace(accepted.goal, configuration=None), note="")
         solved = self._with_goal_configuration(fresh)
+        self._ik_interval = (
+            IK_RETRY_INTERVAL
+            if solved.goal.configuration is not None
+            else min(2.0 * self._ik_interval, IK_RETRY_MAX_INTERVAL)
+        )
         if solved.goal.configuration is None and current is None:
             return
         self.goal = replace(accepted, goal=solved.goal)

@@ -482,3 +482,33 @@ def test_an_exception_while_taking_inputs_is_a_fault_with_a_stop(bench, monkeypa
     bench.run(1.5)
     assert bench.loop.state == PlannerState.FAULT
     assert np.abs(bench.commands()[-1].velocity).max() < 1e-9
+
+
+def test_a_goal_configuration_that_cannot_be_found_again_is_retried_less_and_less_often(
+    dense_robot, monkeypatch
+):
+    """A camera's obstacles change every frame. Once the whole-arm goal configuration collides
+    and no other one is clear, the loop re-solves the IK (60-120 ms inside a tick) after 1 s,
+    then 2, 4, 8... s later (up to 16), not once a second while the obstacles keep changing."""
+    bench = Bench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(0.05)
+    goal = bench.loop.goal
+    assert goal is not None and goal.goal.configuration is not None
+    elbow = dense_robot.configuration(goal.goal.configuration, jacobians=False).point_positions[8]
+    solves: list[float] = []
+
+    def nothing_clear(accepted):
+        solves.append(bench.t)
+        return replace(accepted, goal=replace(accepted.goal, configuration=None))
+
+    monkeypatch.setattr(bench.loop, "_with_goal_configuration", nothing_clear)
+    for k in range(round(8.0 / (8 * bench.period))):  # a new set every 8 ticks, for 8 s
+        jitter = 1e-3 * np.sin(k)
+        block = Sphere("block", tuple(elbow + jitter), 0.05, 0.05)
+        bench.loop.on_obstacles("camera", ObstacleSet(bench.t, 60.0, (block,)), bench.t)
+        bench.run(8 * bench.period)
+    gaps = np.diff(solves)
+    assert len(solves) == 3, solves  # 1, 3 and 7 s after the goal was accepted
+    np.testing.assert_allclose(gaps, [2.0, 4.0], atol=0.1)

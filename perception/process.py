@@ -215,6 +215,8 @@ class PerceptionNode:
         )
         self._keys = keys
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self.failed = 0
+        """Frames whose processing raised (logged with the traceback once)."""
 
     def _drain_states(self) -> None:
         while self._states:
@@ -241,7 +243,14 @@ class PerceptionNode:
                 if sample is not None:
                     start = self._clock()
                     self._drain_states()  # the states up to the frame's arrival
-                    self._publish(self.frames.on_frame(*sample))
+                    try:
+                        messages = self.frames.on_frame(*sample)
+                    except Exception:  # a frame must never end the process: say it, go on
+                        self.failed += 1
+                        if self.failed == 1:
+                            log.exception("a frame failed (counted; the next ones are tried)")
+                        messages = []
+                    self._publish(messages)
                     seconds.append(self._clock() - start)
             now = self._clock()
             if now >= next_report:
@@ -259,11 +268,13 @@ class PerceptionNode:
         )
         spheres = f", {len(result.spheres)} spheres" if result is not None else ""
         log.info(
-            "%d frames (%s%s), %d skipped as superseded, %d without a joint state, %d rejected",
+            "%d frames (%s%s), %d skipped as superseded, %d without a joint state, %d rejected"
+            ", %d failed",
             counts.frames,
             cost,
             spheres,
             self._frame.superseded,
             counts.unmatched,
             counts.rejected,
+            self.failed,
         )

@@ -512,3 +512,50 @@ def test_camera_parameters_are_checked():
         CameraParams(position=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))  # straight down
     with pytest.raises(ConfigError):
         CameraParams(near=2.0, far=1.0)
+
+
+def test_a_frame_that_fails_is_counted_and_the_process_goes_on(surface, caplog):
+    """An exception while processing a frame (a bug, a library error) is logged once with its
+    traceback and counted; the next frame is processed and published."""
+    from types import SimpleNamespace
+
+    from aapf_service.session import ZenohOptions
+    from perception.process import PerceptionNode
+
+    published: list[tuple[str, bytes]] = []
+
+    class Session:
+        def declare_subscriber(self, key, callback):
+            return SimpleNamespace(undeclare=lambda: None)
+
+        def declare_publisher(self, key):
+            return SimpleNamespace(put=lambda payload: published.append((key, payload)))
+
+    frames = FrameObstacles(FrameParams(input="points", name="lidar"), surface)
+    frames.on_joint_state("t", encode_joint_state(state(1.0, np.zeros(6))))
+    node = PerceptionNode(Session(), ZenohOptions(), frames)
+    calls = {"n": 0}
+    real = frames.on_frame
+
+    def flaky(key, payload):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise FloatingPointError("a library failed")
+        return real(key, payload)
+
+    frames.on_frame = flaky  # type: ignore[method-assign]
+
+    class StopAfter:
+        def __init__(self, frames_to_take: int) -> None:
+            self.left = frames_to_take
+
+        def is_set(self) -> bool:
+            if calls["n"] >= self.left:
+                return True
+            node._frame.put("ur5/points/lidar", cloud_payload(np.zeros((0, 3)), 1.0))
+            return False
+
+    with caplog.at_level("ERROR", logger="perception"):
+        node.run(StopAfter(2))
+    assert node.failed == 1 and "a library failed" in caplog.text
+    assert [key for key, _ in published] == ["ur5/obstacles/points_lidar"]  # the second frame

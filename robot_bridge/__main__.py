@@ -223,10 +223,12 @@ def main(config: BridgeConfig) -> int:
             if not loop.connected:
                 if not lost:
                     lost = True
+                    # The cycle that finds the connection down may have decided its status just
+                    # before (its reason still empty): the next one says "no connection".
                     log.error(
                         "lost the RTDE connection to %s (%s): reconnecting every %.0f s",
                         config.robot,
-                        output.status.reason,
+                        output.status.reason or "no connection to the controller",
                         RECONNECT_PERIOD,
                     )
                 if now >= next_attempt:

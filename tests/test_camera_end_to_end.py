@@ -95,13 +95,14 @@ def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts
             robot = RobotModel()
             goal = goal_of("printer", robot)
             client.send_goal(goal)
+            # A stall is not the end here: the camera's sets change every frame, and the planner
+            # retries on every change ("obstacles changed: retrying"; seen once in a soak run:
+            # held 3 s at 2.4 cm by a voxel, then converged 0.3 s after the retry).
             status = client.wait_for(
-                lambda s: (
-                    s["state"] in ("converged", "stalled", "fault") and s.get("goal_id") == goal.id
-                ),
+                lambda s: s["state"] in ("converged", "fault") and s.get("goal_id") == goal.id,
                 TIMEOUT,
             )
-            assert status is not None and status["state"] == "converged", status
+            assert status is not None and status["state"] == "converged", client.last_status
             time.sleep(1.0)  # a few more contact reports
             with lock:
                 obstacles = list(heard["obstacles"])

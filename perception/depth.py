@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
+from aapf_service.orientation import rotation_from_quaternion
 from aapf_service.protocol import DepthImage, PointCloud, SensorPose
 
 FloatArray = npt.NDArray[np.float64]
@@ -13,9 +13,8 @@ FloatArray = npt.NDArray[np.float64]
 
 def sensor_in_world(pose: SensorPose) -> tuple[FloatArray, FloatArray]:
     """The sensor frame's rotation (3, 3) and origin (3,) [m] in the world."""
-    x, y, z, w = pose.quaternion
-    rotation = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
-    return np.asarray(rotation, dtype=np.float64), np.asarray(pose.position, dtype=np.float64)
+    rotation = rotation_from_quaternion(pose.quaternion)
+    return rotation, np.asarray(pose.position, dtype=np.float64)
 
 
 def points_in_camera(image: DepthImage, max_range: float = np.inf, stride: int = 1) -> FloatArray:

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 import pybullet
 
 from aapf_service.errors import ConfigError
+from aapf_service.orientation import quaternion_from_rotation
 from aapf_service.protocol import DepthImage, SensorPose
 
 FloatArray = npt.NDArray[np.float64]
@@ -101,9 +101,9 @@ class CameraParams:
 
     def pose(self) -> SensorPose:
         rotation, origin = self.optical_frame()
-        q = pin.Quaternion(rotation)
+        qx, qy, qz, qw = (float(v) for v in quaternion_from_rotation(rotation))
         x, y, z = (float(v) for v in origin)
-        return SensorPose((x, y, z), (float(q.x), float(q.y), float(q.z), float(q.w)))
+        return SensorPose((x, y, z), (qx, qy, qz, qw))
 
 
 class DepthCamera:

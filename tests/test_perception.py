@@ -315,7 +315,7 @@ def test_the_self_filter_removes_the_arm_and_keeps_what_is_two_centimetres_away(
     assert kept_far > 100 and removed_near > 100, (kept_far, removed_near)
 
 
-def test_far_points_cost_no_tree_lookup_and_come_back_unfiltered(dense_robot, surface, rng):
+def test_points_far_from_the_arm_and_an_empty_cloud_are_not_the_robots(dense_robot, surface, rng):
     far = rng.uniform(3.0, 4.0, (1000, 3))
     distances = surface.distances(far, np.zeros(6), 0.02)
     assert np.all(np.isinf(distances))

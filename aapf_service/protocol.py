@@ -49,6 +49,7 @@ MESSAGE_KINDS: Final = (
     "status",
     "robot_status",
     "sim_contacts",
+    "sim_bodies",
     "depth_image",
     "point_cloud",
 )
@@ -165,6 +166,10 @@ class Keys:
     def sim_contacts(self) -> str:
         return f"{self.ns}/sim/contacts"
 
+    @property
+    def sim_bodies(self) -> str:
+        return f"{self.ns}/sim/bodies"
+
     def camera_depth(self, camera: str) -> str:
         """Depth images of the camera ``camera``."""
         return f"{self.ns}/camera/{_chunk(camera, 'camera')}/depth"
@@ -202,6 +207,7 @@ class Keys:
             self.status: "status",
             self.robot_status: "robot_status",
             self.sim_contacts: "sim_contacts",
+            self.sim_bodies: "sim_bodies",
         }
 
     def source_of(self, key: str) -> str:
@@ -473,6 +479,38 @@ class SimContacts:
 
 
 @dataclass(frozen=True)
+class SimBody:
+    """A moving sphere of the sim's world (a thrown ball).
+
+    Attributes:
+        name: Its name (as contacts name it).
+        center: Centre in the world [m].
+        radius: [m].
+        min_distance: Closest distance to the robot now [m] (inf beyond the query distance).
+    """
+
+    name: str
+    center: tuple[float, float, float]
+    radius: float
+    min_distance: float
+
+
+@dataclass(frozen=True)
+class SimBodies:
+    """``{ns}/sim/bodies`` (sim robot -> sim cameras, tests), every robot cycle while the sim
+    has moving bodies: where they are, so that a camera's world shows them where the robot's
+    world has them (the ground truth; a planner never reads it).
+
+    Attributes:
+        stamp: Robot clock [s] (the joint state of the same cycle has this stamp).
+        bodies: The moving bodies now; one that is gone is no longer listed.
+    """
+
+    stamp: float
+    bodies: tuple[SimBody, ...]
+
+
+@dataclass(frozen=True)
 class SensorPose:
     """Where a sensor's frame is in the world frame.
 
@@ -720,6 +758,23 @@ def encode_sim_contacts(message: SimContacts) -> bytes:
             "contact_steps": message.contact_steps,
             "steps": message.steps,
             "min_distance_ever": message.min_distance_ever,
+        }
+    )
+
+
+def encode_sim_bodies(message: SimBodies) -> bytes:
+    return _pack(
+        {
+            "stamp": message.stamp,
+            "bodies": [
+                {
+                    "name": body.name,
+                    "center": list(body.center),
+                    "radius": body.radius,
+                    "min_distance": body.min_distance,
+                }
+                for body in message.bodies
+            ],
         }
     )
 
@@ -1054,6 +1109,32 @@ def decode_sim_contacts(topic: str, payload: bytes) -> SimContacts:
         steps=r.integer("steps"),
         min_distance_ever=float(ever),
     )
+
+
+def decode_sim_bodies(topic: str, payload: bytes) -> SimBodies:
+    r = _Reader.decode(topic, payload)
+    raw = r.body.get("bodies")
+    if not isinstance(raw, list) or len(raw) > MAX_SPHERES:
+        raise r.error("bodies", f"expected a list of at most {MAX_SPHERES}")
+    bodies = []
+    for index, item in enumerate(raw):
+        if not isinstance(item, dict):
+            raise r.error(f"bodies[{index}]", "expected a map")
+        sub = _Reader(topic, item, prefix=f"bodies[{index}].")
+        radius = sub.number("radius")
+        if radius <= 0.0:
+            raise sub.error("radius", f"must be > 0 m, got {radius}")
+        distance = item.get("min_distance")
+        if (
+            isinstance(distance, bool)
+            or not isinstance(distance, float | int)
+            or math.isnan(distance)
+            or distance == -math.inf
+        ):
+            raise sub.error("min_distance", "expected a number (+inf allowed)")
+        x, y, z = sub.vector("center", 3)
+        bodies.append(SimBody(sub.string("name"), (x, y, z), radius, float(distance)))
+    return SimBodies(stamp=r.number("stamp"), bodies=tuple(bodies))
 
 
 def decode_map(topic: str, payload: bytes) -> dict[str, Any]:

@@ -6,6 +6,7 @@ import argparse
 import logging
 import math
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,7 +14,7 @@ import numpy as np
 from aapf_service.errors import AapfError
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
-from aapf_service.protocol import SimContacts, encode_sim_contacts
+from aapf_service.protocol import SimContacts, encode_sim_bodies, encode_sim_contacts
 from aapf_service.rate import Rate
 from aapf_service.scene import SceneFile, load_scene
 from aapf_service.session import (
@@ -24,6 +25,7 @@ from aapf_service.session import (
 )
 from robot_bridge.node import NodeParams, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
+from sim_robot.throw import ThrownBall, ThrowParams
 
 log = logging.getLogger("sim_robot")
 CONTACT_RATE = 25.0
@@ -40,6 +42,7 @@ class SimConfig:
         sim: Physics.
         scene: Scene name or file whose bodies are loaded ("" for none).
         start: Start joint positions [rad] (empty: the scene's, else upright).
+        throw: A ball thrown at the arm once it moves, or ``None``.
     """
 
     zenoh: ZenohOptions
@@ -47,6 +50,7 @@ class SimConfig:
     sim: SimParams
     scene: str
     start: tuple[float, ...]
+    throw: ThrowParams | None = None
 
 
 UPRIGHT = (0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0)
@@ -64,10 +68,13 @@ def main(config: SimConfig) -> int:
     try:
         node = RobotNode(backend, session, keys, config.node, np.array(lower), np.array(upper))
         contacts_publisher = session.declare_publisher(keys.sim_contacts)
+        ball = ThrownBall(backend, config.throw) if config.throw is not None else None
+        bodies_publisher = session.declare_publisher(keys.sim_bodies) if ball else None
         rate = Rate(1.0 / config.node.rate)
         every = max(1, round(config.node.rate / CONTACT_RATE))
         ever = math.inf
         cycles = 0
+        thrown_said = False
         log.info(
             "sim robot: scene %s, %d bodies, %.0f Hz",
             config.scene or "none",
@@ -77,6 +84,13 @@ def main(config: SimConfig) -> int:
         while not stop.is_set():
             node.cycle()
             cycles += 1
+            if ball is not None and bodies_publisher is not None:
+                _, velocity = backend.read()
+                bodies = ball.cycle(time.monotonic(), velocity)
+                bodies_publisher.put(encode_sim_bodies(bodies))
+                if ball.throw.flight is not None and not bodies.bodies and not thrown_said:
+                    thrown_said = True
+                    log.info("the ball is gone: closest to the robot %.3f m", ball.closest)
             if cycles % every == 0:
                 closest = backend.closest()
                 distance = closest.distance if closest is not None else math.inf
@@ -107,6 +121,18 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--command-timeout", type=float, default=0.1, help="[s]")
     parser.add_argument("--time-step", type=float, default=0.001, help="physics step [s]")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
+    throw = parser.add_argument_group("a ball thrown at the arm once it moves")
+    throw_defaults = ThrowParams((0.0, 0.0, 0.0))
+    throw.add_argument("--throw-from", type=float, nargs=3, metavar="X", help="origin [m]")
+    throw.add_argument("--throw-at", default=throw_defaults.link, help="the link aimed at")
+    throw.add_argument("--throw-flight", type=float, default=throw_defaults.flight, help="[s]")
+    throw.add_argument(
+        "--throw-after", type=float, default=throw_defaults.after, help="after motion starts [s]"
+    )
+    throw.add_argument("--throw-radius", type=float, default=throw_defaults.radius, help="[m]")
+    throw.add_argument(
+        "--throw-gravity", type=float, default=throw_defaults.gravity, help="[m/s^2]"
+    )
     add_log_argument(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
@@ -118,6 +144,16 @@ def cli(argv: list[str] | None = None) -> int:
             sim=SimParams(time_step=args.time_step, gui=args.gui),
             scene=args.scene,
             start=tuple(args.start) if args.start else (),
+            throw=ThrowParams(
+                origin=tuple(args.throw_from),
+                link=args.throw_at,
+                flight=args.throw_flight,
+                after=args.throw_after,
+                radius=args.throw_radius,
+                gravity=args.throw_gravity,
+            )
+            if args.throw_from is not None
+            else None,
         )
     except AapfError as error:
         parser.error(str(error))

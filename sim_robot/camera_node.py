@@ -2,7 +2,8 @@
 
 Its PyBullet world holds the scene's bodies and the arm (the sim robot's gripper included); each
 frame puts the arm at the newest joint state on ``{ns}/joint_states`` and is stamped with it.
-Without a joint state nothing is published (where the arm is would be a guess).
+Without a joint state nothing is published (where the arm is would be a guess). The sim's moving
+bodies (``{ns}/sim/bodies``: a thrown ball) are put where the sim's newest message has them.
 """
 
 from __future__ import annotations
@@ -29,10 +30,11 @@ from aapf_service.protocol import (
     JointState,
     ProtocolError,
     decode_joint_state,
+    decode_sim_bodies,
     encode_depth_image,
 )
 from aapf_service.rate import Rate
-from aapf_service.scene import load_scene
+from aapf_service.scene import Body, load_scene
 from aapf_service.session import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -79,6 +81,13 @@ class CameraNode:
             keys.joint_states,
             lambda sample: self._states.put(str(sample.key_expr), sample.payload.to_bytes()),
         )
+        self._bodies = LatestSample()
+        self._bodies_subscriber = session.declare_subscriber(
+            keys.sim_bodies,
+            lambda sample: self._bodies.put(str(sample.key_expr), sample.payload.to_bytes()),
+        )
+        self._moving: dict[str, int] = {}
+        """The sim's moving bodies in this world: name -> PyBullet id."""
         self.key = keys.camera_depth(config.camera.name)
         self._publisher = session.declare_publisher(self.key)
         self._state: JointState | None = None
@@ -93,12 +102,33 @@ class CameraNode:
                 log.warning("joint state rejected: %s", error)
         return self._state
 
+    def _move_bodies(self) -> None:
+        """The sim's moving bodies where its newest message has them."""
+        sample = self._bodies.take()
+        if sample is None:
+            return
+        try:
+            message = decode_sim_bodies(*sample)
+        except ProtocolError as error:
+            log.warning("sim bodies rejected: %s", error)
+            return
+        listed = {body.name for body in message.bodies}
+        for name in [n for n in self._moving if n not in listed]:
+            self.world.remove_body(self._moving.pop(name))
+        for body in message.bodies:
+            if body.name in self._moving:
+                self.world.move_body(self._moving[body.name], body.center)
+            else:
+                shape = Body(body.name, "sphere", body.center, radius=body.radius)
+                self._moving[body.name] = self.world.add_body(shape)
+
     def frame(self) -> bool:
         """Render and publish one frame; False if no joint state came yet."""
         state = self._newest_state()
         if state is None:
             return False
         self.world.place(np.array(state.position))
+        self._move_bodies()
         self.frames += 1
         image = self.camera.image(state.stamp, self.frames)
         self._publisher.put(encode_depth_image(image, self.config.encoding))

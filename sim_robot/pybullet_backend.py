@@ -145,6 +145,7 @@ class PyBulletUR5:
         for joint, q in zip(self.joints, start, strict=True):
             pybullet.resetJointState(self.robot, joint, float(q), 0.0, physicsClientId=cid)
         self.bodies: dict[int, str] = {}
+        self._ghosts: set[int] = set()
         for body in bodies:
             self.add_body(body)
         self.contact_steps = 0
@@ -152,8 +153,11 @@ class PyBulletUR5:
         self._owed = 0.0
         self.command(np.array(start, dtype=np.float64), np.zeros(6), 0.0)
 
-    def add_body(self, body: Body) -> int:
-        """Add a static collision body; returns its PyBullet id."""
+    def add_body(self, body: Body, solid: bool = True) -> int:
+        """Add a static collision body; returns its PyBullet id. A body that is not ``solid``
+        (a ghost: one moved by a script) never pushes the arm, which physics would throw about
+        when a moved body lands inside it; its overlaps with the arm are contacts all the
+        same, found by distance."""
         cid = self._client
         if body.shape == "box":
             shape = pybullet.createCollisionShape(
@@ -183,7 +187,40 @@ class PyBulletUR5:
             physicsClientId=cid,
         )
         self.bodies[body_id] = body.name
+        if not solid:
+            pybullet.setCollisionFilterGroupMask(body_id, -1, 0, 0, physicsClientId=cid)
+            self._ghosts.add(int(body_id))
         return int(body_id)
+
+    def move_body(self, body_id: int, center: tuple[float, float, float]) -> None:
+        """Put a body's centre at ``center`` [m] (a body moved by a script, not by physics)."""
+        pybullet.resetBasePositionAndOrientation(
+            body_id, list(center), [0.0, 0.0, 0.0, 1.0], physicsClientId=self._client
+        )
+
+    def remove_body(self, body_id: int) -> None:
+        """Take a body out of the world."""
+        pybullet.removeBody(body_id, physicsClientId=self._client)
+        del self.bodies[body_id]
+        self._ghosts.discard(body_id)
+
+    def link_motion(self, link: str) -> tuple[FloatArray, FloatArray]:
+        """A robot link's centre of mass [m] and its linear velocity [m/s] in the world."""
+        index = next((i for i, name in self.link_names.items() if name == link), None)
+        if index is None or index < 0:
+            known = sorted(n for i, n in self.link_names.items() if i >= 0)
+            raise ConfigError("link", link, f"a link of the robot: {', '.join(known)}")
+        state = pybullet.getLinkState(
+            self.robot, index, computeLinkVelocity=1, physicsClientId=self._client
+        )
+        return np.array(state[0], dtype=np.float64), np.array(state[6], dtype=np.float64)
+
+    def distance_to(self, body_id: int) -> float:
+        """The robot's closest distance to one body [m] (inf beyond the query distance)."""
+        points = pybullet.getClosestPoints(
+            self.robot, body_id, self.params.contact_query_distance, physicsClientId=self._client
+        )
+        return min((float(point[8]) for point in points), default=math.inf)
 
     @property
     def client(self) -> int:
@@ -239,8 +276,9 @@ class PyBulletUR5:
             self._drive()
             pybullet.stepSimulation(physicsClientId=self._client)
             self.steps += 1
-            if self.bodies and pybullet.getContactPoints(
-                bodyA=self.robot, physicsClientId=self._client
+            if self.bodies and (
+                pybullet.getContactPoints(bodyA=self.robot, physicsClientId=self._client)
+                or any(self._overlaps(ghost) for ghost in self._ghosts)
             ):
                 self.contact_steps += 1
 
@@ -256,7 +294,16 @@ class PyBulletUR5:
             body = self.bodies.get(point[2])
             if body is not None:
                 found.append(Contact(self.link_names.get(point[3], "?"), body, float(point[8])))
+        for ghost in self._ghosts:
+            for point in self._overlaps(ghost):
+                link = self.link_names.get(point[3], "?")
+                found.append(Contact(link, self.bodies[ghost], float(point[8])))
         return found
+
+    def _overlaps(self, body_id: int) -> list[tuple]:
+        """Closest points of the robot and a body that are in contact (distance <= 0)."""
+        points = pybullet.getClosestPoints(self.robot, body_id, 0.0, physicsClientId=self._client)
+        return [point for point in points if point[8] <= 0.0]
 
     def closest(self) -> Contact | None:
         """The closest robot link-scene body pair within the query distance, or ``None``."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import replace
 
 from aapf_service.errors import AapfError
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
@@ -14,6 +15,7 @@ from aapf_service.session import add_zenoh_arguments, client_options, zenoh_opti
 from perception.pipeline import CloudParams
 from perception.process import FrameObstacles, FrameParams, PerceptionNode
 from perception.spheres import SphereParams
+from perception.tracking import TrackParams
 
 log = logging.getLogger("perception")
 
@@ -40,6 +42,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-range", type=float, default=4.0, help="depth beyond is dropped [m]")
     p.add_argument("--crop-min", type=float, nargs=3, default=None, metavar="X", help="[m]")
     p.add_argument("--crop-max", type=float, nargs=3, default=None, metavar="X", help="[m]")
+    tracking = TrackParams()
+    p.add_argument(
+        "--no-tracking", action="store_true", help="no velocities: every sphere stands still"
+    )
+    p.add_argument(
+        "--track-window", type=int, default=tracking.window, help="frames a velocity spans"
+    )
+    p.add_argument(
+        "--track-max-voxels", type=int, default=tracking.max_voxels, help="larger is structure"
+    )
     p.add_argument("--tool-length", type=float, default=None, help="the planner's tool [m]")
     p.add_argument("--tool-radius", type=float, default=None, help="the planner's tool [m]")
     add_log_argument(p)
@@ -64,6 +76,12 @@ def params_from_args(args: argparse.Namespace) -> FrameParams:
             gain=args.gain,
             max_spheres=args.max_spheres,
         ),
+        tracking=replace(
+            TrackParams(),
+            enabled=not args.no_tracking,
+            window=args.track_window,
+            max_voxels=args.track_max_voxels,
+        ),
     )
     model = ModelParams(layout="paper")
     tool = {
@@ -72,8 +90,6 @@ def params_from_args(args: argparse.Namespace) -> FrameParams:
         if value is not None
     }
     if tool:
-        from dataclasses import replace
-
         model = replace(model, **tool)
     camera = args.from_camera is not None
     return FrameParams(

@@ -1,4 +1,5 @@
-"""World points -> obstacle spheres: the crop box, the self-filter and the voxel reduction."""
+"""World points -> obstacle spheres: the crop box, the self-filter, the voxel reduction and the
+velocities of the small objects (:mod:`perception.tracking`)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from aapf_service.errors import ConfigError
 from aapf_service.protocol import Sphere
 from perception.self_filter import RobotSurface
 from perception.spheres import SphereParams, voxel_spheres
+from perception.tracking import ObjectTracker, TrackParams
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -29,6 +31,7 @@ class CloudParams:
         self_margin: Points within this of the robot's surface are the robot's [m].
         surface_step: Sampling step of the robot's surface for the self-filter [m].
         spheres: The voxel reduction.
+        tracking: The velocities of small objects from frame to frame.
     """
 
     crop_min: tuple[float, float, float] = (-1.2, -1.2, 0.02)
@@ -37,6 +40,7 @@ class CloudParams:
     self_margin: float = 0.03
     surface_step: float = 0.005
     spheres: SphereParams = field(default_factory=SphereParams)
+    tracking: TrackParams = field(default_factory=TrackParams)
 
     def __post_init__(self) -> None:
         if not all(lo < hi for lo, hi in zip(self.crop_min, self.crop_max, strict=True)):
@@ -66,6 +70,7 @@ class FrameResult:
         on_robot: Removed as the robot's.
         sparse_voxels: Voxels dropped as noise.
         over_budget: Voxels dropped beyond the sphere budget.
+        moving: Objects given a velocity.
         seconds: Wall time of the frame's processing [s], by stage (``crop``, ``self``,
             ``voxels``).
     """
@@ -76,6 +81,7 @@ class FrameResult:
     on_robot: int
     sparse_voxels: int
     over_budget: int
+    moving: int
     seconds: dict[str, float]
 
 
@@ -87,9 +93,13 @@ class CloudPipeline:
         self.params = params
         self._low = np.array(params.crop_min)
         self._high = np.array(params.crop_max)
+        self.tracker = ObjectTracker(params.tracking, params.spheres.voxel_size)
 
-    def process(self, points_in_world: FloatArray, q: npt.ArrayLike) -> FrameResult:
-        """``points_in_world`` (N, 3) [m]; ``q`` the joint positions at capture [rad]."""
+    def process(
+        self, points_in_world: FloatArray, q: npt.ArrayLike, stamp: float = 0.0
+    ) -> FrameResult:
+        """``points_in_world`` (N, 3) [m]; ``q`` the joint positions at capture [rad]; ``stamp``
+        the capture time [s] (frames must come in order of it for the velocities)."""
         t0 = time.perf_counter()
         points = np.asarray(points_in_world, dtype=np.float64).reshape(-1, 3)
         inside = np.all((points >= self._low) & (points <= self._high), axis=1)
@@ -98,7 +108,18 @@ class CloudPipeline:
         robot = self.surface.on_robot(kept, q, self.params.self_margin)
         kept = kept[~robot]
         t2 = time.perf_counter()
-        reduced = voxel_spheres(kept, self.params.spheres)
+        tracker = self.tracker
+
+        def velocity_of(
+            cells: npt.NDArray[np.int64], means: FloatArray, counts: npt.NDArray[np.int64]
+        ) -> FloatArray:
+            return tracker.velocities(stamp, cells, means, counts)
+
+        reduced = voxel_spheres(kept, self.params.spheres, velocity_of)
+        if not reduced.spheres:
+            tracker.velocities(
+                stamp, np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
+            )
         t3 = time.perf_counter()
         return FrameResult(
             spheres=reduced.spheres,
@@ -107,5 +128,6 @@ class CloudPipeline:
             on_robot=int(np.count_nonzero(robot)),
             sparse_voxels=reduced.sparse,
             over_budget=reduced.over_budget,
+            moving=tracker.moving,
             seconds={"crop": t1 - t0, "self": t2 - t1, "voxels": t3 - t2},
         )

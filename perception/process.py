@@ -111,6 +111,8 @@ class FrameCounts:
     """Frames (or joint states) that broke the contract."""
     unmatched: int = 0
     """Frames with no joint state near their capture time."""
+    with_motion: int = 0
+    """Frames in which some object was given a velocity."""
     last_rejection: str = ""
 
 
@@ -161,9 +163,10 @@ class FrameObstacles:
             newest = self.history.newest_stamp
             log.debug("frame at %.3f s: no joint state near it (newest %s)", stamp, newest)
             return []
-        result = self.pipeline.process(points, q)
+        result = self.pipeline.process(points, q, stamp)
         self.last_result = result
         self.counts.frames += 1
+        self.counts.with_motion += result.moving > 0
         return self._messages(stamp, result)
 
     def _messages(self, stamp: float, result: FrameResult) -> list[tuple[str, ObstacleSet]]:
@@ -266,13 +269,18 @@ class PerceptionNode:
             if seconds
             else "no frame"
         )
-        spheres = f", {len(result.spheres)} spheres" if result is not None else ""
+        spheres = (
+            f", {len(result.spheres)} spheres, {result.moving} moving objects"
+            if result is not None
+            else ""
+        )
         log.info(
-            "%d frames (%s%s), %d skipped as superseded, %d without a joint state, %d rejected"
-            ", %d failed",
+            "%d frames (%s%s), %d with moving objects, %d skipped as superseded, %d without a"
+            " joint state, %d rejected, %d failed",
             counts.frames,
             cost,
             spheres,
+            counts.with_motion,
             self._frame.superseded,
             counts.unmatched,
             counts.rejected,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +13,10 @@ from aapf_service.errors import ConfigError
 from aapf_service.protocol import MAX_SPHERES, Sphere
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+VelocityOf = Callable[[IntArray, FloatArray, IntArray], FloatArray]
+"""Velocities [m/s] (K, 3) of K voxels given their grid indices (K, 3), the means of their
+points (K, 3) [m] and their point counts (K,) (:class:`perception.tracking.ObjectTracker`)."""
 
 
 @dataclass(frozen=True)
@@ -70,10 +75,13 @@ class VoxelSpheres:
     over_budget: int
 
 
-def voxel_spheres(points: FloatArray, params: SphereParams) -> VoxelSpheres:
+def voxel_spheres(
+    points: FloatArray, params: SphereParams, velocity_of: VelocityOf | None = None
+) -> VoxelSpheres:
     """Spheres covering ``points`` (N, 3) [m]: per occupied voxel, centred on its points'
     bounding box, radius their farthest distance plus ``padding``. Every point that is not in a
-    dropped voxel lies inside a sphere."""
+    dropped voxel lies inside a sphere. ``velocity_of`` gives the kept voxels' velocities
+    (without it they stand still)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
         return VoxelSpheres((), 0, 0)
@@ -102,6 +110,11 @@ def voxel_spheres(points: FloatArray, params: SphereParams) -> VoxelSpheres:
     if over_budget:
         kept = kept[np.argsort(-counts[kept], kind="stable")[: params.max_spheres]]
         kept.sort()
+    if velocity_of is not None and len(kept):
+        means = np.add.reduceat(ordered, starts, axis=0)[kept] / counts[kept, None]
+        velocities = velocity_of(keys[kept], means, counts[kept])
+    else:
+        velocities = np.zeros((len(kept), 3))
     spheres = tuple(
         Sphere(
             id=f"v{keys[k, 0]}_{keys[k, 1]}_{keys[k, 2]}",
@@ -109,7 +122,8 @@ def voxel_spheres(points: FloatArray, params: SphereParams) -> VoxelSpheres:
             radius=float(radii[k] + params.padding),
             influence=params.influence,
             gain=params.gain,
+            velocity=(float(v[0]), float(v[1]), float(v[2])),
         )
-        for k in kept
+        for k, v in zip(kept, velocities, strict=True)
     )
     return VoxelSpheres(spheres, sparse, over_budget)

@@ -23,6 +23,7 @@ from aapf_service.protocol import (
     Keys,
     decode_joint_state,
     decode_obstacles,
+    decode_sim_bodies,
     decode_sim_contacts,
 )
 
@@ -132,3 +133,98 @@ def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts
         finally:
             for subscriber in subscribers:
                 subscriber.undeclare()
+
+
+BALL_RADIUS = 0.05
+
+
+def test_a_ball_thrown_across_the_arms_path_is_seen_by_the_camera_and_avoided(tmp_path):
+    """A second into a long free-space motion the sim throws a ball across the tool's path: at
+    0.6 m/s, aimed at where the tool will be 1.2 s later if it keeps going. Measured: without
+    the perception process the ball went 6.5 and 6.7 cm into the arm (two runs); with it but
+    without velocities (``--no-tracking``), 5.5 to 5.7 cm (three runs). Only the camera sees
+    it: the ball appears in the perception's spheres where the sim has it, moving as it moves;
+    the arm never touches it (the sim's contacts, every physics step); no sphere is left on its
+    path once it has left the world; the goal is still reached."""
+    port = free_port()
+    keys = Keys("ur5")
+    heard: dict[str, list] = {"obstacles": [], "contacts": [], "bodies": []}
+    lock = threading.Lock()
+
+    def keep(kind, decode):
+        def on_sample(sample):
+            message = decode(str(sample.key_expr), sample.payload.to_bytes())
+            with lock:
+                heard[kind].append((time.monotonic(), str(sample.key_expr), message))
+
+        return on_sample
+
+    throw = ["--throw-from", "0.3", "0.9", "0.8", "--throw-at", "gripper", "--throw-gravity", "0"]
+    throw += ["--throw-flight", "1.2", "--throw-after", "1.0", "--throw-radius", str(BALL_RADIUS)]
+    with (
+        running(["-m", "aapf_service", "--listen", endpoint(port)], tmp_path / "planner.log"),
+        open_session(port) as session,
+        running(["-m", "sim_robot", *throw, "--connect", endpoint(port)], tmp_path / "sim.log"),
+        running(
+            ["-m", "perception", "--from-camera", "front", "--connect", endpoint(port)],
+            tmp_path / "perception.log",
+        ),
+        running(
+            ["-m", "sim_robot.camera_node", "--noise", "0.001", "--connect", endpoint(port)],
+            tmp_path / "camera.log",
+        ),
+    ):
+        subscribers = [
+            session.declare_subscriber(keys.obstacles_all, keep("obstacles", decode_obstacles)),
+            session.declare_subscriber(keys.sim_contacts, keep("contacts", decode_sim_contacts)),
+            session.declare_subscriber(keys.sim_bodies, keep("bodies", decode_sim_bodies)),
+        ]
+        try:
+            client = PlannerClient(session, keys)
+            idle = client.wait_for(lambda s: s["state"] == "idle", TIMEOUT)
+            assert idle is not None, client.last_status
+            time.sleep(1.0)  # the camera's first frames
+            goal = GoalRequest("across", (0.45, 0.3, 0.3), rpy=(np.pi, 0.0, 0.0))
+            client.send_goal(goal)
+            status = client.wait_for(
+                lambda s: s["state"] in ("converged", "fault") and s.get("goal_id") == goal.id,
+                TIMEOUT,
+            )
+            assert status is not None and status["state"] == "converged", client.last_status
+            time.sleep(1.0)
+            with lock:
+                obstacles = [m for _, _, m in heard["obstacles"]]
+                contacts = [m for _, _, m in heard["contacts"]]
+                bodies = [m for _, _, m in heard["bodies"]]
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+    flying = [(m.stamp, m.bodies[0]) for m in bodies if m.bodies]
+    assert flying, "the ball was never thrown"
+    closest = min(body.min_distance for _, body in flying)
+    print(f"ball closest to the robot {closest:.3f} m")
+    assert 0.0 < closest < 0.3  # it came near, and never touched
+    assert contacts and contacts[-1].contact_steps == 0, contacts[-1]
+    # Seen: a set stamped during the flight has a sphere where the ball was at that stamp.
+    stamps = np.array([stamp for stamp, _ in flying])
+    centres = np.array([body.center for _, body in flying])
+    # Moving: those spheres carry the ball's velocity (0.6 m/s along -y), within 0.2 m/s.
+    seen = moving = 0
+    for message in obstacles:
+        if not stamps[0] <= message.stamp <= stamps[-1] or not message.spheres:
+            continue
+        where = centres[np.argmin(np.abs(stamps - message.stamp))]
+        gaps = [np.linalg.norm(np.subtract(s.center, where)) for s in message.spheres]
+        nearest = message.spheres[int(np.argmin(gaps))]
+        if min(gaps) < BALL_RADIUS + 0.04:
+            seen += 1
+            moving += np.linalg.norm(np.subtract(nearest.velocity, (0.0, -0.6, 0.0))) < 0.2
+    assert seen >= 10, f"the ball was in {seen} of the camera's sets"
+    assert moving >= seen - 3, f"{moving} of the {seen} sets with the ball had its velocity"
+    # Gone: once the ball has left the world, no sphere is left anywhere on its path (the
+    # world is empty but for the arm, which the self-filter removes).
+    after = [m for m in obstacles if m.stamp > stamps[-1] + 0.5 and m.spheres]
+    for message in after:
+        ours = np.array([s.center for s in message.spheres])
+        gaps = np.linalg.norm(ours[:, None, :] - centres[None, :, :], axis=2)
+        assert gaps.min() > 0.1, f"a sphere {gaps.min():.3f} m from the ball's path, gone"

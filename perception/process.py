@@ -21,7 +21,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -35,6 +35,7 @@ from aapf_service.protocol import (
     MAX_SPHERES,
     ObstacleSet,
     ProtocolError,
+    Sphere,
     decode_depth_image,
     decode_joint_state,
     decode_point_cloud,
@@ -66,6 +67,11 @@ class FrameParams:
         spheres_per_message: Most spheres in one obstacle message.
         state_tolerance: A frame whose capture is further than this from every joint state
             [s] is dropped (the arm's position at the capture is unknown).
+        max_lead: Moving spheres are published where they are at the newest joint state's
+            stamp (the robot's now, as near as this process knows it), moved along their
+            velocity from the frame's capture by at most this [s] (0: where they were seen);
+            the set is stamped with that time. A frame reaches the planner 30 to 70 ms after
+            its capture here (render, transport, processing): 2 to 4 cm at 0.6 m/s.
         cloud: The crop box, the self-filter and the spheres.
         model: The robot (and tool) the self-filter removes; it must be the planner's.
     """
@@ -77,6 +83,7 @@ class FrameParams:
     stride: int = 2
     spheres_per_message: int = 256
     state_tolerance: float = 0.05
+    max_lead: float = 0.2
     cloud: CloudParams = field(default_factory=CloudParams)
     model: ModelParams = field(default_factory=lambda: ModelParams(layout="paper"))
 
@@ -95,6 +102,8 @@ class FrameParams:
             )
         if not 0.0 < self.state_tolerance <= 1.0:
             raise ConfigError("perception.state_tolerance", self.state_tolerance, "(0, 1] s")
+        if not (math.isfinite(self.max_lead) and 0.0 <= self.max_lead <= 1.0):
+            raise ConfigError("perception.max_lead", self.max_lead, "in [0, 1] s")
 
     @property
     def obstacle_source(self) -> str:
@@ -167,11 +176,12 @@ class FrameObstacles:
         self.last_result = result
         self.counts.frames += 1
         self.counts.with_motion += result.moving > 0
-        return self._messages(stamp, result)
+        newest = self.history.newest_stamp
+        lead = 0.0 if newest is None else min(max(0.0, newest - stamp), self.params.max_lead)
+        return self._messages(stamp + lead, ahead(result.spheres, lead))
 
-    def _messages(self, stamp: float, result: FrameResult) -> list[tuple[str, ObstacleSet]]:
+    def _messages(self, stamp: float, spheres: tuple[Sphere, ...]) -> list[tuple[str, ObstacleSet]]:
         size = self.params.spheres_per_message
-        spheres = result.spheres
         used = max(1, math.ceil(len(spheres) / size))
         base = self.params.obstacle_source
         messages = []
@@ -187,6 +197,19 @@ class FrameObstacles:
         if self.counts.rejected == 1 or reason != self.counts.last_rejection:
             log.warning("rejected (%d so far): %s", self.counts.rejected, reason)
         self.counts.last_rejection = reason
+
+
+def ahead(spheres: tuple[Sphere, ...], lead: float) -> tuple[Sphere, ...]:
+    """The spheres ``lead`` [s] later: the moving ones moved along their velocity."""
+    if lead <= 0.0:
+        return spheres
+    moved = []
+    for s in spheres:
+        if any(s.velocity):
+            (x, y, z), (vx, vy, vz) = s.center, s.velocity
+            s = replace(s, center=(x + vx * lead, y + vy * lead, z + vz * lead))
+        moved.append(s)
+    return tuple(moved)
 
 
 class PerceptionNode:

@@ -208,7 +208,8 @@ def test_a_ball_thrown_across_the_arms_path_is_seen_by_the_camera_and_avoided(tm
     # Seen: a set stamped during the flight has a sphere where the ball was at that stamp.
     stamps = np.array([stamp for stamp, _ in flying])
     centres = np.array([body.center for _, body in flying])
-    # Moving: those spheres carry the ball's velocity (0.6 m/s along -y), within 0.2 m/s.
+    # Moving: those spheres carry the ball's velocity (0.6 m/s along -y), within 0.2 m/s, and
+    # are where the ball is at the set's stamp (moved ahead of the frame's capture).
     seen = moving = 0
     for message in obstacles:
         if not stamps[0] <= message.stamp <= stamps[-1] or not message.spheres:
@@ -220,7 +221,9 @@ def test_a_ball_thrown_across_the_arms_path_is_seen_by_the_camera_and_avoided(tm
             seen += 1
             moving += np.linalg.norm(np.subtract(nearest.velocity, (0.0, -0.6, 0.0))) < 0.2
     assert seen >= 10, f"the ball was in {seen} of the camera's sets"
-    assert moving >= seen - 3, f"{moving} of the {seen} sets with the ball had its velocity"
+    # (not the first two sightings: a velocity spans three frames; and not always near the arm,
+    # where the self-filter takes a changing part of the ball)
+    assert moving >= 0.7 * seen, f"{moving} of the {seen} sets with the ball had its velocity"
     # Gone: once the ball has left the world, no sphere is left anywhere on its path (the
     # world is empty but for the arm, which the self-filter removes).
     after = [m for m in obstacles if m.stamp > stamps[-1] + 0.5 and m.spheres]

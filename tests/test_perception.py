@@ -559,3 +559,37 @@ def test_a_frame_that_fails_is_counted_and_the_process_goes_on(surface, caplog):
         node.run(StopAfter(2))
     assert node.failed == 1 and "a library failed" in caplog.text
     assert [key for key, _ in published] == ["ur5/obstacles/points_lidar"]  # the second frame
+
+
+@pytest.mark.parametrize("max_lead", [0.2, 0.0])
+def test_moving_spheres_are_published_where_they_are_at_the_newest_joint_state(
+    surface, rng, max_lead
+):
+    """A ball moving at 0.6 m/s in a cloud, a box standing beside it; each frame arrives with a
+    joint state 40 ms newer than its capture: the set is stamped at that state, the ball's
+    spheres moved 2.4 cm along its velocity, the box's not (``max_lead`` 0: as captured)."""
+    q = np.array([0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0])
+    frames = FrameObstacles(FrameParams(input="points", name="lidar", max_lead=max_lead), surface)
+    velocity = np.array([0.0, -0.6, 0.0])
+    box = rng.uniform((0.5, -0.6, 0.3), (0.6, -0.5, 0.4), size=(2000, 3))
+    dt, latency = 1.0 / 15.0, 0.04
+    for k in range(5):
+        capture = 5.0 + k * dt
+        centre = np.array([0.5, 0.3, 0.6]) + velocity * k * dt
+        directions = rng.normal(size=(400, 3))
+        directions /= np.linalg.norm(directions, axis=1)[:, None]
+        ball_points = centre + 0.05 * directions
+        frames.on_joint_state("t", encode_joint_state(state(capture, q, 2 * k)))
+        frames.on_joint_state("t", encode_joint_state(state(capture + latency, q, 2 * k + 1)))
+        messages = frames.on_frame("t", cloud_payload(np.vstack((ball_points, box)), capture))
+    lead = min(latency, max_lead)
+    ((_, message),) = messages
+    assert message.stamp == pytest.approx(5.0 + 4 * dt + lead)
+    moving = [s for s in message.spheres if any(s.velocity)]
+    still = [s for s in message.spheres if not any(s.velocity)]
+    assert moving and still
+    assert all(np.linalg.norm(np.subtract(s.velocity, velocity)) < 0.1 for s in moving)
+    ball_centre = np.mean([s.center for s in moving], axis=0)
+    expected = np.array([0.5, 0.3, 0.6]) + velocity * (4 * dt + lead)
+    assert np.linalg.norm(ball_centre - expected) < 0.01  # the voxels' centres, near the ball's
+    assert all(s.center[0] >= 0.5 - 0.02 for s in still)  # the box where it is

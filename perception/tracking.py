@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from aapf_service.errors import ConfigError
 
@@ -80,31 +81,34 @@ class TrackParams:
 
 
 @dataclass(frozen=True)
-class Track:
-    """An object of the last frame: its voxel count, and its centroids [m] at the stamps [s]
-    of the frames it was seen in, oldest first, at most ``window``."""
+class Tracks:
+    """The small objects of the last frame, as arrays (T objects, a window of W frames).
 
-    voxels: int
-    stamps: tuple[float, ...]
-    centroids: tuple[FloatArray, ...]
+    Attributes:
+        centroids: (T, W, 3) centroids [m], oldest first; NaN where the object was not yet
+            seen.
+        stamps: (T, W) the frames' stamps [s], NaN likewise.
+        voxels: (T,) voxel counts in the last frame.
+    """
 
-    @property
-    def centroid(self) -> FloatArray:
-        return self.centroids[-1]
+    centroids: FloatArray
+    stamps: FloatArray
+    voxels: IntArray
 
-    def velocity(self, params: TrackParams) -> FloatArray | None:
-        """Its velocity [m/s] over the window, or ``None`` while it does not move."""
-        if len(self.centroids) < params.window:
-            return None
-        travel = self.centroids[-1] - self.centroids[0]
-        velocity = travel / (self.stamps[-1] - self.stamps[0])
-        speed = float(np.linalg.norm(velocity))
-        if speed < params.min_speed:
-            return None
-        steps = np.diff(np.array(self.centroids), axis=0) / np.diff(self.stamps)[:, None]
-        if np.max(np.linalg.norm(steps - velocity, axis=1)) > params.max_deviation * speed:
-            return None
-        return np.asarray(velocity, dtype=np.float64)
+    @classmethod
+    def empty(cls, window: int) -> Tracks:
+        return cls(np.zeros((0, window, 3)), np.zeros((0, window)), np.zeros(0, np.int64))
+
+    def velocities(self, params: TrackParams) -> tuple[IntArray, FloatArray]:
+        """The objects that move (indices) and their velocities [m/s] over the window."""
+        full = np.flatnonzero(~np.isnan(self.stamps[:, 0]))
+        centroids, stamps = self.centroids[full], self.stamps[full]
+        velocity = (centroids[:, -1] - centroids[:, 0]) / (stamps[:, -1] - stamps[:, 0])[:, None]
+        speed = np.linalg.norm(velocity, axis=1)
+        steps = np.diff(centroids, axis=1) / np.diff(stamps, axis=1)[:, :, None]
+        deviation = np.linalg.norm(steps - velocity[:, None, :], axis=2).max(axis=1, initial=0.0)
+        moving = (speed >= params.min_speed) & (deviation <= params.max_deviation * speed)
+        return full[moving], velocity[moving]
 
 
 class ObjectTracker:
@@ -113,7 +117,7 @@ class ObjectTracker:
     def __init__(self, params: TrackParams, voxel_size: float) -> None:
         self.params = params
         self.voxel_size = voxel_size
-        self._tracks: list[Track] = []
+        self._tracks = Tracks.empty(params.window)
         self._stamp: float | None = None
         self.moving = 0
         """Objects given a velocity in the last frame."""
@@ -125,11 +129,12 @@ class ObjectTracker:
         points [m], ``counts`` (K,) its points) of the frame captured at ``stamp`` [s], the
         velocity [m/s] of the object it belongs to (zero for structure and still objects)."""
         p = self.params
-        velocities = np.zeros((len(cells), 3))
         self.moving = 0
+        dt = None if self._stamp is None else stamp - self._stamp
+        previous = self._tracks
+        self._tracks, self._stamp = Tracks.empty(p.window), stamp
         if not p.enabled or len(cells) == 0:
-            self._tracks, self._stamp = [], stamp
-            return velocities
+            return np.zeros((len(cells), 3))
         low = cells.min(axis=0)
         grid = np.zeros(tuple(cells.max(axis=0) - low + 1), dtype=bool)
         index = tuple((cells - low).T)
@@ -145,52 +150,41 @@ class ObjectTracker:
             ],
             axis=1,
         )
-        object_centroids = sums / weights[:, None]
         small = np.flatnonzero(sizes <= p.max_voxels)
-        dt = None if self._stamp is None else stamp - self._stamp
-        previous = self._tracks if dt is not None and 0.0 < dt <= p.max_gap else []
-        matches = self._match(object_centroids[small], sizes[small], previous, dt)
-        tracks = []
-        for k, label in enumerate(small):
-            before = matches.get(k)
-            stamps: tuple[float, ...] = (stamp,)
-            centres: tuple[FloatArray, ...] = (object_centroids[label],)
-            if before is not None:
-                stamps = (*before.stamps, stamp)[-p.window :]
-                centres = (*before.centroids, object_centroids[label])[-p.window :]
-            track = Track(int(sizes[label]), stamps, centres)
-            velocity = track.velocity(p)
-            if velocity is not None:
-                velocities[voxel_labels == label] = velocity
-                self.moving += 1
-            tracks.append(track)
-        self._tracks, self._stamp = tracks, stamp
-        return velocities
+        object_centroids = sums[small] / weights[small, None]
+        tracks = Tracks(
+            np.full((len(small), p.window, 3), np.nan),
+            np.full((len(small), p.window), np.nan),
+            sizes[small],
+        )
+        tracks.centroids[:, -1] = object_centroids
+        tracks.stamps[:, -1] = stamp
+        if dt is not None and 0.0 < dt <= p.max_gap and len(previous.voxels) and len(small):
+            now, before = self._match(object_centroids, tracks.voxels, previous, dt)
+            tracks.centroids[now, :-1] = previous.centroids[before, 1:]
+            tracks.stamps[now, :-1] = previous.stamps[before, 1:]
+        self._tracks = tracks
+        moving, velocity = tracks.velocities(p)
+        self.moving = len(moving)
+        object_velocities = np.zeros((found, 3))
+        object_velocities[small[moving]] = velocity
+        return np.asarray(object_velocities[voxel_labels], dtype=np.float64)
 
     def _match(
-        self,
-        centroids: FloatArray,
-        sizes: IntArray,
-        previous: list[Track],
-        dt: float | None,
-    ) -> dict[int, Track]:
-        """Each object (its index in ``centroids``) matched to the previous frame's object it
-        came from: nearest first, each used once, within reach and of similar size."""
-        if not previous or dt is None or len(centroids) == 0:
-            return {}
-        before = np.array([t.centroid for t in previous])
-        gaps = np.linalg.norm(centroids[:, None, :] - before[None, :, :], axis=2)
+        self, centroids: FloatArray, voxels: IntArray, previous: Tracks, dt: float
+    ) -> tuple[IntArray, IntArray]:
+        """The objects (indices into ``centroids``) that are objects of the previous frame
+        (indices into ``previous``): each the previous one nearest to it, within reach and of
+        similar size; one taken by several goes to the nearest."""
         reach = self.params.max_speed * dt + self.voxel_size
-        matches: dict[int, Track] = {}
-        used: set[int] = set()
-        for flat in np.argsort(gaps, axis=None):
-            k, j = divmod(int(flat), len(previous))
-            if gaps[k, j] > reach:
-                break
-            if k in matches or j in used:
-                continue
-            ratio = sizes[k] / previous[j].voxels
-            if 0.5 <= ratio <= 2.0:
-                matches[k] = previous[j]
-                used.add(j)
-        return matches
+        tree = cKDTree(previous.centroids[:, -1])
+        gaps, nearest = tree.query(centroids, distance_upper_bound=reach)
+        found = np.flatnonzero(np.isfinite(gaps))
+        nearest = nearest[found]
+        ratio = voxels[found] / previous.voxels[nearest]
+        similar = (ratio >= 0.5) & (ratio <= 2.0)
+        found, nearest = found[similar], nearest[similar]
+        order = np.argsort(gaps[found], kind="stable")
+        _, first = np.unique(nearest[order], return_index=True)
+        chosen = order[first]
+        return found[chosen], nearest[chosen]

@@ -11,7 +11,7 @@ step within ``max_deviation`` of the mean step): the centroid of something at re
 noise and with what of it the arm hides, and fragments of a surface seen through a gap flicker
 in and out. (On the printer scene, with velocities from one frame to the next, nine frames in
 ten had such "moving" fragments, and the arm, braking for them, stalled; with these rules about
-one in fifteen still has one: a piece of the printer's back wall whose visible part the arm,
+one in ten still has one: a piece of the printer's back wall whose visible part the arm,
 inside the window, shifts as it moves. Telling such occlusion from motion needs the robot's
 silhouette in the image; not done.)
 

@@ -182,7 +182,9 @@ def _coerce(section: str, name: str, hint: Any, value: Any) -> Any:
     raise ConfigError(where, value, f"a value of type {hint}")
 
 
-def _build_section(section: str, cls: type, values: Mapping[str, Any], base: Any) -> Any:
+def build_section(section: str, cls: type, values: Mapping[str, Any], base: Any) -> Any:
+    """``base`` (a frozen dataclass of type ``cls``) with ``values`` (TOML or command-line
+    values, converted to the fields' types), checked by its ``__post_init__``."""
     hints = typing.get_type_hints(cls)
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(values) - known)
@@ -229,6 +231,6 @@ def load_config(
                 # The step rule's period is the loop's: one setting, not two that disagree.
                 raise ConfigError("step.period", values["period"], "unset: set loop.rate")
             current = getattr(config, section)
-            updated = _build_section(section, types_by_section[section], values, current)
+            updated = build_section(section, types_by_section[section], values, current)
             config = replace(config, **{section: updated})
     return config

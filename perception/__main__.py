@@ -7,11 +7,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import replace
 
 from aapf_service.errors import AapfError
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.session import add_zenoh_arguments, client_options, zenoh_options_from_args
+from perception.config import load_frame_params
 from perception.pipeline import CloudParams
 from perception.process import FrameObstacles, FrameParams, PerceptionNode
 from perception.spheres import SphereParams
@@ -29,78 +29,93 @@ def parser() -> argparse.ArgumentParser:
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--from-camera", metavar="NAME", help="read {ns}/camera/NAME/depth")
     source.add_argument("--from-points", metavar="NAME", help="read {ns}/points/NAME")
-    p.add_argument("--source", default="", help="obstacle source (default camera_NAME)")
-    p.add_argument("--ttl", type=float, default=0.5, help="of each obstacle set [s]")
-    p.add_argument("--stride", type=int, default=2, help="use every n-th pixel row and column")
-    p.add_argument("--voxel-size", type=float, default=0.04, help="one sphere per cube [m]")
-    p.add_argument("--min-points", type=int, default=4, help="fewer in a cube is noise")
-    p.add_argument("--padding", type=float, default=0.01, help="added to the radii [m]")
-    p.add_argument("--influence", type=float, default=0.08, help="rho0 of each sphere [m]")
-    p.add_argument("--gain", type=float, default=None, help="eta [N m^3] (planner's default)")
-    p.add_argument("--max-spheres", type=int, default=4096, help="per frame")
-    p.add_argument("--self-margin", type=float, default=0.03, help="robot's points within [m]")
-    p.add_argument("--max-range", type=float, default=4.0, help="depth beyond is dropped [m]")
-    p.add_argument("--crop-min", type=float, nargs=3, default=None, metavar="X", help="[m]")
-    p.add_argument("--crop-max", type=float, nargs=3, default=None, metavar="X", help="[m]")
-    tracking = TrackParams()
+    p.add_argument("--config", metavar="FILE", help="parameter file (TOML, perception/config.py)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="repeatable"
+    )
+    # Unset options leave the file's value (or the default, in brackets).
+    frame, cloud, spheres, tracking = (
+        FrameParams("camera", "x"),
+        CloudParams(),
+        SphereParams(),
+        TrackParams(),
+    )
+    p.add_argument("--source", help="obstacle source [camera_NAME or points_NAME]")
+    p.add_argument("--ttl", type=float, help=f"of each obstacle set [{frame.ttl} s]")
+    p.add_argument("--stride", type=int, help=f"every n-th pixel row and column [{frame.stride}]")
+    p.add_argument("--voxel-size", type=float, help=f"one sphere per cube [{spheres.voxel_size} m]")
+    p.add_argument(
+        "--min-points", type=int, help=f"fewer in a cube is noise [{spheres.min_points}]"
+    )
+    p.add_argument("--padding", type=float, help=f"added to the radii [{spheres.padding} m]")
+    p.add_argument("--influence", type=float, help=f"rho0 of each sphere [{spheres.influence} m]")
+    p.add_argument("--gain", type=float, help="eta [N m^3] [the planner's default]")
+    p.add_argument("--max-spheres", type=int, help=f"per frame [{spheres.max_spheres}]")
+    p.add_argument(
+        "--self-margin", type=float, help=f"robot's points within [{cloud.self_margin} m]"
+    )
+    p.add_argument("--max-range", type=float, help=f"depth beyond is dropped [{cloud.max_range} m]")
+    p.add_argument("--crop-min", type=float, nargs=3, metavar="X", help=f"[{cloud.crop_min} m]")
+    p.add_argument("--crop-max", type=float, nargs=3, metavar="X", help=f"[{cloud.crop_max} m]")
     p.add_argument(
         "--no-tracking", action="store_true", help="no velocities: every sphere stands still"
     )
+    p.add_argument("--track-window", type=int, help=f"frames a velocity spans [{tracking.window}]")
     p.add_argument(
-        "--track-window", type=int, default=tracking.window, help="frames a velocity spans"
+        "--track-max-voxels", type=int, help=f"larger is structure [{tracking.max_voxels}]"
     )
-    p.add_argument(
-        "--track-max-voxels", type=int, default=tracking.max_voxels, help="larger is structure"
-    )
-    p.add_argument("--tool-length", type=float, default=None, help="the planner's tool [m]")
-    p.add_argument("--tool-radius", type=float, default=None, help="the planner's tool [m]")
+    p.add_argument("--tool-length", type=float, help="the planner's tool [m]")
+    p.add_argument("--tool-radius", type=float, help="the planner's tool [m]")
     add_log_argument(p)
     add_zenoh_arguments(p)
     return p
 
 
-def params_from_args(args: argparse.Namespace) -> FrameParams:
-    from aapf_service.kinematics import ModelParams
+OPTIONS = (
+    ("perception", "source", "source"),
+    ("perception", "ttl", "ttl"),
+    ("perception", "stride", "stride"),
+    ("spheres", "voxel_size", "voxel_size"),
+    ("spheres", "min_points", "min_points"),
+    ("spheres", "padding", "padding"),
+    ("spheres", "influence", "influence"),
+    ("spheres", "gain", "gain"),
+    ("spheres", "max_spheres", "max_spheres"),
+    ("cloud", "self_margin", "self_margin"),
+    ("cloud", "max_range", "max_range"),
+    ("cloud", "crop_min", "crop_min"),
+    ("cloud", "crop_max", "crop_max"),
+    ("tracking", "window", "track_window"),
+    ("tracking", "max_voxels", "track_max_voxels"),
+    ("model", "tool_length", "tool_length"),
+    ("model", "tool_radius", "tool_radius"),
+)
+"""The command line's own options: (section, field, argument)."""
 
-    defaults = CloudParams()
-    cloud = CloudParams(
-        crop_min=tuple(args.crop_min) if args.crop_min else defaults.crop_min,
-        crop_max=tuple(args.crop_max) if args.crop_max else defaults.crop_max,
-        max_range=args.max_range,
-        self_margin=args.self_margin,
-        spheres=SphereParams(
-            voxel_size=args.voxel_size,
-            min_points=args.min_points,
-            padding=args.padding,
-            influence=args.influence,
-            gain=args.gain,
-            max_spheres=args.max_spheres,
-        ),
-        tracking=replace(
-            TrackParams(),
-            enabled=not args.no_tracking,
-            window=args.track_window,
-            max_voxels=args.track_max_voxels,
-        ),
-    )
-    model = ModelParams(layout="paper")
-    tool = {
-        name: value
-        for name, value in (("tool_length", args.tool_length), ("tool_radius", args.tool_radius))
-        if value is not None
-    }
-    if tool:
-        model = replace(model, **tool)
+
+def params_from_args(args: argparse.Namespace) -> FrameParams:
+    """Defaults, the ``--config`` file, ``--set``, then the options given."""
+    given = [
+        f"{section}.{name}={_text(getattr(args, argument))}"
+        for section, name, argument in OPTIONS
+        if getattr(args, argument) is not None
+    ]
+    if args.no_tracking:
+        given.append("tracking.enabled=false")
     camera = args.from_camera is not None
-    return FrameParams(
-        input="camera" if camera else "points",
-        name=args.from_camera if camera else args.from_points,
-        source=args.source,
-        ttl=args.ttl,
-        stride=args.stride,
-        cloud=cloud,
-        model=model,
+    return load_frame_params(
+        "camera" if camera else "points",
+        args.from_camera if camera else args.from_points,
+        args.config,
+        [*args.set, *given],
     )
+
+
+def _text(value: object) -> str:
+    """An option's value as ``--set`` writes it (lists comma-separated)."""
+    if isinstance(value, list | tuple):
+        return ",".join(str(v) for v in value)
+    return str(value)
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -1,0 +1,83 @@
+"""The perception's parameters: defaults, then a TOML file (``--config``), then
+``--set section.key=value``, then the command line's own options.
+
+Sections (each a frozen dataclass, its fields by name and unit in its documentation):
+``[perception]`` (:class:`perception.process.FrameParams`: ttl, stride, max_lead...),
+``[cloud]`` (:class:`perception.pipeline.CloudParams`: crop box, range, self-filter margin),
+``[spheres]`` (:class:`perception.spheres.SphereParams`), ``[tracking]``
+(:class:`perception.tracking.TrackParams`) and ``[model]`` (the robot and tool the self-filter
+removes, :class:`aapf_service.kinematics.ModelParams`: it must be the planner's). Example:
+``deploy/perception.toml``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from aapf_service.config import build_section
+from aapf_service.errors import ConfigError
+from aapf_service.kinematics import ModelParams
+from perception.pipeline import CloudParams
+from perception.process import FrameParams, Input
+from perception.spheres import SphereParams
+from perception.tracking import TrackParams
+
+SECTIONS = ("perception", "cloud", "spheres", "tracking", "model")
+NESTED = {"perception": ("input", "name", "cloud", "model"), "cloud": ("spheres", "tracking")}
+"""Fields a section does not set: they are sections of their own (or the command line's)."""
+
+
+def _apply(params: FrameParams, section: str, values: dict[str, Any]) -> FrameParams:
+    for key in NESTED.get(section, ()):
+        if key in values:
+            raise ConfigError(f"{section}.{key}", values[key], "not set here")
+    cloud = params.cloud
+    if section == "perception":
+        return build_section(section, FrameParams, values, params)
+    if section == "cloud":
+        return replace(params, cloud=build_section(section, CloudParams, values, cloud))
+    if section == "spheres":
+        spheres = build_section(section, SphereParams, values, cloud.spheres)
+        return replace(params, cloud=replace(cloud, spheres=spheres))
+    if section == "tracking":
+        tracking = build_section(section, TrackParams, values, cloud.tracking)
+        return replace(params, cloud=replace(cloud, tracking=tracking))
+    return replace(params, model=build_section(section, ModelParams, values, params.model))
+
+
+def load_frame_params(
+    input: Input, name: str, path: str | Path | None = None, overrides: Iterable[str] = ()
+) -> FrameParams:
+    """The parameters of a process reading ``input`` ``name``: defaults, the TOML file at
+    ``path``, then the ``section.key=value`` ``overrides``."""
+    layers: list[dict[str, Any]] = []
+    if path:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError("--config", str(path), "an existing TOML file") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError("--config", str(path), f"valid TOML ({error})") from None
+        for section, table in data.items():
+            if section not in SECTIONS:
+                raise ConfigError(section, table, f"a section among {list(SECTIONS)}")
+            if not isinstance(table, dict):
+                raise ConfigError(section, table, "a table")
+        layers.append(data)
+    command_line: dict[str, dict[str, Any]] = {}
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        section, dot, field = key.strip().partition(".")
+        if not sep or not dot or section not in SECTIONS:
+            raise ConfigError("--set", item, f"section.key=value, a section among {SECTIONS}")
+        command_line.setdefault(section, {})[field.strip()] = value.strip()
+    layers.append(command_line)
+    params = FrameParams(input=input, name=name)
+    for layer in layers:
+        for section, values in layer.items():
+            params = _apply(params, section, values)
+    return params

@@ -52,8 +52,8 @@ class CameraParams:
     name: str = "front"
     position: Vec3 = (1.6, -0.9, 1.3)
     target: Vec3 = (0.3, 0.1, 0.35)
-    width: int = 320
-    height: int = 240
+    width: int = 640
+    height: int = 480
     vertical_fov: float = 0.785
     rate: float = 15.0
     near: float = 0.2

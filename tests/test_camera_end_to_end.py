@@ -16,7 +16,7 @@ import pytest
 from support import endpoint, free_port, open_session, running
 
 from aapf_service.client import PlannerClient
-from aapf_service.demo import goal_of
+from aapf_service.demo import CAMERA_SIZE, goal_of
 from aapf_service.kinematics import RobotModel
 from aapf_service.protocol import (
     GoalRequest,
@@ -72,6 +72,7 @@ def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts
                 "printer",
                 "--noise",
                 "0.001",
+                *CAMERA_SIZE,
                 "--connect",
                 endpoint(port),
             ],
@@ -170,7 +171,8 @@ def test_a_ball_thrown_across_the_arms_path_is_seen_by_the_camera_and_avoided(tm
             tmp_path / "perception.log",
         ),
         running(
-            ["-m", "sim_robot.camera_node", "--noise", "0.001", "--connect", endpoint(port)],
+            ["-m", "sim_robot.camera_node", "--noise", "0.001", *CAMERA_SIZE]
+            + ["--connect", endpoint(port)],
             tmp_path / "camera.log",
         ),
     ):

@@ -42,6 +42,9 @@ from aapf_service.smoothing import MotionLimits
 
 CAMERA = "front"
 CAMERA_SOURCE = "camera_front"
+CAMERA_SIZE = ("--size", "320", "240")
+"""The demo's camera image: a quarter of a common RGB-D camera's (the sim camera's default),
+so that its render and the perception leave the planner and the sim some of the two cores."""
 
 
 @dataclass
@@ -294,7 +297,11 @@ def main(config: DemoConfig) -> int:
         )
         perception = (
             [
-                (["sim_robot.camera_node", "--scene", config.scene], "camera.log"),
+                # 320 x 240: at 640 x 480 the render alone takes 40-55 ms of a frame's 67
+                (
+                    ["sim_robot.camera_node", "--scene", config.scene, *CAMERA_SIZE],
+                    "camera.log",
+                ),
                 (
                     ["perception", "--from-camera", CAMERA, "--source", CAMERA_SOURCE],
                     "perception.log",

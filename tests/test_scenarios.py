@@ -340,3 +340,40 @@ def test_the_apf_baseline_runs_classic_apf_and_the_papers_method_aapf(builder, r
         at_goal = robot.configuration(np.array(scenario.goal_configuration))
         forces[method] = loop.planner.evaluate(at_goal).repulsive_forces
     assert not np.allclose(forces["apf"], forces["aapf_orientation"])
+
+
+def test_the_end_to_end_table_says_each_run_and_its_offline_twin():
+    from aapf_service.scenarios.end_to_end import markdown
+
+    done = {
+        "reached": True,
+        "time_to_goal": 4.2,
+        "final_position_error": 0.0061,
+        "final_orientation_error": 0.012,
+        "contact_steps": 0,
+        "min_distance_sim": 0.031,
+        "overruns": 3,
+        "success": True,
+    }
+    rows = [
+        {"scenario": "clutter-000", "obstacles": "stand-in", **done},
+        {
+            "scenario": "clutter-000",
+            "obstacles": "camera",
+            **done,
+            "contact_steps": 4,
+            "success": False,
+        },
+        {"scenario": "gnron-001", "obstacles": "stand-in", "error": "no summary (exit 1)"},
+    ]
+    offline = [
+        {"scenario": "clutter-000", "method": "aapf", "success": False},
+        {"scenario": "clutter-000", "method": "neo", "success": True},
+    ]
+    table = markdown(rows, offline)
+    lines = table.splitlines()
+    assert "| clutter-000 | stand-in | yes | 4.2 | 0.0061, 0.012 | 0 | 0.031 | 3 | fail |" in lines
+    assert "| clutter-000 | camera | yes | 4.2 | 0.0061, 0.012 | 4 |" in table
+    assert "| gnron-001 | stand-in | error: no summary (exit 1) |" in lines
+    assert "stand-in: 1 of 2 reached without contact" in lines
+    assert "camera: 0 of 1 reached without contact" in lines

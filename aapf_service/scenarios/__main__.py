@@ -72,6 +72,17 @@ def main(argv: list[str] | None = None) -> int:
         metavar="DIR",
         help="write the static scenarios as scene files to DIR (for the demo, the sim); run none",
     )
+    parser.add_argument(
+        "--end-to-end",
+        action="store_true",
+        help="run the static scenarios through Zenoh and the PyBullet sim (the demo) instead",
+    )
+    parser.add_argument(
+        "--obstacles",
+        default="stand-in",
+        help="end to end: stand-in (the scene's spheres), camera (the sim's depth camera), or both",
+    )
+    parser.add_argument("--timeout", type=float, default=60.0, help="end to end: per scene [s]")
     args = parser.parse_args(argv)
     families = [f for f in args.families.split(",") if f]
     methods = [m for m in args.methods.split(",") if m]
@@ -91,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     runs_path = args.out / "runs.jsonl"
+    if args.end_to_end:
+        return end_to_end(args, families, runs_path)
     if not args.report_only:
         if not args.resume and runs_path.exists():
             runs_path.unlink()
@@ -139,6 +152,26 @@ def main(argv: list[str] | None = None) -> int:
     rows = [json.loads(line) for line in runs_path.read_text().splitlines()]
     summary = write_report(rows, args.out)
     print(summary)
+    return 0
+
+
+def end_to_end(args: argparse.Namespace, families: list[str], runs_path: Path) -> int:
+    from aapf_service.scenarios import end_to_end as e2e
+    from aapf_service.scenarios.families import generate
+
+    names = [m for m in args.obstacles.split(",") if m]
+    if not names or any(m not in ("stand-in", "camera") for m in names):
+        raise SystemExit(f"--obstacles: stand-in, camera or both, not {args.obstacles!r}")
+    scenarios = generate(tuple(families), args.per_family, args.first_seed)
+    rows = e2e.run_end_to_end(scenarios, args.out, [m == "camera" for m in names], args.timeout)
+    offline = (
+        [json.loads(line) for line in runs_path.read_text().splitlines()]
+        if (runs_path.exists())
+        else []
+    )
+    table = e2e.markdown(rows, offline)
+    (args.out / "end_to_end.md").write_text(table)
+    print(table)
     return 0
 
 

@@ -194,25 +194,24 @@ def build_section(section: str, cls: type, values: Mapping[str, Any], base: Any)
     return replace(base, **converted)
 
 
-def load_config(
-    path: str | Path | None = None,
-    overrides: Iterable[str] = (),
-    base: ServiceConfig | None = None,
-) -> ServiceConfig:
-    """Defaults, then the TOML file at ``path``, then ``section.key=value`` overrides."""
-    config = base if base is not None else ServiceConfig()
+def read_layers(
+    path: str | Path | None, overrides: Iterable[str], sections: Iterable[str]
+) -> list[dict[str, dict[str, Any]]]:
+    """The TOML file at ``path`` (if any) and the ``section.key=value`` ``overrides``, as two
+    layers of ``{section: {key: value}}`` to apply in that order; only ``sections`` are
+    allowed, each a table."""
+    known = sorted(sections)
     layers: list[dict[str, dict[str, Any]]] = []
     if path:
-        file = Path(path)
         try:
-            data = tomllib.loads(file.read_text())
+            data = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:
             raise ConfigError("--config", str(path), "an existing TOML file") from None
         except tomllib.TOMLDecodeError as error:
             raise ConfigError("--config", str(path), f"valid TOML ({error})") from None
         for section, table in data.items():
-            if section not in SECTIONS:
-                raise ConfigError(section, table, f"a section among {sorted(SECTIONS)}")
+            if section not in known:
+                raise ConfigError(section, table, f"a section among {known}")
             if not isinstance(table, dict):
                 raise ConfigError(section, table, "a table")
         layers.append(data)
@@ -220,10 +219,21 @@ def load_config(
     for item in overrides:
         name, sep, value = item.partition("=")
         section, dot, key = name.strip().partition(".")
-        if not sep or not dot or section not in SECTIONS:
-            raise ConfigError("--set", item, "section.key=value with a known section")
+        if not sep or not dot or section not in known:
+            raise ConfigError("--set", item, f"section.key=value, a section among {known}")
         command_line.setdefault(section, {})[key.strip()] = value.strip()
     layers.append(command_line)
+    return layers
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    base: ServiceConfig | None = None,
+) -> ServiceConfig:
+    """Defaults, then the TOML file at ``path``, then ``section.key=value`` overrides."""
+    config = base if base is not None else ServiceConfig()
+    layers = read_layers(path, overrides, SECTIONS)
     types_by_section = _section_types()
     for layer in layers:
         for section, values in layer.items():

@@ -12,13 +12,12 @@ removes, :class:`aapf_service.kinematics.ModelParams`: it must be the planner's)
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Iterable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from aapf_service.config import build_section
+from aapf_service.config import build_section, read_layers
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import ModelParams
 from perception.pipeline import CloudParams
@@ -54,28 +53,7 @@ def load_frame_params(
 ) -> FrameParams:
     """The parameters of a process reading ``input`` ``name``: defaults, the TOML file at
     ``path``, then the ``section.key=value`` ``overrides``."""
-    layers: list[dict[str, Any]] = []
-    if path:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError("--config", str(path), "an existing TOML file") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ConfigError("--config", str(path), f"valid TOML ({error})") from None
-        for section, table in data.items():
-            if section not in SECTIONS:
-                raise ConfigError(section, table, f"a section among {list(SECTIONS)}")
-            if not isinstance(table, dict):
-                raise ConfigError(section, table, "a table")
-        layers.append(data)
-    command_line: dict[str, dict[str, Any]] = {}
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        section, dot, field = key.strip().partition(".")
-        if not sep or not dot or section not in SECTIONS:
-            raise ConfigError("--set", item, f"section.key=value, a section among {SECTIONS}")
-        command_line.setdefault(section, {})[field.strip()] = value.strip()
-    layers.append(command_line)
+    layers = read_layers(path, overrides, SECTIONS)
     params = FrameParams(input=input, name=name)
     for layer in layers:
         for section, values in layer.items():

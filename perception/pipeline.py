@@ -116,10 +116,6 @@ class CloudPipeline:
             return tracker.velocities(stamp, cells, means, counts)
 
         reduced = voxel_spheres(kept, self.params.spheres, velocity_of)
-        if not reduced.spheres:
-            tracker.velocities(
-                stamp, np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
-            )
         t3 = time.perf_counter()
         return FrameResult(
             spheres=reduced.spheres,

@@ -81,9 +81,11 @@ def voxel_spheres(
     """Spheres covering ``points`` (N, 3) [m]: per occupied voxel, centred on its points'
     bounding box, radius their farthest distance plus ``padding``. Every point that is not in a
     dropped voxel lies inside a sphere. ``velocity_of`` gives the kept voxels' velocities
-    (without it they stand still)."""
+    (without it they stand still); it is called once per call, with no voxel when none is kept."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
+        if velocity_of is not None:  # once a frame, also an empty one (tracks end)
+            velocity_of(np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64))
         return VoxelSpheres((), 0, 0)
     cells = np.floor(points / params.voxel_size).astype(np.int64)
     # one integer per cell (a row-wise unique is several times slower than a flat one)
@@ -110,7 +112,7 @@ def voxel_spheres(
     if over_budget:
         kept = kept[np.argsort(-counts[kept], kind="stable")[: params.max_spheres]]
         kept.sort()
-    if velocity_of is not None and len(kept):
+    if velocity_of is not None:
         means = np.add.reduceat(ordered, starts, axis=0)[kept] / counts[kept, None]
         velocities = velocity_of(keys[kept], means, counts[kept])
     else:

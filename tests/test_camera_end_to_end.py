@@ -33,6 +33,23 @@ TIMEOUT = 90.0
 SOURCE = "camera_front"
 
 
+class Heard:
+    """Decoded messages by kind, ``(arrival [s], key, message)``, under ``lock``."""
+
+    def __init__(self, heard: dict[str, list], lock: threading.Lock) -> None:
+        self.heard, self.lock = heard, lock
+
+    def keep(self, kind, decode):
+        """A subscriber callback that decodes and keeps each sample under ``kind``."""
+
+        def on_sample(sample):
+            message = decode(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.heard[kind].append((time.monotonic(), str(sample.key_expr), message))
+
+        return on_sample
+
+
 def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts_the_arm(
     tmp_path,
 ):
@@ -40,14 +57,7 @@ def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts
     keys = Keys("ur5")
     heard: dict[str, list] = {"obstacles": [], "contacts": [], "states": []}
     lock = threading.Lock()
-
-    def keep(kind, decode):
-        def on_sample(sample):
-            message = decode(str(sample.key_expr), sample.payload.to_bytes())
-            with lock:
-                heard[kind].append((time.monotonic(), str(sample.key_expr), message))
-
-        return on_sample
+    keep = Heard(heard, lock).keep
 
     planner_args = ["--set", f"loop.required_sources={SOURCE}"]
     with (
@@ -151,14 +161,7 @@ def test_a_ball_thrown_across_the_arms_path_is_seen_by_the_camera_and_avoided(tm
     keys = Keys("ur5")
     heard: dict[str, list] = {"obstacles": [], "contacts": [], "bodies": []}
     lock = threading.Lock()
-
-    def keep(kind, decode):
-        def on_sample(sample):
-            message = decode(str(sample.key_expr), sample.payload.to_bytes())
-            with lock:
-                heard[kind].append((time.monotonic(), str(sample.key_expr), message))
-
-        return on_sample
+    keep = Heard(heard, lock).keep
 
     throw = ["--throw-from", "0.3", "0.9", "0.8", "--throw-at", "gripper", "--throw-gravity", "0"]
     throw += ["--throw-flight", "1.2", "--throw-after", "1.0", "--throw-radius", str(BALL_RADIUS)]

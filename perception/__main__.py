@@ -12,6 +12,7 @@ from aapf_service.errors import AapfError
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.session import add_zenoh_arguments, client_options, zenoh_options_from_args
 from perception.config import load_frame_params
+from perception.memory import MemoryParams
 from perception.pipeline import CloudParams
 from perception.process import FrameObstacles, FrameParams, PerceptionNode
 from perception.spheres import SphereParams
@@ -34,11 +35,12 @@ def parser() -> argparse.ArgumentParser:
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="repeatable"
     )
     # Unset options leave the file's value (or the default, in brackets).
-    frame, cloud, spheres, tracking = (
+    frame, cloud, spheres, tracking, memory = (
         FrameParams("camera", "x"),
         CloudParams(),
         SphereParams(),
         TrackParams(),
+        MemoryParams(),
     )
     p.add_argument("--source", help="obstacle source [camera_NAME or points_NAME]")
     p.add_argument("--ttl", type=float, help=f"of each obstacle set [{frame.ttl} s]")
@@ -59,6 +61,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--crop-max", type=float, nargs=3, metavar="X", help=f"[{cloud.crop_max} m]")
     p.add_argument(
         "--no-tracking", action="store_true", help="no velocities: every sphere stands still"
+    )
+    p.add_argument(
+        "--no-memory",
+        action="store_true",
+        help="forget at once what the arm hides (unsafe near obstacles; see perception/memory.py)",
+    )
+    p.add_argument(
+        "--memory-hold", type=float, help=f"longest a hidden voxel is kept [{memory.hold} s]"
     )
     p.add_argument("--track-window", type=int, help=f"frames a velocity spans [{tracking.window}]")
     p.add_argument(
@@ -86,6 +96,7 @@ OPTIONS = (
     ("cloud", "crop_min", "crop_min"),
     ("cloud", "crop_max", "crop_max"),
     ("tracking", "window", "track_window"),
+    ("memory", "hold", "memory_hold"),
     ("tracking", "max_voxels", "track_max_voxels"),
     ("model", "tool_length", "tool_length"),
     ("model", "tool_radius", "tool_radius"),
@@ -102,6 +113,8 @@ def params_from_args(args: argparse.Namespace) -> FrameParams:
     ]
     if args.no_tracking:
         given.append("tracking.enabled=false")
+    if args.no_memory:
+        given.append("memory.enabled=false")
     camera = args.from_camera is not None
     return load_frame_params(
         "camera" if camera else "points",

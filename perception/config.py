@@ -5,7 +5,8 @@ Sections (each a frozen dataclass, its fields by name and unit in its documentat
 ``[perception]`` (:class:`perception.process.FrameParams`: ttl, stride, max_lead...),
 ``[cloud]`` (:class:`perception.pipeline.CloudParams`: crop box, range, self-filter margin),
 ``[spheres]`` (:class:`perception.spheres.SphereParams`), ``[tracking]``
-(:class:`perception.tracking.TrackParams`) and ``[model]`` (the robot and tool the self-filter
+(:class:`perception.tracking.TrackParams`), ``[memory]`` (:class:`perception.memory.MemoryParams`:
+what the arm hides is kept until seen free) and ``[model]`` (the robot and tool the self-filter
 removes, :class:`aapf_service.kinematics.ModelParams`: it must be the planner's). Example:
 ``deploy/perception.toml``.
 """
@@ -20,13 +21,17 @@ from typing import Any
 from aapf_service.config import build_section, read_layers
 from aapf_service.errors import ConfigError
 from aapf_service.kinematics import ModelParams
+from perception.memory import MemoryParams
 from perception.pipeline import CloudParams
 from perception.process import FrameParams, Input
 from perception.spheres import SphereParams
 from perception.tracking import TrackParams
 
-SECTIONS = ("perception", "cloud", "spheres", "tracking", "model")
-NESTED = {"perception": ("input", "name", "cloud", "model"), "cloud": ("spheres", "tracking")}
+SECTIONS = ("perception", "cloud", "spheres", "tracking", "memory", "model")
+NESTED = {
+    "perception": ("input", "name", "cloud", "model"),
+    "cloud": ("spheres", "tracking", "memory"),
+}
 """Fields a section does not set: they are sections of their own (or the command line's)."""
 
 
@@ -45,6 +50,9 @@ def _apply(params: FrameParams, section: str, values: dict[str, Any]) -> FramePa
     if section == "tracking":
         tracking = build_section(section, TrackParams, values, cloud.tracking)
         return replace(params, cloud=replace(cloud, tracking=tracking))
+    if section == "memory":
+        memory = build_section(section, MemoryParams, values, cloud.memory)
+        return replace(params, cloud=replace(cloud, memory=memory))
     return replace(params, model=build_section(section, ModelParams, values, params.model))
 
 

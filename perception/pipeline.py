@@ -1,5 +1,6 @@
-"""World points -> obstacle spheres: the crop box, the self-filter, the voxel reduction and the
-velocities of the small objects (:mod:`perception.tracking`)."""
+"""World points -> obstacle spheres: the crop box, the self-filter, the voxel reduction, the
+velocities of the small objects (:mod:`perception.tracking`) and the memory of what the arm
+hides (:mod:`perception.memory`)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import Sphere
+from perception.memory import MemoryParams, RayView, VoxelMemory
 from perception.self_filter import RobotSurface
 from perception.spheres import SphereParams, voxel_spheres
 from perception.tracking import ObjectTracker, TrackParams
@@ -32,6 +34,7 @@ class CloudParams:
         surface_step: Sampling step of the robot's surface for the self-filter [m].
         spheres: The voxel reduction.
         tracking: The velocities of small objects from frame to frame.
+        memory: The voxels kept while the arm hides them.
     """
 
     crop_min: tuple[float, float, float] = (-1.2, -1.2, 0.02)
@@ -41,6 +44,7 @@ class CloudParams:
     surface_step: float = 0.005
     spheres: SphereParams = field(default_factory=SphereParams)
     tracking: TrackParams = field(default_factory=TrackParams)
+    memory: MemoryParams = field(default_factory=MemoryParams)
 
     def __post_init__(self) -> None:
         if not all(lo < hi for lo, hi in zip(self.crop_min, self.crop_max, strict=True)):
@@ -71,8 +75,10 @@ class FrameResult:
         sparse_voxels: Voxels dropped as noise.
         over_budget: Voxels dropped beyond the sphere budget.
         moving: Objects given a velocity.
+        held: Spheres of voxels the frame lacks, kept by the memory (among ``spheres``).
+        grown: Spheres grown by what the arm hides of them.
         seconds: Wall time of the frame's processing [s], by stage (``crop``, ``self``,
-            ``voxels``).
+            ``voxels``, ``memory``).
     """
 
     spheres: tuple[Sphere, ...]
@@ -82,6 +88,8 @@ class FrameResult:
     sparse_voxels: int
     over_budget: int
     moving: int
+    held: int
+    grown: int
     seconds: dict[str, float]
 
 
@@ -94,18 +102,28 @@ class CloudPipeline:
         self._low = np.array(params.crop_min)
         self._high = np.array(params.crop_max)
         self.tracker = ObjectTracker(params.tracking, params.spheres.voxel_size)
+        self.memory = VoxelMemory(params.memory, params.spheres.voxel_size)
 
     def process(
-        self, points_in_world: FloatArray, q: npt.ArrayLike, stamp: float = 0.0
+        self,
+        points_in_world: FloatArray,
+        q: npt.ArrayLike,
+        stamp: float = 0.0,
+        sensor: tuple[FloatArray, FloatArray] | None = None,
     ) -> FrameResult:
-        """``points_in_world`` (N, 3) [m]; ``q`` the joint positions at capture [rad]; ``stamp``
-        the capture time [s] (frames must come in order of it for the velocities)."""
+        """``points_in_world`` (N, 3): every return of the frame [m]; ``q`` the joint positions
+        at capture [rad]; ``stamp`` the capture time [s] (frames must come in order of it for
+        the velocities and the memory); ``sensor`` the sensor frame's rotation and origin in
+        the world, where the rays start (``None``: held voxels are never seen free, they
+        only expire)."""
         t0 = time.perf_counter()
         points = np.asarray(points_in_world, dtype=np.float64).reshape(-1, 3)
         inside = np.all((points >= self._low) & (points <= self._high), axis=1)
         kept = points[inside]
         t1 = time.perf_counter()
         robot = self.surface.on_robot(kept, q, self.params.self_margin)
+        robot_points = kept[robot]
+        filtered_cells = np.floor(robot_points / self.params.spheres.voxel_size).astype(np.int64)
         kept = kept[~robot]
         t2 = time.perf_counter()
         tracker = self.tracker
@@ -117,13 +135,24 @@ class CloudPipeline:
 
         reduced = voxel_spheres(kept, self.params.spheres, velocity_of)
         t3 = time.perf_counter()
+        view = robot_view = None
+        if sensor is not None and self.params.memory.enabled:
+            rotation, origin = sensor
+            view = RayView(points, rotation, origin, self.params.memory.ray_bin)
+            robot_view = RayView(robot_points, rotation, origin, self.params.memory.ray_bin)
+        recalled = self.memory.recall(
+            stamp, reduced.spheres, reduced.cells, reduced.means, filtered_cells, view, robot_view
+        )
+        t4 = time.perf_counter()
         return FrameResult(
-            spheres=reduced.spheres,
+            spheres=recalled.spheres,
             points=len(points),
             cropped=int(len(points) - np.count_nonzero(inside)),
             on_robot=int(np.count_nonzero(robot)),
             sparse_voxels=reduced.sparse,
             over_budget=reduced.over_budget,
             moving=tracker.moving,
-            seconds={"crop": t1 - t0, "self": t2 - t1, "voxels": t3 - t2},
+            held=recalled.held,
+            grown=recalled.grown,
+            seconds={"crop": t1 - t0, "self": t2 - t1, "voxels": t3 - t2, "memory": t4 - t3},
         )

@@ -42,7 +42,7 @@ from aapf_service.protocol import (
     encode_obstacles,
 )
 from aapf_service.session import ZenohOptions
-from perception.depth import cloud_points_in_world, depth_points_in_world
+from perception.depth import cloud_points_in_world, depth_points_in_world, sensor_in_world
 from perception.joint_history import JointHistory
 from perception.pipeline import CloudParams, CloudPipeline, FrameResult
 from perception.self_filter import RobotSurface
@@ -155,13 +155,13 @@ class FrameObstacles:
         try:
             if self.params.input == "camera":
                 image = decode_depth_image(key, payload)
-                stamp = image.stamp
+                stamp, pose = image.stamp, image.pose
                 points = depth_points_in_world(
                     image, self.params.cloud.max_range, self.params.stride
                 )
             else:
                 cloud = decode_point_cloud(key, payload)
-                stamp = cloud.stamp
+                stamp, pose = cloud.stamp, cloud.pose
                 points = cloud_points_in_world(cloud)
         except ProtocolError as error:
             self._reject(str(error))
@@ -172,7 +172,7 @@ class FrameObstacles:
             newest = self.history.newest_stamp
             log.debug("frame at %.3f s: no joint state near it (newest %s)", stamp, newest)
             return []
-        result = self.pipeline.process(points, q, stamp)
+        result = self.pipeline.process(points, q, stamp, sensor_in_world(pose))
         self.last_result = result
         self.counts.frames += 1
         self.counts.with_motion += result.moving > 0
@@ -293,7 +293,8 @@ class PerceptionNode:
             else "no frame"
         )
         spheres = (
-            f", {len(result.spheres)} spheres, {result.moving} moving objects"
+            f", {len(result.spheres)} spheres ({result.held} held hidden), {result.moving} moving"
+            " objects"
             if result is not None
             else ""
         )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -68,11 +68,15 @@ class VoxelSpheres:
         spheres: One per kept voxel, ids ``v{i}_{j}_{k}`` (the voxel's grid index).
         sparse: Voxels dropped for having fewer than ``min_points`` points.
         over_budget: Voxels dropped beyond ``max_spheres``.
+        cells: The kept voxels' grid indices (K, 3), in the order of ``spheres``.
+        means: The mean of each kept voxel's points (K, 3) [m].
     """
 
     spheres: tuple[Sphere, ...]
     sparse: int
     over_budget: int
+    cells: IntArray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    means: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def voxel_spheres(
@@ -112,8 +116,8 @@ def voxel_spheres(
     if over_budget:
         kept = kept[np.argsort(-counts[kept], kind="stable")[: params.max_spheres]]
         kept.sort()
+    means = np.add.reduceat(ordered, starts, axis=0)[kept] / counts[kept, None]
     if velocity_of is not None:
-        means = np.add.reduceat(ordered, starts, axis=0)[kept] / counts[kept, None]
         velocities = velocity_of(keys[kept], means, counts[kept])
     else:
         velocities = np.zeros((len(kept), 3))
@@ -128,4 +132,4 @@ def voxel_spheres(
         )
         for k, v in zip(kept, velocities, strict=True)
     )
-    return VoxelSpheres(spheres, sparse, over_budget)
+    return VoxelSpheres(spheres, sparse, over_budget, keys[kept], means)

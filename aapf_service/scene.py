@@ -98,12 +98,16 @@ class SceneFile:
         grid_spheres: Spheres generated from ``[[sphere_grids]]`` (e.g. covering a panel).
         bodies: Collision bodies for the sim.
         description: In words.
+        camera: Where a depth camera looking at this cell stands and what it looks at, both
+            [m] in the world (``[camera]``: ``position``, ``target``); ``None``: the sim
+            camera's defaults.
     """
 
     scene: Scene
     grid_spheres: tuple[Obstacle, ...]
     bodies: tuple[Body, ...]
     description: str
+    camera: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     @property
     def obstacles(self) -> tuple[Obstacle, ...]:
@@ -234,6 +238,10 @@ def load_scene(name_or_path: str) -> SceneFile:
                 bodies.append(Body(str(b["name"]), "sphere", center, radius=float(b["radius"])))  # type: ignore[arg-type]
             else:
                 raise ConfigError(f"{where}.shape", shape, '"box" or "sphere"')
+        camera = None
+        if "camera" in data:
+            view = data["camera"]
+            camera = (_vector(view, "position", 3, "camera"), _vector(view, "target", 3, "camera"))
         panel = (
             PanelWindow(**{k: float(v) for k, v in data["panel"].items()})
             if "panel" in data
@@ -251,7 +259,8 @@ def load_scene(name_or_path: str) -> SceneFile:
         goal_quaternion=quaternion,  # type: ignore[arg-type]
         panel=panel,
     )
-    return SceneFile(scene, grid, tuple(bodies), str(data.get("description", "")))
+    description = str(data.get("description", ""))
+    return SceneFile(scene, grid, tuple(bodies), description, camera)  # type: ignore[arg-type]
 
 
 def paper_printer_scene() -> Scene:

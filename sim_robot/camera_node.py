@@ -170,8 +170,15 @@ def cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="aapf-sim-camera", description="simulated depth camera")
     parser.add_argument("--scene", default="", help="scene name (e.g. printer) or file")
     parser.add_argument("--name", default=defaults.name, help="the camera's name")
-    parser.add_argument("--position", type=float, nargs=3, default=defaults.position, help="[m]")
-    parser.add_argument("--target", type=float, nargs=3, default=defaults.target, help="[m]")
+    parser.add_argument(
+        "--position",
+        type=float,
+        nargs=3,
+        help=f"[m] [the scene's [camera], else {defaults.position}]",
+    )
+    parser.add_argument(
+        "--target", type=float, nargs=3, help=f"[m] [the scene's [camera], else {defaults.target}]"
+    )
     parser.add_argument("--size", type=int, nargs=2, default=(defaults.width, defaults.height))
     parser.add_argument("--vertical-fov", type=float, default=defaults.vertical_fov, help="[rad]")
     parser.add_argument("--rate", type=float, default=defaults.rate, help="[Hz]")
@@ -183,12 +190,19 @@ def cli(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     configure_logging(args)
     try:
+        position, target = defaults.position, defaults.target
+        if args.scene and (view := load_scene(args.scene).camera) is not None:
+            position, target = view
+        if args.position is not None:
+            position = tuple(args.position)
+        if args.target is not None:
+            target = tuple(args.target)
         config = CameraNodeConfig(
             zenoh=zenoh_options_from_args(args),
             camera=CameraParams(
                 name=args.name,
-                position=tuple(args.position),
-                target=tuple(args.target),
+                position=position,
+                target=target,
                 width=args.size[0],
                 height=args.size[1],
                 vertical_fov=args.vertical_fov,

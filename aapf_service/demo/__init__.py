@@ -363,10 +363,12 @@ def main(config: DemoConfig) -> int:
                 print(f"the recorder did not come up; logs in {out}")
                 return 2
             print(f"recording: {run_file}", flush=True)
-        # the camera's spheres are whatever it sees: any will do
-        expected = 1 if config.camera else len(load_scene(config.scene).obstacles)
+        # the camera's spheres are whatever it sees (maybe none): its source must be heard
+        expected = 0 if config.camera else len(load_scene(config.scene).obstacles)
         ready = client.wait_for(
-            lambda s: s["state"] == "idle" and int(s.get("obstacles", 0)) >= expected,
+            lambda s: s["state"] == "idle"
+            and int(s.get("obstacles", 0)) >= expected
+            and (not config.camera or CAMERA_SOURCE in s.get("obstacle_sources", ())),
             config.startup_timeout,
         )
         if ready is None:

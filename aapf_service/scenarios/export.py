@@ -3,6 +3,11 @@ stand-in and the demo can run it end to end: ``python -m aapf_service.demo --sce
 
 Moving balls have no place in a scene file; a scenario with one is refused (the perception
 stand-in's ``--move-from/--move-to`` moves a sphere instead).
+
+Each file has a ``[camera]`` that sees where the tool goes (:func:`goal_viewpoint`): one fixed
+camera cannot see every cell's insides (the default one, behind and above a shelf, never saw
+the lower board inside the slot, which the gripper then touched), and a cell is set up with
+its cameras where the work is.
 """
 
 from __future__ import annotations
@@ -10,8 +15,38 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
+
 from aapf_service.errors import ConfigError
+from aapf_service.orientation import rotation_from_quaternion
 from aapf_service.scenarios.families import Scenario
+
+Vec3 = tuple[float, float, float]
+
+
+def goal_viewpoint(position: Iterable[float], quaternion: Iterable[float]) -> tuple[Vec3, Vec3]:
+    """A camera's position and target [m] from which the goal and its way in are seen: behind
+    the tool's approach (its z axis at the goal), 0.9 m back along it horizontally, 0.5 m
+    aside (on the side away from the robot's base) and 0.6 m up, looking at the goal. A goal
+    approached from above is looked at from beyond it, away from the base."""
+    goal = np.asarray(tuple(position), dtype=np.float64)
+    approach = rotation_from_quaternion(tuple(quaternion))[:, 2]
+    level = np.array([approach[0], approach[1], 0.0])
+    outward = np.array([goal[0], goal[1], 0.0])
+    outward = outward / max(float(np.linalg.norm(outward)), 1e-9)
+    if np.linalg.norm(level) < 0.3:  # from above (or below): beyond the goal, away from the base
+        back = outward
+    else:
+        back = -level / np.linalg.norm(level)
+    aside = np.cross([0.0, 0.0, 1.0], back)
+    if np.dot(aside, outward) < 0.0:
+        aside = -aside
+    eye = goal + 0.9 * back + 0.5 * aside + np.array([0.0, 0.0, 0.6])
+    return (float(eye[0]), float(eye[1]), float(eye[2])), (
+        float(goal[0]),
+        float(goal[1]),
+        float(goal[2]),
+    )
 
 
 def _number(value: float) -> str:
@@ -41,6 +76,8 @@ def scene_toml(scenario: Scenario) -> str:
         f"position = {_vector(scenario.goal.position)}",
         f"quaternion = {_vector(scenario.goal.quaternion)}",
     ]
+    eye, target = goal_viewpoint(scenario.goal.position, scenario.goal.quaternion)
+    lines += ["", "[camera]", f"position = {_vector(eye)}", f"target = {_vector(target)}"]
     for sphere in scenario.spheres:
         lines += [
             "",

@@ -90,6 +90,20 @@ class Body:
 
 
 @dataclass(frozen=True)
+class SceneCamera:
+    """A depth camera of a scene: its name, where it stands and what it looks at [m]."""
+
+    name: str
+    position: tuple[float, float, float]
+    target: tuple[float, float, float]
+
+
+OVERVIEW_CAMERA = SceneCamera("front", (1.6, -0.9, 1.3), (0.3, 0.1, 0.35))
+"""The camera a scene without ``[[cameras]]`` has: in front of the robot and to its right,
+1.3 m up, looking at the workspace (the sim camera's default)."""
+
+
+@dataclass(frozen=True)
 class SceneFile:
     """A scene file: the planner's spheres, the sim's bodies, a start and a goal.
 
@@ -98,16 +112,15 @@ class SceneFile:
         grid_spheres: Spheres generated from ``[[sphere_grids]]`` (e.g. covering a panel).
         bodies: Collision bodies for the sim.
         description: In words.
-        camera: Where a depth camera looking at this cell stands and what it looks at, both
-            [m] in the world (``[camera]``: ``position``, ``target``); ``None``: the sim
-            camera's defaults.
+        cameras: The depth cameras looking at this cell (``[[cameras]]``); none listed: one
+            camera ``front`` where the sim camera stands by default.
     """
 
     scene: Scene
     grid_spheres: tuple[Obstacle, ...]
     bodies: tuple[Body, ...]
     description: str
-    camera: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    cameras: tuple[SceneCamera, ...] = ()
 
     @property
     def obstacles(self) -> tuple[Obstacle, ...]:
@@ -238,10 +251,17 @@ def load_scene(name_or_path: str) -> SceneFile:
                 bodies.append(Body(str(b["name"]), "sphere", center, radius=float(b["radius"])))  # type: ignore[arg-type]
             else:
                 raise ConfigError(f"{where}.shape", shape, '"box" or "sphere"')
-        camera = None
-        if "camera" in data:
-            view = data["camera"]
-            camera = (_vector(view, "position", 3, "camera"), _vector(view, "target", 3, "camera"))
+        cameras = tuple(
+            SceneCamera(
+                str(c["name"]),
+                _vector(c, "position", 3, f"cameras[{index}]"),  # type: ignore[arg-type]
+                _vector(c, "target", 3, f"cameras[{index}]"),  # type: ignore[arg-type]
+            )
+            for index, c in enumerate(data.get("cameras", []))
+        )
+        names = [c.name for c in cameras]
+        if len(set(names)) != len(names) or not all(n and "/" not in n for n in names):
+            raise ConfigError("cameras.name", names, "distinct names without '/'")
         panel = (
             PanelWindow(**{k: float(v) for k, v in data["panel"].items()})
             if "panel" in data
@@ -260,7 +280,7 @@ def load_scene(name_or_path: str) -> SceneFile:
         panel=panel,
     )
     description = str(data.get("description", ""))
-    return SceneFile(scene, grid, tuple(bodies), description, camera)  # type: ignore[arg-type]
+    return SceneFile(scene, grid, tuple(bodies), description, cameras)
 
 
 def paper_printer_scene() -> Scene:

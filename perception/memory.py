@@ -15,14 +15,16 @@ is nearer than ``see_through`` beyond that mean. A nearer return means the voxel
 which the self-filter removed points (the arm is there, and what is left of it is not
 evidence). Directions with no return at all are free: nothing within the sensor's range, or a
 dropout (a voxel that the arm hides has the arm's returns in front of it or in it). A voxel is
-kept for at most ``hold`` [s] since it was last seen; ``hold_moving`` for one that had a
-velocity, which is moved along it while held (a ball the arm hides goes on flying) and
-forgotten when a voxel of the frame is where it has gone. A voxel still seen but in part
-filtered out, or whose earlier points the arm now stands in front of (the arm hides a part of
-it: the returns the self-filter removed are nearer along their rays), is published as the
-sphere enclosing what was seen of it before and now. What left a place is seen free within a
-frame or two, so what moves still disappears as it moves; what is out of the sensor's view is
-not kept.
+kept for at most ``hold`` [s] since it was last seen once it was seen in ``settled`` frames
+(what stands in the cell); for ``hold_moving`` if seen in fewer (it may be a passing object not
+yet given a velocity: a ball's early voxels would otherwise stay on its path where the arm is
+behind them) or if it had a velocity: then it is moved along it while held (a ball the arm
+hides goes on flying) and forgotten when a voxel of the frame is where it has gone. A voxel
+still seen but in part filtered out, or whose earlier points the arm now stands in front of
+(the arm hides a part of it: the returns the self-filter removed are nearer along their
+rays), is published as the sphere enclosing what was seen of it before and now. What left a
+place is seen free within a frame or two, so what moves still disappears as it moves; what is
+out of the sensor's view is not kept.
 
 The rays are binned by direction in the sensor's frame (azimuth about the sensor's y axis,
 elevation from its x-z plane; ``ray_bin`` wide), each bin keeping its nearest return, and a
@@ -66,7 +68,9 @@ class MemoryParams:
         enabled: Whether voxels no longer seen are kept at all (off: each frame stands alone,
             and whatever the arm hides is gone).
         hold: Longest a voxel at rest is kept since it was last seen [s].
-        hold_moving: Longest a voxel that had a velocity is kept (and moved along it) [s].
+        hold_moving: Longest a voxel that had a velocity, or was seen in fewer than ``settled``
+            frames, is kept (one with a velocity is moved along it) [s].
+        settled: Frames a voxel at rest must have been seen in to be kept for ``hold``.
         see_through: A return this much beyond a voxel's points shows it free [m].
         ray_bin: Width of the direction bins of the rays [deg] (wider than the sensor's spacing
             between rays).
@@ -75,6 +79,7 @@ class MemoryParams:
     enabled: bool = True
     hold: float = 30.0
     hold_moving: float = 0.5
+    settled: int = 3
     see_through: float = 0.04
     ray_bin: float = 1.0
 
@@ -88,6 +93,8 @@ class MemoryParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and low <= value <= high):
                 raise ConfigError(f"memory.{name}", value, f"in [{low}, {high}]")
+        if not 1 <= self.settled <= 1000:
+            raise ConfigError("memory.settled", self.settled, "1 to 1000 frames")
 
 
 class RayView:
@@ -177,6 +184,7 @@ class VoxelMemory:
         self._spheres: list[Sphere] = []
         self._means = np.zeros((0, 3))
         self._seen = np.zeros(0)
+        self._sightings = np.zeros(0, np.int64)
 
     def __len__(self) -> int:
         return len(self._spheres)
@@ -206,22 +214,20 @@ class VoxelMemory:
         grown = 0
         # the frame's voxels that the arm partly hides: what was seen of them before as well
         remembered = {int(k): i for i, k in enumerate(self._keys)}
-        pairs = [
-            (j, i)
-            for j, i in ((j, remembered.get(int(k))) for j, k in enumerate(keys))
-            if i is not None
-            and not any(published[j].velocity)
-            and not any(self._spheres[i].velocity)
+        previous = np.array([remembered.get(int(k), -1) for k in keys], dtype=np.int64)
+        again = np.flatnonzero(previous >= 0)
+        still = [
+            j
+            for j in again
+            if not any(published[j].velocity) and not any(self._spheres[previous[j]].velocity)
         ]
-        if pairs:
-            js = np.array([j for j, _ in pairs], dtype=np.int64)
-            earlier = self._means[np.array([i for _, i in pairs], dtype=np.int64)]
-            arm_at = np.isin(keys[js], filtered)
+        if still:
+            arm_at = np.isin(keys[still], filtered)
             if robot_view is not None:
-                arm_at |= ~robot_view.seen_free(earlier, p.see_through)
-            for (j, i), hidden in zip(pairs, arm_at, strict=True):
+                arm_at |= ~robot_view.seen_free(self._means[previous[still]], p.see_through)
+            for j, hidden in zip(still, arm_at, strict=True):
                 if hidden:
-                    union = enclosing(published[j], self._spheres[i])
+                    union = enclosing(published[j], self._spheres[previous[j]])
                     grown += union is not published[j]
                     published[j] = union
         # the voxels the frame lacks: held until seen free or too old
@@ -229,7 +235,8 @@ class VoxelMemory:
         age = stamp - self._seen[absent]
         velocities = np.array([self._spheres[i].velocity for i in absent]).reshape(-1, 3)
         moving = np.any(velocities != 0.0, axis=1)
-        young = age <= np.where(moving, p.hold_moving, p.hold)
+        settled = ~moving & (self._sightings[absent] >= p.settled)
+        young = age <= np.where(settled, p.hold, p.hold_moving)
         means_now = self._means[absent] + velocities * age[:, None]
         cells_now = flat_keys(np.floor(means_now / self.voxel_size))
         hidden = np.isin(cells_now, filtered)
@@ -251,6 +258,9 @@ class VoxelMemory:
         self._spheres = published + [self._spheres[i] for i in kept]
         self._means = np.vstack((np.asarray(means).reshape(-1, 3), self._means[kept]))
         self._seen = np.concatenate((np.full(len(keys), stamp), self._seen[kept]))
+        sightings = np.ones(len(keys), np.int64)
+        sightings[again] += self._sightings[previous[again]]
+        self._sightings = np.concatenate((sightings, self._sightings[kept]))
         return Recalled(
             spheres=tuple(published + held),
             held=len(held),

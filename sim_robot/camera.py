@@ -24,6 +24,7 @@ import pybullet
 from aapf_service.errors import ConfigError
 from aapf_service.orientation import quaternion_from_rotation
 from aapf_service.protocol import DepthImage, SensorPose
+from aapf_service.scene import OVERVIEW_CAMERA
 
 FloatArray = npt.NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -50,8 +51,8 @@ class CameraParams:
     """
 
     name: str = "front"
-    position: Vec3 = (1.6, -0.9, 1.3)
-    target: Vec3 = (0.3, 0.1, 0.35)
+    position: Vec3 = OVERVIEW_CAMERA.position
+    target: Vec3 = OVERVIEW_CAMERA.target
     width: int = 640
     height: int = 480
     vertical_fov: float = 0.785

@@ -174,10 +174,13 @@ def cli(argv: list[str] | None = None) -> int:
         "--position",
         type=float,
         nargs=3,
-        help=f"[m] [the scene's [camera], else {defaults.position}]",
+        help=f"[m] [the scene's camera of this name, else {defaults.position}]",
     )
     parser.add_argument(
-        "--target", type=float, nargs=3, help=f"[m] [the scene's [camera], else {defaults.target}]"
+        "--target",
+        type=float,
+        nargs=3,
+        help=f"[m] [the scene's camera of this name, else {defaults.target}]",
     )
     parser.add_argument("--size", type=int, nargs=2, default=(defaults.width, defaults.height))
     parser.add_argument("--vertical-fov", type=float, default=defaults.vertical_fov, help="[rad]")
@@ -191,8 +194,9 @@ def cli(argv: list[str] | None = None) -> int:
     configure_logging(args)
     try:
         position, target = defaults.position, defaults.target
-        if args.scene and (view := load_scene(args.scene).camera) is not None:
-            position, target = view
+        listed = {c.name: c for c in load_scene(args.scene).cameras} if args.scene else {}
+        if args.name in listed:
+            position, target = listed[args.name].position, listed[args.name].target
         if args.position is not None:
             position = tuple(args.position)
         if args.target is not None:

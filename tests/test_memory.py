@@ -107,6 +107,21 @@ def test_a_hidden_voxel_is_kept_until_seen_free_or_too_old():
     assert off.recall(0.1, (), none, np.zeros((0, 3)), none, view).spheres == ()
 
 
+def test_a_voxel_seen_in_fewer_frames_than_settled_is_kept_only_briefly():
+    """What appeared in one or two frames may be passing by (a ball before it has a velocity):
+    hidden, it is kept ``hold_moving``; one seen in ``settled`` frames is kept ``hold``."""
+    rotation, origin = np.eye(3), np.zeros(3)
+    none = np.zeros((0, 3), np.int64)
+    in_front = RayView(np.array([[0.01, 0.01, 0.5]]), rotation, origin, 1.0)
+    centre = np.array([0.01, 0.01, 1.01])
+    for sightings, kept in ((2, False), (3, True)):
+        memory = VoxelMemory(MemoryParams(hold=5.0, hold_moving=0.3, settled=3), VOXEL)
+        for k in range(sightings):
+            memory.recall(0.1 * k, (ball(centre),), cell(centre), centre[None], none, None)
+        later = memory.recall(1.0, (), none, np.zeros((0, 3)), none, in_front)
+        assert (later.held == 1) is kept, sightings
+
+
 def test_a_hidden_moving_voxel_goes_on_moving_and_is_dropped_where_it_is_seen():
     """A voxel with a velocity, then hidden: held where it has gone since (moved along its
     velocity), for ``hold_moving`` at most; dropped when the frame has a voxel where it went."""
@@ -157,9 +172,10 @@ def covered(points, spheres) -> np.ndarray:
 def test_a_board_the_gripper_comes_near_stays_covered_where_the_filter_takes_its_points(
     dense_robot, surface, gap
 ):
-    """PyBullet renders the arm and a board below the gripper; the gripper moves down, frame
-    by frame, to ``gap`` above the board (closer than the self-filter's 3 cm margin). Every
-    point of the board covered in the first frame stays inside a published sphere in every frame
+    """PyBullet renders the arm and a board below the gripper; after three frames 15 cm above
+    it, the gripper moves down, frame by frame, to ``gap`` above the board (closer than the
+    self-filter's 3 cm margin). Every point of the board covered in the third frame stays
+    inside a published sphere in every frame
     (without the memory, the points near the gripper are not: the test reaches what it
     claims). Then the board is taken away: held while the arm is at it; with the arm swung
     away, no sphere is left where it was (nothing behind it: the camera sees past)."""
@@ -171,7 +187,9 @@ def test_a_board_the_gripper_comes_near_stays_covered_where_the_filter_takes_its
     half = (0.12, 0.12, 0.01)
     board = Body("board", "box", (tip[0], tip[1], tip[2] - gap - half[2]), half_extents=half)
     camera = CameraParams(width=320, height=240, position=(1.4, -0.8, 1.2), target=tuple(tip))
-    ups = np.linspace(0.35, 0.0, 8)  # shoulder lift: the gripper 15 cm up, then down
+    # shoulder lift: the gripper 15 cm up for three frames (the board settles in the memory),
+    # then down
+    ups = np.concatenate((np.full(2, 0.35), np.linspace(0.35, 0.0, 8)))
     world = PyBulletUR5(SimParams(), q_low, (board,))
     try:
         lens = DepthCamera(world.client, camera)
@@ -189,7 +207,7 @@ def test_a_board_the_gripper_comes_near_stays_covered_where_the_filter_takes_its
             q = q_low + np.array([0.0, -up, up * 0.6, 0.0, 0.0, 0.0])
             points, result = frame(remembering, q, 0.1 * k)
             _, without = frame(forgetting, q, 0.1 * k)
-            if k == 0:
+            if k < 3:
                 on_board = np.all(np.abs(points - board.center) <= np.array(half) + 0.003, axis=1)
                 seen = covered(points[on_board], result.spheres)
                 assert np.mean(seen) > 0.9  # all but the voxels of too few points

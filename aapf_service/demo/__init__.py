@@ -36,12 +36,10 @@ from aapf_service.protocol import (
 )
 from aapf_service.recording.plots import RunSeries
 from aapf_service.recording.plots import write_plots as write_plots_of
-from aapf_service.scene import load_scene
+from aapf_service.scene import OVERVIEW_CAMERA, load_scene
 from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
 
-CAMERA = "front"
-CAMERA_SOURCE = "camera_front"
 CAMERA_SIZE = ("--size", "320", "240")
 """The demo's camera image: a quarter of a common RGB-D camera's (the sim camera's default),
 so that its render and the perception leave the planner and the sim some of the two cores."""
@@ -283,7 +281,10 @@ def main(config: DemoConfig) -> int:
     started = time.monotonic()
     reached_at: float | None = None
     with ExitStack() as cell:
-        required = ["--set", f"loop.required_sources={CAMERA_SOURCE}"] if config.camera else []
+        scene = load_scene(config.scene)
+        cameras = [c.name for c in scene.cameras or (OVERVIEW_CAMERA,)] if config.camera else []
+        sources = [f"camera_{name}" for name in cameras]
+        required = ["--set", f"loop.required_sources={','.join(sources)}"] if sources else []
         cell.enter_context(
             child_process(
                 ["-m", "aapf_service", "--listen", endpoint, *required], out / "planner.log"
@@ -295,21 +296,22 @@ def main(config: DemoConfig) -> int:
                 out / "sim.log",
             )
         )
-        perception = (
-            [
-                # 320 x 240: at 640 x 480 the render alone takes 40-55 ms of a frame's 67
+        perception = [
+            # 320 x 240: at 640 x 480 the render alone takes 40-57 ms of a frame's 67
+            process
+            for name in cameras
+            for process in (
                 (
-                    ["sim_robot.camera_node", "--scene", config.scene, *CAMERA_SIZE],
-                    "camera.log",
+                    ["sim_robot.camera_node", "--scene", config.scene, "--name", name]
+                    + list(CAMERA_SIZE),
+                    f"camera_{name}.log" if len(cameras) > 1 else "camera.log",
                 ),
                 (
-                    ["perception", "--from-camera", CAMERA, "--source", CAMERA_SOURCE],
-                    "perception.log",
+                    ["perception", "--from-camera", name, "--source", f"camera_{name}"],
+                    f"perception_{name}.log" if len(cameras) > 1 else "perception.log",
                 ),
-            ]
-            if config.camera
-            else [(["sim_robot.perception", "--scene", config.scene], "perception.log")]
-        )
+            )
+        ] or [(["sim_robot.perception", "--scene", config.scene], "perception.log")]
         for args, log_name in perception:
             cell.enter_context(child_process(["-m", *args, "--connect", endpoint], out / log_name))
         view_address = ""
@@ -364,11 +366,13 @@ def main(config: DemoConfig) -> int:
                 return 2
             print(f"recording: {run_file}", flush=True)
         # the camera's spheres are whatever it sees (maybe none): its source must be heard
-        expected = 0 if config.camera else len(load_scene(config.scene).obstacles)
+        expected = 0 if config.camera else len(scene.obstacles)
         ready = client.wait_for(
-            lambda s: s["state"] == "idle"
-            and int(s.get("obstacles", 0)) >= expected
-            and (not config.camera or CAMERA_SOURCE in s.get("obstacle_sources", ())),
+            lambda s: (
+                s["state"] == "idle"
+                and int(s.get("obstacles", 0)) >= expected
+                and all(source in s.get("obstacle_sources", ()) for source in sources)
+            ),
             config.startup_timeout,
         )
         if ready is None:

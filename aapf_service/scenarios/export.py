@@ -4,10 +4,11 @@ stand-in and the demo can run it end to end: ``python -m aapf_service.demo --sce
 Moving balls have no place in a scene file; a scenario with one is refused (the perception
 stand-in's ``--move-from/--move-to`` moves a sphere instead).
 
-Each file has a ``[camera]`` that sees where the tool goes (:func:`goal_viewpoint`): one fixed
-camera cannot see every cell's insides (the default one, behind and above a shelf, never saw
-the lower board inside the slot, which the gripper then touched), and a cell is set up with
-its cameras where the work is.
+Each file lists two cameras: ``front``, the sim camera's default overview of the workspace, and
+``goal``, which sees where the tool goes (:func:`goal_viewpoint`): the overview cannot see every
+cell's insides (from behind and above a shelf it never saw the lower board inside the slot),
+and a camera aimed at the goal alone misses what the arm passes on its way (a ball the upper
+arm grazed in the clutter scene); a cell is set up with cameras where the work is.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from aapf_service.errors import ConfigError
 from aapf_service.orientation import rotation_from_quaternion
 from aapf_service.scenarios.families import Scenario
+from aapf_service.scene import OVERVIEW_CAMERA
 
 Vec3 = tuple[float, float, float]
 
@@ -34,10 +36,8 @@ def goal_viewpoint(position: Iterable[float], quaternion: Iterable[float]) -> tu
     level = np.array([approach[0], approach[1], 0.0])
     outward = np.array([goal[0], goal[1], 0.0])
     outward = outward / max(float(np.linalg.norm(outward)), 1e-9)
-    if np.linalg.norm(level) < 0.3:  # from above (or below): beyond the goal, away from the base
-        back = outward
-    else:
-        back = -level / np.linalg.norm(level)
+    from_above = np.linalg.norm(level) < 0.3  # (or below): beyond the goal, away from the base
+    back = outward if from_above else -level / np.linalg.norm(level)
     aside = np.cross([0.0, 0.0, 1.0], back)
     if np.dot(aside, outward) < 0.0:
         aside = -aside
@@ -77,7 +77,12 @@ def scene_toml(scenario: Scenario) -> str:
         f"quaternion = {_vector(scenario.goal.quaternion)}",
     ]
     eye, target = goal_viewpoint(scenario.goal.position, scenario.goal.quaternion)
-    lines += ["", "[camera]", f"position = {_vector(eye)}", f"target = {_vector(target)}"]
+    for name, position, looked_at in (
+        (OVERVIEW_CAMERA.name, OVERVIEW_CAMERA.position, OVERVIEW_CAMERA.target),
+        ("goal", eye, target),
+    ):
+        lines += ["", "[[cameras]]", f"name = {_text(name)}"]
+        lines += [f"position = {_vector(position)}", f"target = {_vector(looked_at)}"]
     for sphere in scenario.spheres:
         lines += [
             "",

@@ -81,7 +81,11 @@ class ClearanceParams:
         max_separation_speed: Largest separation speed asked of a pair inside ``d_s`` [m/s].
         prediction_horizon: An obstacle moving toward a sphere counts as closer by its approach
             over this time [s], so the arm starts moving away before it arrives (speed and
-            separation monitoring).
+            separation monitoring). It should cover what the arm needs to get going (at the
+            default limits 0.5 s from rest to 1 rad/s) and the perception's latency (0.1-0.2 s
+            from a camera): with 0.4 s a ball thrown at the gripper at 0.6 m/s passed it at
+            1.5 to 11.8 cm in 17 end-to-end runs and once touched it (-2 cm) in a soak; with
+            0.8 s, 15.1 to 16.4 cm in 6 runs.
         arm_prediction_horizon: The same for the arm's own motion: a control sphere closing on
             an obstacle, or two spheres of the arm closing on each other, at the commanded
             joint velocity count as closer by their approach over this time [s] (0: off).
@@ -112,7 +116,7 @@ class ClearanceParams:
     near_safety_distance: float = 0.01
     near_influence_distance: float = 0.012
     max_separation_speed: float = 0.1
-    prediction_horizon: float = 0.4
+    prediction_horizon: float = 0.8
     arm_prediction_horizon: float = 0.4
     joint_limit_distance: float = 0.2
     damper_margin: float = 0.0005

@@ -183,6 +183,7 @@ class VoxelMemory:
         self._keys = np.zeros(0, np.int64)
         self._spheres: list[Sphere] = []
         self._means = np.zeros((0, 3))
+        self._velocities = np.zeros((0, 3))
         self._seen = np.zeros(0)
         self._sightings = np.zeros(0, np.int64)
 
@@ -212,28 +213,30 @@ class VoxelMemory:
         filtered = flat_keys(filtered_cells)
         published = list(spheres)
         grown = 0
+        velocities_seen = np.array([s.velocity for s in spheres], dtype=np.float64).reshape(-1, 3)
+        # each of the frame's voxels in the memory (its index there, -1: new)
+        order = np.argsort(self._keys)
+        slots = np.minimum(np.searchsorted(self._keys[order], keys), max(len(order) - 1, 0))
+        found = (self._keys[order][slots] == keys) if len(order) else np.zeros(len(keys), bool)
+        previous = np.where(found, order[slots] if len(order) else 0, -1)
+        again = np.flatnonzero(found)
         # the frame's voxels that the arm partly hides: what was seen of them before as well
-        remembered = {int(k): i for i, k in enumerate(self._keys)}
-        previous = np.array([remembered.get(int(k), -1) for k in keys], dtype=np.int64)
-        again = np.flatnonzero(previous >= 0)
-        still = [
-            j
-            for j in again
-            if not any(published[j].velocity) and not any(self._spheres[previous[j]].velocity)
+        still = again[
+            ~np.any(velocities_seen[again] != 0.0, axis=1)
+            & ~np.any(self._velocities[previous[again]] != 0.0, axis=1)
         ]
-        if still:
+        if len(still):
             arm_at = np.isin(keys[still], filtered)
             if robot_view is not None:
                 arm_at |= ~robot_view.seen_free(self._means[previous[still]], p.see_through)
-            for j, hidden in zip(still, arm_at, strict=True):
-                if hidden:
-                    union = enclosing(published[j], self._spheres[previous[j]])
-                    grown += union is not published[j]
-                    published[j] = union
+            for j in still[arm_at]:
+                union = enclosing(published[j], self._spheres[previous[j]])
+                grown += union is not published[j]
+                published[j] = union
         # the voxels the frame lacks: held until seen free or too old
         absent = np.flatnonzero(~np.isin(self._keys, keys))
         age = stamp - self._seen[absent]
-        velocities = np.array([self._spheres[i].velocity for i in absent]).reshape(-1, 3)
+        velocities = self._velocities[absent]
         moving = np.any(velocities != 0.0, axis=1)
         settled = ~moving & (self._sightings[absent] >= p.settled)
         young = age <= np.where(settled, p.hold, p.hold_moving)
@@ -257,6 +260,7 @@ class VoxelMemory:
         self._keys = np.concatenate((keys, self._keys[kept]))
         self._spheres = published + [self._spheres[i] for i in kept]
         self._means = np.vstack((np.asarray(means).reshape(-1, 3), self._means[kept]))
+        self._velocities = np.vstack((velocities_seen, self._velocities[kept]))
         self._seen = np.concatenate((np.full(len(keys), stamp), self._seen[kept]))
         sightings = np.ones(len(keys), np.int64)
         sightings[again] += self._sightings[previous[again]]

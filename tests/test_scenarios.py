@@ -18,12 +18,12 @@ from aapf_service.orientation import orientation_error, rotation_from_quaternion
 from aapf_service.perception import pack_set
 from aapf_service.protocol import ObstacleSet
 from aapf_service.scenarios import families
-from aapf_service.scenarios.export import export, scene_toml
+from aapf_service.scenarios.export import export, goal_viewpoint, scene_toml
 from aapf_service.scenarios.families import FAMILIES, Scenario, ScenarioBuilder, board_spheres
 from aapf_service.scenarios.neo import NeoController
 from aapf_service.scenarios.report import markdown, summarise
 from aapf_service.scenarios.runner import Tolerance, run
-from aapf_service.scene import Body, load_scene
+from aapf_service.scene import OVERVIEW_CAMERA, Body, load_scene
 
 
 @pytest.fixture(scope="module")
@@ -288,6 +288,39 @@ def test_a_static_scenario_exports_as_a_scene_file_that_loads_back(
         )
     with pytest.raises(ConfigError, match="static"):
         scene_toml(builder.build("moving_ball", 0))
+    # two cameras: the overview, and one behind the tool's way in looking at the goal
+    assert [c.name for c in scene.cameras] == ["front", "goal"]
+    assert scene.cameras[0] == OVERVIEW_CAMERA
+    goal_camera = scene.cameras[1]
+    assert goal_camera.target == scenario.goal.position
+    assert goal_camera.position[2] > scenario.goal.position[2] + 0.5
+
+
+@pytest.mark.parametrize("family", ["shelf_slot", "side_window", "printer_moved", "open_box"])
+def test_the_goal_camera_stands_behind_the_tools_way_in_and_away_from_the_base(builder, family):
+    """Approached sideways, the camera is behind the tool (against its z axis, horizontally),
+    and in every case 0.6 m above the goal, looking at it."""
+    scenario = builder.build(family, 0)
+    assert scenario.goal.quaternion is not None
+    eye, target = goal_viewpoint(scenario.goal.position, scenario.goal.quaternion)
+    approach = rotation_from_quaternion(scenario.goal.quaternion)[:, 2]
+    offset = np.subtract(eye, target)
+    level = np.array([approach[0], approach[1], 0.0])
+    if np.linalg.norm(level) >= 0.3:
+        assert np.dot(offset, level) < -0.5 * np.linalg.norm(level)
+    assert np.isclose(offset[2], 0.6)
+
+
+def test_scene_cameras_need_distinct_names(tmp_path: Path) -> None:
+    text = "start = [0, 0, 0, 0, 0, 0]\n[goal]\nposition = [0.4, 0, 0.4]\n"
+    camera = "[[cameras]]\nname = 'a'\nposition = [1, 0, 1]\ntarget = [0, 0, 0]\n"
+    path = tmp_path / "two.toml"
+    path.write_text(text + camera + camera)
+    with pytest.raises(ConfigError, match="cameras"):
+        load_scene(str(path))
+    path.write_text(text + camera)
+    (only,) = load_scene(str(path)).cameras
+    assert only.position == (1.0, 0.0, 1.0) and only.target == (0.0, 0.0, 0.0)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -63,9 +63,9 @@ def parser() -> argparse.ArgumentParser:
         "--no-tracking", action="store_true", help="no velocities: every sphere stands still"
     )
     p.add_argument(
-        "--no-memory",
+        "--memory",
         action="store_true",
-        help="forget at once what the arm hides (unsafe near obstacles; see perception/memory.py)",
+        help="keep what the arm hides until it is seen free (off by default: perception/memory.py)",
     )
     p.add_argument(
         "--memory-hold", type=float, help=f"longest a hidden voxel is kept [{memory.hold} s]"
@@ -113,8 +113,8 @@ def params_from_args(args: argparse.Namespace) -> FrameParams:
     ]
     if args.no_tracking:
         given.append("tracking.enabled=false")
-    if args.no_memory:
-        given.append("memory.enabled=false")
+    if args.memory:
+        given.append("memory.enabled=true")
     camera = args.from_camera is not None
     return load_frame_params(
         "camera" if camera else "points",

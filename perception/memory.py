@@ -65,8 +65,14 @@ class MemoryParams:
     """The memory of hidden voxels (``[memory]`` of the perception file).
 
     Attributes:
-        enabled: Whether voxels no longer seen are kept at all (off: each frame stands alone,
-            and whatever the arm hides is gone).
+        enabled: Whether voxels no longer seen are kept at all (off, the default: each frame
+            stands alone, and whatever the arm hides is gone). Off by default because the
+            planner cannot yet work with what it keeps: the voxel spheres (4 cm cubes, 1 cm
+            padding) stand up to 3.8 cm off a surface, and kept near the arm they held the
+            printer approach on camera obstacles a few centimetres short (in 2 of 6 runs it did
+            not converge within 90 s; without the memory it converged in every soak run).
+            Finer spheres near the arm are needed first (3 cm cubes and 7 mm padding reached
+            the printer in 12 s but touched it: the padding was below the points' spacing).
         hold: Longest a voxel at rest is kept since it was last seen [s].
         hold_moving: Longest a voxel that had a velocity, or was seen in fewer than ``settled``
             frames, is kept (one with a velocity is moved along it) [s].
@@ -76,7 +82,7 @@ class MemoryParams:
             between rays).
     """
 
-    enabled: bool = True
+    enabled: bool = False
     hold: float = 30.0
     hold_moving: float = 0.5
     settled: int = 3

@@ -16,6 +16,8 @@ from perception.pipeline import CloudParams, CloudPipeline
 from perception.self_filter import RobotSurface
 
 VOXEL = 0.04
+REMEMBERING = CloudParams(memory=MemoryParams(enabled=True))
+"""The pipeline with the memory on (it is off by default: see perception/memory.py)."""
 
 
 # -- the pieces -------------------------------------------------------------------------------
@@ -83,7 +85,7 @@ def test_a_hidden_voxel_is_kept_until_seen_free_or_too_old():
     wall = np.array([[0.01, 0.01, 2.0]])
     in_front = np.array([[0.01, 0.01, 0.5]])
     none = np.zeros((0, 3), np.int64)
-    memory = VoxelMemory(MemoryParams(hold=1.0), VOXEL)
+    memory = VoxelMemory(MemoryParams(enabled=True, hold=1.0), VOXEL)
 
     def frame(stamp, spheres, returns, filtered=none):
         cells = cell([s.center for s in spheres]) if spheres else none
@@ -115,7 +117,7 @@ def test_a_voxel_seen_in_fewer_frames_than_settled_is_kept_only_briefly():
     in_front = RayView(np.array([[0.01, 0.01, 0.5]]), rotation, origin, 1.0)
     centre = np.array([0.01, 0.01, 1.01])
     for sightings, kept in ((2, False), (3, True)):
-        memory = VoxelMemory(MemoryParams(hold=5.0, hold_moving=0.3, settled=3), VOXEL)
+        memory = VoxelMemory(MemoryParams(True, hold=5.0, hold_moving=0.3, settled=3), VOXEL)
         for k in range(sightings):
             memory.recall(0.1 * k, (ball(centre),), cell(centre), centre[None], none, None)
         later = memory.recall(1.0, (), none, np.zeros((0, 3)), none, in_front)
@@ -127,7 +129,7 @@ def test_a_hidden_moving_voxel_goes_on_moving_and_is_dropped_where_it_is_seen():
     velocity), for ``hold_moving`` at most; dropped when the frame has a voxel where it went."""
     rotation, origin = np.eye(3), np.zeros(3)
     none = np.zeros((0, 3), np.int64)
-    memory = VoxelMemory(MemoryParams(hold_moving=0.3), VOXEL)
+    memory = VoxelMemory(MemoryParams(enabled=True, hold_moving=0.3), VOXEL)
     start = np.array([0.21, 0.01, 1.01])
     moving = ball(start, (-0.6, 0.0, 0.0))
     memory.recall(0.0, (moving,), cell(start), start[None], none, None)
@@ -200,7 +202,7 @@ def test_a_board_the_gripper_comes_near_stays_covered_where_the_filter_takes_its
             points = depth_points_in_world(image, 4.0, 2)
             return points, pipeline.process(points, q, stamp, sensor_in_world(image.pose))
 
-        remembering = CloudPipeline(surface, CloudParams())
+        remembering = CloudPipeline(surface, REMEMBERING)
         forgetting = CloudPipeline(surface, CloudParams(memory=MemoryParams(enabled=False)))
         lost_without = 0
         for k, up in enumerate(ups):
@@ -255,7 +257,7 @@ def test_a_board_the_arm_passes_in_front_of_is_kept_while_hidden(dense_robot, su
     world = PyBulletUR5(SimParams(), q_away, (board,))
     try:
         lens = DepthCamera(world.client, camera)
-        pipeline = CloudPipeline(surface, CloudParams())
+        pipeline = CloudPipeline(surface, REMEMBERING)
         world.place(q_away)
         image = lens.image(0.0, 0)
         points = depth_points_in_world(image, 4.0, 2)

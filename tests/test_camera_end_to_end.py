@@ -102,8 +102,11 @@ def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts
                 lambda s: s["state"] == "idle" and s.get("obstacles", 0) > 50, TIMEOUT
             )
             assert idle is not None, f"no idle planner seeing camera spheres: {client.last_status}"
-            for payload in (b"\x00garbage", b"\x81\xa1v\x01"):
+            # (the frames share a one-slot mailbox: one that a camera frame replaces before it
+            # is read is never decoded, so a few are sent, apart)
+            for payload in (b"\x00garbage", b"\x81\xa1v\x01") * 3:
                 garbage.put(payload)
+                time.sleep(0.05)
             robot = RobotModel()
             goal = goal_of("printer", robot)
             client.send_goal(goal)
@@ -124,8 +127,9 @@ def test_the_printer_is_reached_with_camera_obstacles_and_a_stopped_camera_halts
             assert max(len(m.spheres) for _, _, m in obstacles) > 50
             assert contacts and contacts[-1].contact_steps == 0, contacts[-1]
             assert contacts[-1].min_distance_ever > 0.0
+            # the broken frames were said (not the 10 s report's "0 rejected"), and it went on
             log = (tmp_path / "perception.log").read_text()
-            assert "rejected" in log  # the broken frames were said, and it went on
+            assert "rejected (" in log, log
 
             # On the way back the camera stops: its source expires, the arm halts.
             client.send_goal(GoalRequest("back", (0.3, 0.2, 0.6), rpy=(np.pi, 0.0, 0.0)))

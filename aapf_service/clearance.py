@@ -85,7 +85,7 @@ class ClearanceParams:
             default limits 0.5 s from rest to 1 rad/s) and the perception's latency (0.1-0.2 s
             from a camera): with 0.4 s a ball thrown at the gripper at 0.6 m/s passed it at
             1.5 to 11.8 cm in 17 end-to-end runs and once touched it (-2 cm) in a soak; with
-            0.8 s, 15.1 to 16.4 cm in 6 runs.
+            0.8 s, 15.1 to 16.6 cm in 10 runs.
         arm_prediction_horizon: The same for the arm's own motion: a control sphere closing on
             an obstacle, or two spheres of the arm closing on each other, at the commanded
             joint velocity count as closer by their approach over this time [s] (0: off).

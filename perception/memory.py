@@ -70,7 +70,8 @@ class MemoryParams:
             planner cannot yet work with what it keeps: the voxel spheres (4 cm cubes, 1 cm
             padding) stand up to 3.8 cm off a surface, and kept near the arm they held the
             printer approach on camera obstacles a few centimetres short (in 2 of 6 runs it did
-            not converge within 90 s; without the memory it converged in every soak run).
+            not converge within 90 s, one of them with a re-solve of the goal configuration at
+            every stall, since taken out; without the memory it converged in every soak run).
             Finer spheres near the arm are needed first (3 cm cubes and 7 mm padding reached
             the printer in 12 s but touched it: the padding was below the points' spacing).
         hold: Longest a voxel at rest is kept since it was last seen [s].
@@ -120,11 +121,10 @@ class RayView:
         self._origin = np.asarray(origin, dtype=np.float64)
         self._bin = math.radians(bin_degrees)
         self._shape = (math.ceil(2.0 * math.pi / self._bin), math.ceil(math.pi / self._bin) + 1)
-        self.nearest = np.full(self._shape, np.inf)
-        """Nearest return per bin [m] (``inf``: no return in it)."""
+        nearest = np.full(self._shape, np.inf)  # per bin [m] (inf: no return in it)
         ranges, rows, columns = self._bins(points_in_world)
-        np.minimum.at(self.nearest, (rows, columns), ranges)
-        self._around = ndimage.minimum_filter(self.nearest, size=3, mode="nearest")
+        np.minimum.at(nearest, (rows, columns), ranges)
+        self._around = ndimage.minimum_filter(nearest, size=3, mode="nearest")
 
     def _bins(self, points_in_world: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
         local = (np.asarray(points_in_world, dtype=np.float64).reshape(-1, 3) - self._origin) @ (
@@ -168,16 +168,12 @@ class Recalled:
         spheres: The frame's spheres (those the arm partly hides grown to what was seen of
             them before), then the held ones.
         held: Spheres kept though the frame lacks them.
-        grown: The frame's spheres grown by what the arm hides of them.
         seen_free: Voxels forgotten this frame because the frame saw through them.
-        expired: Voxels forgotten because they were held too long.
     """
 
     spheres: tuple[Sphere, ...]
     held: int
-    grown: int
     seen_free: int
-    expired: int
 
 
 class VoxelMemory:
@@ -192,9 +188,6 @@ class VoxelMemory:
         self._velocities = np.zeros((0, 3))
         self._seen = np.zeros(0)
         self._sightings = np.zeros(0, np.int64)
-
-    def __len__(self) -> int:
-        return len(self._spheres)
 
     def recall(
         self,
@@ -214,11 +207,10 @@ class VoxelMemory:
         only where it removed points)."""
         p = self.params
         if not p.enabled:
-            return Recalled(spheres, 0, 0, 0, 0)
+            return Recalled(spheres, 0, 0)
         keys = flat_keys(cells)
         filtered = flat_keys(filtered_cells)
         published = list(spheres)
-        grown = 0
         velocities_seen = np.array([s.velocity for s in spheres], dtype=np.float64).reshape(-1, 3)
         # each of the frame's voxels in the memory (its index there, -1: new)
         order = np.argsort(self._keys)
@@ -236,9 +228,7 @@ class VoxelMemory:
             if robot_view is not None:
                 arm_at |= ~robot_view.seen_free(self._means[previous[still]], p.see_through)
             for j in still[arm_at]:
-                union = enclosing(published[j], self._spheres[previous[j]])
-                grown += union is not published[j]
-                published[j] = union
+                published[j] = enclosing(published[j], self._spheres[previous[j]])
         # the voxels the frame lacks: held until seen free or too old
         absent = np.flatnonzero(~np.isin(self._keys, keys))
         age = stamp - self._seen[absent]
@@ -274,7 +264,5 @@ class VoxelMemory:
         return Recalled(
             spheres=tuple(published + held),
             held=len(held),
-            grown=grown,
             seen_free=int(np.count_nonzero(young & free)),
-            expired=int(np.count_nonzero(~young)),
         )

@@ -76,7 +76,6 @@ class FrameResult:
         over_budget: Voxels dropped beyond the sphere budget.
         moving: Objects given a velocity.
         held: Spheres of voxels the frame lacks, kept by the memory (among ``spheres``).
-        grown: Spheres grown by what the arm hides of them.
         seconds: Wall time of the frame's processing [s], by stage (``crop``, ``self``,
             ``voxels``, ``memory``).
     """
@@ -89,7 +88,6 @@ class FrameResult:
     over_budget: int
     moving: int
     held: int
-    grown: int
     seconds: dict[str, float]
 
 
@@ -123,7 +121,6 @@ class CloudPipeline:
         t1 = time.perf_counter()
         robot = self.surface.on_robot(kept, q, self.params.self_margin)
         robot_points = kept[robot]
-        filtered_cells = np.floor(robot_points / self.params.spheres.voxel_size).astype(np.int64)
         kept = kept[~robot]
         t2 = time.perf_counter()
         tracker = self.tracker
@@ -135,11 +132,13 @@ class CloudPipeline:
 
         reduced = voxel_spheres(kept, self.params.spheres, velocity_of)
         t3 = time.perf_counter()
+        memory = self.params.memory
         view = robot_view = None
-        if sensor is not None and self.params.memory.enabled:
+        if sensor is not None and memory.enabled:
             rotation, origin = sensor
-            view = RayView(points, rotation, origin, self.params.memory.ray_bin)
-            robot_view = RayView(robot_points, rotation, origin, self.params.memory.ray_bin)
+            view = RayView(points, rotation, origin, memory.ray_bin)
+            robot_view = RayView(robot_points, rotation, origin, memory.ray_bin)
+        filtered_cells = np.floor(robot_points / self.params.spheres.voxel_size).astype(np.int64)
         recalled = self.memory.recall(
             stamp, reduced.spheres, reduced.cells, reduced.means, filtered_cells, view, robot_view
         )
@@ -153,6 +152,5 @@ class CloudPipeline:
             over_budget=reduced.over_budget,
             moving=tracker.moving,
             held=recalled.held,
-            grown=recalled.grown,
             seconds={"crop": t1 - t0, "self": t2 - t1, "voxels": t3 - t2, "memory": t4 - t3},
         )

@@ -38,6 +38,12 @@ from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.escape import Escape
 from aapf_service.field_terms import FieldEvaluation
+from aapf_service.goal_solver import (
+    GoalSolver,
+    GoalSolveRequest,
+    GoalSolveResult,
+    InlineGoalSolver,
+)
 from aapf_service.goals import AcceptedGoal, GoalValidator
 from aapf_service.inbox import DecodedSet
 from aapf_service.inverse_kinematics import solve_grasp_pose
@@ -83,11 +89,11 @@ is further than this from every recent command [rad] (one tick at 0.6 rad/s)."""
 IK_RETRY_INTERVAL = 1.0
 """Whole-arm AAPF: least time between two IK solves after obstacle changes [s]; it doubles
 after every solve that finds no clear configuration, up to ``IK_RETRY_MAX_INTERVAL`` (a solve
-takes some 60-120 ms inside a tick, and a camera's obstacles change every frame)."""
+takes some 60-120 ms of a core, and a camera's obstacles change every frame)."""
 IK_RETRY_MAX_INTERVAL = 16.0
 """The longest wait between two such solves [s]."""
-IK_EXTRA_SEEDS = 4
-"""Whole-arm AAPF: IK seeds tried besides the current state (deterministic perturbations)."""
+SOLVING_NOTE = "solving its whole-arm configuration"
+"""Said while the goal configuration is being solved (the grasp point's field leads meanwhile)."""
 SEGMENT_CHECK_STEP = 0.01
 """The final path's segment is checked for clearance at points this far apart (any joint)
 [rad]; the clearance layer and the shield still guard every tick of it."""
@@ -190,7 +196,15 @@ class TickOutput:
 class PlannerLoop:
     """The planner's state machine and motion pipeline (fields, then Ruckig)."""
 
-    def __init__(self, config: ServiceConfig, robot: RobotModel | None = None) -> None:
+    def __init__(
+        self,
+        config: ServiceConfig,
+        robot: RobotModel | None = None,
+        goal_solver: GoalSolver | None = None,
+    ) -> None:
+        """``goal_solver``: where whole-arm goal configurations are solved (default: at once,
+        inside the tick, on ``robot``; the service passes a
+        :class:`~aapf_service.goal_solver.ProcessGoalSolver`)."""
         self.config = config
         self.robot = robot if robot is not None else RobotModel(config.model)
         loop = config.loop
@@ -206,6 +220,14 @@ class PlannerLoop:
         """Every obstacle left out of ``near_obstacles`` is at least this far from the arm [m]."""
         self.clearance = ClearanceLayer(self.robot, config.clearance, config.limits)
         self.shield = StopShield(self.clearance.pairs, config.limits, loop.period)
+        self.goal_solver: GoalSolver = (
+            goal_solver
+            if goal_solver is not None
+            else InlineGoalSolver(self.robot, self.clearance.pairs)
+        )
+        self._solve_ticket = 0
+        self._awaited: tuple[int, bool] | None = None
+        """The solve the goal waits for: its ticket, and whether it is the goal's first."""
         self.validator = GoalValidator(
             self.robot,
             config.method,
@@ -231,9 +253,9 @@ class PlannerLoop:
         self._reseed = True
         """Seed Ruckig from the next measurement (at start, and after the robot was lost)."""
         self._ik_time = -math.inf
+        """When the goal configuration was last asked for [s, loop clock]."""
         self._ik_interval = IK_RETRY_INTERVAL
         """The wait before the next re-solve [s] (doubled after each one that finds nothing)."""
-        """When the goal configuration was last solved [s, loop clock]."""
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
@@ -308,9 +330,6 @@ class PlannerLoop:
             problem = self._goal_pose_problem(accepted.goal)
             if problem:
                 raise GoalError(f"goal {accepted.id} rejected: {problem}")
-            accepted = self._with_goal_configuration(accepted)
-            self._ik_time = now
-            self._ik_interval = IK_RETRY_INTERVAL
         except AapfError as error:
             self.reject(error, now)
             return
@@ -326,7 +345,10 @@ class PlannerLoop:
         self._planner_obstacles_version = -1
         self._progress.clear()
         self._escape.reset()
-        note = f": {accepted.note}" if accepted.note else ""
+        self._ik_time = now
+        self._ik_interval = IK_RETRY_INTERVAL
+        note = _join(accepted.note, self._ask_goal_configuration(first=True))
+        note = f": {note}" if note else ""
         if self.state in (
             PlannerState.IDLE,
             PlannerState.CONVERGED,
@@ -343,47 +365,88 @@ class PlannerLoop:
         self.last_rejection_time = now
         log.warning("rejected: %s", error)
 
-    def _with_goal_configuration(self, accepted: AcceptedGoal) -> AcceptedGoal:
-        """For whole-arm AAPF: the goal's configuration by inverse kinematics, the one nearest
-        the current state among those that reach the pose within the joint limits and keep
-        every clearance (seeds: the current state and ``IK_EXTRA_SEEDS`` fixed perturbations
-        of it); otherwise the goal as it is, with a note why."""
+    def _ask_goal_configuration(self, first: bool) -> str:
+        """For whole-arm AAPF: ask the goal solver for the goal's configuration, from the
+        commanded state among the obstacles known now; returns what to say of it (``""``, why
+        whole-arm AAPF is off, or that it is being solved). An inline solver has answered when
+        this returns."""
+        accepted = self.goal
+        if accepted is None or not accepted.method.whole_arm:
+            return ""
         goal = accepted.goal
-        if not accepted.method.whole_arm or goal.rotation is None:
-            return accepted
+        if goal.rotation is None:
+            return ""
         if self.smoother.seeded:
-            seed = self.smoother.state().position
+            seed = self.smoother.state().position.copy()
         elif self.joint_state is not None:
             seed = np.array(self.joint_state.position)
         else:
-            return replace(accepted, note=_join(accepted.note, "whole-arm AAPF off: no state"))
-        pairs = self.clearance.pairs
-        rng = np.random.default_rng(0)  # the same seeds for the same state: the same outcome
-        seeds = [seed] + [seed + rng.normal(0.0, 0.5, len(seed)) for _ in range(IK_EXTRA_SEEDS)]
-        found: list[FloatArray] = []
-        colliding = 0
-        for start in seeds:
-            solution = solve_grasp_pose(self.robot, goal.position, goal.rotation, start)
-            if not solution.reached(1e-6, 1e-6):
-                continue
-            at_goal = self.robot.configuration(solution.q, jacobians=False)
-            if pairs.clear(pairs.measure(at_goal, self.obstacles.arrays)):
-                found.append(solution.q)
-            else:
-                colliding += 1
-        if not found:
-            why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
-            note = f"whole-arm AAPF off: of {len(seeds)} IK solutions {why}"
-            return replace(accepted, note=_join(accepted.note, note))
-        nearest = min(found, key=lambda q: float(np.linalg.norm(q - seed)))
-        return replace(accepted, goal=replace(goal, configuration=nearest))
+            return "whole-arm AAPF off: no state"
+        self._solve_ticket += 1
+        self._awaited = (self._solve_ticket, first)
+        self.goal_solver.submit(
+            GoalSolveRequest(
+                self._solve_ticket, goal.position, goal.rotation, seed, self.obstacles.arrays
+            )
+        )
+        said = self._take_goal_configuration()
+        return SOLVING_NOTE if said is None else said
+
+    def _take_goal_configuration(self) -> str | None:
+        """The awaited solve's result, applied to the goal if it came; returns what to say of
+        it (``None``: not yet)."""
+        result = self.goal_solver.poll()
+        if result is None or self._awaited is None or result.ticket != self._awaited[0]:
+            return None  # nothing, or a superseded request's (its goal or obstacles are gone)
+        first = self._awaited[1]
+        self._awaited = None
+        return self._apply_goal_configuration(result, first)
+
+    def _apply_goal_configuration(self, result: GoalSolveResult, first: bool) -> str:
+        accepted, planner = self.goal, self.planner
+        if accepted is None or planner is None:
+            return ""
+        found = result.configuration is not None
+        said = "" if found else f"whole-arm AAPF off: {result.note}"
+        if not first:
+            self._ik_interval = (
+                IK_RETRY_INTERVAL if found else min(2.0 * self._ik_interval, IK_RETRY_MAX_INTERVAL)
+            )
+            if not found and accepted.goal.configuration is None:
+                return said
+            log.info(
+                "goal configuration %s (solved in %.0f ms)",
+                "updated" if found else "dropped: " + result.note,
+                1e3 * result.seconds,
+            )
+        self.goal = replace(
+            accepted, goal=replace(accepted.goal, configuration=result.configuration)
+        )
+        planner.set_goal_configuration(result.configuration)
+        return said
+
+    def _goal_configuration_arrived(self) -> None:
+        """A solve under way may have finished: apply it; the status says how the goal's
+        first one ended while the approach goes on."""
+        if self._awaited is None:
+            return
+        first = self._awaited[1]
+        said = self._take_goal_configuration()
+        if said is None or not first or self.goal is None:
+            return
+        if self.state == PlannerState.MOVING and self.message.endswith(SOLVING_NOTE):
+            self.message = self.message[: -len(SOLVING_NOTE)] + (
+                said or "whole-arm configuration solved"
+            )
 
     def _refresh_goal_configuration(self, now: float) -> None:
         """The obstacles changed: a whole-arm goal configuration that is missing or collides now
         is solved again (at most every ``IK_RETRY_INTERVAL``, backing off while none is found;
-        the first try is at acceptance)."""
+        the first try is at acceptance; never while a solve is under way)."""
         accepted, planner = self.goal, self.planner
         if accepted is None or planner is None or not accepted.method.whole_arm:
+            return
+        if self._awaited is not None:
             return
         current = accepted.goal.configuration
         if current is not None:
@@ -394,21 +457,7 @@ class PlannerLoop:
         if now - self._ik_time < self._ik_interval:
             return
         self._ik_time = now
-        fresh = replace(accepted, goal=replace(accepted.goal, configuration=None), note="")
-        solved = self._with_goal_configuration(fresh)
-        self._ik_interval = (
-            IK_RETRY_INTERVAL
-            if solved.goal.configuration is not None
-            else min(2.0 * self._ik_interval, IK_RETRY_MAX_INTERVAL)
-        )
-        if solved.goal.configuration is None and current is None:
-            return
-        self.goal = replace(accepted, goal=solved.goal)
-        planner.set_goal_configuration(solved.goal.configuration)
-        log.info(
-            "goal configuration %s",
-            "updated" if solved.goal.configuration is not None else "dropped: " + solved.note,
-        )
+        self._ask_goal_configuration(first=False)
 
     def _goal_pose_problem(self, goal: Goal) -> str:
         """Why the arm may not be at ``goal`` among the known obstacles, or ``""``."""
@@ -436,6 +485,7 @@ class PlannerLoop:
         self._stop_origin = None
         try:
             self._take(inputs, now)
+            self._goal_configuration_arrived()
             self.obstacles.expire(now)
             command_state, evaluation = self._decide(now)
         except Exception as error:  # any failure of a tick must stop the arm, not the process
@@ -773,6 +823,7 @@ class PlannerLoop:
     def _drop_goal(self) -> None:
         self.goal = None
         self.planner = None
+        self._awaited = None  # a solve under way is for a goal that is gone
         self._progress.clear()
         self._escape.reset()
 

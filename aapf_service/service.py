@@ -9,7 +9,9 @@ busy perception source costs a tick at most one set; goals go through a bounded 
 (each carries its own meaning and must not be lost). Zenoh callbacks only store bytes; the
 config queryable replies with a payload encoded once at start-up. The tick never raises (a
 failure in it is a ``fault`` and a smooth stop); a failure around it (encoding, publishing) is
-logged and the loop goes on; the smooth stop at shutdown always runs.
+logged and the loop goes on; the smooth stop at shutdown always runs. The whole-arm goal
+configuration is solved in a worker process (:class:`~aapf_service.goal_solver.ProcessGoalSolver`),
+never inside a tick.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import zenoh
 from aapf_service.clearance import ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError
+from aapf_service.goal_solver import ProcessGoalSolver
 from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox
 from aapf_service.loop import PlannerLoop, StatusSnapshot, TickInputs
 from aapf_service.processes import Stoppable
@@ -62,7 +65,9 @@ class PlannerService:
     ) -> None:
         self.config = config
         self.keys = config.zenoh.keys
-        self.loop = PlannerLoop(config)
+        self.loop = PlannerLoop(
+            config, goal_solver=ProcessGoalSolver(config.model, config.clearance)
+        )
         self._clock = clock
         self._session = session
         keys = self.keys
@@ -237,6 +242,7 @@ class PlannerService:
             rate.sleep()
         self._token.undeclare()
         self._inbox.close()
+        loop.goal_solver.close()
         log.info("planner stopped")
 
 

@@ -9,6 +9,7 @@ import pytest
 from test_rate_and_smoothing import check_limits
 
 from aapf_service.config import LoopParams, ServiceConfig
+from aapf_service.goal_solver import GoalSolveResult
 from aapf_service.inbox import DecodedSet
 from aapf_service.loop import NO_INPUTS, WAITING_FOR_ARM, PlannerLoop, TickInputs
 from aapf_service.method import PROJECT_METHOD
@@ -32,9 +33,9 @@ FREE_GOAL = GoalRequest("free", (0.4, 0.2, 0.3), rpy=TOOL_DOWN)
 class Bench:
     """Ticks a PlannerLoop in simulated time; the robot applies each command one tick later."""
 
-    def __init__(self, robot, config: ServiceConfig | None = None) -> None:
+    def __init__(self, robot, config: ServiceConfig | None = None, goal_solver=None) -> None:
         self.config = config if config is not None else ServiceConfig()
-        self.loop = PlannerLoop(self.config, robot)
+        self.loop = PlannerLoop(self.config, robot, goal_solver)
         self.period = self.config.loop.period
         self.t = 0.0
         self.q = np.array(START)
@@ -498,12 +499,13 @@ def test_a_goal_configuration_that_cannot_be_found_again_is_retried_less_and_les
     assert goal is not None and goal.goal.configuration is not None
     elbow = dense_robot.configuration(goal.goal.configuration, jacobians=False).point_positions[8]
     solves: list[float] = []
+    solver = bench.loop.goal_solver
 
-    def nothing_clear(accepted):
+    def nothing_clear(request):
         solves.append(bench.t)
-        return replace(accepted, goal=replace(accepted.goal, configuration=None))
+        solver._result = GoalSolveResult(request.ticket, None, "none clear (patched)", 0.1)
 
-    monkeypatch.setattr(bench.loop, "_with_goal_configuration", nothing_clear)
+    monkeypatch.setattr(solver, "submit", nothing_clear)
     for k in range(round(8.0 / (8 * bench.period))):  # a new set every 8 ticks, for 8 s
         jitter = 1e-3 * np.sin(k)
         block = Sphere("block", tuple(elbow + jitter), 0.05, 0.05)

@@ -1,0 +1,259 @@
+"""The whole-arm goal configuration: inverse kinematics of a goal pose among the obstacles, solved
+off the tick.
+
+A solve takes some 60-120 ms (damped least squares from several seeds, each solution checked
+against every obstacle and the arm itself), ten times a 125 Hz period. In the service it runs
+in a worker process with a robot model of its own (:class:`ProcessGoalSolver`); the loop submits
+a request and takes the result on a later tick, and follows the grasp point's field meanwhile.
+In process (tests, the offline scenarios and benchmarks, whose clocks are simulated) the same
+solve runs at once inside :meth:`GoalSolver.submit` (:class:`InlineGoalSolver`), so a run does
+not depend on the machine's speed.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from aapf_service.clearance import ArmClearance, ClearanceParams
+from aapf_service.inverse_kinematics import solve_grasp_pose
+from aapf_service.kinematics import ModelParams, RobotModel
+from aapf_service.obstacles import ObstacleArrays
+
+FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger("aapf_service")
+
+EXTRA_SEEDS = 4
+"""IK seeds tried besides the current state (deterministic perturbations of it)."""
+SEED_SPREAD = 0.5
+"""Standard deviation of those perturbations, on every joint [rad]."""
+
+
+@dataclass(frozen=True, eq=False)
+class GoalSolveRequest:
+    """A goal pose whose configuration is wanted.
+
+    Attributes:
+        ticket: Names the request; the result carries it back (a newer request supersedes).
+        position: Grasp point at the goal, in the world [m].
+        rotation: Grasp frame's orientation at the goal, in the world (3, 3).
+        seed: Joint positions the solutions should be nearest to [rad] (the commanded state).
+        obstacles: The obstacles the configuration must keep its clearances from (a snapshot;
+            never modified).
+    """
+
+    ticket: int
+    position: FloatArray
+    rotation: FloatArray
+    seed: FloatArray
+    obstacles: ObstacleArrays
+
+
+@dataclass(frozen=True, eq=False)
+class GoalSolveResult:
+    """What a solve found.
+
+    Attributes:
+        ticket: The request's.
+        configuration: The clear solution nearest the seed [rad], or ``None``.
+        note: Why there is none (``""`` when found).
+        seconds: Wall time of the solve [s].
+    """
+
+    ticket: int
+    configuration: FloatArray | None
+    note: str
+    seconds: float
+
+
+def solve_goal_configuration(
+    robot: RobotModel, pairs: ArmClearance, request: GoalSolveRequest
+) -> GoalSolveResult:
+    """The configuration nearest ``request.seed`` among those that put the grasp frame at the
+    goal pose within the joint limits and keep every clearance (seeds: the seed itself and
+    ``EXTRA_SEEDS`` perturbations of it, the same ones for the same seed)."""
+    started = time.perf_counter()
+    seed = np.asarray(request.seed, dtype=np.float64)
+    rng = np.random.default_rng(0)  # the same seeds for the same state: the same outcome
+    seeds = [seed] + [seed + rng.normal(0.0, SEED_SPREAD, len(seed)) for _ in range(EXTRA_SEEDS)]
+    found: list[FloatArray] = []
+    colliding = 0
+    for start in seeds:
+        solution = solve_grasp_pose(robot, request.position, request.rotation, start)
+        if not solution.reached(1e-6, 1e-6):
+            continue
+        at_goal = robot.configuration(solution.q, jacobians=False)
+        if pairs.clear(pairs.measure(at_goal, request.obstacles)):
+            found.append(solution.q)
+        else:
+            colliding += 1
+    seconds = time.perf_counter() - started
+    if not found:
+        why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
+        return GoalSolveResult(request.ticket, None, f"of {len(seeds)} IK solutions {why}", seconds)
+    nearest = min(found, key=lambda q: float(np.linalg.norm(q - seed)))
+    return GoalSolveResult(request.ticket, nearest, "", seconds)
+
+
+class GoalSolver(Protocol):
+    """Solves goal configurations for the loop: submit a request, poll for its result."""
+
+    def submit(self, request: GoalSolveRequest) -> None:
+        """Solve ``request``; a request still waiting is replaced (only the newest matters)."""
+
+    def poll(self) -> GoalSolveResult | None:
+        """The newest finished result not taken yet, else ``None``."""
+
+    @property
+    def busy(self) -> bool:
+        """Whether a request is waiting or being solved."""
+
+    def close(self) -> None:
+        """Stop solving (a solve under way is abandoned)."""
+
+
+class InlineGoalSolver:
+    """Solves each request inside :meth:`submit`, on the caller's robot model."""
+
+    def __init__(self, robot: RobotModel, pairs: ArmClearance) -> None:
+        self._robot, self._pairs = robot, pairs
+        self._result: GoalSolveResult | None = None
+
+    def submit(self, request: GoalSolveRequest) -> None:
+        self._result = _guarded(self._robot, self._pairs, request)
+
+    def poll(self) -> GoalSolveResult | None:
+        result, self._result = self._result, None
+        return result
+
+    @property
+    def busy(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        self._result = None
+
+
+class ProcessGoalSolver:
+    """Solves in a worker process with a robot model of its own.
+
+    Not a thread: the solve is some 100 ms of Python calls into Pinocchio and coal, and while a
+    thread of the service's process solved, the loop's ticks waited for the interpreter lock at
+    every NumPy call (measured: tick p50 3 -> 9 ms, max 38 ms, against 104 ms once for the solve
+    inside a tick). The process is started once (it takes 2-3 s to load the model; a request
+    sent meanwhile waits), skips requests superseded while it solved, ends when its pipe closes
+    (the service ended, however), and is started again by the next request if it died.
+    """
+
+    def __init__(self, model: ModelParams, clearance: ClearanceParams) -> None:
+        self._params = (model, clearance)
+        self._context = multiprocessing.get_context("spawn")  # no fork of Zenoh's threads
+        self._sent = 0
+        self._answered = 0
+        self._result: GoalSolveResult | None = None
+        self._start()
+
+    def _start(self) -> None:
+        self._conn, child = self._context.Pipe()
+        self._process = self._context.Process(
+            target=_serve, args=(child, *self._params), name="aapf-goal-solver", daemon=True
+        )
+        self._process.start()
+        child.close()
+
+    def submit(self, request: GoalSolveRequest) -> None:
+        if not self._process.is_alive():
+            code = self._process.exitcode
+            log.warning("goal solver process ended (exit code %s): starting it again", code)
+            self._conn.close()
+            self._answered = self._sent
+            self._start()
+        self._sent = request.ticket
+        self._conn.send(request)
+
+    def poll(self) -> GoalSolveResult | None:
+        try:
+            while self._conn.poll():
+                answer: GoalSolveResult = self._conn.recv()
+                self._answered = max(self._answered, answer.ticket)
+                self._result = answer
+        except (EOFError, OSError):  # the process died: what it was solving will not come
+            if self._answered < self._sent:
+                self._result = GoalSolveResult(
+                    self._sent, None, "the goal solver process ended", 0.0
+                )
+                self._answered = self._sent
+        result, self._result = self._result, None
+        return result
+
+    @property
+    def busy(self) -> bool:
+        return self._answered < self._sent
+
+    def close(self) -> None:
+        self._conn.close()  # the worker's recv ends: it exits
+        self._process.join(timeout=2.0)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(timeout=2.0)
+
+
+def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> None:
+    """The worker process: a reader thread keeps the newest request (so the service's sends
+    never wait for a solve), the main thread solves it and sends the result. Ctrl-C in a
+    terminal reaches the whole process group: the worker leaves it to the service, and ends
+    when the service's end of the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    wake = threading.Condition()
+    newest: list[GoalSolveRequest | None] = [None]
+    open_ = [True]
+
+    def read() -> None:
+        try:
+            while True:
+                request = conn.recv()
+                with wake:
+                    newest[0] = request
+                    wake.notify()
+        except (EOFError, OSError):
+            with wake:
+                open_[0] = False
+                wake.notify()
+
+    threading.Thread(target=read, name="requests", daemon=True).start()
+    robot = RobotModel(model)  # requests sent meanwhile: the newest is solved first
+    pairs = ArmClearance(robot, clearance)
+    while True:
+        with wake:
+            while newest[0] is None and open_[0]:
+                wake.wait()
+            if not open_[0]:
+                return
+            request, newest[0] = newest[0], None
+        assert request is not None
+        result = _guarded(robot, pairs, request)
+        try:
+            conn.send(result)
+        except (BrokenPipeError, OSError):
+            return
+
+
+def _guarded(robot: RobotModel, pairs: ArmClearance, request: GoalSolveRequest) -> GoalSolveResult:
+    """A solve whose failure is a result saying so (logged with its traceback), never a raise:
+    the loop goes on without a goal configuration."""
+    started = time.perf_counter()
+    try:
+        return solve_goal_configuration(robot, pairs, request)
+    except Exception as error:
+        log.exception("goal configuration solve failed")
+        note = f"the IK failed: {type(error).__name__}: {error}"
+        return GoalSolveResult(request.ticket, None, note, time.perf_counter() - started)

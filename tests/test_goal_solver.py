@@ -1,0 +1,224 @@
+"""The whole-arm goal configuration solved off the tick (aapf_service/goal_solver.py): the
+worker process finds what the inline solve finds, the loop goes on while it solves, and a
+failed, superseded or lost solve changes nothing it should not.
+
+Every worker process a test starts is closed by the ``worker`` fixture, also on failure."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from test_loop import FREE_GOAL, START, Bench
+
+from aapf_service.clearance import ArmClearance
+from aapf_service.config import ServiceConfig
+from aapf_service.goal_solver import (
+    GoalSolveRequest,
+    GoalSolveResult,
+    InlineGoalSolver,
+    ProcessGoalSolver,
+    solve_goal_configuration,
+)
+from aapf_service.kinematics import ModelParams
+from aapf_service.loop import SOLVING_NOTE
+from aapf_service.obstacles import ObstacleArrays
+from aapf_service.perception import pack_set
+from aapf_service.protocol import GoalCancel, GoalRequest, ObstacleSet, Sphere
+
+WAIT = 30.0
+"""Longest wall time a test waits for the worker [s] (it starts in 2-3 s; a solve takes 0.1 s)."""
+
+
+@pytest.fixture()
+def worker():
+    solver = ProcessGoalSolver(ModelParams(layout="collision"), ServiceConfig().clearance)
+    try:
+        yield solver
+    finally:
+        solver.close()
+    assert not solver._process.is_alive()
+
+
+def goal_pose(robot):
+    """FREE_GOAL's position and rotation, as the loop accepts it."""
+    accepted = Bench(robot).loop.validator.accept(FREE_GOAL)
+    return accepted.goal.position, accepted.goal.rotation
+
+
+def blocked_request(robot, ticket=1):
+    """FREE_GOAL from START with a ball on the unobstructed solution's upper arm: that solution
+    collides, so the answer is another seed's."""
+    position, rotation = goal_pose(robot)
+    pairs = ArmClearance(robot, ServiceConfig().clearance)
+    nothing = ObstacleArrays.pack((), 1.0)
+    free = solve_goal_configuration(
+        robot, pairs, GoalSolveRequest(0, position, rotation, np.array(START), nothing)
+    )
+    assert free.configuration is not None
+    names = [p.name for p in robot.control_points]
+    upper_arm = robot.configuration(free.configuration, jacobians=False).point_positions[
+        names.index("upper_arm_12")  # the elbow's end: 24 cm from the other IK branch's arm
+    ]
+    ball = ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(upper_arm), 0.03, 0.05),))
+    obstacles = pack_set("test", ball, ServiceConfig().fields.repulsive_gain)
+    return GoalSolveRequest(ticket, position, rotation, np.array(START), obstacles), free
+
+
+def wait_for(solver) -> GoalSolveResult:
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        result = solver.poll()
+        if result is not None:
+            return result
+        time.sleep(0.01)
+    raise AssertionError("the goal solver gave no result")
+
+
+def test_the_worker_finds_what_the_inline_solve_finds(dense_robot, worker):
+    """Same request, same answer (to the bit): the worker's own model computes what the loop's
+    would; the ball makes the answer differ from the unobstructed one."""
+    request, free = blocked_request(dense_robot)
+    inline = InlineGoalSolver(dense_robot, ArmClearance(dense_robot, ServiceConfig().clearance))
+    inline.submit(request)
+    expected = inline.poll()
+    assert expected is not None and expected.configuration is not None
+    assert not np.allclose(expected.configuration, free.configuration, atol=1e-3)
+    worker.submit(request)
+    assert worker.busy
+    result = wait_for(worker)
+    assert result.ticket == 1 and result.note == ""
+    np.testing.assert_array_equal(result.configuration, expected.configuration)
+    assert worker.poll() is None and not worker.busy  # taken once
+
+
+def test_only_the_newest_of_requests_sent_together_counts(dense_robot, worker):
+    """Requests sent while the worker is busy (here: while it starts): the older ones are
+    skipped, the newest one is answered, and the worker is idle after it."""
+    requests = [blocked_request(dense_robot, ticket)[0] for ticket in (1, 2, 3)]
+    for request in requests:
+        worker.submit(request)
+    assert wait_for(worker).ticket == 3
+    assert not worker.busy
+    time.sleep(0.5)
+    assert worker.poll() is None  # 1 and 2 were never solved
+
+
+def test_a_solve_that_raises_is_a_result_that_says_so_and_the_worker_goes_on(dense_robot, worker):
+    request, _ = blocked_request(dense_robot, ticket=1)
+    broken = GoalSolveRequest(1, request.position, np.eye(2), request.seed, request.obstacles)
+    worker.submit(broken)
+    result = wait_for(worker)
+    assert result.configuration is None and result.note.startswith("the IK failed: ValueError")
+    worker.submit(GoalSolveRequest(2, *(getattr(request, k) for k in KEYS)))
+    assert wait_for(worker).configuration is not None
+
+
+KEYS = ("position", "rotation", "seed", "obstacles")
+
+
+def test_a_worker_that_died_is_said_and_started_again(dense_robot, worker):
+    """The worker killed while a request waits: the answer says so (the goal goes on without a
+    configuration); the next request starts a new worker, which answers."""
+    request, _ = blocked_request(dense_robot, ticket=1)
+    worker.submit(request)
+    os.kill(worker._process.pid, signal.SIGKILL)
+    worker._process.join(timeout=10.0)
+    result = wait_for(worker)
+    assert result.configuration is None and "process ended" in result.note
+    worker.submit(GoalSolveRequest(2, *(getattr(request, k) for k in KEYS)))
+    result = wait_for(worker)
+    assert result.ticket == 2 and result.configuration is not None
+
+
+def test_the_loop_ticks_on_while_the_worker_solves_and_takes_its_answer(dense_robot, worker):
+    """With the worker, the goal is accepted at once and the approach starts on the grasp
+    point's field; the configuration arrives on a later tick, the same one the inline solve gives
+    at acceptance, and the goal converges."""
+    inline = Bench(dense_robot)
+    inline.run(0.1)
+    inline.loop.on_goal(FREE_GOAL, inline.t)
+    expected = inline.loop.goal.goal.configuration
+    assert expected is not None
+
+    bench = Bench(dense_robot, goal_solver=worker)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    assert bench.loop.goal.goal.configuration is None
+    assert bench.loop.message == f"goal free accepted: {SOLVING_NOTE}"
+    ticks = 0
+    deadline = time.monotonic() + WAIT
+    while bench.loop.goal.goal.configuration is None and time.monotonic() < deadline:
+        bench.run(bench.period)
+        ticks += 1
+        time.sleep(0.005)
+    np.testing.assert_array_equal(bench.loop.goal.goal.configuration, expected)
+    assert ticks >= 1 and bench.loop.state == "moving"
+    assert bench.loop.message == "goal free accepted: whole-arm configuration solved"
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged", output.message
+
+
+class LateFailure:
+    """A solver whose answer comes ``after`` polls late and says the solve failed."""
+
+    def __init__(self, after: int) -> None:
+        self.after, self.polls, self.ticket = after, 0, None
+
+    def submit(self, request):
+        self.ticket, self.polls = request.ticket, 0
+
+    def poll(self):
+        self.polls += 1
+        if self.ticket is None or self.polls <= self.after:
+            return None
+        ticket, self.ticket = self.ticket, None
+        return GoalSolveResult(ticket, None, "the IK failed: LinAlgError: Singular matrix", 0.1)
+
+    @property
+    def busy(self):
+        return self.ticket is not None
+
+    def close(self):
+        pass
+
+
+def test_a_failed_solve_is_said_and_the_approach_goes_on(dense_robot):
+    """A solve that fails after some ticks: whole-arm AAPF is off for the goal, with why, the
+    state stays ``moving`` (no fault), and the arm goes on moving toward the goal."""
+    bench = Bench(dense_robot, goal_solver=LateFailure(after=10))
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(5 * bench.period)
+    assert bench.loop.message.endswith(SOLVING_NOTE)
+    bench.run(10 * bench.period)
+    assert bench.loop.state == "moving"
+    assert bench.loop.message == (
+        "goal free accepted: whole-arm AAPF off: the IK failed: LinAlgError: Singular matrix"
+    )
+    assert bench.loop.goal.goal.configuration is None
+    before = bench.loop.last_evaluation.position_error
+    bench.run(1.0)
+    assert bench.loop.last_evaluation.position_error < before - 0.05
+
+
+def test_a_cancelled_goal_takes_no_late_configuration(dense_robot):
+    """A goal cancelled while its configuration is solved, and a new goal: the late answer is
+    not applied to the new goal."""
+    late = LateFailure(after=3)
+    late.poll = lambda: (  # a late *success*, the one that must not land on the next goal
+        GoalSolveResult(late.ticket, np.array(START), "", 0.1) if late.ticket else None
+    )
+    bench = Bench(dense_robot, goal_solver=late)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    ticket = late.ticket
+    late.ticket = None  # nothing yet
+    bench.loop.on_goal(GoalCancel("free"), bench.t)
+    bench.loop.on_goal(GoalRequest("plain", (0.4, 0.2, 0.3)), bench.t)  # no orientation: no solve
+    late.ticket = ticket  # now the cancelled goal's answer comes
+    bench.run(0.2)
+    assert bench.loop.goal.id == "plain" and bench.loop.goal.goal.configuration is None

@@ -408,7 +408,14 @@ class PlannerLoop:
             return ""
         found = result.configuration is not None
         said = "" if found else f"whole-arm AAPF off: {result.note}"
-        if not first:
+        if first:
+            log.info(
+                "goal %s: %s (in %.0f ms)",
+                accepted.id,
+                "whole-arm configuration solved" if found else said,
+                1e3 * result.seconds,
+            )
+        else:
             self._ik_interval = (
                 IK_RETRY_INTERVAL if found else min(2.0 * self._ik_interval, IK_RETRY_MAX_INTERVAL)
             )

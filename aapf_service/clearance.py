@@ -23,6 +23,10 @@ met (the arm squeezed, or an obstacle faster than the arm can move away), the la
 velocity that violates them least (weighted slacks), so it always has an answer, and the arm
 moves away as fast as it can.
 
+The same dampers hold the body pairs two or three joints apart (on their meshes' convex pieces,
+:mod:`aapf_service.self_collision`) and each moving body above the surface the robot stands on
+(its lowest point, :mod:`aapf_service.floor`).
+
 No field gain changes the constraints: they are the last word on the joint velocity. Ruckig's
 smoothing comes after; :mod:`aapf_service.shield` checks that the commanded positions keep the
 clearance too.
@@ -31,7 +35,7 @@ clearance too.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import daqp
 import numpy as np
@@ -39,6 +43,7 @@ import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
 from aapf_service.fields import surface_distance_matrix
+from aapf_service.floor import FloorDistances, FloorModel
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.self_collision import NearDistances
@@ -94,6 +99,16 @@ class ClearanceParams:
             shield had to brake the arm at full deceleration: on benchmark 1's printer
             approaches it replaced 551 of 10,000 commands (stop and go); with 0.4 s, none, and
             the approaches were no slower (687 ticks on average against 713).
+        floor: Whether the surface the robot stands on is a constraint (``aapf_service.floor``:
+            the bodies from the upper arm to the tool, on their meshes' convex pieces; the
+            collision layout only).
+        floor_height: The floor's height in the world (the base frame) [m]; 0 is the plane
+            of the base's mounting face.
+        floor_safety_distance: ``d_s`` between a body and the floor [m].
+        floor_influence_distance: ``d_i`` between a body and the floor [m]. Below the upper
+            arm's hub (2.8 to 3.2 cm above the mounting face as the shoulder lifts), so that
+            the hub, whose lowest point moves as it turns but never gets lower, takes no
+            damper.
         joint_limit_distance: Joint-limit damper: within this of a limit (after the motion
             limits' position margin), the speed toward it falls linearly to zero [rad].
         damper_margin: The dampers bring a pair to rest this far outside its safety distance
@@ -118,6 +133,10 @@ class ClearanceParams:
     max_separation_speed: float = 0.1
     prediction_horizon: float = 0.8
     arm_prediction_horizon: float = 0.4
+    floor: bool = True
+    floor_height: float = 0.0
+    floor_safety_distance: float = 0.01
+    floor_influence_distance: float = 0.025
     joint_limit_distance: float = 0.2
     damper_margin: float = 0.0005
 
@@ -156,6 +175,14 @@ class ClearanceParams:
                 self.near_influence_distance,
                 "in (clearance.near_safety_distance, 1] m",
             )
+        if not (math.isfinite(self.floor_height) and abs(self.floor_height) <= 2.0):
+            raise ConfigError("clearance.floor_height", self.floor_height, "a height in [-2, 2] m")
+        if not (0.0 <= self.floor_safety_distance < self.floor_influence_distance <= 1.0):
+            raise ConfigError(
+                "clearance.floor_influence_distance",
+                self.floor_influence_distance,
+                "in (clearance.floor_safety_distance, 1] m",
+            )
         if not (self.self_safety_distance < self.self_influence_distance <= 1.0):
             raise ConfigError(
                 "clearance.self_influence_distance",
@@ -166,6 +193,7 @@ class ClearanceParams:
             self.influence_distance - self.safety_distance,
             self.self_influence_distance - self.self_safety_distance,
             self.near_influence_distance - self.near_safety_distance,
+            self.floor_influence_distance - self.floor_safety_distance,
         )
         if self.damper_margin >= narrowest:
             raise ConfigError(
@@ -187,6 +215,8 @@ class PairClearance:
         closest_self: ``(sphere, sphere)`` of that pair, or ``None`` (or ``(body, body)``
             when the closest is a near pair).
         min_near: Smallest distance between bodies two or three joints apart [m].
+        min_floor: Smallest height of a body above the floor [m] (inf: no floor).
+        closest_floor: That body, or ``None``.
     """
 
     min_obstacle: float
@@ -194,6 +224,8 @@ class PairClearance:
     min_self: float
     closest_self: tuple[str, str] | None
     min_near: float = math.inf
+    min_floor: float = math.inf
+    closest_floor: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,12 +238,16 @@ class PairDistances:
         near: The body pairs two or three joints apart, on their meshes' convex pieces, shape
             (B,) (lower bounds; see :mod:`aapf_service.self_collision`).
         near_detail: Their nearest points and normals, when measured.
+        floor: Each floor body's height above the floor, shape (F,) (none without a floor).
+        floor_detail: Their lowest points, when measured.
     """
 
     obstacles: FloatArray
     self: FloatArray
     near: FloatArray
     near_detail: NearDistances | None = None
+    floor: FloatArray = field(default_factory=lambda: np.zeros(0))
+    floor_detail: FloorDistances | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,6 +288,12 @@ class ArmClearance:
             robot.self_pairs if params.self_collision else np.zeros((0, 2), dtype=np.int64)
         )
         self.near = robot.near_pairs if params.self_collision else None
+        self.floor = (
+            FloorModel(robot.model, robot.near_pairs.pieces, params.floor_height)
+            if params.floor and robot.near_pairs is not None
+            else None
+        )
+        """The floor pairs (``None``: no floor, or the paper's layout, which has no meshes)."""
 
     def self_distances(self, positions: FloatArray) -> FloatArray:
         """Surface distances of the self-collision pairs, shape (P,) [m]."""
@@ -268,11 +310,14 @@ class ArmClearance:
         """Every pair's surface distance at ``config`` [m]; near body pairs are measured
         within the self influence distance and bounded beyond (``near=False``: not at all)."""
         near_distances = self.near_distances(config.joint_placements) if near else None
+        floor = self.floor.distances(config.joint_placements) if self.floor is not None else None
         return PairDistances(
             config.obstacle_distances(obstacles),
             self.self_distances(config.point_positions),
             near_distances.distance if near_distances is not None else np.zeros(0),
             near_distances,
+            floor.distance if floor is not None else np.zeros(0),
+            floor,
         )
 
     def near_distances(
@@ -308,7 +353,19 @@ class ArmClearance:
             if min_near < min_self:
                 min_self = min_near
                 closest_self = self.near.body_pairs[k]
-        return PairClearance(min_obstacle, closest_obstacle, min_self, closest_self, min_near)
+        min_floor, closest_floor = math.inf, None
+        if distances.floor.size and self.floor is not None:
+            k = int(np.argmin(distances.floor))
+            min_floor, closest_floor = float(distances.floor[k]), self.floor.bodies[k]
+        return PairClearance(
+            min_obstacle,
+            closest_obstacle,
+            min_self,
+            closest_self,
+            min_near,
+            min_floor,
+            closest_floor,
+        )
 
     def measure(self, config: Configuration, obstacles: ObstacleArrays) -> PairClearance:
         """The closest obstacle pair and the closest self pair at ``config``."""
@@ -335,12 +392,28 @@ class ArmClearance:
         n, m = divmod(int(np.argmin(distance)), distance.shape[1])
         return float(distance[n, m]), self.names[rows[n]], obstacles.ids[m]
 
+    def goal_pose_floor_clearance(
+        self, position: FloatArray, rotation: FloatArray | None
+    ) -> tuple[float, str]:
+        """Height above the floor [m] of the bodies fixed to the grasp frame (wrist 3, the
+        tool) at a goal pose, and the lowest one; without a goal orientation, of the grasp
+        point itself; ``(inf, "")`` without a floor."""
+        if self.floor is None:
+            return math.inf, ""
+        if rotation is None:
+            return float(position[2]) - self.floor.height, "grasp point"
+        grasp = np.eye(4)
+        grasp[:3, :3], grasp[:3, 3] = rotation, position
+        joint = grasp @ np.linalg.inv(self.robot.grasp_in_parent)
+        return self.floor.lowest_on_joint(self.robot.grasp_parent_joint, joint)
+
     def clear(self, clearance: PairClearance) -> bool:
         """Whether every pair keeps its safety distance."""
         p = self.params
         return clearance.min_obstacle > p.safety_distance and (
             clearance.min_self > p.self_safety_distance
             and clearance.min_near > p.near_safety_distance
+            and clearance.min_floor > p.floor_safety_distance
         )
 
     def damper_rows(
@@ -414,6 +487,19 @@ class ArmClearance:
                 bounds.append(
                     self._allowed(
                         detail.distance[close], p.near_safety_distance, p.near_influence_distance
+                    )
+                )
+        floor = distances.floor_detail
+        if floor is not None and self.floor is not None:
+            close = np.flatnonzero(floor.distance < p.floor_influence_distance)
+            if close.size:
+                assert config.joint_jacobian is not None
+                rows.append(-self.floor.rows(floor, close, config.joint_jacobian))
+                bounds.append(
+                    self._allowed(
+                        floor.distance[close],
+                        p.floor_safety_distance,
+                        p.floor_influence_distance,
                     )
                 )
         if not rows:

@@ -473,12 +473,19 @@ class PlannerLoop:
             goal.position, goal.rotation, self.obstacles.arrays
         )
         safety = self.config.clearance.safety_distance
-        if distance > safety:
-            return ""
-        return (
-            f"at the goal pose {point} would be {distance:.3f} m from obstacle {obstacle}, "
-            f"within the safety distance of {safety:.3f} m"
-        )
+        if distance <= safety:
+            return (
+                f"at the goal pose {point} would be {distance:.3f} m from obstacle {obstacle}, "
+                f"within the safety distance of {safety:.3f} m"
+            )
+        height, body = pairs.goal_pose_floor_clearance(goal.position, goal.rotation)
+        floor_safety = self.config.clearance.floor_safety_distance
+        if height <= floor_safety:
+            return (
+                f"at the goal pose the {body} would be {height:.3f} m above the floor, within "
+                f"its safety distance of {floor_safety:.3f} m"
+            )
+        return ""
 
     # -- the tick ---------------------------------------------------------------------------------
     def tick(self, inputs: TickInputs, now: float) -> TickOutput:
@@ -707,13 +714,14 @@ class PlannerLoop:
         clearance, sampled at most ``SEGMENT_CHECK_STEP`` apart (any joint) against every
         obstacle known now (``first``: the pairs at ``start``). A stalled arm is often held
         exactly at a safety distance: along the segment each kind of pair (obstacle, self, near
-        bodies) must keep its safety distance, or, if it starts closer, get no closer than it
+        bodies, floor) must keep its safety distance, or, if it starts closer, get no closer than it
         starts."""
         pairs, obstacles = self.clearance.pairs, self.obstacles.arrays
         p = self.clearance.params
         floor_obstacle = min(p.safety_distance, first.min_obstacle)
         floor_self = min(p.self_safety_distance, first.min_self)
         floor_near = min(p.near_safety_distance, first.min_near)
+        floor_floor = min(p.floor_safety_distance, first.min_floor)
         count = max(1, math.ceil(float(np.max(np.abs(end - start))) / SEGMENT_CHECK_STEP))
         for fraction in np.linspace(0.0, 1.0, count + 1)[1:]:
             config = self.robot.configuration(start + fraction * (end - start), jacobians=False)
@@ -722,6 +730,7 @@ class PlannerLoop:
                 at.min_obstacle < floor_obstacle
                 or at.min_self < floor_self
                 or at.min_near < floor_near
+                or at.min_floor < floor_floor
             ):
                 return False
         return pairs.clear(at)
@@ -1012,6 +1021,7 @@ class PlannerLoop:
                 for pair, distance in (
                     (c.closest_obstacle, c.min_obstacle),
                     (c.closest_self, c.min_self),
+                    ((c.closest_floor, "floor") if c.closest_floor else None, c.min_floor),
                 )
                 if pair is not None
             ]

@@ -163,6 +163,7 @@ class PlannerService:
                 "escape": status.escape,
                 "target": list(status.target) if status.target is not None else None,
                 "phase": status.phase,
+                **_floor_fields(status.clearance),
             },
         )
 
@@ -258,3 +259,11 @@ def _clearance_fields(result: ClearanceResult | None) -> dict[str, Any]:
         "constraints": result.constraints,
         "binding": result.binding,
     }
+
+
+def _floor_fields(result: ClearanceResult | None) -> dict[str, Any]:
+    """The status's floor entries (none without a floor, or when the layer did not run)."""
+    if result is None or result.clearance.closest_floor is None:
+        return {}
+    c = result.clearance
+    return {"floor_clearance": c.min_floor, "closest_floor_body": c.closest_floor}

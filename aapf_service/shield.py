@@ -5,8 +5,9 @@ commanded motion lags it and could carry the arm past a safety distance the laye
 This shield closes that gap by construction, as a backup-trajectory safety filter:
 
 - every candidate command (Ruckig's next state) is accepted only if the jerk-limited stop from
-  it, at the same limits, keeps every sphere pair at or above its safety distance at every
-  tick of the stop (the positions that would then be commanded);
+  it, at the same limits, keeps every sphere pair, near body pair and floor pair
+  (:mod:`aapf_service.floor`) at or above its safety distance at every tick of the stop (the
+  positions that would then be commanded);
 - otherwise the command is the next state of the stop that was verified last, which by
   induction stays clear as long as the obstacles do not move.
 
@@ -185,12 +186,29 @@ class StopShield:
             return obstacle_pairs, self_pairs
 
         obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
+        # The floor, like the arm's own geometry, does not change: a stop verified before
+        # needs no new check of it.
+        floor_bodies = np.zeros(0, dtype=np.int64)
+        floor_allowance = np.zeros(0)
+        if near and arm.floor is not None and start_distances.floor.size:
+            floor_allowance = (
+                allowance.floor
+                if allowance.floor.shape == start_distances.floor.shape
+                else np.zeros_like(start_distances.floor)
+            )
+            floor_slack = start_distances.floor - p.floor_safety_distance + floor_allowance
+            floor_bodies = np.flatnonzero(floor_slack - arm.floor.levers @ excursion < 0.0)
         near_pairs = np.zeros(0, dtype=np.int64)
         if near and arm.near is not None and near_reference is not None:
             near_slack = near_reference.distances - p.near_safety_distance + allowance.near
             reach = excursion + np.abs(first - near_reference.q)
             near_pairs = np.flatnonzero(near_slack - arm.near.levers @ reach < 0.0)
-        if obstacle_pairs.size == 0 and self_pairs.size == 0 and near_pairs.size == 0:
+        if (
+            obstacle_pairs.size == 0
+            and self_pairs.size == 0
+            and near_pairs.size == 0
+            and floor_bodies.size == 0
+        ):
             return 0.0, 0
         placements = self.robot.joint_placements_batch(samples)
         positions = self.robot.point_positions_at(placements)  # (K, N, 3)
@@ -233,6 +251,11 @@ class StopShield:
                     allowed,
                 ),
             )
+        if floor_bodies.size and not (first_found and worst > TOLERANCE):
+            assert arm.floor is not None
+            heights = arm.floor.distances_batch(placements)[:, floor_bodies]
+            allowed = p.floor_safety_distance - floor_allowance[floor_bodies]
+            worst = max(worst, float(np.max(allowed[None] - heights)))
         if near_pairs.size and not (first_found and worst > TOLERANCE):
             assert near_reference is not None
             worst = max(
@@ -317,6 +340,7 @@ class StopShield:
             np.maximum(p.safety_distance - distances.obstacles, 0.0),
             np.maximum(p.self_safety_distance - distances.self, 0.0),
             np.maximum(p.near_safety_distance - distances.near, 0.0),
+            floor=np.maximum(p.floor_safety_distance - distances.floor, 0.0),
         )
 
     def choose(

@@ -112,10 +112,51 @@ class MeshJudge:
         self._pair_index = np.array(self._pairs, dtype=np.int64).reshape(-1, 2)
         self._scene_index = np.array(self.scene_pairs, dtype=np.int64)
         self._self_index = np.array(self.self_pairs, dtype=np.int64)
+        self._floor_vertices: list[tuple[int, FloatArray | None]] = []
+        """The arm's geometries that the floor is judged on, with their vertices in their
+        own frames (``None``: the tool's cylinder)."""
+        for index in range(arm):
+            if self.body_of[index] in ("base", "shoulder", ""):
+                continue
+            shape = geometry.geometryObjects[index].geometry
+            if hasattr(shape, "vertices"):
+                self._floor_vertices.append((index, np.array(shape.vertices(), dtype=float)))
+            elif hasattr(shape, "halfSide"):
+                half = np.array(shape.halfSide, dtype=float)
+                corners = np.array(np.meshgrid(*([-1.0, 1.0],) * 3)).reshape(3, -1).T * half
+                self._floor_vertices.append((index, corners))
+            else:
+                self._floor_vertices.append((index, None))
         for item in geometry.geometryObjects:
             item.geometry.computeLocalAABB()
         self._local_centers = [np.array(o.geometry.aabb_center) for o in geometry.geometryObjects]
         self._radii = np.array([o.geometry.aabb_radius for o in geometry.geometryObjects])
+
+    def floor_clearance(self, q: npt.ArrayLike, height: float = 0.0) -> tuple[float, str]:
+        """The lowest point of the arm's bodies whose height can change (the upper arm to the
+        tool: the mounting fixes the base and the turning shoulder), above the plane
+        ``z = height`` [m] at joint positions ``q`` [rad], and that body: the meshes'
+        vertices, the tool's cylinder exactly."""
+        pin.updateGeometryPlacements(
+            self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, float)
+        )
+        best, body = math.inf, ""
+        for index, vertices in self._floor_vertices:
+            placement = self.geometry_data.oMg[index]
+            rotation, translation = placement.rotation, placement.translation
+            if vertices is not None:
+                low = float(np.min(vertices @ rotation[2])) + translation[2]
+            else:  # the tool's cylinder, on its z axis
+                shape = self.geometry.geometryObjects[index].geometry
+                axis_z = float(rotation[2, 2])
+                low = (
+                    translation[2]
+                    - shape.halfLength * abs(axis_z)
+                    - shape.radius * math.sqrt(max(0.0, 1.0 - axis_z**2))
+                )
+            if low - height < best:
+                best, body = low - height, self.body_of[index]
+        return best, body
 
     def move_body(self, name: str, center: npt.ArrayLike) -> None:
         """Place the scene body ``name`` with its centre at ``center`` [m] (a moving body)."""

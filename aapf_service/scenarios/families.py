@@ -527,6 +527,7 @@ class ScenarioBuilder:
                 model.min_obstacle >= p.safety_distance + MODEL_MARGIN
                 and model.min_self >= p.self_safety_distance
                 and model.min_near >= p.near_safety_distance
+                and model.min_floor >= p.floor_safety_distance
             ):
                 return solution.q
         return None

@@ -237,6 +237,10 @@ class RunResult:
     wall_time_s: float
     position_tolerance_m: float = Tolerance().position
     orientation_tolerance_rad: float = Tolerance().orientation
+    min_floor_clearance_m: float = math.inf
+    """The arm's lowest point above the surface it stands on (``z = 0``), judged on the meshes
+    like the scene (the mounting fixes the base and the turning shoulder); at or below it is a
+    contact (rows written before session 19 have no such judgement: inf)."""
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -290,7 +294,7 @@ def run(
     position_error = float(np.linalg.norm(goal_position - final.grasp_position))
     orientation = float(np.linalg.norm(orientation_error(final.grasp_rotation, goal_rotation)))
     judge = MeshJudge(scenario.bodies + moving_bodies(scenario.moving, 0.0))
-    scene_min, self_min, pair = math.inf, math.inf, ""
+    scene_min, self_min, floor_min, pair = math.inf, math.inf, math.inf, ""
     judged = list(range(0, len(commanded), JUDGE_EVERY)) + [len(commanded) - 1]
     for index in judged:
         for k, m in enumerate(scenario.moving):
@@ -304,7 +308,12 @@ def run(
             self_min = distances.self
             if self_min <= 0.0 and not pair:
                 pair = " with ".join(distances.self_pair)
-    contact = scene_min <= 0.0 or self_min <= 0.0
+        height, body = judge.floor_clearance(commanded[index])
+        if height < floor_min:
+            floor_min = height
+            if floor_min <= 0.0 and not pair:
+                pair = f"{body} with the floor"
+    contact = scene_min <= 0.0 or self_min <= 0.0 or floor_min <= 0.0
     reached = tolerance.met(position_error, orientation)
     path = np.array(grasp)
     length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
@@ -340,6 +349,7 @@ def run(
         wall_time_s=time.perf_counter() - started,
         position_tolerance_m=tolerance.position,
         orientation_tolerance_rad=tolerance.orientation,
+        min_floor_clearance_m=floor_min,
     )
 
 

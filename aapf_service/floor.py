@@ -1,0 +1,191 @@
+"""The surface the robot stands on: a horizontal plane no moving body may come nearer than its
+safety distance.
+
+A depth camera crops its floor away (``perception.CloudParams.crop_min``), and a scene lists
+obstacles, not the table under the robot: without this, nothing kept the tool out of the
+surface the arm is mounted on. The floor is the plane ``z = height`` in the world (the base
+frame). Its pairs are the bodies whose height can change, the upper arm to the tool (the
+shoulder turns about the vertical axis only, so its height is fixed by the mounting), measured
+on the convex pieces of their collision geometry (:mod:`aapf_service.self_collision`): a convex
+piece's lowest point is one of its vertices, so each body's lowest vertex is its lowest point,
+exactly, and the pieces contain the mesh. The tool's cylinders are sampled on their rims, and
+the sampling's shortfall is subtracted from their height.
+
+Like the near body pairs, each floor pair is constrained by a velocity damper in the clearance
+layer (:mod:`aapf_service.clearance`) and checked along every stop by the shield
+(:mod:`aapf_service.shield`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+from scipy.spatial import ConvexHull
+
+from aapf_service.self_collision import ConvexPiece
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+FIXED_HEIGHT_JOINTS = 1
+"""Bodies carried by the first joints only (the shoulder pan, about the vertical axis) keep
+their height whatever the configuration: no floor pair."""
+RIM_POINTS = 32
+"""Points sampled on each rim of a cylinder piece (the tool)."""
+
+
+@dataclass(frozen=True, eq=False)
+class FloorDistances:
+    """Each body's height above the floor at one configuration [m] (negative: below it).
+
+    Attributes:
+        distance: Per body (:attr:`FloorModel.bodies`), shape (B,).
+        point: The body's lowest point in the world, shape (B, 3) [m].
+    """
+
+    distance: FloatArray
+    point: FloatArray
+
+
+class FloorModel:
+    """The floor pairs of a robot (module text).
+
+    Attributes:
+        bodies: The bodies checked, from the base outwards.
+        joints: Pinocchio joint carrying each body, shape (B,).
+        levers: Bound of how far any point of each body moves vertically per radian of each
+            joint, shape (B, nv) [m/rad]: a motion ``dq`` changes a body's height by at most
+            ``levers[b] @ |dq|``.
+        height: The floor's height in the world [m].
+    """
+
+    def __init__(self, model: pin.Model, pieces: tuple[ConvexPiece, ...], height: float) -> None:
+        self.height = float(height)
+        moving = [p for p in pieces if p.joint > FIXED_HEIGHT_JOINTS]
+        order: list[str] = []
+        for piece in sorted(moving, key=lambda p: p.joint):
+            if piece.body not in order:
+                order.append(piece.body)
+        self.bodies: tuple[str, ...] = tuple(order)
+        self._points: list[FloatArray] = []
+        """Each body's support points in its joint's frame, (V_b, 3) [m]: the vertices of the
+        convex hull of its pieces' support points (a height is linear in the point, so the
+        lowest of the hull's vertices is the lowest point of them all)."""
+        self._shortfall: list[float] = []
+        joints = []
+        for body in self.bodies:
+            own = [p for p in moving if p.body == body]
+            placed, short = [], 0.0
+            for piece in own:
+                points, piece_short = _support_points(piece)
+                placed.append(points @ piece.placement[:3, :3].T + piece.placement[:3, 3])
+                short = max(short, piece_short)
+            stacked = np.vstack(placed)
+            self._points.append(np.ascontiguousarray(stacked[ConvexHull(stacked).vertices]))
+            self._shortfall.append(short)
+            joints.append(own[0].joint)
+        self.joints = np.array(joints, dtype=np.int64)
+        # The first joint turns the shoulder on the fixed base about the world's vertical
+        # (checked): it moves no point up or down.
+        data = model.createData()
+        pin.forwardKinematics(model, data, pin.neutral(model))
+        first_axis = data.oMi[1].rotation @ _axis(model, 1)
+        vertical_first = abs(abs(float(first_axis[2])) - 1.0) < 1e-9
+        step = [float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(7)]
+        self.levers = np.zeros((len(self.bodies), model.nv))
+        for k in range(len(self.bodies)):
+            body_joint = int(self.joints[k])
+            reach = float(np.max(np.linalg.norm(self._points[k], axis=1)))
+            # A point of the body lies within the chain's lengths plus its reach of each
+            # joint's axis before it (as NearPairs' levers).
+            for column in range(1 if vertical_first else 0, body_joint):
+                self.levers[k, column] = sum(step[column + 2 : body_joint + 1]) + reach
+
+    def __len__(self) -> int:
+        return len(self.bodies)
+
+    def _body_heights(self, k: int, joint_placements: FloatArray) -> FloatArray:
+        """Body ``k``'s support points' heights above the floor, shape (..., V_b) [m], the
+        joints at ``joint_placements`` (..., njoints, 4, 4)."""
+        row = joint_placements[..., self.joints[k], 2, :]  # (..., 4): the z rows
+        z = row[..., :3] @ self._points[k].T + row[..., 3:4]
+        return np.asarray(z - (self._shortfall[k] + self.height), dtype=np.float64)
+
+    def distances(self, joint_placements: FloatArray) -> FloorDistances:
+        """Each body's height above the floor and its lowest point, with the joints at
+        ``joint_placements`` (njoints, 4, 4)."""
+        distance = np.zeros(len(self.bodies))
+        point = np.zeros((len(self.bodies), 3))
+        for k in range(len(self.bodies)):
+            heights = self._body_heights(k, joint_placements)
+            lowest = int(np.argmin(heights))
+            distance[k] = heights[lowest]
+            placement = joint_placements[self.joints[k]]
+            point[k] = placement[:3, :3] @ self._points[k][lowest] + placement[:3, 3]
+        return FloorDistances(distance, point)
+
+    def distances_batch(self, joint_placements: FloatArray) -> FloatArray:
+        """Each body's height above the floor for a batch of configurations, shape (K, B) [m],
+        the joints at ``joint_placements`` (K, njoints, 4, 4)."""
+        return np.column_stack(
+            [
+                np.min(self._body_heights(k, joint_placements), axis=-1)
+                for k in range(len(self.bodies))
+            ]
+        )
+
+    def lowest_on_joint(self, joint: int, placement: FloatArray) -> tuple[float, str]:
+        """The lowest height above the floor [m] of the bodies carried by ``joint`` when that
+        joint's frame is at ``placement`` (4, 4) in the world, and that body (``(inf, "")``:
+        none on it)."""
+        best, name = math.inf, ""
+        for k in np.flatnonzero(self.joints == joint):
+            low = float(np.min(self._points[k] @ placement[2, :3])) + placement[2, 3]
+            low -= self._shortfall[k] + self.height
+            if low < best:
+                best, name = low, self.bodies[int(k)]
+        return best, name
+
+    def rows(
+        self, floor: FloorDistances, bodies: IntArray, joint_jacobian: FloatArray
+    ) -> FloatArray:
+        """Rate of change of the height of ``bodies``' lowest points per joint velocity, shape
+        (K, 6) [m/rad], with ``joint_jacobian`` the world-frame joint Jacobian (Pinocchio's
+        ``data.J``: the velocity of the point at the world origin, then the angular velocity,
+        per joint): ``e_z^T (v + w x p)``, zero for the joints that do not move the body."""
+        linear, angular = joint_jacobian[:3], joint_jacobian[3:]
+        point = floor.point[bodies]
+        # e_z . (w x p) = w_x p_y - w_y p_x
+        rate = linear[2][None] + point[:, 1:2] * angular[0][None] - point[:, 0:1] * angular[1][None]
+        columns = np.arange(joint_jacobian.shape[1])
+        return np.where(columns[None] < self.joints[bodies][:, None], rate, 0.0)
+
+
+def _support_points(piece: ConvexPiece) -> tuple[FloatArray, float]:
+    """Points of a piece, in its own frame, whose lowest is the piece's lowest point whatever
+    its pose, and by how much at most they fall short of it [m]."""
+    shape = piece.shape
+    if hasattr(shape, "points"):  # a convex hull: its vertices
+        return np.asarray(shape.points(), dtype=np.float64).reshape(-1, 3), 0.0
+    if hasattr(shape, "halfSide"):  # a box: its corners
+        half = np.array(shape.halfSide, dtype=np.float64)
+        return np.array(np.meshgrid(*([-1.0, 1.0],) * 3)).reshape(3, -1).T * half, 0.0
+    if hasattr(shape, "halfLength") and hasattr(shape, "radius"):  # a cylinder on its z axis
+        angles = np.linspace(0.0, 2.0 * math.pi, RIM_POINTS, endpoint=False)
+        rim = np.column_stack(
+            (shape.radius * np.cos(angles), shape.radius * np.sin(angles), np.zeros(RIM_POINTS))
+        )
+        ends = [rim + [0.0, 0.0, side * shape.halfLength] for side in (-1.0, 1.0)]
+        # the rim between two samples dips at most r (1 - cos(pi / n)) below the lower one
+        return np.vstack(ends), float(shape.radius * (1.0 - math.cos(math.pi / RIM_POINTS)))
+    raise TypeError(f"no support points for a {type(shape).__name__}")
+
+
+def _axis(model: pin.Model, joint: int) -> FloatArray:
+    """A revolute joint's axis in its own frame."""
+    axes = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0)}
+    return np.array(axes.get(model.joints[joint].shortname(), (0.0, 0.0, 1.0)), dtype=float)

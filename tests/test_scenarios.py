@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -142,6 +143,15 @@ def test_a_run_to_the_goal_configuration_succeeds_and_a_run_through_a_body_is_a_
     bad = run(blocked, "line", StraightLine(scenario.goal_configuration), robot, 0.008)
     assert bad.contact and not bad.success and bad.reason.startswith("contact:")
     assert bad.min_scene_clearance_m <= 0.0
+    # Down through the surface the robot stands on (no scene body at all): a contact too.
+    under = np.array(scenario.start)
+    under[1:3] += (1.4, 1.2)  # the arm leans forward and folds down, through the table
+    assert MeshJudge().floor_clearance(under)[0] < 0.0
+    floored = run(clear, "line", StraightLine(tuple(under)), robot, 0.008)
+    assert floored.contact and floored.contact_pair.endswith("with the floor"), floored.reason
+    assert floored.min_floor_clearance_m <= 0.0 < good.min_floor_clearance_m
+    for row in (good, bad, floored):  # rows are written as JSON lines
+        assert json.loads(json.dumps(row.as_dict()))["contact"] == row.contact
 
 
 class StopsShort(StraightLine):

@@ -155,7 +155,7 @@ class MeshJudge:
                     - shape.radius * math.sqrt(max(0.0, 1.0 - axis_z**2))
                 )
             if low - height < best:
-                best, body = low - height, self.body_of[index]
+                best, body = float(low - height), self.body_of[index]
         return best, body
 
     def move_body(self, name: str, center: npt.ArrayLike) -> None:

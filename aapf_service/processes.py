@@ -118,3 +118,17 @@ def stop_on_signals() -> StopFlag:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: flag.set())
     return flag
+
+
+def unwind_on_sigterm() -> None:
+    """Let SIGTERM (a service manager's stop, ``kill``, ``timeout``) end the process as Ctrl-C
+    does: by an exception in the main thread, so that every ``with`` block unwinds and the
+    child processes it started (:func:`child_process`, each in a session of its own) are
+    stopped. The default action ends the process at once and leaves them running. A second
+    SIGTERM during the unwinding is ignored, so that it cannot cut the children's stop short."""
+
+    def terminate(signum: int, _frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, terminate)

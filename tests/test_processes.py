@@ -1,9 +1,16 @@
 """Every entry point says what went wrong in one line and exits 2: no tracebacks for a bad
-parameter or a Zenoh session that cannot be opened."""
+parameter or a Zenoh session that cannot be opened; a process stopped by SIGTERM stops the
+processes it started."""
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 from support import endpoint
 
@@ -32,3 +39,51 @@ def test_a_session_that_cannot_listen_is_said_in_words_not_a_traceback(capsys):
     assert err.startswith("aapf-router: Zenoh error: ")
     assert "--listen port is taken" in err
     assert "Traceback" not in err
+
+
+PARENT = """
+import sys, time
+from pathlib import Path
+from aapf_service.processes import child_process, unwind_on_sigterm
+unwind_on_sigterm()
+with child_process(["-c", "import time; time.sleep(60)"], Path(sys.argv[1])) as child:
+    print(child.pid, flush=True)
+    time.sleep(60)
+"""
+
+
+def test_sigterm_stops_the_children_a_process_started(tmp_path):
+    """A process that started children (the demo, the scenario runs) and is sent SIGTERM ends
+    with status 143 and stops them; with the default action its children, each in a session
+    of its own, would go on running."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", PARENT, str(tmp_path / "child.log")],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    child_pid = None
+    try:
+        assert parent.stdout is not None
+        child_pid = int(parent.stdout.readline())
+        os.kill(child_pid, 0)  # running
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(timeout=20) == 143
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and _alive(child_pid):
+            time.sleep(0.05)
+        assert not _alive(child_pid)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        if child_pid is not None and _alive(child_pid):
+            os.kill(child_pid, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie counts as ended)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except FileNotFoundError:
+        return False
+    return state != "Z"

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from aapf_service.demo import DemoConfig, main
+from aapf_service.processes import unwind_on_sigterm
 
 
 def cli(argv: list[str] | None = None) -> int:
@@ -25,6 +26,7 @@ def cli(argv: list[str] | None = None) -> int:
         "--camera", action="store_true", help="obstacles from the sim's depth camera"
     )
     args = parser.parse_args(argv)
+    unwind_on_sigterm()
     return main(
         DemoConfig(
             args.out,

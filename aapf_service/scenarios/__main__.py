@@ -19,6 +19,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from aapf_service.processes import unwind_on_sigterm
 from aapf_service.scenarios.families import FAMILIES
 from aapf_service.scenarios.runner import METHODS, Task, Tolerance, serve
 
@@ -176,6 +177,7 @@ def end_to_end(args: argparse.Namespace, families: list[str], runs_path: Path) -
 
 
 def cli() -> None:
+    unwind_on_sigterm()  # the end-to-end runs' demos are stopped with it
     sys.exit(main())
 
 

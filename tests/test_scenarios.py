@@ -410,7 +410,8 @@ def test_the_end_to_end_table_says_each_run_and_its_offline_twin():
         {"scenario": "gnron-001", "obstacles": "stand-in", "error": "no summary (exit 1)"},
     ]
     offline = [
-        {"scenario": "clutter-000", "method": "aapf", "success": False},
+        {"scenario": "clutter-000", "method": "project", "success": False},
+        {"scenario": "clutter-000", "method": "aapf_orientation", "success": True},
         {"scenario": "clutter-000", "method": "neo", "success": True},
     ]
     table = markdown(rows, offline)

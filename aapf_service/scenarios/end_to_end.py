@@ -107,11 +107,12 @@ def _cell(value: Any, digits: int = 3) -> str:
 
 
 def markdown(rows: list[dict[str, Any]], offline: list[dict[str, Any]]) -> str:
-    """The end-to-end rows as a table, with the offline run (method ``aapf``) of each scene."""
-    alone = {r["scenario"]: r for r in offline if r.get("method") == "aapf"}
+    """The end-to-end rows as a table, with the offline run of each scene by the method the
+    service runs (``project``)."""
+    alone = {r["scenario"]: r for r in offline if r.get("method") == "project"}
     lines = [
         "| scenario | obstacles | reached | time [s] | final error [m, rad] | contacts | "
-        "least distance to the meshes [m] | overruns | offline (aapf) |",
+        "least distance to the meshes [m] | overruns | offline (project) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:

@@ -226,8 +226,9 @@ class PlannerLoop:
             else InlineGoalSolver(self.robot, self.clearance.pairs)
         )
         self._solve_ticket = 0
-        self._awaited: tuple[int, bool] | None = None
-        """The solve the goal waits for: its ticket, and whether it is the goal's first."""
+        self._awaited: tuple[int, bool, int] | None = None
+        """The solve the goal waits for: its ticket, whether it is the goal's first, and the
+        obstacles' version it was asked with."""
         self.validator = GoalValidator(
             self.robot,
             config.method,
@@ -256,6 +257,11 @@ class PlannerLoop:
         """When the goal configuration was last asked for [s, loop clock]."""
         self._ik_interval = IK_RETRY_INTERVAL
         """The wait before the next re-solve [s] (doubled after each one that finds nothing)."""
+        self._ik_version = -1
+        """The obstacles' version the goal configuration was last asked among."""
+        self._refresh_pending = False
+        """A re-solve is due once the wait is over (the obstacles changed, the configuration
+        collides with them, and the last solve was too recent)."""
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
@@ -383,7 +389,8 @@ class PlannerLoop:
         else:
             return "whole-arm AAPF off: no state"
         self._solve_ticket += 1
-        self._awaited = (self._solve_ticket, first)
+        self._awaited = (self._solve_ticket, first, self.obstacles.version)
+        self._ik_version = self.obstacles.version
         self.goal_solver.submit(
             GoalSolveRequest(
                 self._solve_ticket, goal.position, goal.rotation, seed, self.obstacles.arrays
@@ -398,8 +405,12 @@ class PlannerLoop:
         result = self.goal_solver.poll()
         if result is None or self._awaited is None or result.ticket != self._awaited[0]:
             return None  # nothing, or a superseded request's (its goal or obstacles are gone)
-        first = self._awaited[1]
+        _, first, version = self._awaited
         self._awaited = None
+        if version != self.obstacles.version:
+            # The obstacles changed while it was solved: the next tick checks the answer
+            # against them (and asks again if it collides, as after any change).
+            self._planner_obstacles_version = -1
         return self._apply_goal_configuration(result, first)
 
     def _apply_goal_configuration(self, result: GoalSolveResult, first: bool) -> str:
@@ -450,18 +461,22 @@ class PlannerLoop:
         """The obstacles changed: a whole-arm goal configuration that is missing or collides now
         is solved again (at most every ``IK_RETRY_INTERVAL``, backing off while none is found;
         the first try is at acceptance; never while a solve is under way)."""
+        self._refresh_pending = False
         accepted, planner = self.goal, self.planner
         if accepted is None or planner is None or not accepted.method.whole_arm:
             return
         if self._awaited is not None:
-            return
+            return  # its answer is checked against the obstacles as they are when it comes
         current = accepted.goal.configuration
         if current is not None:
             pairs = self.clearance.pairs
             at_goal = self.robot.configuration(current, jacobians=False)
             if pairs.clear(pairs.measure(at_goal, self.obstacles.arrays)):
                 return
+        if self.obstacles.version == self._ik_version:
+            return  # asked among these very obstacles already
         if now - self._ik_time < self._ik_interval:
+            self._refresh_pending = True  # asked again once the wait is over
             return
         self._ik_time = now
         self._ask_goal_configuration(first=False)
@@ -612,6 +627,8 @@ class PlannerLoop:
         goal = self.goal.goal
         if planner.obstacles is not self.near_obstacles:
             planner.set_obstacles(self.near_obstacles)
+        if self._refresh_pending:
+            self._refresh_goal_configuration(now)
         if self._planner_obstacles_version != self.obstacles.version:
             self._planner_obstacles_version = self.obstacles.version
             self._refresh_goal_configuration(now)

@@ -222,3 +222,54 @@ def test_a_cancelled_goal_takes_no_late_configuration(dense_robot):
     late.ticket = ticket  # now the cancelled goal's answer comes
     bench.run(0.2)
     assert bench.loop.goal.id == "plain" and bench.loop.goal.goal.configuration is None
+
+
+class Late:
+    """A solver whose answer, ``configuration``, comes ``after`` polls late; it records the
+    requests."""
+
+    def __init__(self, after: int, configuration) -> None:
+        self.after, self.configuration = after, configuration
+        self.requests: list[GoalSolveRequest] = []
+        self.polls = 0
+
+    def submit(self, request):
+        self.requests.append(request)
+        self.polls = 0
+
+    def poll(self):
+        self.polls += 1
+        if not self.requests or self.polls != self.after + 1:
+            return None
+        return GoalSolveResult(self.requests[-1].ticket, self.configuration, "", 0.1)
+
+    @property
+    def busy(self):
+        return bool(self.requests) and self.polls <= self.after
+
+    def close(self):
+        pass
+
+
+def test_an_answer_to_obstacles_that_changed_meanwhile_is_checked_against_the_new_ones(
+    dense_robot,
+):
+    """The obstacles change while the goal configuration is solved, and the answer collides
+    with the new ones: the loop finds it out and asks again (without that, nothing would ask
+    until the obstacles changed once more)."""
+    request, free = blocked_request(dense_robot)
+    late = Late(after=5, configuration=free.configuration)
+    bench = Bench(dense_robot, goal_solver=late)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    assert len(late.requests) == 1
+    bench.run(2 * bench.period)  # the solve under way; then a ball lands on its answer
+    ball = ObstacleSet(
+        bench.t, 60.0, (Sphere("ball", tuple(request.obstacles.centers[0]), 0.03, 0.05),)
+    )
+    bench.loop.on_obstacles("camera", ball, bench.t)
+    bench.run(10 * bench.period)
+    np.testing.assert_array_equal(bench.loop.goal.goal.configuration, free.configuration)
+    bench.run(1.5)
+    assert len(late.requests) == 2, "the colliding answer was never checked again"
+    assert len(late.requests[1].obstacles) == 1  # asked among the new obstacles

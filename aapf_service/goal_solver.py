@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import signal
 import threading
 import time
@@ -32,6 +33,11 @@ from aapf_service.obstacles import ObstacleArrays
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("aapf_service")
 
+WORKER_NICENESS = 10
+"""The worker process's niceness: it yields the cores to the real-time processes beside it (the
+loop, a robot bridge at 500 Hz). Found in a soak: at the default niceness its start (2-3 s of
+loading the model, at the first goal) starved a 500 Hz bridge and its emulated controller for
+0.11 s on this 2-core machine, and the controller's script stopped."""
 EXTRA_SEEDS = 4
 """IK seeds tried besides the current state (deterministic perturbations of it)."""
 SEED_SPREAD = 0.5
@@ -213,6 +219,7 @@ def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> 
     terminal reaches the whole process group: the worker leaves it to the service, and ends
     when the service's end of the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(WORKER_NICENESS)
     wake = threading.Condition()
     newest: list[GoalSolveRequest | None] = [None]
     open_ = [True]

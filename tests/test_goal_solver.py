@@ -273,3 +273,14 @@ def test_an_answer_to_obstacles_that_changed_meanwhile_is_checked_against_the_ne
     bench.run(1.5)
     assert len(late.requests) == 2, "the colliding answer was never checked again"
     assert len(late.requests[1].obstacles) == 1  # asked among the new obstacles
+
+
+def test_the_worker_yields_the_cores_to_the_loop(dense_robot, worker):
+    """The worker runs nicer than the service (its start and its solves must not starve the
+    loop or a 500 Hz bridge beside it)."""
+    from aapf_service.goal_solver import WORKER_NICENESS
+
+    worker.submit(blocked_request(dense_robot)[0])
+    wait_for(worker)  # it has started
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    assert os.getpriority(os.PRIO_PROCESS, worker._process.pid) == min(19, mine + WORKER_NICENESS)

@@ -289,7 +289,7 @@ class ArmClearance:
         )
         self.near = robot.near_pairs if params.self_collision else None
         self.floor = (
-            FloorModel(robot.model, robot.near_pairs.pieces, params.floor_height)
+            FloorModel(robot, params.floor_height)
             if params.floor and robot.near_pairs is not None
             else None
         )

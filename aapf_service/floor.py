@@ -23,9 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 from scipy.spatial import ConvexHull
 
+from aapf_service.errors import ModelError
+from aapf_service.kinematics import RobotModel
 from aapf_service.self_collision import ConvexPiece
 
 FloatArray = npt.NDArray[np.float64]
@@ -63,9 +64,12 @@ class FloorModel:
         height: The floor's height in the world [m].
     """
 
-    def __init__(self, model: pin.Model, pieces: tuple[ConvexPiece, ...], height: float) -> None:
+    def __init__(self, robot: RobotModel, height: float) -> None:
+        if robot.near_pairs is None:
+            raise ModelError("floor", "the floor needs the collision layout's convex mesh pieces")
+        model = robot.model
         self.height = float(height)
-        moving = [p for p in pieces if p.joint > FIXED_HEIGHT_JOINTS]
+        moving = [p for p in robot.near_pairs.pieces if p.joint > FIXED_HEIGHT_JOINTS]
         order: list[str] = []
         for piece in sorted(moving, key=lambda p: p.joint):
             if piece.body not in order:
@@ -90,10 +94,9 @@ class FloorModel:
             joints.append(own[0].joint)
         self.joints = np.array(joints, dtype=np.int64)
         # The first joint turns the shoulder on the fixed base about the world's vertical
-        # (checked): it moves no point up or down.
-        data = model.createData()
-        pin.forwardKinematics(model, data, pin.neutral(model))
-        first_axis = data.oMi[1].rotation @ _axis(model, 1)
+        # (checked: its axis in the world is its placement's column): it moves no point up or
+        # down.
+        first_axis = model.jointPlacements[1].rotation[:, int(robot.joint_axes[0])]
         vertical_first = abs(abs(float(first_axis[2])) - 1.0) < 1e-9
         step = [float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(7)]
         self.levers = np.zeros((len(self.bodies), model.nv))
@@ -183,9 +186,3 @@ def _support_points(piece: ConvexPiece) -> tuple[FloatArray, float]:
         # the rim between two samples dips at most r (1 - cos(pi / n)) below the lower one
         return np.vstack(ends), float(shape.radius * (1.0 - math.cos(math.pi / RIM_POINTS)))
     raise TypeError(f"no support points for a {type(shape).__name__}")
-
-
-def _axis(model: pin.Model, joint: int) -> FloatArray:
-    """A revolute joint's axis in its own frame."""
-    axes = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0)}
-    return np.array(axes.get(model.joints[joint].shortname(), (0.0, 0.0, 1.0)), dtype=float)

@@ -119,10 +119,6 @@ class GoalSolver(Protocol):
     def poll(self) -> GoalSolveResult | None:
         """The newest finished result not taken yet, else ``None``."""
 
-    @property
-    def busy(self) -> bool:
-        """Whether a request is waiting or being solved."""
-
     def close(self) -> None:
         """Stop solving (a solve under way is abandoned)."""
 
@@ -140,10 +136,6 @@ class InlineGoalSolver:
     def poll(self) -> GoalSolveResult | None:
         result, self._result = self._result, None
         return result
-
-    @property
-    def busy(self) -> bool:
-        return False
 
     def close(self) -> None:
         self._result = None
@@ -203,6 +195,7 @@ class ProcessGoalSolver:
 
     @property
     def busy(self) -> bool:
+        """Whether a request sent is not answered yet."""
         return self._answered < self._sent
 
     def close(self) -> None:

@@ -241,7 +241,8 @@ class RobotModel:
         self.point_support = np.arange(self.model.nv)[None, :] < self.point_joints[:, None]
         self.radii: FloatArray = np.array([p.radius for p in self.control_points])
         """Control point radii [m], in the order of ``control_points``."""
-        self._axes = self._joint_axes()
+        self.joint_axes = self._joint_axes()
+        """Each joint's rotation axis in its own frame: 0, 1, 2 for x, y, z."""
         self._parents = np.array(self.model.parents, dtype=np.int64)
         self._joint_rotations = np.array([p.rotation for p in self.model.jointPlacements])
         self._joint_translations = np.array([p.translation for p in self.model.jointPlacements])
@@ -303,7 +304,7 @@ class RobotModel:
         qs = np.ascontiguousarray(qs, dtype=np.float64).reshape(-1, self.model.nq)
         return np.asarray(
             kernels.chain_placements(
-                qs, self._parents, self._joint_rotations, self._joint_translations, self._axes
+                qs, self._parents, self._joint_rotations, self._joint_translations, self.joint_axes
             )
         )
 
@@ -328,7 +329,7 @@ class RobotModel:
             parent = self.model.parents[i]
             c, s = np.cos(qs[:, i - 1]), np.sin(qs[:, i - 1])
             axis_rotation = np.zeros((count, 3, 3))
-            a = int(self._axes[i - 1])
+            a = int(self.joint_axes[i - 1])
             b, d = (a + 1) % 3, (a + 2) % 3
             axis_rotation[:, a, a] = 1.0
             axis_rotation[:, b, b] = c

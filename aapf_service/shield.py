@@ -189,14 +189,8 @@ class StopShield:
         # The floor, like the arm's own geometry, does not change: a stop verified before
         # needs no new check of it.
         floor_bodies = np.zeros(0, dtype=np.int64)
-        floor_allowance = np.zeros(0)
-        if near and arm.floor is not None and start_distances.floor.size:
-            floor_allowance = (
-                allowance.floor
-                if allowance.floor.shape == start_distances.floor.shape
-                else np.zeros_like(start_distances.floor)
-            )
-            floor_slack = start_distances.floor - p.floor_safety_distance + floor_allowance
+        if near and arm.floor is not None:
+            floor_slack = start_distances.floor - p.floor_safety_distance + allowance.floor
             floor_bodies = np.flatnonzero(floor_slack - arm.floor.levers @ excursion < 0.0)
         near_pairs = np.zeros(0, dtype=np.int64)
         if near and arm.near is not None and near_reference is not None:
@@ -254,7 +248,7 @@ class StopShield:
         if floor_bodies.size and not (first_found and worst > TOLERANCE):
             assert arm.floor is not None
             heights = arm.floor.distances_batch(placements)[:, floor_bodies]
-            allowed = p.floor_safety_distance - floor_allowance[floor_bodies]
+            allowed = p.floor_safety_distance - allowance.floor[floor_bodies]
             worst = max(worst, float(np.max(allowed[None] - heights)))
         if near_pairs.size and not (first_found and worst > TOLERANCE):
             assert near_reference is not None

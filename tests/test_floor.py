@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-import pinocchio as pin
 import pytest
 from test_loop import START, Bench
 
@@ -27,39 +26,11 @@ def judge() -> MeshJudge:
 
 @pytest.fixture(scope="module")
 def floor(dense_robot) -> FloorModel:
-    return FloorModel(dense_robot.model, dense_robot.near_pairs.pieces, 0.0)
+    return FloorModel(dense_robot, 0.0)
 
 
 def random_configurations(robot, rng, count):
     return rng.uniform(robot.lower_limits, robot.upper_limits, (count, 6)) * 0.5
-
-
-def mesh_lowest(judge: MeshJudge, q: np.ndarray) -> dict[str, float]:
-    """Each body's lowest point [m, world z], from the URDF's meshes placed by Pinocchio (and
-    the tool's cylinder, analytically): nothing of floor.py's."""
-    pin.updateGeometryPlacements(judge.model, judge.data, judge.geometry, judge.geometry_data, q)
-    lowest: dict[str, float] = {}
-    for k, item in enumerate(judge.geometry.geometryObjects):
-        body = judge.body_of[k]
-        if not body:
-            continue
-        placement = judge.geometry_data.oMg[k]
-        shape = item.geometry
-        if hasattr(shape, "vertices"):
-            vertices = np.array(shape.vertices(), dtype=np.float64)
-            z = float(np.min(vertices @ placement.rotation[2] + placement.translation[2]))
-        elif hasattr(shape, "halfSide"):
-            half = np.array(shape.halfSide)
-            z = placement.translation[2] - float(np.abs(placement.rotation[2]) @ half)
-        else:  # a cylinder on its z axis
-            axis_z = placement.rotation[2, 2]
-            z = (
-                placement.translation[2]
-                - shape.halfLength * abs(axis_z)
-                - shape.radius * np.sqrt(max(0.0, 1.0 - axis_z**2))
-            )
-        lowest[body] = min(lowest.get(body, np.inf), z)
-    return lowest
 
 
 def test_the_floor_bodies_are_those_whose_height_can_change(floor):
@@ -78,7 +49,7 @@ def test_heights_are_the_meshes_lowest_points(dense_robot, judge, floor, rng):
     batch = floor.distances_batch(placements)
     for k, q in enumerate(qs):
         measured = floor.distances(placements[k])
-        truth = mesh_lowest(judge, q)
+        truth = judge.lowest_points(q)  # the URDF's meshes placed by Pinocchio
         for b, body in enumerate(floor.bodies):
             tolerance = 2e-4 if body == "tool" else 1e-9
             assert truth[body] - tolerance <= measured.distance[b] <= truth[body] + 1e-9, body
@@ -90,7 +61,7 @@ def test_heights_are_the_meshes_lowest_points(dense_robot, judge, floor, rng):
 
 
 def test_a_raised_floor_lowers_every_height_by_as_much(dense_robot, floor, rng):
-    raised = FloorModel(dense_robot.model, dense_robot.near_pairs.pieces, 0.3)
+    raised = FloorModel(dense_robot, 0.3)
     for q in random_configurations(dense_robot, rng, 10):
         placements = dense_robot.configuration(q, jacobians=False).joint_placements
         np.testing.assert_allclose(

@@ -178,10 +178,6 @@ class LateFailure:
         ticket, self.ticket = self.ticket, None
         return GoalSolveResult(ticket, None, "the IK failed: LinAlgError: Singular matrix", 0.1)
 
-    @property
-    def busy(self):
-        return self.ticket is not None
-
     def close(self):
         pass
 
@@ -242,10 +238,6 @@ class Late:
         if not self.requests or self.polls != self.after + 1:
             return None
         return GoalSolveResult(self.requests[-1].ticket, self.configuration, "", 0.1)
-
-    @property
-    def busy(self):
-        return bool(self.requests) and self.polls <= self.after
 
     def close(self):
         pass

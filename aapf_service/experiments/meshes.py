@@ -132,31 +132,38 @@ class MeshJudge:
         self._local_centers = [np.array(o.geometry.aabb_center) for o in geometry.geometryObjects]
         self._radii = np.array([o.geometry.aabb_radius for o in geometry.geometryObjects])
 
-    def floor_clearance(self, q: npt.ArrayLike, height: float = 0.0) -> tuple[float, str]:
-        """The lowest point of the arm's bodies whose height can change (the upper arm to the
-        tool: the mounting fixes the base and the turning shoulder), above the plane
-        ``z = height`` [m] at joint positions ``q`` [rad], and that body: the meshes'
-        vertices, the tool's cylinder exactly."""
+    def lowest_points(self, q: npt.ArrayLike) -> dict[str, float]:
+        """The height of the lowest point [m, world z] of each of the arm's bodies whose height
+        can change (the upper arm to the tool: the mounting fixes the base and the turning
+        shoulder) at joint positions ``q`` [rad]: the meshes' vertices, the tool's cylinder
+        exactly."""
         pin.updateGeometryPlacements(
             self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, float)
         )
-        best, body = math.inf, ""
+        lowest: dict[str, float] = {}
         for index, vertices in self._floor_vertices:
             placement = self.geometry_data.oMg[index]
             rotation, translation = placement.rotation, placement.translation
             if vertices is not None:
-                low = float(np.min(vertices @ rotation[2])) + translation[2]
+                low = float(np.min(vertices @ rotation[2]) + translation[2])
             else:  # the tool's cylinder, on its z axis
                 shape = self.geometry.geometryObjects[index].geometry
                 axis_z = float(rotation[2, 2])
-                low = (
+                low = float(
                     translation[2]
                     - shape.halfLength * abs(axis_z)
                     - shape.radius * math.sqrt(max(0.0, 1.0 - axis_z**2))
                 )
-            if low - height < best:
-                best, body = float(low - height), self.body_of[index]
-        return best, body
+            body = self.body_of[index]
+            lowest[body] = min(lowest.get(body, math.inf), low)
+        return lowest
+
+    def floor_clearance(self, q: npt.ArrayLike, height: float = 0.0) -> tuple[float, str]:
+        """The lowest of :meth:`lowest_points` above the plane ``z = height`` [m], and its
+        body."""
+        lowest = self.lowest_points(q).items()
+        body, low = min(lowest, key=lambda item: item[1], default=("", math.inf))
+        return low - height, body
 
     def move_body(self, name: str, center: npt.ArrayLike) -> None:
         """Place the scene body ``name`` with its centre at ``center`` [m] (a moving body)."""

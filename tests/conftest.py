@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 from hypothesis import settings
@@ -10,6 +12,18 @@ from aapf_service.kinematics import ModelParams, RobotModel
 
 settings.register_profile("aapf", derandomize=True, database=None, deadline=None, max_examples=60)
 settings.load_profile("aapf")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """SIGTERM (``timeout``, a CI runner's cancel, ``kill``) interrupts the run as Ctrl-C does, so
+    pytest tears the fixtures down and every process a test started is stopped; by default the
+    signal ends pytest at once and leaves them running, each in its own session."""
+
+    def interrupt(signum: int, _frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one cannot cut the teardown short
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, interrupt)
 
 
 @pytest.fixture(scope="session")

@@ -87,3 +87,59 @@ def _alive(pid: int) -> bool:
     except FileNotFoundError:
         return False
     return state != "Z"
+
+
+FIXTURE_TEST = """
+import sys, time
+from pathlib import Path
+import pytest
+from aapf_service.processes import child_process
+
+@pytest.fixture()
+def sleeper(tmp_path):
+    with child_process(["-c", "import time; time.sleep(60)"], tmp_path / "child.log") as child:
+        yield child
+
+def test_waits(sleeper):
+    print(sleeper.pid, file=sys.__stdout__, flush=True)
+    time.sleep(60)
+"""
+
+
+def test_sigterm_to_pytest_tears_down_the_fixtures_processes(tmp_path):
+    """The test suite's own run: SIGTERM to pytest (a CI runner's cancel, ``timeout``) tears the
+    fixtures down, so the processes they started are stopped (this directory's conftest)."""
+    (tmp_path / "test_fixture_child.py").write_text(FIXTURE_TEST)
+    tests_dir = Path(__file__).parent
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-s",
+            "-p",
+            "no:cacheprovider",
+            "-p",
+            "conftest",
+            str(tmp_path / "test_fixture_child.py"),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(tests_dir), *sys.path])},
+    )
+    child_pid = None
+    try:
+        assert run.stdout is not None
+        child_pid = int(run.stdout.readline())
+        os.kill(child_pid, 0)
+        run.send_signal(signal.SIGTERM)
+        run.wait(timeout=30)
+        assert not _alive(child_pid)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+        if child_pid is not None and _alive(child_pid):
+            os.kill(child_pid, signal.SIGKILL)

@@ -121,6 +121,12 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--command-timeout", type=float, default=0.1, help="[s]")
     parser.add_argument("--time-step", type=float, default=0.001, help="physics step [s]")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
+    parser.add_argument(
+        "--floor-height", type=float, default=0.0, help="the surface the robot stands on [m]"
+    )
+    parser.add_argument(
+        "--no-floor", action="store_true", help="no floor: the arm below it is no contact"
+    )
     throw = parser.add_argument_group("a ball thrown at the arm once it moves")
     throw_defaults = ThrowParams((0.0, 0.0, 0.0))
     throw.add_argument("--throw-from", type=float, nargs=3, metavar="X", help="origin [m]")
@@ -141,7 +147,12 @@ def cli(argv: list[str] | None = None) -> int:
         config = SimConfig(
             zenoh=zenoh_options_from_args(args),
             node=NodeParams(rate=args.rate, command_timeout=args.command_timeout),
-            sim=SimParams(time_step=args.time_step, gui=args.gui),
+            sim=SimParams(
+                time_step=args.time_step,
+                gui=args.gui,
+                floor=not args.no_floor,
+                floor_height=args.floor_height,
+            ),
             scene=args.scene,
             start=tuple(args.start) if args.start else (),
             throw=ThrowParams(

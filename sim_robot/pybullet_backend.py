@@ -43,6 +43,12 @@ class SimParams:
             to its reference this fast at most, as a servo with bounded catch-up would, instead
             of overshooting the command's speed.
         contact_query_distance: Closest points are searched up to this distance [m].
+        floor: The surface the robot stands on, a plane at ``floor_height``: the links from the
+            upper arm to the tool touching it are contacts (named ``floor``), as the planner's
+            ``[clearance] floor`` keeps them off it. The base and the shoulder stand on it and
+            are not counted. It never pushes the arm and is not rendered (cameras see what
+            they saw without it; perception drops points near it anyway).
+        floor_height: The floor's height in the world (the base's frame) [m].
     """
 
     time_step: float = 0.001
@@ -51,10 +57,21 @@ class SimParams:
     position_gain: float = 20.0
     max_correction: float = 0.05
     contact_query_distance: float = 0.3
+    floor: bool = True
+    floor_height: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_step) and 1e-4 <= self.time_step <= 0.01):
             raise ConfigError("sim.time_step", self.time_step, "a step in [0.0001, 0.01] s")
+        if not (math.isfinite(self.floor_height) and abs(self.floor_height) <= 1.0):
+            raise ConfigError("sim.floor_height", self.floor_height, "a height in [-1, 1] m")
+
+
+FLOOR = "floor"
+"""The floor's name in contacts."""
+
+MOUNTED_LINKS = ("base_link", "shoulder_link", "base")
+"""Links that stand on the floor: their touching it is no contact."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +165,8 @@ class PyBulletUR5:
         self._ghosts: set[int] = set()
         for body in bodies:
             self.add_body(body)
+        self._floor = self._add_floor(params.floor_height) if params.floor else None
+        self._mounted = {i for i, name in self.link_names.items() if name in MOUNTED_LINKS}
         self.contact_steps = 0
         self.steps = 0
         self._owed = 0.0
@@ -191,6 +210,30 @@ class PyBulletUR5:
             pybullet.setCollisionFilterGroupMask(body_id, -1, 0, 0, physicsClientId=cid)
             self._ghosts.add(int(body_id))
         return int(body_id)
+
+    def _add_floor(self, height: float) -> int:
+        """A plane at ``height`` [m]: a ghost (no physics) with an invisible visual shape (the
+        tiny renderer would draw its collision shape otherwise)."""
+        cid = self._client
+        shape = pybullet.createCollisionShape(pybullet.GEOM_PLANE, physicsClientId=cid)
+        visual = pybullet.createVisualShape(
+            pybullet.GEOM_PLANE, rgbaColor=[0.0, 0.0, 0.0, 0.0], physicsClientId=cid
+        )
+        floor = pybullet.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=shape,
+            baseVisualShapeIndex=visual,
+            basePosition=[0.0, 0.0, height],
+            physicsClientId=cid,
+        )
+        pybullet.setCollisionFilterGroupMask(floor, -1, 0, 0, physicsClientId=cid)
+        return int(floor)
+
+    def _floor_touches(self) -> list[tuple]:
+        """Closest points of the floor and the links that do not stand on it, in contact."""
+        if self._floor is None:
+            return []
+        return [point for point in self._overlaps(self._floor) if point[3] not in self._mounted]
 
     def move_body(self, body_id: int, center: tuple[float, float, float]) -> None:
         """Put a body's centre at ``center`` [m] (a body moved by a script, not by physics)."""
@@ -276,10 +319,13 @@ class PyBulletUR5:
             self._drive()
             pybullet.stepSimulation(physicsClientId=self._client)
             self.steps += 1
-            if self.bodies and (
-                pybullet.getContactPoints(bodyA=self.robot, physicsClientId=self._client)
-                or any(self._overlaps(ghost) for ghost in self._ghosts)
-            ):
+            if (
+                self.bodies
+                and (
+                    pybullet.getContactPoints(bodyA=self.robot, physicsClientId=self._client)
+                    or any(self._overlaps(ghost) for ghost in self._ghosts)
+                )
+            ) or self._floor_touches():
                 self.contact_steps += 1
 
     def close(self) -> None:
@@ -298,6 +344,8 @@ class PyBulletUR5:
             for point in self._overlaps(ghost):
                 link = self.link_names.get(point[3], "?")
                 found.append(Contact(link, self.bodies[ghost], float(point[8])))
+        for point in self._floor_touches():
+            found.append(Contact(self.link_names.get(point[3], "?"), FLOOR, float(point[8])))
         return found
 
     def _overlaps(self, body_id: int) -> list[tuple]:

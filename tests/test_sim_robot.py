@@ -90,6 +90,39 @@ def test_printer_scene_at_start_is_clear():
         backend.close()
 
 
+ELBOW_DOWN = np.array([0.0, 0.6, 0.0, -1.5707, 1.5707, 0.0])  # the upper arm 0.6 rad below level
+
+
+def test_the_arm_through_the_floor_is_a_contact_and_the_base_on_it_is_not():
+    """The floor is a contact surface for the links from the upper arm on: the elbow below the
+    base's plane touches it (named ``floor``); the base and the shoulder standing on it do not;
+    without the floor nothing touches."""
+    backend = PyBulletUR5(SimParams(), ELBOW_DOWN)
+    try:
+        backend.advance(0.01)
+        contacts = backend.contacts()
+        assert contacts and {c.body for c in contacts} == {"floor"}
+        links = {c.link for c in contacts}
+        assert "forearm_link" in links and not links & {"base_link", "shoulder_link"}
+        assert all(c.distance <= 0.0 for c in contacts)
+        assert backend.contact_steps == backend.steps > 0
+        backend.place(START)
+        assert backend.contacts() == []
+    finally:
+        backend.close()
+    without = PyBulletUR5(SimParams(floor=False), ELBOW_DOWN)
+    try:
+        without.advance(0.01)
+        assert without.contacts() == [] and without.contact_steps == 0
+    finally:
+        without.close()
+    raised = PyBulletUR5(SimParams(floor_height=0.5), START)  # the upper arm stands up to 0.51 m
+    try:
+        assert {c.link for c in raised.contacts()} >= {"upper_arm_link"}
+    finally:
+        raised.close()
+
+
 def node_on_robot_time(
     backend, session, keys, params: NodeParams | None = None, start: float = 0.0
 ) -> tuple[RobotNode, list[float]]:

@@ -305,19 +305,28 @@ class ArmClearance:
         )
 
     def distances(
-        self, config: Configuration, obstacles: ObstacleArrays, near: bool = True
+        self,
+        config: Configuration,
+        obstacles: ObstacleArrays,
+        near: bool = True,
+        floor: bool = True,
     ) -> PairDistances:
         """Every pair's surface distance at ``config`` [m]; near body pairs are measured
-        within the self influence distance and bounded beyond (``near=False``: not at all)."""
+        within the self influence distance and bounded beyond (``near=False``: not at all;
+        ``floor=False``: no floor pairs)."""
         near_distances = self.near_distances(config.joint_placements) if near else None
-        floor = self.floor.distances(config.joint_placements) if self.floor is not None else None
+        heights = (
+            self.floor.distances(config.joint_placements)
+            if floor and self.floor is not None
+            else None
+        )
         return PairDistances(
             config.obstacle_distances(obstacles),
             self.self_distances(config.point_positions),
             near_distances.distance if near_distances is not None else np.zeros(0),
             near_distances,
-            floor.distance if floor is not None else np.zeros(0),
-            floor,
+            heights.distance if heights is not None else np.zeros(0),
+            heights,
         )
 
     def near_distances(

@@ -93,6 +93,18 @@ class FloorModel:
             self._shortfall.append(short)
             joints.append(own[0].joint)
         self.joints = np.array(joints, dtype=np.int64)
+        # All bodies' points in one array, for one vectorised height per tick.
+        self._counts = np.array([len(points) for points in self._points], dtype=np.int64)
+        self._starts = np.concatenate(([0], np.cumsum(self._counts)[:-1])).astype(np.int64)
+        self._all_points = np.ascontiguousarray(np.vstack(self._points))
+        self._point_joints = np.repeat(self.joints, self._counts)
+        self._block = np.zeros((4 * len(self.bodies), len(self._all_points)))
+        """Body ``k``'s points, homogeneous, in rows ``4k..4k+3`` and its own columns."""
+        for k, (start, count) in enumerate(zip(self._starts, self._counts, strict=True)):
+            self._block[4 * k : 4 * k + 3, start : start + count] = self._points[k].T
+            self._block[4 * k + 3, start : start + count] = 1.0
+        self._index = np.arange(len(self._all_points))
+        self._offsets = np.repeat(np.array(self._shortfall) + self.height, self._counts)
         # The first joint turns the shoulder on the fixed base about the world's vertical
         # (checked: its axis in the world is its placement's column): it moves no point up or
         # down.
@@ -111,34 +123,35 @@ class FloorModel:
     def __len__(self) -> int:
         return len(self.bodies)
 
-    def _body_heights(self, k: int, joint_placements: FloatArray) -> FloatArray:
-        """Body ``k``'s support points' heights above the floor, shape (..., V_b) [m], the
-        joints at ``joint_placements`` (..., njoints, 4, 4)."""
-        row = joint_placements[..., self.joints[k], 2, :]  # (..., 4): the z rows
-        z = row[..., :3] @ self._points[k].T + row[..., 3:4]
-        return np.asarray(z - (self._shortfall[k] + self.height), dtype=np.float64)
+    def _heights(self, joint_placements: FloatArray) -> FloatArray:
+        """Every support point's height above the floor, shape (..., V) [m] (the bodies' points
+        one after another, :attr:`_starts`), the joints at ``joint_placements``
+        (..., njoints, 4, 4): the bodies' joints' z rows times the block matrix of their
+        points (one matrix product for all of them)."""
+        rows = joint_placements[..., self.joints, 2, :]  # (..., B, 4): the z rows
+        flat = rows.reshape(*rows.shape[:-2], 4 * len(self.bodies))
+        return np.asarray(flat @ self._block - self._offsets, dtype=np.float64)
 
     def distances(self, joint_placements: FloatArray) -> FloorDistances:
         """Each body's height above the floor and its lowest point, with the joints at
         ``joint_placements`` (njoints, 4, 4)."""
-        distance = np.zeros(len(self.bodies))
-        point = np.zeros((len(self.bodies), 3))
-        for k in range(len(self.bodies)):
-            heights = self._body_heights(k, joint_placements)
-            lowest = int(np.argmin(heights))
-            distance[k] = heights[lowest]
-            placement = joint_placements[self.joints[k]]
-            point[k] = placement[:3, :3] @ self._points[k][lowest] + placement[:3, 3]
-        return FloorDistances(distance, point)
+        heights = self._heights(joint_placements)
+        distance = np.minimum.reduceat(heights, self._starts)
+        # Each body's lowest point: the first point of its run at its minimum.
+        at_minimum = heights == np.repeat(distance, self._counts)
+        lowest = np.minimum.reduceat(
+            np.where(at_minimum, self._index, len(self._index)), self._starts
+        )
+        placements = joint_placements[self.joints]
+        point = placements[:, :3, :3] @ self._all_points[lowest][:, :, None]
+        return FloorDistances(distance, point[:, :, 0] + placements[:, :3, 3])
 
     def distances_batch(self, joint_placements: FloatArray) -> FloatArray:
         """Each body's height above the floor for a batch of configurations, shape (K, B) [m],
         the joints at ``joint_placements`` (K, njoints, 4, 4)."""
-        return np.column_stack(
-            [
-                np.min(self._body_heights(k, joint_placements), axis=-1)
-                for k in range(len(self.bodies))
-            ]
+        return np.asarray(
+            np.minimum.reduceat(self._heights(joint_placements), self._starts, axis=-1),
+            dtype=np.float64,
         )
 
     def lowest_on_joint(self, joint: int, placement: FloatArray) -> tuple[float, str]:

@@ -168,7 +168,7 @@ class StopShield:
         excursion = np.max(np.abs(samples - first[None]), axis=0)
         at_start = self.robot.configuration(first, jacobians=False)
         start_positions = at_start.point_positions
-        start_distances = arm.distances(at_start, obstacles, near=False)
+        start_distances = arm.distances(at_start, obstacles, near=False, floor=near)
         if near and near_reference is None and arm.near is not None:
             measured = arm.near_distances(at_start.joint_placements)
             assert measured is not None

@@ -55,6 +55,8 @@ class GoalSolveRequest:
         seed: Joint positions the solutions should be nearest to [rad] (the commanded state).
         obstacles: The obstacles the configuration must keep its clearances from (a snapshot;
             never modified).
+        pregrasp: The pre-grasp point [m] (the goal backed off along the tool axis, same
+            orientation), whose configuration nearest the goal's is wanted too, or ``None``.
     """
 
     ticket: int
@@ -62,6 +64,7 @@ class GoalSolveRequest:
     rotation: FloatArray
     seed: FloatArray
     obstacles: ObstacleArrays
+    pregrasp: FloatArray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,12 +76,15 @@ class GoalSolveResult:
         configuration: The clear solution nearest the seed [rad], or ``None``.
         note: Why there is none (``""`` when found).
         seconds: Wall time of the solve [s].
+        pregrasp_configuration: The clear solution at the pre-grasp pose seeded by
+            ``configuration`` [rad], or ``None`` (none asked, none found, or it collides).
     """
 
     ticket: int
     configuration: FloatArray | None
     note: str
     seconds: float
+    pregrasp_configuration: FloatArray | None = None
 
 
 def solve_goal_configuration(
@@ -102,12 +108,21 @@ def solve_goal_configuration(
             found.append(solution.q)
         else:
             colliding += 1
-    seconds = time.perf_counter() - started
     if not found:
         why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
+        seconds = time.perf_counter() - started
         return GoalSolveResult(request.ticket, None, f"of {len(seeds)} IK solutions {why}", seconds)
     nearest = min(found, key=lambda q: float(np.linalg.norm(q - seed)))
-    return GoalSolveResult(request.ticket, nearest, "", seconds)
+    pregrasp = None
+    if request.pregrasp is not None:
+        solution = solve_grasp_pose(robot, request.pregrasp, request.rotation, nearest)
+        at_pregrasp = robot.configuration(solution.q, jacobians=False)
+        if solution.reached(1e-6, 1e-6) and pairs.clear(
+            pairs.measure(at_pregrasp, request.obstacles)
+        ):
+            pregrasp = solution.q
+    seconds = time.perf_counter() - started
+    return GoalSolveResult(request.ticket, nearest, "", seconds, pregrasp)
 
 
 class GoalSolver(Protocol):

@@ -46,7 +46,6 @@ from aapf_service.goal_solver import (
 )
 from aapf_service.goals import AcceptedGoal, GoalValidator
 from aapf_service.inbox import DecodedSet
-from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.method import Goal
 from aapf_service.obstacles import ObstacleArrays
@@ -391,9 +390,15 @@ class PlannerLoop:
         self._solve_ticket += 1
         self._awaited = (self._solve_ticket, first, self.obstacles.version)
         self._ik_version = self.obstacles.version
+        pregrasp = self.planner.pregrasp_position() if self.planner is not None else None
         self.goal_solver.submit(
             GoalSolveRequest(
-                self._solve_ticket, goal.position, goal.rotation, seed, self.obstacles.arrays
+                self._solve_ticket,
+                goal.position,
+                goal.rotation,
+                seed,
+                self.obstacles.arrays,
+                pregrasp,
             )
         )
         said = self._take_goal_configuration()
@@ -438,7 +443,12 @@ class PlannerLoop:
                 1e3 * result.seconds,
             )
         self.goal = replace(
-            accepted, goal=replace(accepted.goal, configuration=result.configuration)
+            accepted,
+            goal=replace(
+                accepted.goal,
+                configuration=result.configuration,
+                pregrasp_configuration=result.pregrasp_configuration,
+            ),
         )
         planner.set_goal_configuration(result.configuration)
         return said
@@ -716,7 +726,7 @@ class PlannerLoop:
                 + (f" (after a local minimum, {self._escape.note})" if self._escape.note else "")
             )
             return True
-        approach = self._pregrasp_configuration(accepted.goal, planner)
+        approach = self._pregrasp_configuration(accepted.goal)
         if not self._escape.begin(reason, position, approach):
             return False
         self._progress.clear()
@@ -757,21 +767,18 @@ class PlannerLoop:
         log.info("escape (%s): %s", self._escape.phase, message)
         self._set_state(PlannerState.MOVING, message)
 
-    def _pregrasp_configuration(self, goal: Goal, planner: FieldPlanner) -> FloatArray:
-        """The configuration of the pre-grasp pose nearest the goal configuration, if it keeps
-        every clearance; else the goal configuration."""
+    def _pregrasp_configuration(self, goal: Goal) -> FloatArray:
+        """The configuration of the pre-grasp pose nearest the goal configuration (solved with
+        it, off the tick) if it keeps every clearance among the obstacles known now; else the
+        goal configuration."""
         assert goal.configuration is not None
-        pregrasp = planner.pregrasp_position()
-        if pregrasp is None or goal.rotation is None:
-            return goal.configuration
-        solution = solve_grasp_pose(self.robot, pregrasp, goal.rotation, goal.configuration)
-        if not solution.reached(1e-6, 1e-6):
+        if goal.pregrasp_configuration is None:
             return goal.configuration
         pairs = self.clearance.pairs
-        at_pregrasp = self.robot.configuration(solution.q, jacobians=False)
+        at_pregrasp = self.robot.configuration(goal.pregrasp_configuration, jacobians=False)
         if not pairs.clear(pairs.measure(at_pregrasp, self.obstacles.arrays)):
             return goal.configuration
-        return solution.q
+        return goal.pregrasp_configuration
 
     def _escape_velocity(self, config: Configuration, now: float) -> FloatArray:
         """While the escape follows a path: its joint velocity [rad/s]; at the end of the

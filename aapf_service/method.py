@@ -234,6 +234,9 @@ class Goal:
         orientation_tolerance: ... and the orientation error this small [rad].
         configuration: Joint positions at the goal pose that keep every clearance [rad]
             (whole-arm AAPF: every control sphere's goal position), or ``None``.
+        pregrasp_configuration: Joint positions at the pre-grasp pose nearest
+            ``configuration``, clear when it was solved with it [rad] (where an escape's
+            joint path goes), or ``None``.
     """
 
     position: FloatArray
@@ -242,6 +245,7 @@ class Goal:
     position_tolerance: float = 0.01
     orientation_tolerance: float = 0.05
     configuration: FloatArray | None = None
+    pregrasp_configuration: FloatArray | None = None
 
     def __post_init__(self) -> None:
         position = np.asarray(self.position, dtype=np.float64)
@@ -259,8 +263,10 @@ class Goal:
             object.__setattr__(self, "orientation_control", False)
         _check_positive("goal.position_tolerance", self.position_tolerance, "m")
         _check_positive("goal.orientation_tolerance", self.orientation_tolerance, "rad")
-        if self.configuration is not None:
-            configuration = np.asarray(self.configuration, dtype=np.float64)
-            if configuration.shape != (6,) or not np.all(np.isfinite(configuration)):
-                raise ConfigError("goal.configuration", self.configuration, "6 joint positions")
-            object.__setattr__(self, "configuration", configuration)
+        for name in ("configuration", "pregrasp_configuration"):
+            value = getattr(self, name)
+            if value is not None:
+                joints = np.asarray(value, dtype=np.float64)
+                if joints.shape != (6,) or not np.all(np.isfinite(joints)):
+                    raise ConfigError(f"goal.{name}", value, "6 joint positions")
+                object.__setattr__(self, name, joints)

@@ -276,3 +276,47 @@ def test_the_worker_yields_the_cores_to_the_loop(dense_robot, worker):
     wait_for(worker)  # it has started
     mine = os.getpriority(os.PRIO_PROCESS, 0)
     assert os.getpriority(os.PRIO_PROCESS, worker._process.pid) == min(19, mine + WORKER_NICENESS)
+
+
+def test_the_pregrasp_configuration_is_solved_with_the_goals_and_checked_when_used(dense_robot):
+    """With the goal's configuration the solver returns the pre-grasp pose's, seeded by it (the
+    escape's joint path goes there; it was solved inside the stall's tick, 13 ms): at the
+    pre-grasp pose to 1e-6, clear, and the loop's goal carries it. A ball on its wrist: the
+    solver returns none (the goal's is still found), and the loop, whose answer predates the
+    ball, falls back to the goal configuration when it checks it among the obstacles now."""
+    bench = Bench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    goal = bench.loop.goal.goal
+    assert goal.configuration is not None and goal.pregrasp_configuration is not None
+    pregrasp = bench.loop.planner.pregrasp_position()
+    np.testing.assert_allclose(pregrasp, goal.position - 0.2 * goal.rotation[:, 2])
+    at = dense_robot.configuration(goal.pregrasp_configuration, jacobians=False)
+    np.testing.assert_allclose(at.grasp_position, pregrasp, atol=1e-6)
+    np.testing.assert_allclose(at.grasp_rotation, goal.rotation, atol=1e-6)
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    nothing = ObstacleArrays.pack((), 1.0)
+    assert pairs.clear(pairs.measure(at, nothing))
+    assert bench.loop._pregrasp_configuration(goal) is goal.pregrasp_configuration
+
+    names = [p.name for p in dense_robot.control_points]
+    wrist = at.point_positions[names.index("wrist_2_0")]
+    ball = ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(wrist), 0.03, 0.05),))
+    obstacles = pack_set("test", ball, ServiceConfig().fields.repulsive_gain)
+    at_goal = dense_robot.configuration(goal.configuration, jacobians=False)
+    assert pairs.clear(pairs.measure(at_goal, obstacles))  # 20 cm below it
+    assert not pairs.clear(pairs.measure(at, obstacles))
+    request = GoalSolveRequest(
+        1, goal.position, goal.rotation, np.array(START), obstacles, pregrasp
+    )
+    result = solve_goal_configuration(dense_robot, pairs, request)
+    assert result.configuration is not None and result.pregrasp_configuration is None
+    unasked = solve_goal_configuration(
+        dense_robot,
+        pairs,
+        GoalSolveRequest(2, goal.position, goal.rotation, np.array(START), nothing),
+    )
+    assert unasked.configuration is not None and unasked.pregrasp_configuration is None
+
+    bench.loop.on_obstacles("camera", ball, bench.t)
+    assert bench.loop._pregrasp_configuration(goal) is goal.configuration

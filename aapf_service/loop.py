@@ -33,7 +33,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from aapf_service.clearance import ClearanceLayer, ClearanceResult, PairClearance
+from aapf_service.clearance import ClearanceLayer, ClearanceResult, PairClearance, PairDistances
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError, GoalError
 from aapf_service.escape import Escape
@@ -738,29 +738,37 @@ class PlannerLoop:
 
     def _segment_clear(self, start: FloatArray, end: FloatArray, first: PairClearance) -> bool:
         """Whether the straight joint-space segment from ``start`` to ``end`` [rad] keeps every
-        clearance, sampled at most ``SEGMENT_CHECK_STEP`` apart (any joint) against every
+        clearance, at points at most ``SEGMENT_CHECK_STEP`` apart (any joint) against every
         obstacle known now (``first``: the pairs at ``start``). A stalled arm is often held
         exactly at a safety distance: along the segment each kind of pair (obstacle, self, near
-        bodies, floor) must keep its safety distance, or, if it starts closer, get no closer than it
-        starts."""
+        bodies, floor) must keep its safety distance, or, if it starts closer, get no closer
+        than the closest of its kind starts; the end keeps every safety distance.
+
+        The points are checked as a stop's ticks are (:meth:`StopShield.path_violation`:
+        batched, only the pairs the motion can bring near), not one full measurement each
+        (some 0.45 ms a point: 13 ms inside one tick for a 0.3 rad segment)."""
         pairs, obstacles = self.clearance.pairs, self.obstacles.arrays
         p = self.clearance.params
-        floor_obstacle = min(p.safety_distance, first.min_obstacle)
-        floor_self = min(p.self_safety_distance, first.min_self)
-        floor_near = min(p.near_safety_distance, first.min_near)
-        floor_floor = min(p.floor_safety_distance, first.min_floor)
+
+        def inside(safety: float, closest: float, shape: tuple[int, ...]) -> FloatArray:
+            """How far the closest pair of a kind starts inside its safety distance, for each
+            pair of that kind (the allowance :meth:`StopShield.path_violation` takes)."""
+            return np.full(shape, max(safety - closest, 0.0))
+
         count = max(1, math.ceil(float(np.max(np.abs(end - start))) / SEGMENT_CHECK_STEP))
-        for fraction in np.linspace(0.0, 1.0, count + 1)[1:]:
-            config = self.robot.configuration(start + fraction * (end - start), jacobians=False)
-            at = pairs.measure(config, obstacles)
-            if (
-                at.min_obstacle < floor_obstacle
-                or at.min_self < floor_self
-                or at.min_near < floor_near
-                or at.min_floor < floor_floor
-            ):
-                return False
-        return pairs.clear(at)
+        samples = start[None] + np.linspace(0.0, 1.0, count + 1)[:, None] * (end - start)[None]
+        near_count = len(pairs.near.body_pairs) if pairs.near is not None else 0
+        floor_count = len(pairs.floor) if pairs.floor is not None else 0
+        allowance = PairDistances(
+            inside(p.safety_distance, first.min_obstacle, (len(pairs.radii), len(obstacles))),
+            inside(p.self_safety_distance, first.min_self, (len(pairs.self_pairs),)),
+            inside(p.near_safety_distance, first.min_near, (near_count,)),
+            floor=inside(p.floor_safety_distance, first.min_floor, (floor_count,)),
+        )
+        violation, _ = self.shield.path_violation(samples, obstacles, allowance, first_found=True)
+        if violation > 0.0:
+            return False
+        return pairs.clear(pairs.measure(self.robot.configuration(end, jacobians=False), obstacles))
 
     def _escape_step(self, message: str) -> None:
         """The escape moved on: say so on the status and in the log (the state stays)."""

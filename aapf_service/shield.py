@@ -144,26 +144,39 @@ class StopShield:
         first_found: bool = False,
     ) -> tuple[float, int]:
         """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
-        ticks checked.
+        ticks checked: :meth:`path_violation` of its positions at every tick."""
+        samples = self._sample(trajectory, start)
+        return self.path_violation(samples, obstacles, allowance, near_reference, near, first_found)
+
+    def path_violation(
+        self,
+        samples: FloatArray,
+        obstacles: ObstacleArrays,
+        allowance: PairDistances,
+        near_reference: NearReference | None = None,
+        near: bool = True,
+        first_found: bool = False,
+    ) -> tuple[float, int]:
+        """Deepest incursion below a safety distance at the joint positions ``samples`` (K, 6)
+        [rad] (a stop's ticks, or points along a joint path) [m], and the samples checked.
 
         ``allowance`` is how far each pair was already inside its safety distance (see
         :meth:`allowance`): that much is not counted again. ``near_reference``: where the near
-        body pairs were last measured (else they are measured at the stop's start). ``near``:
-        check the near body pairs (a stop verified before needs no new check of them: the
-        arm's own geometry does not change). ``first_found``: return as soon as an incursion is
-        found, with the deepest found so far (a lower bound of the stop's; 0 still means none).
+        body pairs were last measured (else they are measured at the first sample). ``near``:
+        check the near body pairs and the floor (a stop verified before needs no new check of
+        them: the arm's own geometry does not change). ``first_found``: return as soon as an
+        incursion is found, with the deepest found so far (a lower bound; 0 still means none).
 
-        Three stages, each exact for what it lets pass: the joint excursions of the stop bound
-        how far each sphere can move (``lever_bounds``); where that bound leaves a pair in
-        doubt, the stop is sampled at every tick with batched forward kinematics and each
-        sphere's largest displacement along it bounds the pairs again; the pairs still in
-        doubt are measured at every tick.
+        Three stages, each exact for what it lets pass: the joint excursions from the first
+        sample bound how far each sphere can move (``lever_bounds``); where that bound leaves a
+        pair in doubt, every sample is placed with batched forward kinematics and each
+        sphere's largest displacement bounds the pairs again; the pairs still in doubt are
+        measured at every sample.
         """
         arm = self.clearance
         p = arm.params
-        # The commanded positions are the stop's ticks: their spread is the excursion (Ruckig's
-        # position_extrema can include 0 rad on some joints, which is safe but far too loose).
-        samples = self._sample(trajectory, start)
+        # The samples' spread is the excursion (for a stop, Ruckig's position_extrema can
+        # include 0 rad on some joints, which is safe but far too loose).
         first = samples[0]
         excursion = np.max(np.abs(samples - first[None]), axis=0)
         at_start = self.robot.configuration(first, jacobians=False)

@@ -200,3 +200,68 @@ def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense
         # GJK between the convex pieces converges to some 1e-5 m: what the shield measured
         # and what this check measures again can differ by that much.
         assert measured.min_near >= p.near_safety_distance - 5e-5
+
+
+def _segment_clear_by_measuring(loop, start, end, first) -> bool:
+    """The final path's segment check as it was written first: a full measurement at every
+    point (the reference for the batched check)."""
+    from aapf_service.loop import SEGMENT_CHECK_STEP
+
+    pairs, obstacles, p = loop.clearance.pairs, loop.obstacles.arrays, loop.clearance.params
+    count = max(1, int(np.ceil(float(np.max(np.abs(end - start))) / SEGMENT_CHECK_STEP)))
+    at = first
+    for fraction in np.linspace(0.0, 1.0, count + 1)[1:]:
+        config = loop.robot.configuration(start + fraction * (end - start), jacobians=False)
+        at = pairs.measure(config, obstacles)
+        if (
+            at.min_obstacle < min(p.safety_distance, first.min_obstacle)
+            or at.min_self < min(p.self_safety_distance, first.min_self)
+            or at.min_near < min(p.near_safety_distance, first.min_near)
+            or at.min_floor < min(p.floor_safety_distance, first.min_floor)
+        ):
+            return False
+    return pairs.clear(at)
+
+
+def test_the_final_paths_segment_check_decides_as_measuring_every_point(dense_robot):
+    """The batched check of the final path's joint segment (the shield's path check, with each
+    kind's allowance) says what measuring every point says, on the printer from seeded starts
+    around the goal configuration: clear and blocked segments, and starts already inside a
+    safety distance (a ball at the tool), whose segment may not get any closer."""
+    loop = PlannerLoop(ServiceConfig(), dense_robot)
+    scene = load_scene("printer")
+    spheres = tuple(
+        Sphere(o.id, o.center, o.radius, o.influence, o.gain, o.adaptive) for o in scene.obstacles
+    )
+    loop.on_obstacles("scene", ObstacleSet(0.0, 1e9, spheres), 0.0)
+    start_q = np.array(scene.scene.start)
+    loop.tick(TickInputs(JointState(0.0, 1, tuple(start_q), (0.0,) * 6)), 0.0)
+    loop.on_goal(goal_of("printer", dense_robot), 0.0)
+    goal = loop.goal.goal.configuration
+    assert goal is not None
+    rng = np.random.default_rng(7)
+    pairs, p = loop.clearance.pairs, loop.clearance.params
+    outcomes, inside = [], 0
+    for k in range(24):
+        start = goal + rng.uniform(-0.35, 0.35, 6)
+        if k % 4 == 3:  # a ball 2 mm inside the safety distance of the tool at the start
+            tool = dense_robot.configuration(start, jacobians=False).point_positions[-1]
+            radius = dense_robot.radii[-1]
+            ball = Sphere(
+                "ball",
+                tuple(tool + [0.0, 0.0, radius + 0.03 + p.safety_distance - 0.002]),
+                0.03,
+                0.05,
+            )
+            loop.on_obstacles("ball", ObstacleSet(0.0, 1e9, (ball,)), 0.0)
+        else:
+            loop.on_obstacles("ball", ObstacleSet(0.0, 1e9, ()), 0.0)
+        first = pairs.measure(
+            dense_robot.configuration(start, jacobians=False), loop.obstacles.arrays
+        )
+        inside += first.min_obstacle < p.safety_distance
+        expected = _segment_clear_by_measuring(loop, start, goal, first)
+        assert loop._segment_clear(start, goal, first) == expected, k
+        outcomes.append(expected)
+    assert any(outcomes) and not all(outcomes)
+    assert inside >= 4

@@ -42,6 +42,11 @@ EXTRA_SEEDS = 4
 """IK seeds tried besides the current state (deterministic perturbations of it)."""
 SEED_SPREAD = 0.5
 """Standard deviation of those perturbations, on every joint [rad]."""
+WIDE_SEEDS = 4
+"""Second round, when no solution of the first keeps its clearances: besides the seed's other
+IK branches (:func:`branch_seeds`), this many wider perturbations of it."""
+WIDE_SPREAD = 1.0
+"""Their standard deviation, on every joint [rad]."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,31 +92,70 @@ class GoalSolveResult:
     pregrasp_configuration: FloatArray | None = None
 
 
+def branch_seeds(seed: FloatArray) -> list[FloatArray]:
+    """The seed moved onto the UR arm's other IK branches, approximately: the shoulder turned
+    half a turn (the upper arm mirrored), the elbow flipped (the forearm mirrored about the
+    upper arm), the wrist flipped; the seven combinations besides the seed's own, each joint
+    wrapped into [-pi, pi). Damped least squares from one of them converges on its branch:
+    the perturbations of the seed alone stay on the seed's, and where every solution there
+    collides (the elbow through an obstacle, or under the table) the goal had no configuration."""
+    seeds = []
+    for shoulder in (False, True):
+        for elbow in (False, True):
+            for wrist in (False, True):
+                if not (shoulder or elbow or wrist):
+                    continue
+                q = np.array(seed, dtype=np.float64)
+                if shoulder:
+                    q[0] += np.pi
+                    q[1] = -np.pi - q[1]
+                    q[2] = -q[2]
+                    q[3] = -np.pi - q[3]
+                if elbow:
+                    q[1] += q[2]
+                    q[3] += q[2]
+                    q[2] = -q[2]
+                if wrist:
+                    q[3] += np.pi
+                    q[4] = -q[4]
+                    q[5] += np.pi
+                seeds.append((q + np.pi) % (2.0 * np.pi) - np.pi)
+    return seeds
+
+
 def solve_goal_configuration(
     robot: RobotModel, pairs: ArmClearance, request: GoalSolveRequest
 ) -> GoalSolveResult:
     """The configuration nearest ``request.seed`` among those that put the grasp frame at the
-    goal pose within the joint limits and keep every clearance (seeds: the seed itself and
-    ``EXTRA_SEEDS`` perturbations of it, the same ones for the same seed)."""
+    goal pose within the joint limits and keep every clearance. Seeds: the seed itself and
+    ``EXTRA_SEEDS`` perturbations of it, the same ones for the same seed; if none of their
+    solutions is clear, the seed's other IK branches and ``WIDE_SEEDS`` wider perturbations."""
     started = time.perf_counter()
     seed = np.asarray(request.seed, dtype=np.float64)
     rng = np.random.default_rng(0)  # the same seeds for the same state: the same outcome
-    seeds = [seed] + [seed + rng.normal(0.0, SEED_SPREAD, len(seed)) for _ in range(EXTRA_SEEDS)]
+    near = [seed] + [seed + rng.normal(0.0, SEED_SPREAD, len(seed)) for _ in range(EXTRA_SEEDS)]
+    wide = branch_seeds(seed) + [
+        seed + rng.normal(0.0, WIDE_SPREAD, len(seed)) for _ in range(WIDE_SEEDS)
+    ]
     found: list[FloatArray] = []
-    colliding = 0
-    for start in seeds:
-        solution = solve_grasp_pose(robot, request.position, request.rotation, start)
-        if not solution.reached(1e-6, 1e-6):
-            continue
-        at_goal = robot.configuration(solution.q, jacobians=False)
-        if pairs.clear(pairs.measure(at_goal, request.obstacles)):
-            found.append(solution.q)
-        else:
-            colliding += 1
+    colliding = tried = 0
+    for seeds in (near, wide):
+        for start in seeds:
+            tried += 1
+            solution = solve_grasp_pose(robot, request.position, request.rotation, start)
+            if not solution.reached(1e-6, 1e-6):
+                continue
+            at_goal = robot.configuration(solution.q, jacobians=False)
+            if pairs.clear(pairs.measure(at_goal, request.obstacles)):
+                found.append(solution.q)
+            else:
+                colliding += 1
+        if found:
+            break
     if not found:
         why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
         seconds = time.perf_counter() - started
-        return GoalSolveResult(request.ticket, None, f"of {len(seeds)} IK solutions {why}", seconds)
+        return GoalSolveResult(request.ticket, None, f"of {tried} IK solutions {why}", seconds)
     nearest = min(found, key=lambda q: float(np.linalg.norm(q - seed)))
     pregrasp = None
     if request.pregrasp is not None:

@@ -320,3 +320,62 @@ def test_the_pregrasp_configuration_is_solved_with_the_goals_and_checked_when_us
 
     bench.loop.on_obstacles("camera", ball, bench.t)
     assert bench.loop._pregrasp_configuration(goal) is goal.configuration
+
+
+def test_the_seeds_other_ik_branches_reach_the_same_pose_elsewhere(dense_robot):
+    """``branch_seeds``: damped least squares from them reaches the seed's own pose at other
+    configurations (other IK branches: not the seed's again), at least one for every seed tried
+    and most of the seven for most (a branch may not reach a pose the seed's reaches: from one
+    of these three, six of the seven stop 1.3-1.5 cm short, whatever the iterations)."""
+    from aapf_service.goal_solver import branch_seeds
+    from aapf_service.inverse_kinematics import solve_grasp_pose
+
+    rng = np.random.default_rng(11)
+    found = []
+    for _ in range(3):
+        q = np.array([rng.uniform(-2, 2), -1.2, 1.4, -1.8, -1.5, rng.uniform(-2, 2)])
+        q += rng.normal(0.0, 0.1, 6)
+        pose = dense_robot.configuration(q, jacobians=False)
+        seeds = branch_seeds(q)
+        assert len(seeds) == 7 and all(np.all(np.abs(s) <= np.pi) for s in seeds)
+        wrapped = (q + np.pi) % (2 * np.pi) - np.pi
+        others = set()
+        for seed in seeds:
+            solution = solve_grasp_pose(dense_robot, pose.grasp_position, pose.grasp_rotation, seed)
+            if solution.reached(1e-6, 1e-6):
+                at = (solution.q + np.pi) % (2 * np.pi) - np.pi
+                if np.max(np.abs(at - wrapped)) > 0.1:
+                    others.add(tuple(np.round(at, 2)))
+        assert others
+        found.append(len(others))
+    assert sum(found) >= 12, found
+
+
+def test_a_goal_whose_near_solutions_all_collide_gets_one_from_another_branch(
+    dense_robot, monkeypatch
+):
+    """The reach-around scene whose every solution near the start collides with the board (the
+    service's first round: five of five collide): the second round's branches find a clear
+    configuration at the goal pose, and the result says nothing is missing."""
+    import aapf_service.goal_solver as goal_solver
+    from aapf_service.orientation import rotation_from_quaternion
+    from aapf_service.scenarios.families import ScenarioBuilder
+
+    scenario = ScenarioBuilder(dense_robot).build("reach_around", 2)
+    obstacles = pack_set(
+        "scene", ObstacleSet(0.0, 1e9, scenario.spheres), ServiceConfig().fields.repulsive_gain
+    )
+    position = np.array(scenario.goal.position)
+    rotation = rotation_from_quaternion(scenario.goal.quaternion)
+    request = GoalSolveRequest(1, position, rotation, np.array(scenario.start), obstacles)
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    with monkeypatch.context() as first_round_only:
+        first_round_only.setattr(goal_solver, "branch_seeds", lambda seed: [])
+        first_round_only.setattr(goal_solver, "WIDE_SEEDS", 0)
+        narrow = solve_goal_configuration(dense_robot, pairs, request)
+    assert narrow.configuration is None and narrow.note == "of 5 IK solutions 5 collide"
+    result = solve_goal_configuration(dense_robot, pairs, request)
+    assert result.configuration is not None and result.note == ""
+    at = dense_robot.configuration(result.configuration, jacobians=False)
+    np.testing.assert_allclose(at.grasp_position, position, atol=1e-6)
+    assert pairs.clear(pairs.measure(at, obstacles))

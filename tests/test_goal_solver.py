@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -82,16 +83,21 @@ def test_the_worker_finds_what_the_inline_solve_finds(dense_robot, worker):
     """Same request, same answer (to the bit): the worker's own model computes what the loop's
     would; the ball makes the answer differ from the unobstructed one."""
     request, free = blocked_request(dense_robot)
+    # 10 cm back along the tool (from this branch, 20 cm is one of the poses the damped least
+    # squares stops 1.5 cm short of)
+    request = replace(request, pregrasp=request.position - 0.1 * request.rotation[:, 2])
     inline = InlineGoalSolver(dense_robot, ArmClearance(dense_robot, ServiceConfig().clearance))
     inline.submit(request)
     expected = inline.poll()
     assert expected is not None and expected.configuration is not None
+    assert expected.pregrasp_configuration is not None
     assert not np.allclose(expected.configuration, free.configuration, atol=1e-3)
     worker.submit(request)
     assert worker.busy
     result = wait_for(worker)
     assert result.ticket == 1 and result.note == ""
     np.testing.assert_array_equal(result.configuration, expected.configuration)
+    np.testing.assert_array_equal(result.pregrasp_configuration, expected.pregrasp_configuration)
     assert worker.poll() is None and not worker.busy  # taken once
 
 

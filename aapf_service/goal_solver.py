@@ -12,6 +12,7 @@ not depend on the machine's speed.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -37,7 +38,10 @@ WORKER_NICENESS = 10
 """The worker process's niceness: it yields the cores to the real-time processes beside it (the
 loop, a robot bridge at 500 Hz). Found in a soak: at the default niceness its start (2-3 s of
 loading the model, at the first goal) starved a 500 Hz bridge and its emulated controller for
-0.11 s on this 2-core machine, and the controller's script stopped."""
+0.11 s on this 2-core machine, and the controller's script stopped. Set by the service on the
+new process at once (found in session 20's soak: set by the worker itself, it came after the
+spawn had imported the service's modules, 1-2 s at the default niceness, and the same test
+failed the same way once)."""
 EXTRA_SEEDS = 4
 """IK seeds tried besides the current state (deterministic perturbations of it)."""
 SEED_SPREAD = 0.5
@@ -221,11 +225,20 @@ class ProcessGoalSolver:
 
     def _start(self) -> None:
         self._conn, child = self._context.Pipe()
+        niceness = min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICENESS)
         self._process = self._context.Process(
-            target=_serve, args=(child, *self._params), name="aapf-goal-solver", daemon=True
+            target=_serve,
+            args=(child, *self._params, niceness),
+            name="aapf-goal-solver",
+            daemon=True,
         )
         self._process.start()
         child.close()
+        # From the worker's first instant (the spawn's imports and the model load included): a
+        # process may lower its own children's priority.
+        assert self._process.pid is not None
+        with contextlib.suppress(ProcessLookupError):  # died at once: the next request restarts it
+            os.setpriority(os.PRIO_PROCESS, self._process.pid, niceness)
 
     def submit(self, request: GoalSolveRequest) -> None:
         if not self._process.is_alive():
@@ -265,13 +278,13 @@ class ProcessGoalSolver:
             self._process.join(timeout=2.0)
 
 
-def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> None:
+def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams, niceness: int) -> None:
     """The worker process: a reader thread keeps the newest request (so the service's sends
     never wait for a solve), the main thread solves it and sends the result. Ctrl-C in a
     terminal reaches the whole process group: the worker leaves it to the service, and ends
     when the service's end of the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.nice(WORKER_NICENESS)
+    os.setpriority(os.PRIO_PROCESS, 0, niceness)  # as the service set it (threads inherit it)
     wake = threading.Condition()
     newest: list[GoalSolveRequest | None] = [None]
     open_ = [True]

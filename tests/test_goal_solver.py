@@ -10,6 +10,7 @@ import os
 import signal
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -274,14 +275,22 @@ def test_an_answer_to_obstacles_that_changed_meanwhile_is_checked_against_the_ne
 
 
 def test_the_worker_yields_the_cores_to_the_loop(dense_robot, worker):
-    """The worker runs nicer than the service (its start and its solves must not starve the
-    loop or a 500 Hz bridge beside it)."""
+    """The worker runs nicer than the service from its first instant (its start, 1-2 s of
+    imports and the model's load, and its solves must not starve the loop or a 500 Hz bridge
+    beside it): already while it is still importing, and after a solve."""
     from aapf_service.goal_solver import WORKER_NICENESS
 
+    expected = min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICENESS)
+    pid = worker._process.pid
+    # straight after the constructor: the spawned interpreter has not got far (its imports
+    # take a second or more), and every thread it has is nice already
+    threads = list(Path(f"/proc/{pid}/task").iterdir())
+    assert threads
+    for thread in threads:
+        assert int(Path(f"{thread}/stat").read_text().rsplit(")", 1)[1].split()[16]) == expected
     worker.submit(blocked_request(dense_robot)[0])
-    wait_for(worker)  # it has started
-    mine = os.getpriority(os.PRIO_PROCESS, 0)
-    assert os.getpriority(os.PRIO_PROCESS, worker._process.pid) == min(19, mine + WORKER_NICENESS)
+    wait_for(worker)  # it has started and solved
+    assert os.getpriority(os.PRIO_PROCESS, pid) == expected
 
 
 def test_the_pregrasp_configuration_is_solved_with_the_goals_and_checked_when_used(dense_robot):

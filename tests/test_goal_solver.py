@@ -151,6 +151,11 @@ def test_the_loop_ticks_on_while_the_worker_solves_and_takes_its_answer(dense_ro
     expected = inline.loop.goal.goal.configuration
     assert expected is not None
 
+    # The service starts its worker with itself, long before a goal: here it has started once
+    # it answered (at niceness +10 beside a loaded test run its start takes seconds of wall
+    # time, in which the bench's arm would reach the goal on the grasp point's field alone).
+    worker.submit(blocked_request(dense_robot, ticket=0)[0])  # the loop's tickets start at 1
+    assert wait_for(worker).ticket == 0
     bench = Bench(dense_robot, goal_solver=worker)
     bench.run(0.1)
     bench.loop.on_goal(FREE_GOAL, bench.t)
@@ -161,7 +166,7 @@ def test_the_loop_ticks_on_while_the_worker_solves_and_takes_its_answer(dense_ro
     while bench.loop.goal.goal.configuration is None and time.monotonic() < deadline:
         bench.run(bench.period)
         ticks += 1
-        time.sleep(0.005)
+        time.sleep(0.02)  # the bench's clock runs slower than the wall's: the worker is nice
     np.testing.assert_array_equal(bench.loop.goal.goal.configuration, expected)
     assert ticks >= 1 and bench.loop.state == "moving"
     assert bench.loop.message == "goal free accepted: whole-arm configuration solved"

@@ -29,6 +29,7 @@ from aapf_service.clearance import ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError
 from aapf_service.goal_solver import ProcessGoalSolver
+from aapf_service.heap import freeze_startup_heap
 from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox
 from aapf_service.loop import PlannerLoop, StatusSnapshot, TickInputs
 from aapf_service.processes import Stoppable
@@ -177,6 +178,7 @@ class PlannerService:
             loop.trigger,
             self.keys.ns,
         )
+        freeze_startup_heap()
         try:
             if loop.trigger == "state":
                 self._run_on_states(stop, max_ticks)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 import zenoh
 
 from aapf_service.errors import AapfError, ConfigError, RobotError
+from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import (
@@ -174,6 +175,9 @@ def main(config: BridgeConfig) -> int:
 
         # Say so on the wire while connecting, and why if it fails, before exiting.
         publish(supervisor.step(None, None, time.monotonic()).status)
+        # before connecting: its one full collection (0.1 s) would expire the controller's
+        # watchdog, which the connection sets
+        freeze_startup_heap()
         try:
             robot = URReceiver(config.robot, config.rate)
             if not config.dry_run:

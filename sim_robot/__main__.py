@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aapf_service.errors import AapfError
+from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import SimContacts, encode_sim_bodies, encode_sim_contacts
@@ -81,6 +82,7 @@ def main(config: SimConfig) -> int:
             len(backend.bodies),
             config.node.rate,
         )
+        freeze_startup_heap()
         while not stop.is_set():
             node.cycle()
             cycles += 1

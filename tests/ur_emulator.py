@@ -30,6 +30,7 @@ The port is fixed by ur_rtde, so each test takes its own loopback address (127.0
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import signal
 import socket
@@ -503,6 +504,10 @@ def main() -> None:
             target=accept_forever, args=(other, stop, handler, controller), daemon=True
         ).start()
     threading.Thread(target=move_forever, args=(controller, stop), daemon=True).start()
+    # a controller is real-time: no pause of the collector over the start-up heap mid-cycle
+    # (aapf_service/heap.py says why)
+    gc.collect()
+    gc.freeze()
     print(f"emulator listening on {args.host}:{RTDE_PORT}", flush=True)
     while not stop.is_set():
         try:

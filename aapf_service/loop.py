@@ -93,6 +93,19 @@ IK_RETRY_MAX_INTERVAL = 16.0
 """The longest wait between two such solves [s]."""
 SOLVING_NOTE = "solving its whole-arm configuration"
 """Said while the goal configuration is being solved (the grasp point's field leads meanwhile)."""
+WAITING_FOR_CONFIGURATION = (
+    "at the goal within its tolerance on the grasp point's field: waiting for its whole-arm "
+    "configuration"
+)
+"""The status message while the arm is at the goal on the grasp point's field alone and the
+goal's first whole-arm solve is still under way: ``converged`` is where the arm stays, and the
+solved configuration moves it (the grasp field's equilibrium near an obstacle is millimetres
+to centimetres off the whole-arm one)."""
+CONFIGURATION_WAIT = 5.0
+"""The longest such wait [s]: then ``converged`` on the grasp point's field (a solver starved
+for cores answers later; its configuration still applies when it comes). Found in session 21:
+two robots' stacks on this 2-core machine, the first solve came 2.5 s after ``converged``, and
+the arm moved 14 mm in converging again on it."""
 SEGMENT_CHECK_STEP = 0.01
 """The final path's segment is checked for clearance at points this far apart (any joint)
 [rad]; the clearance layer and the shield still guard every tick of it."""
@@ -225,6 +238,8 @@ class PlannerLoop:
             else InlineGoalSolver(self.robot, self.clearance.pairs)
         )
         self._solve_ticket = 0
+        self._at_goal_since: float | None = None
+        """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
         self._awaited: tuple[int, bool, int] | None = None
         """The solve the goal waits for: its ticket, whether it is the goal's first, and the
         obstacles' version it was asked with."""
@@ -389,6 +404,8 @@ class PlannerLoop:
             return "whole-arm AAPF off: no state"
         self._solve_ticket += 1
         self._awaited = (self._solve_ticket, first, self.obstacles.version)
+        if first:
+            self._at_goal_since = None
         self._ik_version = self.obstacles.version
         pregrasp = self.planner.pregrasp_position() if self.planner is not None else None
         self.goal_solver.submit(
@@ -679,6 +696,9 @@ class PlannerLoop:
             self._progress.clear()
         elif step.converged and clear:
             if self._arm_at_goal(measured, goal, 1.0):
+                if self._awaiting_first_configuration(now):
+                    self._set_state(PlannerState.MOVING, WAITING_FOR_CONFIGURATION)
+                    return self._track(result.velocity, result), evaluation
                 self._set_state(PlannerState.CONVERGED, "")
                 return self._track(result.velocity, result), evaluation
             # the commanded state is there, the arm not yet: hold on the goal (no stall count)
@@ -872,6 +892,7 @@ class PlannerLoop:
         self.goal = None
         self.planner = None
         self._awaited = None  # a solve under way is for a goal that is gone
+        self._at_goal_since = None
         self._progress.clear()
         self._escape.reset()
 
@@ -1003,6 +1024,16 @@ class PlannerLoop:
                 self._resynced = True
                 return True
         return False
+
+    def _awaiting_first_configuration(self, now: float) -> bool:
+        """Whether the goal's first whole-arm solve is still under way, the arm having been at
+        the goal on the grasp point's field for less than ``CONFIGURATION_WAIT`` (``now`` [s])."""
+        if self._awaited is None or not self._awaited[1]:
+            self._at_goal_since = None
+            return False
+        if self._at_goal_since is None:
+            self._at_goal_since = now
+        return now - self._at_goal_since < CONFIGURATION_WAIT
 
     def _arm_at_goal(self, measured: FloatArray, goal: Goal, factor: float) -> bool:
         """Whether the measured arm is at ``goal`` within ``factor`` times its tolerances.

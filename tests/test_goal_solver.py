@@ -399,3 +399,73 @@ def test_a_goal_whose_near_solutions_all_collide_gets_one_from_another_branch(
     at = dense_robot.configuration(result.configuration, jacobians=False)
     np.testing.assert_allclose(at.grasp_position, position, atol=1e-6)
     assert pairs.clear(pairs.measure(at, obstacles))
+
+
+class Held:
+    """A solver that answers only once :meth:`release` gave it the configuration to answer."""
+
+    def __init__(self) -> None:
+        self.ticket: int | None = None
+        self.answer: GoalSolveResult | None = None
+
+    def submit(self, request):
+        self.ticket = request.ticket
+
+    def release(self, configuration) -> None:
+        assert self.ticket is not None
+        self.answer = GoalSolveResult(self.ticket, configuration, "", 0.2)
+
+    def poll(self):
+        answer, self.answer = self.answer, None
+        return answer
+
+    def close(self):
+        pass
+
+
+def test_the_arm_at_the_goal_waits_for_its_first_whole_arm_configuration(dense_robot, monkeypatch):
+    """An arm that reaches the goal's tolerance on the grasp point's field before the goal's
+    first whole-arm solve has answered (a solver starved of cores) is not ``converged`` yet: it
+    says it waits, and converges on the configuration once it comes (``converged`` is where
+    the arm stays). A solve that never answers holds it only ``CONFIGURATION_WAIT``."""
+    from aapf_service import loop
+    from aapf_service.loop import WAITING_FOR_CONFIGURATION
+
+    assert loop.CONFIGURATION_WAIT >= 2.0  # the first solve beside a loaded service takes 2-3 s
+    monkeypatch.setattr(loop, "CONFIGURATION_WAIT", 1.5)  # shorter here: the same rule
+    CONFIGURATION_WAIT = loop.CONFIGURATION_WAIT
+    held = Held()
+    bench = Bench(dense_robot, goal_solver=held)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    output = bench.run(20.0, until=lambda o: o.message == WAITING_FOR_CONFIGURATION)
+    assert output.message == WAITING_FOR_CONFIGURATION and output.state == "moving"
+    goal = bench.loop.goal.goal
+    assert bench.loop.last_evaluation.position_error <= goal.position_tolerance
+    bench.run(0.5 * CONFIGURATION_WAIT)
+    assert "converged" not in bench.states()
+    # the answer, as the solver gives it from where the arm waits
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    request = GoalSolveRequest(
+        1, goal.position, goal.rotation, bench.q.copy(), ObstacleArrays.pack((), 1.0)
+    )
+    expected = solve_goal_configuration(dense_robot, pairs, request).configuration
+    assert expected is not None
+    held.release(expected)
+    released = bench.t
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged", output.message
+    assert bench.t - released < 1.0
+    np.testing.assert_array_equal(bench.loop.goal.goal.configuration, expected)
+    bench.run(1.0)
+    assert bench.loop.state == "converged"
+    assert np.abs(bench.q - expected).max() < 2e-3  # it stays on the whole-arm configuration
+
+    never = Bench(dense_robot, goal_solver=Held())
+    never.run(0.1)
+    never.loop.on_goal(FREE_GOAL, never.t)
+    never.run(20.0, until=lambda o: o.message == WAITING_FOR_CONFIGURATION)
+    waiting_from = never.t
+    output = never.run(2.0 * CONFIGURATION_WAIT, until=lambda o: o.state == "converged")
+    assert output.state == "converged", output.message
+    assert CONFIGURATION_WAIT - 0.1 <= never.t - waiting_from <= CONFIGURATION_WAIT + 0.1

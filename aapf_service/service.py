@@ -91,7 +91,10 @@ class PlannerService:
             priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.DROP,
         )
-        self._status = session.declare_publisher(keys.status, express=True)
+        # never waits on a subscriber (docs/protocol.md, delivery): each status is a snapshot
+        self._status = session.declare_publisher(
+            keys.status, express=True, congestion_control=zenoh.CongestionControl.DROP
+        )
         config_payload = encode_map(config.as_dict())
         config_key = keys.config
         self._queryable = session.declare_queryable(

@@ -474,8 +474,17 @@ def check_the_demo_recording(out: Path, tmp_path: Path) -> None:
     assert len(shown) >= 10
     first, last = float(shown[0]["stamp"]), float(shown[-1]["stamp"])
     series = RunSeries.from_messages(messages, recording.keys).between(first, last)
-    # the demo's figures and the recording's over the same time: the same statuses
-    assert [status_text(s) for s in series.status] == [status_text(s) for s in shown]
+    # the demo's figures and the recording's over the same time: the same statuses, in the
+    # same order, where both have one (a subscriber on a loaded host may miss one; statuses
+    # are delivered without waiting on subscribers: docs/protocol.md)
+    recorded_by_stamp = {s["stamp"]: status_text(s) for s in series.status}
+    shown_by_stamp = {s["stamp"]: status_text(s) for s in shown}
+    both = [stamp for stamp in shown_by_stamp if stamp in recorded_by_stamp]
+    assert [shown_by_stamp[s] for s in both] == [recorded_by_stamp[s] for s in both]
+    assert [s["stamp"] for s in shown] == sorted(s["stamp"] for s in shown)
+    assert [s["stamp"] for s in series.status] == sorted(s["stamp"] for s in series.status)
+    union = len(set(recorded_by_stamp) | set(shown_by_stamp))
+    assert len(both) >= 0.97 * union, (len(both), len(recorded_by_stamp), len(shown_by_stamp))
     assert series.joint_stamp.size >= 10 * len(shown) // 4  # robot at 125 Hz, status >= 25
     assert plot_cli([str(out / "run.mcap"), "--out", str(tmp_path / "plots"), "--from-goal"]) == 0
     for name in ("errors_and_forces.png", "joint_angles.png"):

@@ -530,17 +530,25 @@ def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulat
     """The whole real-robot chain on one machine: the planner process, the bridge (servoJ
     through ur_rtde) and the controller emulator, at a CB3's 125 Hz and an e-series' 500 Hz
     (planner and bridge at the controller's rate). A free-space goal converges on the arm's
-    measured joint states, and the bridge never leaves servoing for an error on the way."""
+    measured joint states, and the bridge never leaves servoing for an error on the way.
+
+    At 500 Hz the bridge's command timeout and the controller's watchdog are 0.3 s here, not
+    their 0.1 s defaults: on this 2-core machine the planner (a core at 500 Hz), the bridge,
+    the emulated controller and this test stall each other for 0.1 s at times (session 21:
+    2-3 runs in 10 of this test alone ended in the watchdog or the command timeout, with the
+    goal solver idle-scheduled and the start-up heaps frozen). What the timeouts do is tested
+    on their own (the stale stream, the killed bridge); this tests the chain at the rate."""
     host, emulator_log, _ = emulator
     port = free_port()
     keys = Keys("ur5")
     planner_args = ["-m", "aapf_service", "--listen", endpoint(port), "--log-level", "INFO"]
     planner_args += ["--rate", f"{rate:g}"]
+    slack = ["--command-timeout", "0.3", "--watchdog-frequency", "4"] if rate > 125.0 else []
     with running(planner_args, tmp_path / "planner.log"), open_session(port) as session:
         heard = Listener(session, keys)
         client = PlannerClient(session, keys)
         bridge_log = tmp_path / "bridge.log"
-        with start_bridge(host, port, keys, bridge_log, rate) as bridge:
+        with start_bridge(host, port, keys, bridge_log, rate, slack) as bridge:
             heard.wait_for("ready", timeout=30.0)
             assert client.deliver_goal(GOAL) is not None, client.last_status
             status = client.wait_for(

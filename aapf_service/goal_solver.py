@@ -35,13 +35,13 @@ FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("aapf_service")
 
 WORKER_NICENESS = 10
-"""The worker process's niceness: it yields the cores to the real-time processes beside it (the
-loop, a robot bridge at 500 Hz). Found in a soak: at the default niceness its start (2-3 s of
-loading the model, at the first goal) starved a 500 Hz bridge and its emulated controller for
-0.11 s on this 2-core machine, and the controller's script stopped. Set by the service on the
-new process at once (found in session 20's soak: set by the worker itself, it came after the
-spawn had imported the service's modules, 1-2 s at the default niceness, and the same test
-failed the same way once)."""
+"""The worker process's niceness. It also runs in Linux's idle scheduling class
+(:func:`_yield_the_cores`): it gets a core only when nothing else wants it, so its start
+(seconds of imports and the model's load) and its solves (0.1-0.7 s of a core, again whenever
+changed obstacles make the goal configuration collide) never take time from the loop, the sim
+or the perception beside it. Found in the soaks: at the default niceness its start starved a
+500 Hz bridge; at +10 alone (session 21) the camera test's thrown ball hit the arm in 2 of 7
+runs, as its re-solves came with the ball, and in 0 of 8 in the idle class."""
 EXTRA_SEEDS = 4
 """IK seeds tried besides the current state (deterministic perturbations of it)."""
 SEED_SPREAD = 0.5
@@ -238,7 +238,7 @@ class ProcessGoalSolver:
         # process may lower its own children's priority.
         assert self._process.pid is not None
         with contextlib.suppress(ProcessLookupError):  # died at once: the next request restarts it
-            os.setpriority(os.PRIO_PROCESS, self._process.pid, niceness)
+            _yield_the_cores(self._process.pid, niceness)
 
     def submit(self, request: GoalSolveRequest) -> None:
         if not self._process.is_alive():
@@ -278,13 +278,22 @@ class ProcessGoalSolver:
             self._process.join(timeout=2.0)
 
 
+def _yield_the_cores(pid: int, niceness: int) -> None:
+    """Make process ``pid`` (0: this one) nicer by ``niceness`` and put it in the idle
+    scheduling class where Linux has one (``WORKER_NICENESS`` says why)."""
+    os.setpriority(os.PRIO_PROCESS, pid, niceness)
+    idle = getattr(os, "SCHED_IDLE", None)
+    if idle is not None:
+        os.sched_setscheduler(pid, idle, os.sched_param(0))
+
+
 def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams, niceness: int) -> None:
     """The worker process: a reader thread keeps the newest request (so the service's sends
     never wait for a solve), the main thread solves it and sends the result. Ctrl-C in a
     terminal reaches the whole process group: the worker leaves it to the service, and ends
     when the service's end of the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.setpriority(os.PRIO_PROCESS, 0, niceness)  # as the service set it (threads inherit it)
+    _yield_the_cores(0, niceness)  # as the service set it (threads inherit it)
     wake = threading.Condition()
     newest: list[GoalSolveRequest | None] = [None]
     open_ = [True]

@@ -196,7 +196,9 @@ def test_a_ball_thrown_across_the_arms_path_is_seen_by_the_camera_and_avoided(tm
             client = PlannerClient(session, keys)
             idle = client.wait_for(lambda s: s["state"] == "idle", TIMEOUT)
             assert idle is not None, client.last_status
-            time.sleep(1.0)  # the camera's first frames
+            # the camera's first frames, and the start of every process done (the planner's
+            # goal-solver worker: seconds of imports beside it), as in a cell long up
+            time.sleep(4.0)
             goal = GoalRequest("across", (0.45, 0.3, 0.3), rpy=(np.pi, 0.0, 0.0))
             client.send_goal(goal)
             status = client.wait_for(

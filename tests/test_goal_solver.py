@@ -152,7 +152,7 @@ def test_the_loop_ticks_on_while_the_worker_solves_and_takes_its_answer(dense_ro
     assert expected is not None
 
     # The service starts its worker with itself, long before a goal: here it has started once
-    # it answered (at niceness +10 beside a loaded test run its start takes seconds of wall
+    # it answered (idle-scheduled beside a loaded test run its start takes seconds of wall
     # time, in which the bench's arm would reach the goal on the grasp point's field alone).
     worker.submit(blocked_request(dense_robot, ticket=0)[0])  # the loop's tickets start at 1
     assert wait_for(worker).ticket == 0
@@ -280,22 +280,29 @@ def test_an_answer_to_obstacles_that_changed_meanwhile_is_checked_against_the_ne
 
 
 def test_the_worker_yields_the_cores_to_the_loop(dense_robot, worker):
-    """The worker runs nicer than the service from its first instant (its start, 1-2 s of
-    imports and the model's load, and its solves must not starve the loop or a 500 Hz bridge
-    beside it): already while it is still importing, and after a solve."""
+    """The worker runs in the idle scheduling class and nicer than the service from its first
+    instant (its start, seconds of imports and the model's load, and its solves must not take
+    time from the loop, a 500 Hz bridge or the perception beside it): already while it is
+    still importing, on every thread it has, and after a solve."""
     from aapf_service.goal_solver import WORKER_NICENESS
 
     expected = min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICENESS)
+    assert os.sched_getscheduler(0) != os.SCHED_IDLE  # the service itself is not
     pid = worker._process.pid
     # straight after the constructor: the spawned interpreter has not got far (its imports
-    # take a second or more), and every thread it has is nice already
-    threads = list(Path(f"/proc/{pid}/task").iterdir())
+    # take a second or more)
+    threads = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
     assert threads
     for thread in threads:
-        assert int(Path(f"{thread}/stat").read_text().rsplit(")", 1)[1].split()[16]) == expected
+        assert os.getpriority(os.PRIO_PROCESS, thread) == expected
+        assert os.sched_getscheduler(thread) == os.SCHED_IDLE
     worker.submit(blocked_request(dense_robot)[0])
     wait_for(worker)  # it has started and solved
-    assert os.getpriority(os.PRIO_PROCESS, pid) == expected
+    threads = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
+    assert len(threads) >= 2  # its reader thread too
+    for thread in threads:
+        assert os.getpriority(os.PRIO_PROCESS, thread) == expected
+        assert os.sched_getscheduler(thread) == os.SCHED_IDLE
 
 
 def test_the_pregrasp_configuration_is_solved_with_the_goals_and_checked_when_used(dense_robot):

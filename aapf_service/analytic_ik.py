@@ -11,8 +11,9 @@ pose; this finds every branch exactly, in about 0.8 ms (Python; p50 over 300 pos
 The chain is the UR5's nominal Denavit-Hartenberg one (:data:`UR5`); where it sits in the
 model (the DH base in the world, the grasp frame on the DH flange) is read off the Pinocchio
 model and checked at construction: a model that is not this chain is a :class:`ModelError`.
-Real arms are factory-calibrated a few millimetres off the nominal chain; the planner works on
-the nominal model, as this does.
+Real arms are factory-calibrated off the nominal chain (by 1-2 mm at the flange, says
+ur_analytic_ik's README; not measured here); the planner works on the nominal model, as this
+does.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from aapf_service.errors import ModelError
+from aapf_service.inverse_kinematics import nearest_turn
 from aapf_service.kinematics import RobotModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -201,7 +203,7 @@ class AnalyticIk:
         lower, upper = self.robot.lower_limits, self.robot.upper_limits
         kept = []
         for q in solutions:
-            near = seed + np.mod(q - seed + math.pi, 2.0 * math.pi) - math.pi
+            near = nearest_turn(q, seed)
             # a turn outside the limits: the other turn of that joint, if it fits
             near = np.where(near > upper, near - 2.0 * math.pi, near)
             near = np.where(near < lower, near + 2.0 * math.pi, near)

@@ -37,7 +37,8 @@ log = logging.getLogger("aapf_service")
 WORKER_NICENESS = 10
 """The worker process's niceness. It also runs in Linux's idle scheduling class
 (:func:`_yield_the_cores`): it gets a core only when nothing else wants it, so its start
-(seconds of imports and the model's load) and its solves (0.1-0.7 s of a core, again whenever
+(seconds of imports and the model's load) and its solves (0.1-0.75 s of a core measured, 1.3 s
+once on a loaded host; again whenever
 changed obstacles make the goal configuration collide) never take time from the loop, the sim
 or the perception beside it. Found in the soaks: at the default niceness its start starved a
 500 Hz bridge; at +10 alone (session 21) the camera test's thrown ball hit the arm in 2 of 7
@@ -228,14 +229,15 @@ class ProcessGoalSolver:
         niceness = min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICENESS)
         self._process = self._context.Process(
             target=_serve,
-            args=(child, *self._params, niceness),
+            args=(child, *self._params),
             name="aapf-goal-solver",
             daemon=True,
         )
         self._process.start()
         child.close()
-        # From the worker's first instant (the spawn's imports and the model load included): a
-        # process may lower its own children's priority.
+        # From the worker's first instant (the spawn's imports and the model load included),
+        # before it has a thread of its own (those inherit it): a process may lower its own
+        # children's priority. Set once, here: a child this fails for has died already.
         assert self._process.pid is not None
         with contextlib.suppress(ProcessLookupError):  # died at once: the next request restarts it
             _yield_the_cores(self._process.pid, niceness)
@@ -279,7 +281,7 @@ class ProcessGoalSolver:
 
 
 def _yield_the_cores(pid: int, niceness: int) -> None:
-    """Make process ``pid`` (0: this one) nicer by ``niceness`` and put it in the idle
+    """Give process ``pid`` the niceness ``niceness`` and put it in the idle
     scheduling class where Linux has one (``WORKER_NICENESS`` says why)."""
     os.setpriority(os.PRIO_PROCESS, pid, niceness)
     idle = getattr(os, "SCHED_IDLE", None)
@@ -287,13 +289,12 @@ def _yield_the_cores(pid: int, niceness: int) -> None:
         os.sched_setscheduler(pid, idle, os.sched_param(0))
 
 
-def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams, niceness: int) -> None:
+def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> None:
     """The worker process: a reader thread keeps the newest request (so the service's sends
     never wait for a solve), the main thread solves it and sends the result. Ctrl-C in a
     terminal reaches the whole process group: the worker leaves it to the service, and ends
     when the service's end of the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _yield_the_cores(0, niceness)  # as the service set it (threads inherit it)
     wake = threading.Condition()
     newest: list[GoalSolveRequest | None] = [None]
     open_ = [True]

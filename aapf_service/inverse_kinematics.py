@@ -44,6 +44,12 @@ class IkSolution:
         )
 
 
+def nearest_turn(q: npt.ArrayLike, seed: npt.ArrayLike) -> FloatArray:
+    """``q`` with each joint moved by whole turns onto the one nearest ``seed`` [rad]."""
+    seed = np.asarray(seed, dtype=np.float64)
+    return seed + np.mod(np.asarray(q, dtype=np.float64) - seed + np.pi, 2.0 * np.pi) - np.pi
+
+
 def solve_grasp_pose(
     robot: RobotModel,
     position: FloatArray,
@@ -76,8 +82,7 @@ def solve_grasp_pose(
         q = q + gain * jacobian.T @ np.linalg.solve(gram, error)
     # Revolute joints repeat every 2 pi: take each joint's turn nearest the seed (DLS may
     # have wound it by whole turns), then judge the joint limits.
-    seed = np.asarray(q_seed, dtype=np.float64)
-    q = seed + np.mod(q - seed + np.pi, 2.0 * np.pi) - np.pi
+    q = nearest_turn(q, q_seed)
     config = robot.configuration(q, jacobians=False)
     angle = 0.0
     if rotation is not None:

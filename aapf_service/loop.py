@@ -892,7 +892,6 @@ class PlannerLoop:
         self.goal = None
         self.planner = None
         self._awaited = None  # a solve under way is for a goal that is gone
-        self._at_goal_since = None
         self._progress.clear()
         self._escape.reset()
 

@@ -1,8 +1,10 @@
 """The whole-arm goal configuration: inverse kinematics of a goal pose among the obstacles, solved
 off the tick.
 
-A solve takes some 60-120 ms (damped least squares from several seeds, each solution checked
-against every obstacle and the arm itself), ten times a 125 Hz period. In the service it runs
+A solve takes some 3-5 ms on the UR arm (every branch of the closed-form IK, nearest the seed
+first, each checked against every obstacle and the arm itself until one is clear; 30 ms where
+most collide) and 60-120 ms by damped least squares from seeds (a model that is not the UR
+chain, or the closed form's fallbacks), up to fifteen 500 Hz periods. In the service it runs
 in a worker process with a robot model of its own (:class:`ProcessGoalSolver`); the loop submits
 a request and takes the result on a later tick, and follows the grasp point's field meanwhile.
 In process (tests, the offline scenarios and benchmarks, whose clocks are simulated) the same
@@ -26,7 +28,9 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
+from aapf_service.analytic_ik import AnalyticIk
 from aapf_service.clearance import ArmClearance, ClearanceParams
+from aapf_service.errors import ModelError
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.kinematics import ModelParams, RobotModel
 from aapf_service.obstacles import ObstacleArrays
@@ -52,6 +56,9 @@ WIDE_SEEDS = 4
 IK branches (:func:`branch_seeds`), this many wider perturbations of it."""
 WIDE_SPREAD = 1.0
 """Their standard deviation, on every joint [rad]."""
+SINGULAR_WRIST = 1e-6
+"""``|sin(wrist 2)|`` under which the closed form's wrist is singular (wrist 1 and 3 on one
+axis, a continuum of configurations of which it gives one): the seeds are asked instead."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,50 +135,131 @@ def branch_seeds(seed: FloatArray) -> list[FloatArray]:
     return seeds
 
 
+class ConfigurationSearch:
+    """Finds goal configurations for one robot model among the obstacles.
+
+    On a UR arm the closed-form IK (:class:`~aapf_service.analytic_ik.AnalyticIk`) gives every
+    branch of the pose exactly (at most eight, each joint on its turn nearest the seed inside
+    the limits): they are tried nearest the seed first and the first that keeps every
+    clearance is the answer. Damped least squares from seeds (the seed, perturbations of it,
+    its other branches) is what a model that is not the UR chain gets, and the fallback where
+    the closed form finds no configuration in the limits or the pose is at the wrist's
+    singularity (where it gives one of a continuum). Where every exact branch collides, the
+    pose has no clear configuration: no seed of damped least squares could reach another.
+
+    Args:
+        robot: The model the configurations are of.
+        pairs: The arm's clearances (obstacles, itself, the floor) a configuration must keep.
+        exact: Whether to use the closed form where the model allows it.
+    """
+
+    def __init__(self, robot: RobotModel, pairs: ArmClearance, exact: bool = True) -> None:
+        self.robot, self.pairs = robot, pairs
+        self.exact: AnalyticIk | None = None
+        if exact:
+            try:
+                self.exact = AnalyticIk(robot)
+            except ModelError as error:
+                log.info("goal configurations by damped least squares only: %s", error)
+
+    def solve(self, request: GoalSolveRequest) -> GoalSolveResult:
+        """The configuration nearest ``request.seed`` among those that put the grasp frame at
+        the goal pose within the joint limits and keep every clearance, and the pre-grasp's
+        nearest that one (if asked and clear)."""
+        started = time.perf_counter()
+        seed = np.asarray(request.seed, dtype=np.float64)
+        nearest, note = self._exact(request.position, request.rotation, seed, request.obstacles)
+        if nearest is None and note is None:
+            nearest, note = self._by_seeds(request, seed)
+        if nearest is None:
+            seconds = time.perf_counter() - started
+            return GoalSolveResult(request.ticket, None, note or "", seconds)
+        pregrasp = None if request.pregrasp is None else self._pregrasp(request, nearest)
+        seconds = time.perf_counter() - started
+        return GoalSolveResult(request.ticket, nearest, "", seconds, pregrasp)
+
+    def _clear(self, q: FloatArray, obstacles: ObstacleArrays) -> bool:
+        at = self.robot.configuration(q, jacobians=False)
+        return self.pairs.clear(self.pairs.measure(at, obstacles))
+
+    def _candidates(
+        self, position: FloatArray, rotation: FloatArray, seed: FloatArray
+    ) -> FloatArray | None:
+        """The closed form's configurations, nearest ``seed`` first, or ``None`` where it
+        cannot say (no closed form, none in the limits, or a wrist singularity)."""
+        if self.exact is None:
+            return None
+        candidates = self.exact.nearest_turns(self.exact.solutions(position, rotation), seed)
+        if len(candidates) == 0 or np.any(np.abs(np.sin(candidates[:, 4])) < SINGULAR_WRIST):
+            return None
+        return candidates
+
+    def _exact(
+        self,
+        position: FloatArray,
+        rotation: FloatArray,
+        seed: FloatArray,
+        obstacles: ObstacleArrays,
+    ) -> tuple[FloatArray | None, str | None]:
+        """The closed form's clear configuration nearest ``seed``, or ``None`` and why;
+        ``(None, None)`` where it cannot say: the seeds are to be asked."""
+        candidates = self._candidates(position, rotation, seed)
+        if candidates is None:
+            return None, None
+        for q in candidates:
+            if self._clear(q, obstacles):
+                return q, ""
+        return None, f"of {len(candidates)} exact IK solutions {len(candidates)} collide"
+
+    def _pregrasp(self, request: GoalSolveRequest, goal: FloatArray) -> FloatArray | None:
+        """The pre-grasp configuration nearest the goal's (its branch), if clear."""
+        assert request.pregrasp is not None
+        candidates = self._candidates(request.pregrasp, request.rotation, goal)
+        if candidates is not None:
+            q = candidates[0]
+        else:
+            solution = solve_grasp_pose(self.robot, request.pregrasp, request.rotation, goal)
+            if not solution.reached(1e-6, 1e-6):
+                return None
+            q = solution.q
+        return q if self._clear(q, request.obstacles) else None
+
+    def _by_seeds(
+        self, request: GoalSolveRequest, seed: FloatArray
+    ) -> tuple[FloatArray | None, str]:
+        """Damped least squares from the seed and ``EXTRA_SEEDS`` perturbations of it (the same
+        ones for the same seed); if none of their solutions is clear, from the seed's other
+        branches and ``WIDE_SEEDS`` wider perturbations."""
+        rng = np.random.default_rng(0)  # the same seeds for the same state: the same outcome
+        near = [seed] + [seed + rng.normal(0.0, SEED_SPREAD, len(seed)) for _ in range(EXTRA_SEEDS)]
+        wide = branch_seeds(seed) + [
+            seed + rng.normal(0.0, WIDE_SPREAD, len(seed)) for _ in range(WIDE_SEEDS)
+        ]
+        found: list[FloatArray] = []
+        colliding = tried = 0
+        for seeds in (near, wide):
+            for start in seeds:
+                tried += 1
+                solution = solve_grasp_pose(self.robot, request.position, request.rotation, start)
+                if not solution.reached(1e-6, 1e-6):
+                    continue
+                if self._clear(solution.q, request.obstacles):
+                    found.append(solution.q)
+                else:
+                    colliding += 1
+            if found:
+                break
+        if not found:
+            why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
+            return None, f"of {tried} IK solutions {why}"
+        return min(found, key=lambda q: float(np.linalg.norm(q - seed))), ""
+
+
 def solve_goal_configuration(
     robot: RobotModel, pairs: ArmClearance, request: GoalSolveRequest
 ) -> GoalSolveResult:
-    """The configuration nearest ``request.seed`` among those that put the grasp frame at the
-    goal pose within the joint limits and keep every clearance. Seeds: the seed itself and
-    ``EXTRA_SEEDS`` perturbations of it, the same ones for the same seed; if none of their
-    solutions is clear, the seed's other IK branches and ``WIDE_SEEDS`` wider perturbations."""
-    started = time.perf_counter()
-    seed = np.asarray(request.seed, dtype=np.float64)
-    rng = np.random.default_rng(0)  # the same seeds for the same state: the same outcome
-    near = [seed] + [seed + rng.normal(0.0, SEED_SPREAD, len(seed)) for _ in range(EXTRA_SEEDS)]
-    wide = branch_seeds(seed) + [
-        seed + rng.normal(0.0, WIDE_SPREAD, len(seed)) for _ in range(WIDE_SEEDS)
-    ]
-    found: list[FloatArray] = []
-    colliding = tried = 0
-    for seeds in (near, wide):
-        for start in seeds:
-            tried += 1
-            solution = solve_grasp_pose(robot, request.position, request.rotation, start)
-            if not solution.reached(1e-6, 1e-6):
-                continue
-            at_goal = robot.configuration(solution.q, jacobians=False)
-            if pairs.clear(pairs.measure(at_goal, request.obstacles)):
-                found.append(solution.q)
-            else:
-                colliding += 1
-        if found:
-            break
-    if not found:
-        why = f"{colliding} collide" if colliding else "none reaches the pose in the limits"
-        seconds = time.perf_counter() - started
-        return GoalSolveResult(request.ticket, None, f"of {tried} IK solutions {why}", seconds)
-    nearest = min(found, key=lambda q: float(np.linalg.norm(q - seed)))
-    pregrasp = None
-    if request.pregrasp is not None:
-        solution = solve_grasp_pose(robot, request.pregrasp, request.rotation, nearest)
-        at_pregrasp = robot.configuration(solution.q, jacobians=False)
-        if solution.reached(1e-6, 1e-6) and pairs.clear(
-            pairs.measure(at_pregrasp, request.obstacles)
-        ):
-            pregrasp = solution.q
-    seconds = time.perf_counter() - started
-    return GoalSolveResult(request.ticket, nearest, "", seconds, pregrasp)
+    """One :meth:`ConfigurationSearch.solve` (a search built for it)."""
+    return ConfigurationSearch(robot, pairs).solve(request)
 
 
 class GoalSolver(Protocol):
@@ -191,11 +279,11 @@ class InlineGoalSolver:
     """Solves each request inside :meth:`submit`, on the caller's robot model."""
 
     def __init__(self, robot: RobotModel, pairs: ArmClearance) -> None:
-        self._robot, self._pairs = robot, pairs
+        self._search = ConfigurationSearch(robot, pairs)
         self._result: GoalSolveResult | None = None
 
     def submit(self, request: GoalSolveRequest) -> None:
-        self._result = _guarded(self._robot, self._pairs, request)
+        self._result = _guarded(self._search, request)
 
     def poll(self) -> GoalSolveResult | None:
         result, self._result = self._result, None
@@ -313,7 +401,7 @@ def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> 
 
     threading.Thread(target=read, name="requests", daemon=True).start()
     robot = RobotModel(model)  # requests sent meanwhile: the newest is solved first
-    pairs = ArmClearance(robot, clearance)
+    search = ConfigurationSearch(robot, ArmClearance(robot, clearance))
     while True:
         with wake:
             while newest[0] is None and open_[0]:
@@ -322,19 +410,19 @@ def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> 
                 return
             request, newest[0] = newest[0], None
         assert request is not None
-        result = _guarded(robot, pairs, request)
+        result = _guarded(search, request)
         try:
             conn.send(result)
         except (BrokenPipeError, OSError):
             return
 
 
-def _guarded(robot: RobotModel, pairs: ArmClearance, request: GoalSolveRequest) -> GoalSolveResult:
+def _guarded(search: ConfigurationSearch, request: GoalSolveRequest) -> GoalSolveResult:
     """A solve whose failure is a result saying so (logged with its traceback), never a raise:
     the loop goes on without a goal configuration."""
     started = time.perf_counter()
     try:
-        return solve_goal_configuration(robot, pairs, request)
+        return search.solve(request)
     except Exception as error:
         log.exception("goal configuration solve failed")
         note = f"the IK failed: {type(error).__name__}: {error}"

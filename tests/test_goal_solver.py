@@ -19,6 +19,7 @@ from test_loop import FREE_GOAL, START, Bench
 from aapf_service.clearance import ArmClearance
 from aapf_service.config import ServiceConfig
 from aapf_service.goal_solver import (
+    ConfigurationSearch,
     GoalSolveRequest,
     GoalSolveResult,
     InlineGoalSolver,
@@ -378,34 +379,106 @@ def test_the_seeds_other_ik_branches_reach_the_same_pose_elsewhere(dense_robot):
     assert sum(found) >= 12, found
 
 
-def test_a_goal_whose_near_solutions_all_collide_gets_one_from_another_branch(
-    dense_robot, monkeypatch
-):
-    """The reach-around scene whose every solution near the start collides with the board (the
-    service's first round: five of five collide): the second round's branches find a clear
-    configuration at the goal pose, and the result says nothing is missing."""
-    import aapf_service.goal_solver as goal_solver
+def reach_around_request(robot):
+    """The reach-around scene whose every solution near the start collides with the board."""
     from aapf_service.orientation import rotation_from_quaternion
     from aapf_service.scenarios.families import ScenarioBuilder
 
-    scenario = ScenarioBuilder(dense_robot).build("reach_around", 2)
+    scenario = ScenarioBuilder(robot).build("reach_around", 2)
     obstacles = pack_set(
         "scene", ObstacleSet(0.0, 1e9, scenario.spheres), ServiceConfig().fields.repulsive_gain
     )
     position = np.array(scenario.goal.position)
     rotation = rotation_from_quaternion(scenario.goal.quaternion)
-    request = GoalSolveRequest(1, position, rotation, np.array(scenario.start), obstacles)
+    return GoalSolveRequest(1, position, rotation, np.array(scenario.start), obstacles)
+
+
+def test_by_seeds_a_goal_whose_near_solutions_all_collide_gets_one_from_another_branch(
+    dense_robot, monkeypatch
+):
+    """Damped least squares only (a model that is not the UR chain): the first round's five
+    solutions near the start all collide with the board; the second round's branches find a
+    clear configuration at the goal pose, and the result says nothing is missing."""
+    import aapf_service.goal_solver as goal_solver
+
+    request = reach_around_request(dense_robot)
     pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    search = ConfigurationSearch(dense_robot, pairs, exact=False)
     with monkeypatch.context() as first_round_only:
         first_round_only.setattr(goal_solver, "branch_seeds", lambda seed: [])
         first_round_only.setattr(goal_solver, "WIDE_SEEDS", 0)
-        narrow = solve_goal_configuration(dense_robot, pairs, request)
+        narrow = search.solve(request)
     assert narrow.configuration is None and narrow.note == "of 5 IK solutions 5 collide"
-    result = solve_goal_configuration(dense_robot, pairs, request)
+    result = search.solve(request)
     assert result.configuration is not None and result.note == ""
     at = dense_robot.configuration(result.configuration, jacobians=False)
-    np.testing.assert_allclose(at.grasp_position, position, atol=1e-6)
-    assert pairs.clear(pairs.measure(at, obstacles))
+    np.testing.assert_allclose(at.grasp_position, request.position, atol=1e-6)
+    assert pairs.clear(pairs.measure(at, request.obstacles))
+
+
+def test_the_exact_search_answers_the_clear_branch_nearest_the_seed(dense_robot):
+    """On the UR arm the closed form's branches are judged nearest the seed first: the answer
+    is at the goal pose, clear, and no other clear branch is nearer the seed; on the reach-around
+    scene (every near solution collides) and the blocked free goal alike, and never farther
+    from the seed than what damped least squares from seeds finds."""
+    from aapf_service.analytic_ik import AnalyticIk
+
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    exact = ConfigurationSearch(dense_robot, pairs)
+    seeded = ConfigurationSearch(dense_robot, pairs, exact=False)
+    assert exact.exact is not None
+    ik = AnalyticIk(dense_robot)
+    for request in (reach_around_request(dense_robot), blocked_request(dense_robot)[0]):
+        result = exact.solve(request)
+        assert result.configuration is not None and result.note == ""
+        at = dense_robot.configuration(result.configuration, jacobians=False)
+        np.testing.assert_allclose(at.grasp_position, request.position, atol=1e-6)
+        np.testing.assert_allclose(at.grasp_rotation, request.rotation, atol=1e-6)
+        assert pairs.clear(pairs.measure(at, request.obstacles))
+        branches = ik.nearest_turns(ik.solutions(request.position, request.rotation), request.seed)
+        assert len(branches) >= 4
+        distance = np.linalg.norm(result.configuration - request.seed)
+        for q in branches:
+            if np.linalg.norm(q - request.seed) < distance - 1e-9:  # a nearer branch collides
+                near = dense_robot.configuration(q, jacobians=False)
+                assert not pairs.clear(pairs.measure(near, request.obstacles))
+        by_seeds = seeded.solve(request)
+        assert by_seeds.configuration is not None
+        assert distance <= np.linalg.norm(by_seeds.configuration - request.seed) + 1e-9
+
+
+def test_a_goal_every_exact_branch_of_which_collides_is_refused_with_that_reason(dense_robot):
+    """A ball where the tool is at the goal: every configuration at the pose collides, the
+    answer says how many the closed form had."""
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    position, rotation = goal_pose(dense_robot)
+    ball = ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(position), 0.03, 0.05),))
+    obstacles = pack_set("test", ball, ServiceConfig().fields.repulsive_gain)
+    request = GoalSolveRequest(1, position, rotation, np.array(START), obstacles)
+    result = ConfigurationSearch(dense_robot, pairs).solve(request)
+    assert result.configuration is None
+    count = int(result.note.split()[1])
+    assert count >= 4 and result.note == f"of {count} exact IK solutions {count} collide"
+
+
+def test_a_model_off_the_ur_chain_is_searched_by_seeds(dense_robot, monkeypatch):
+    """Where the closed form refuses the model, the search still answers, by damped least
+    squares, what the seeds find."""
+    import aapf_service.goal_solver as goal_solver
+    from aapf_service.errors import ModelError
+
+    def refused(robot):
+        raise ModelError("test.urdf", "not the UR chain")
+
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    request, _ = blocked_request(dense_robot)
+    expected = ConfigurationSearch(dense_robot, pairs, exact=False).solve(request)
+    monkeypatch.setattr(goal_solver, "AnalyticIk", refused)
+    search = ConfigurationSearch(dense_robot, pairs)
+    assert search.exact is None
+    result = search.solve(request)
+    assert result.configuration is not None
+    np.testing.assert_array_equal(result.configuration, expected.configuration)
 
 
 class Held:

@@ -22,6 +22,7 @@ from aapf_service.clearance import ClearanceParams
 from aapf_service.culling import CullParams
 from aapf_service.errors import ConfigError
 from aapf_service.escape import EscapeParams
+from aapf_service.joint_paths import PathParams
 from aapf_service.kinematics import ModelParams
 from aapf_service.method import PROJECT_METHOD, FieldParams, MethodParams, StepParams
 from aapf_service.session import ZenohOptions
@@ -118,6 +119,7 @@ class ServiceConfig:
     clearance: ClearanceParams = field(default_factory=ClearanceParams)
     culling: CullParams = field(default_factory=CullParams)
     escape: EscapeParams = field(default_factory=EscapeParams)
+    paths: PathParams = field(default_factory=PathParams)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:

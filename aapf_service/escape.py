@@ -13,9 +13,12 @@ slower, a moving ball avoided less well). So it is the escape, not the default:
    verified against the obstacles of that time (:class:`PathRecorder`, one point every
    ``record_step``). The arm follows it backwards to where the approach began
    (:class:`PathFollower`), through the clearance layer and the shield like any other motion.
-2. **Joint path.** From there, straight through joint space to the configuration of the
-   pre-grasp pose (the goal configuration without a pre-grasp), solved near the goal
-   configuration, so that the arm arrives on the goal's branch.
+2. **Joint path.** From there through joint space to the configuration of the pre-grasp pose
+   (the goal configuration without a pre-grasp), solved near the goal configuration, so that
+   the arm arrives on the goal's branch: along the path the sampling planner found
+   (:mod:`aapf_service.joint_paths`, asked for when the escape began and planned off the tick
+   while the arm retraces; the arm holds at the retrace's end for up to ``path_wait`` if it is
+   not there yet), or, where it found none, straight.
 3. **Approach again** with the fields plus the joint attraction (``configuration_gain``)
    toward the goal configuration.
 4. **Final path.** Should an approach (the first or the second) stall within ``final_reach``
@@ -63,6 +66,10 @@ class EscapeParams:
             the goal configuration (every joint) [rad].
         record_step: Spacing of the recorded path [rad] (largest joint change).
         max_recorded: Most points recorded per goal (older ones are thinned out).
+        path_wait: The longest the arm holds for the sampling planner's path [s]; then it
+            retraces (waiting at the stall) or goes straight (at the retrace's end).
+        plan_from_stall: Ask for the path from where the arm stalled first, and retrace only
+            if none is found; False: retrace first and plan from the retrace's end.
     """
 
     enabled: bool = True
@@ -75,6 +82,8 @@ class EscapeParams:
     final_reach: float = 0.5
     record_step: float = 0.02
     max_recorded: int = 4096
+    path_wait: float = 10.0
+    plan_from_stall: bool = True
 
     def __post_init__(self) -> None:
         for name, unit in (
@@ -86,6 +95,7 @@ class EscapeParams:
             ("stuck_time", "s"),
             ("final_reach", "rad"),
             ("record_step", "rad"),
+            ("path_wait", "s"),
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -214,10 +224,16 @@ def _densified(path: FloatArray, spacing: float) -> FloatArray:
 class Escape:
     """One goal's escape: where it stands, and the joint velocity while it follows a path.
 
-    Phases: ``""`` (none yet), ``"retrace"``, ``"joint_path"``, ``"reapproach"`` (the fields
-    again, with the joint attraction; the loop runs them), ``"final_path"`` (to the goal
+    Phases: ``""`` (none yet), ``"retrace"``, ``"await_path"`` (held at the retrace's end until
+    the sampling planner's path comes), ``"joint_path"``, ``"reapproach"`` (the fields again,
+    with the joint attraction; the loop runs them), ``"final_path"`` (to the goal
     configuration, and held there), ``"settle"`` (the fields once more, after a final path that
     was held back)."""
+
+    PATH_START_TOLERANCE = 0.1
+    """A planned path is followed from the retrace's end if it starts within this of it
+    (every joint) [rad]: else the retrace ended elsewhere (held back) and the path is not
+    for there."""
 
     def __init__(self, params: EscapeParams) -> None:
         self.params = params
@@ -231,6 +247,16 @@ class Escape:
         """This goal has taken its final path (once per goal)."""
         self._final_from = ""
         """The phase the final path was taken from."""
+        self.path_start: FloatArray | None = None
+        """Where the joint path will begin: the stall or the retrace's end [rad]."""
+        self._retrace: FloatArray | None = None
+        self._planned: FloatArray | None = None
+        self._wanted = False
+        self._planning = False
+        self._from_stall = False
+        self._waiting_since: float | None = None
+        self.path_note = ""
+        """How the joint path was chosen (planned, or straight and why)."""
 
     def reset(self) -> None:
         """A new goal (or none): nothing recorded, no escape used."""
@@ -239,31 +265,87 @@ class Escape:
         self._follower = None
         self._approach = None
         self._final_taken, self._final_from = False, ""
+        self.path_start, self._retrace, self._planned = None, None, None
+        self._wanted = self._planning = self._from_stall = False
+        self._waiting_since, self.path_note = None, ""
 
     @property
     def following(self) -> bool:
         """The escape, not the fields, moves the arm (retracing or on the joint path)."""
-        return self.phase in ("retrace", "joint_path", "final_path")
+        return self.phase in ("retrace", "await_path", "joint_path", "final_path")
+
+    @property
+    def awaiting_path(self) -> bool:
+        """A planned path was asked for and has not come."""
+        return self._planning
 
     def record(self, position: FloatArray) -> None:
         """A commanded position of the first approach [rad]."""
         if not self.phase:
             self.recorder.add(position)
 
-    def begin(self, reason: str, position: FloatArray, approach: FloatArray) -> bool:
-        """A stall at ``position`` because of ``reason``: retrace, then head for ``approach``
-        (a configuration [rad]). False if this goal has had its escape or nothing to retrace."""
+    def begin(
+        self, reason: str, position: FloatArray, approach: FloatArray, planning: bool = False
+    ) -> bool:
+        """A stall at ``position`` because of ``reason``: head for ``approach`` (a
+        configuration [rad]). With ``planning``, along the sampling planner's path: from the
+        stall itself if ``plan_from_stall`` (and, if it finds none, retrace and ask again from
+        the retrace's end), else from the retrace's end; the caller asks the planner whenever
+        :attr:`path_wanted` (from :attr:`path_start`), says so with :meth:`path_asked` and
+        brings the answer with :meth:`offer_path`. Without, retrace and go straight. False if
+        this goal has had its escape or the escape is off."""
         if not self.params.enabled or self.phase:
             return False
-        path = self.recorder.backwards(position)
         self.note = reason
         self._approach = np.asarray(approach, dtype=np.float64)
-        if path is None:  # stalled where it began: straight to the approach configuration
-            self._start_joint_path(position)
+        self._retrace = self.recorder.backwards(position)
+        self._planned, self.path_note = None, ""
+        if planning and self.params.plan_from_stall:
+            self._from_stall = True
+            self.path_start = np.array(position, dtype=np.float64)
+            self.phase, self._wanted = "await_path", True
         else:
-            self._follower = PathFollower(path, self.params)
-            self.phase = "retrace"
+            self._begin_retrace(position, planning)
         return True
+
+    def _begin_retrace(self, position: FloatArray, planning: bool) -> None:
+        """Retrace to where the approach began (nothing to retrace: wait here), and want a path
+        from there if ``planning``."""
+        self._from_stall = False
+        if self._retrace is None:  # stalled where it began: from here to the approach
+            self.path_start = np.array(position, dtype=np.float64)
+            self.phase = "await_path"
+        else:
+            self.path_start = np.array(self._retrace[-1], dtype=np.float64)
+            self._follower = PathFollower(self._retrace, self.params)
+            self.phase = "retrace"
+        self._wanted = planning
+
+    @property
+    def approach(self) -> FloatArray | None:
+        """The configuration the joint path leads to [rad] (``None`` before an escape)."""
+        return self._approach
+
+    @property
+    def path_wanted(self) -> bool:
+        """A path from :attr:`path_start` to the approach configuration is to be asked for."""
+        return self._wanted
+
+    def path_asked(self) -> None:
+        """The path :attr:`path_wanted` was asked for: wait for it."""
+        self._wanted, self._planning, self._waiting_since = False, True, None
+
+    def offer_path(self, path: FloatArray | None, note: str) -> None:
+        """The planner's answer: a path from :attr:`path_start` to the approach configuration
+        (K, 6) [rad], or ``None`` and why (from the stall: then retrace and ask again)."""
+        if not self._planning:
+            return
+        self._planning = False
+        self._planned = None if path is None else np.asarray(path, dtype=np.float64)
+        self.path_note = note
+        if path is None and self._from_stall:
+            assert self.path_start is not None
+            self._begin_retrace(self.path_start, planning=True)
 
     def within_final_reach(self, position: FloatArray, goal_configuration: FloatArray) -> bool:
         """Whether a stall at ``position`` may take the final path to ``goal_configuration``
@@ -290,13 +372,42 @@ class Escape:
         return True
 
     def _start_joint_path(self, position: FloatArray) -> None:
+        """Follow the planned path from ``position`` (the retrace's end), else the straight
+        segment; :attr:`path_note` says which and why."""
         assert self._approach is not None
-        self._follower = PathFollower(np.array([position, self._approach]), self.params)
+        planned = self._planned
+        if planned is not None and (
+            float(np.max(np.abs(planned[0] - position))) <= self.PATH_START_TOLERANCE
+        ):
+            path = np.vstack((position[None], planned[1:]))
+            self.path_note = f"the planned path ({len(planned)} waypoints)"
+        else:
+            why = self.path_note or "no path planned"
+            if planned is not None:
+                why = "the retrace ended away from the planned path's start"
+            path = np.array([position, self._approach])
+            self.path_note = f"the straight segment ({why})"
+        self._follower = PathFollower(path, self.params)
         self.phase = "joint_path"
 
     def velocity(self, position: FloatArray, now: float) -> FloatArray | None:
         """The joint velocity [rad/s] along the current path, or ``None`` once the paths are
         done (the second approach begins)."""
+        if self.phase == "await_path":
+            if self._wanted:  # not asked for yet
+                return np.zeros_like(position)
+            if self._waiting_since is None:
+                self._waiting_since = now
+            if self._planning and now - self._waiting_since < self.params.path_wait:
+                return np.zeros_like(position)
+            if self._planning:
+                self._planning = False
+                self.path_note = f"no planned path within {self.params.path_wait:.0f} s"
+                if self._from_stall:
+                    self._begin_retrace(position, planning=True)
+                    return np.zeros_like(position)
+            self._start_joint_path(position)
+            return np.zeros_like(position)
         follower = self._follower
         assert follower is not None and self.following
         if self.phase == "final_path":  # held at the goal configuration until it is stuck
@@ -305,8 +416,9 @@ class Escape:
         elif not (follower.done(position) or follower.stuck(position, now)):
             return follower.velocity(position)
         if self.phase == "retrace":
-            self._start_joint_path(position)
-            return np.zeros_like(position)
+            self._follower = None
+            self.phase = "await_path"
+            return self.velocity(position, now)
         self._follower = None
         if self.phase == "joint_path":
             self.phase = "reapproach"

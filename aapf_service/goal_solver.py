@@ -1,15 +1,15 @@
 """The whole-arm goal configuration: inverse kinematics of a goal pose among the obstacles, solved
-off the tick.
+off the tick (and, beside it, the escape's joint paths: :mod:`aapf_service.joint_paths`).
 
-A solve takes some 3-5 ms on the UR arm (every branch of the closed-form IK, nearest the seed
-first, each checked against every obstacle and the arm itself until one is clear; 30 ms where
-most collide) and 60-120 ms by damped least squares from seeds (a model that is not the UR
-chain, or the closed form's fallbacks), up to fifteen 500 Hz periods. In the service it runs
-in a worker process with a robot model of its own (:class:`ProcessGoalSolver`); the loop submits
-a request and takes the result on a later tick, and follows the grasp point's field meanwhile.
-In process (tests, the offline scenarios and benchmarks, whose clocks are simulated) the same
-solve runs at once inside :meth:`GoalSolver.submit` (:class:`InlineGoalSolver`), so a run does
-not depend on the machine's speed.
+A solve takes some 3-5 ms on the UR arm (every branch of the closed-form IK, the one that sweeps the
+arm least first, each checked against every obstacle and the arm itself until one is clear; 30 ms
+where most collide) and 60-120 ms by damped least squares from seeds (a model that is not the UR
+chain, or the closed form's fallbacks), up to fifteen 500 Hz periods. In the service it runs in a
+worker process with a robot model of its own (:class:`ProcessGoalSolver`); the loop submits a
+request and takes the result on a later tick, and follows the grasp point's field meanwhile. In
+process (tests, the offline scenarios and benchmarks, whose clocks are simulated) the same solve
+runs at once inside :meth:`GoalSolver.submit` (:class:`InlineGoalSolver`), so a run does not depend
+on the machine's speed.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from aapf_service.analytic_ik import AnalyticIk
 from aapf_service.clearance import ArmClearance, ClearanceParams
 from aapf_service.errors import ModelError
 from aapf_service.inverse_kinematics import solve_grasp_pose
+from aapf_service.joint_paths import JointPathPlanner, PathParams, PathRequest, PathResult
 from aapf_service.kinematics import ModelParams, RobotModel
 from aapf_service.obstacles import ObstacleArrays
 
@@ -41,12 +42,14 @@ log = logging.getLogger("aapf_service")
 WORKER_NICENESS = 10
 """The worker process's niceness. It also runs in Linux's idle scheduling class
 (:func:`_yield_the_cores`): it gets a core only when nothing else wants it, so its start
-(seconds of imports and the model's load) and its solves (0.1-0.75 s of a core measured, 1.3 s
-once on a loaded host; again whenever
-changed obstacles make the goal configuration collide) never take time from the loop, the sim
-or the perception beside it. Found in the soaks: at the default niceness its start starved a
-500 Hz bridge; at +10 alone (session 21) the camera test's thrown ball hit the arm in 2 of 7
-runs, as its re-solves came with the ball, and in 0 of 8 in the idle class."""
+(seconds of imports and the model's load), its solves (0.1-0.75 s of a core measured by damped
+least squares, 1.3 s once on a loaded host, 3-30 ms from the closed form; again whenever changed
+obstacles make the goal configuration collide) and the escape's path searches (up to 20,000
+checks, some 10-20 s) never take time from the loop, the sim or the perception beside it.
+Found in the soaks: at the default niceness its start starved a 500 Hz bridge; at +10 alone
+(session 21) the camera test's thrown ball hit the arm in 2 of 7 runs, as its re-solves came
+with the ball, and in 0 of 8 in the idle class. The other side of it: with both cores busy
+(two scenario benchmarks beside the tests, session 22) it got no core for 30 s."""
 EXTRA_SEEDS = 4
 """IK seeds tried besides the current state (deterministic perturbations of it)."""
 SEED_SPREAD = 0.5
@@ -139,13 +142,13 @@ class ConfigurationSearch:
     """Finds goal configurations for one robot model among the obstacles.
 
     On a UR arm the closed-form IK (:class:`~aapf_service.analytic_ik.AnalyticIk`) gives every
-    branch of the pose exactly (at most eight, each joint on its turn nearest the seed inside
-    the limits): they are tried nearest the seed first and the first that keeps every
-    clearance is the answer. Damped least squares from seeds (the seed, perturbations of it,
-    its other branches) is what a model that is not the UR chain gets, and the fallback where
-    the closed form finds no configuration in the limits or the pose is at the wrist's
-    singularity (where it gives one of a continuum). Where every exact branch collides, the
-    pose has no clear configuration: no seed of damped least squares could reach another.
+    branch of the pose exactly (at most eight, each joint on its turn nearest the seed inside the
+    limits): they are tried least :meth:`sweep` from the seed first, and the first that keeps every
+    clearance is the answer. Damped least squares from seeds (the seed, perturbations of it, its
+    other branches) is what a model that is not the UR chain gets, and the fallback where the closed
+    form finds no configuration in the limits or the pose is at the wrist's singularity (where it
+    gives one of a continuum). Where every exact branch collides, the pose has no clear
+    configuration: no seed of damped least squares could reach another.
 
     Args:
         robot: The model the configurations are of.
@@ -178,6 +181,15 @@ class ConfigurationSearch:
         seconds = time.perf_counter() - started
         return GoalSolveResult(request.ticket, nearest, "", seconds, pregrasp)
 
+    def sweep(self, q: FloatArray, seed: FloatArray) -> float:
+        """How far the straight joint motion from ``seed`` to ``q`` [rad] can move any sphere of
+        the arm, at most [m] (``RobotModel.lever_bounds``): the branch a goal is solved on is
+        the one with the least, not the nearest in joint space. Nearest in joint space turned
+        the shoulder half a turn to save a wrist turn (the arm swung round the back, through a
+        table the wrist would have missed), since a radian of the shoulder and of the wrist
+        counted the same."""
+        return float(np.max(self.robot.lever_bounds @ np.abs(q - seed)))
+
     def _clear(self, q: FloatArray, obstacles: ObstacleArrays) -> bool:
         at = self.robot.configuration(q, jacobians=False)
         return self.pairs.clear(self.pairs.measure(at, obstacles))
@@ -185,14 +197,16 @@ class ConfigurationSearch:
     def _candidates(
         self, position: FloatArray, rotation: FloatArray, seed: FloatArray
     ) -> FloatArray | None:
-        """The closed form's configurations, nearest ``seed`` first, or ``None`` where it
-        cannot say (no closed form, none in the limits, or a wrist singularity)."""
+        """The closed form's configurations, least :meth:`sweep` from ``seed`` first, or
+        ``None`` where it cannot say (no closed form, none in the limits, or a wrist
+        singularity)."""
         if self.exact is None:
             return None
         candidates = self.exact.nearest_turns(self.exact.solutions(position, rotation), seed)
         if len(candidates) == 0 or np.any(np.abs(np.sin(candidates[:, 4])) < SINGULAR_WRIST):
             return None
-        return candidates
+        order = np.argsort([self.sweep(q, seed) for q in candidates], kind="stable")
+        return np.asarray(candidates[order])
 
     def _exact(
         self,
@@ -271,16 +285,28 @@ class GoalSolver(Protocol):
     def poll(self) -> GoalSolveResult | None:
         """The newest finished result not taken yet, else ``None``."""
 
+    def submit_path(self, request: PathRequest) -> None:
+        """Plan ``request`` (:mod:`aapf_service.joint_paths`); a path request still waiting is
+        replaced. Goal configurations are solved first."""
+
+    def poll_path(self) -> PathResult | None:
+        """The newest finished path not taken yet, else ``None``."""
+
     def close(self) -> None:
         """Stop solving (a solve under way is abandoned)."""
 
 
 class InlineGoalSolver:
-    """Solves each request inside :meth:`submit`, on the caller's robot model."""
+    """Solves each request inside :meth:`submit` (paths inside :meth:`submit_path`), on the
+    caller's robot model."""
 
-    def __init__(self, robot: RobotModel, pairs: ArmClearance) -> None:
+    def __init__(
+        self, robot: RobotModel, pairs: ArmClearance, paths: PathParams | None = None
+    ) -> None:
         self._search = ConfigurationSearch(robot, pairs)
+        self._paths = PathPlanning(robot, pairs, paths if paths is not None else PathParams())
         self._result: GoalSolveResult | None = None
+        self._path: PathResult | None = None
 
     def submit(self, request: GoalSolveRequest) -> None:
         self._result = _guarded(self._search, request)
@@ -289,8 +315,38 @@ class InlineGoalSolver:
         result, self._result = self._result, None
         return result
 
+    def submit_path(self, request: PathRequest) -> None:
+        self._path = self._paths.plan(request)
+
+    def poll_path(self) -> PathResult | None:
+        path, self._path = self._path, None
+        return path
+
     def close(self) -> None:
         self._result = None
+        self._path = None
+
+
+class PathPlanning:
+    """The sampling planner, made when the first path is asked for (OMPL is imported then,
+    not by every process that solves goals), and whose failures are results saying so."""
+
+    def __init__(self, robot: RobotModel, pairs: ArmClearance, params: PathParams) -> None:
+        self.robot, self.pairs, self.params = robot, pairs, params
+        self._planner: JointPathPlanner | None = None
+
+    def plan(self, request: PathRequest) -> PathResult:
+        started = time.perf_counter()
+        if not self.params.enabled:
+            return PathResult(request.ticket, None, "path planning off", 0.0)
+        try:
+            if self._planner is None:
+                self._planner = JointPathPlanner(self.robot, self.pairs, self.params)
+            return self._planner.plan(request)
+        except Exception as error:
+            log.exception("joint path planning failed")
+            note = f"the path search failed: {type(error).__name__}: {error}"
+            return PathResult(request.ticket, None, note, time.perf_counter() - started)
 
 
 class ProcessGoalSolver:
@@ -304,12 +360,17 @@ class ProcessGoalSolver:
     (the service ended, however), and is started again by the next request if it died.
     """
 
-    def __init__(self, model: ModelParams, clearance: ClearanceParams) -> None:
-        self._params = (model, clearance)
+    def __init__(
+        self, model: ModelParams, clearance: ClearanceParams, paths: PathParams | None = None
+    ) -> None:
+        self._params = (model, clearance, paths if paths is not None else PathParams())
         self._context = multiprocessing.get_context("spawn")  # no fork of Zenoh's threads
         self._sent = 0
         self._answered = 0
         self._result: GoalSolveResult | None = None
+        self._path_sent = 0
+        self._path_answered = 0
+        self._path: PathResult | None = None
         self._start()
 
     def _start(self) -> None:
@@ -330,30 +391,52 @@ class ProcessGoalSolver:
         with contextlib.suppress(ProcessLookupError):  # died at once: the next request restarts it
             _yield_the_cores(self._process.pid, niceness)
 
-    def submit(self, request: GoalSolveRequest) -> None:
+    def _send(self, request: GoalSolveRequest | PathRequest) -> None:
         if not self._process.is_alive():
             code = self._process.exitcode
             log.warning("goal solver process ended (exit code %s): starting it again", code)
             self._conn.close()
-            self._answered = self._sent
+            self._answered, self._path_answered = self._sent, self._path_sent
             self._start()
-        self._sent = request.ticket
         self._conn.send(request)
 
-    def poll(self) -> GoalSolveResult | None:
+    def submit(self, request: GoalSolveRequest) -> None:
+        self._sent = request.ticket
+        self._send(request)
+
+    def submit_path(self, request: PathRequest) -> None:
+        self._path_sent = request.ticket
+        self._send(request)
+
+    def _drain(self) -> None:
+        """Take every answer that came, each kind's newest kept."""
         try:
             while self._conn.poll():
-                answer: GoalSolveResult = self._conn.recv()
-                self._answered = max(self._answered, answer.ticket)
-                self._result = answer
+                answer: GoalSolveResult | PathResult = self._conn.recv()
+                if isinstance(answer, PathResult):
+                    self._path_answered = max(self._path_answered, answer.ticket)
+                    self._path = answer
+                else:
+                    self._answered = max(self._answered, answer.ticket)
+                    self._result = answer
         except (EOFError, OSError):  # the process died: what it was solving will not come
+            ended = "the goal solver process ended"
             if self._answered < self._sent:
-                self._result = GoalSolveResult(
-                    self._sent, None, "the goal solver process ended", 0.0
-                )
+                self._result = GoalSolveResult(self._sent, None, ended, 0.0)
                 self._answered = self._sent
+            if self._path_answered < self._path_sent:
+                self._path = PathResult(self._path_sent, None, ended, 0.0)
+                self._path_answered = self._path_sent
+
+    def poll(self) -> GoalSolveResult | None:
+        self._drain()
         result, self._result = self._result, None
         return result
+
+    def poll_path(self) -> PathResult | None:
+        self._drain()
+        path, self._path = self._path, None
+        return path
 
     @property
     def busy(self) -> bool:
@@ -377,14 +460,17 @@ def _yield_the_cores(pid: int, niceness: int) -> None:
         os.sched_setscheduler(pid, idle, os.sched_param(0))
 
 
-def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> None:
-    """The worker process: a reader thread keeps the newest request (so the service's sends
-    never wait for a solve), the main thread solves it and sends the result. Ctrl-C in a
-    terminal reaches the whole process group: the worker leaves it to the service, and ends
-    when the service's end of the pipe closes."""
+def _serve(
+    conn: Connection, model: ModelParams, clearance: ClearanceParams, paths: PathParams
+) -> None:
+    """The worker process: a reader thread keeps the newest request of each kind (so the
+    service's sends never wait for a solve), the main thread answers them, a goal
+    configuration before a path, and sends the results. Ctrl-C in a terminal reaches the whole
+    process group: the worker leaves it to the service, and ends when the service's end of the
+    pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     wake = threading.Condition()
-    newest: list[GoalSolveRequest | None] = [None]
+    newest: dict[type, GoalSolveRequest | PathRequest] = {}
     open_ = [True]
 
     def read() -> None:
@@ -392,7 +478,7 @@ def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> 
             while True:
                 request = conn.recv()
                 with wake:
-                    newest[0] = request
+                    newest[type(request)] = request
                     wake.notify()
         except (EOFError, OSError):
             with wake:
@@ -401,16 +487,20 @@ def _serve(conn: Connection, model: ModelParams, clearance: ClearanceParams) -> 
 
     threading.Thread(target=read, name="requests", daemon=True).start()
     robot = RobotModel(model)  # requests sent meanwhile: the newest is solved first
-    search = ConfigurationSearch(robot, ArmClearance(robot, clearance))
+    pairs = ArmClearance(robot, clearance)
+    search = ConfigurationSearch(robot, pairs)
+    planning = PathPlanning(robot, pairs, paths)
     while True:
         with wake:
-            while newest[0] is None and open_[0]:
+            while not newest and open_[0]:
                 wake.wait()
             if not open_[0]:
                 return
-            request, newest[0] = newest[0], None
-        assert request is not None
-        result = _guarded(search, request)
+            request = newest.pop(GoalSolveRequest, None) or newest.pop(PathRequest)
+        if isinstance(request, GoalSolveRequest):
+            result: GoalSolveResult | PathResult = _guarded(search, request)
+        else:
+            result = planning.plan(request)
         try:
             conn.send(result)
         except (BrokenPipeError, OSError):

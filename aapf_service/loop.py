@@ -46,6 +46,7 @@ from aapf_service.goal_solver import (
 )
 from aapf_service.goals import AcceptedGoal, GoalValidator
 from aapf_service.inbox import DecodedSet
+from aapf_service.joint_paths import PathRequest
 from aapf_service.kinematics import Configuration, RobotModel
 from aapf_service.method import Goal
 from aapf_service.obstacles import ObstacleArrays
@@ -235,9 +236,11 @@ class PlannerLoop:
         self.goal_solver: GoalSolver = (
             goal_solver
             if goal_solver is not None
-            else InlineGoalSolver(self.robot, self.clearance.pairs)
+            else InlineGoalSolver(self.robot, self.clearance.pairs, config.paths)
         )
         self._solve_ticket = 0
+        self._path_ticket = 0
+        """The escape's newest path request (:mod:`aapf_service.joint_paths`)."""
         self._at_goal_since: float | None = None
         """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
         self._awaited: tuple[int, bool, int] | None = None
@@ -747,14 +750,48 @@ class PlannerLoop:
             )
             return True
         approach = self._pregrasp_configuration(accepted.goal)
-        if not self._escape.begin(reason, position, approach):
+        if not self._escape.begin(reason, position, approach, self.config.paths.enabled):
             return False
+        self._ask_path(approach)
         self._progress.clear()
-        self._escape_step(
-            f"local minimum, {reason}: retracing the path back to where the approach "
-            "began, then a joint-space path to the goal's branch",
-        )
+        if self._escape.phase == "retrace":
+            self._escape_step(
+                f"local minimum, {reason}: retracing the path back to where the approach "
+                "began, then a joint-space path to the goal's branch",
+            )
+        else:
+            self._escape_step(
+                f"local minimum, {reason}: planning a joint-space path to the goal's branch",
+            )
         return True
+
+    def _ask_path(self, approach: FloatArray) -> None:
+        """Ask the planner for the path the escape wants (to ``approach`` [rad]), if it does."""
+        if not self._escape.path_wanted:
+            return
+        assert self._escape.path_start is not None
+        self._path_ticket += 1
+        self.goal_solver.submit_path(
+            PathRequest(self._path_ticket, self._escape.path_start, approach, self.obstacles.arrays)
+        )
+        self._escape.path_asked()
+        self._take_path()
+
+    def _take_path(self) -> None:
+        """The sampling planner's path for the escape, given to it if it came."""
+        result = self.goal_solver.poll_path()
+        if result is None or result.ticket != self._path_ticket:
+            return  # nothing, or an earlier escape's
+        if result.path is not None:
+            log.info(
+                "escape path planned: %d waypoints in %.0f ms (%d checks)",
+                len(result.path),
+                1e3 * result.seconds,
+                result.checks,
+            )
+        else:
+            log.info("escape path: %s", result.note)
+        self._escape.offer_path(result.path, result.note)
 
     def _segment_clear(self, start: FloatArray, end: FloatArray, first: PairClearance) -> bool:
         """Whether the straight joint-space segment from ``start`` to ``end`` [rad] keeps every
@@ -812,13 +849,23 @@ class PlannerLoop:
         """While the escape follows a path: its joint velocity [rad/s]; at the end of the
         paths the second approach begins (the fields with the joint attraction)."""
         phase = self._escape.phase
+        if self._escape.awaiting_path:
+            self._take_path()
+        if self._escape.path_wanted and self._escape.approach is not None:
+            self._ask_path(self._escape.approach)
         velocity = self._escape.velocity(config.q, now)
         if velocity is not None:
             if self._escape.phase != phase:
-                self._escape_step(
-                    f"following a joint-space path to the goal's branch (after a local "
-                    f"minimum, {self._escape.note})",
+                after = f"(after a local minimum, {self._escape.note})"
+                doing = {
+                    "await_path": "waiting for the planned path to the goal's branch",
+                    "retrace": f"retracing the path back to where the approach began "
+                    f"({self._escape.path_note})",
+                }.get(
+                    self._escape.phase,
+                    f"following {self._escape.path_note} to the goal's branch",
                 )
+                self._escape_step(f"{doing} {after}")
             return velocity
         assert self.goal is not None
         if self._escape.phase in ("settle", ""):

@@ -67,7 +67,7 @@ class PlannerService:
         self.config = config
         self.keys = config.zenoh.keys
         self.loop = PlannerLoop(
-            config, goal_solver=ProcessGoalSolver(config.model, config.clearance)
+            config, goal_solver=ProcessGoalSolver(config.model, config.clearance, config.paths)
         )
         self._clock = clock
         self._session = session

@@ -15,6 +15,7 @@ from aapf_service.protocol import JointState, ObstacleSet, Sphere
 from aapf_service.scene import load_scene
 
 PARAMS = EscapeParams()
+RETRACE_FIRST = EscapeParams(plan_from_stall=False)
 PERIOD = 0.008
 
 
@@ -165,8 +166,9 @@ def test_escape_parameters_are_checked():
 
 def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense_robot):
     """The fields alone stall 20 cm short of the side window (the wrist folds the wrong way
-    from the singular start); the escape retraces, takes the joint path to the pre-grasp's
-    configuration and converges, every commanded position clear of the wall and of itself."""
+    from the singular start); the escape waits at the stall for the planned path (and retraces
+    first if there is none), takes the joint path to the pre-grasp's configuration and
+    converges, every commanded position clear of the wall and of itself."""
     config = ServiceConfig()
     scene = load_scene("side_window")
     loop = PlannerLoop(config, dense_robot)
@@ -190,7 +192,8 @@ def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense
         if output.state in ("converged", "stalled", "fault"):
             break
     assert output is not None and output.state == "converged", output.message
-    assert {"retrace", "joint_path", "reapproach"} <= set(phases)
+    assert {"await_path", "joint_path", "reapproach"} <= set(phases)
+    assert phases.index("await_path") < phases.index("joint_path")
     arm, p = loop.clearance.pairs, config.clearance
     obstacles = loop.obstacles.arrays
     for position in commanded[::4]:
@@ -265,3 +268,146 @@ def test_the_final_paths_segment_check_decides_as_measuring_every_point(dense_ro
         outcomes.append(expected)
     assert any(outcomes) and not all(outcomes)
     assert inside >= 4
+
+
+def run_escape(escape: Escape, q: np.ndarray, offer=None, offer_at: float = 0.0):
+    """Tick the escape from ``q`` until the second approach; ``offer``: the path to give it at
+    ``offer_at`` [s] (or ``None`` and a note). Returns the positions and phases per tick."""
+    t, positions, phases, offered = 0.0, [q.copy()], [], offer is None
+    while escape.following and t < 60.0:
+        if escape.path_wanted:
+            escape.path_asked()
+        if not offered and t >= offer_at:
+            escape.offer_path(*offer)
+            offered = True
+        velocity = escape.velocity(q, t)
+        if velocity is None:
+            break
+        q, t = q + velocity * PERIOD, t + PERIOD
+        positions.append(q.copy())
+        phases.append(escape.phase)
+    return np.array(positions), phases
+
+
+def test_the_joint_path_follows_the_planned_path_after_holding_for_it(rng):
+    """Planning from the retrace's end: the arm retraces, holds at the retrace's end until the
+    path comes (2 s later here), then follows its waypoints to the approach configuration."""
+    escape = Escape(RETRACE_FIRST)
+    walk = random_walk(rng, 200)
+    for q in walk:
+        escape.record(q)
+    approach = walk[0] + 0.4
+    assert escape.begin("a stall", walk[-1], approach, planning=True)
+    assert escape.path_wanted and escape.phase == "retrace"
+    np.testing.assert_array_equal(escape.path_start, walk[0])
+    escape.path_asked()
+    assert escape.awaiting_path and not escape.path_wanted
+    detour = walk[0] + np.array([0.0, 0.5, 0.0, 0.0, 0.0, 0.0])  # a waypoint off the segment
+    planned = np.array([walk[0], detour, approach])
+    positions, phases = run_escape(escape, walk[-1].copy(), (planned, ""), offer_at=2.0)
+    assert escape.phase == "reapproach" and not escape.awaiting_path
+    assert "retrace" in phases and "await_path" in phases and "joint_path" in phases
+    assert phases.index("await_path") < phases.index("joint_path")
+    held = positions[1:][np.array(phases) == "await_path"]
+    assert np.ptp(held, axis=0).max() < 1e-12  # held still while it waited
+    assert escape.path_note == "the planned path (3 waypoints)"
+    # it went by the waypoint (cutting its corner by less than the lookahead), not straight
+    assert np.min(np.max(np.abs(positions - detour), axis=1)) < PARAMS.lookahead
+    assert np.max(np.abs(positions[-1] - approach)) <= PARAMS.arrival_tolerance + 1e-9
+
+
+@pytest.mark.parametrize("answer", ["none found", "never"])
+def test_without_a_planned_path_the_joint_path_is_the_straight_segment(rng, answer):
+    """No path found, or none within ``path_wait``: straight to the approach configuration,
+    and the note says why."""
+    params = EscapeParams(path_wait=1.0, plan_from_stall=False)
+    escape = Escape(params)
+    walk = random_walk(rng, 100)
+    for q in walk:
+        escape.record(q)
+    approach = walk[0] + 0.3
+    assert escape.begin("a stall", walk[-1], approach, planning=True)
+    offer = (None, "no path found in 20000 checks") if answer == "none found" else None
+    positions, phases = run_escape(escape, walk[-1].copy(), offer, offer_at=0.5)
+    assert escape.phase == "reapproach"
+    waited = phases.count("await_path") * PERIOD
+    if answer == "none found":
+        assert escape.path_note == "the straight segment (no path found in 20000 checks)"
+        assert waited < 0.1
+    else:
+        assert escape.path_note == "the straight segment (no planned path within 1 s)"
+        assert 1.0 - 2 * PERIOD <= waited <= 1.0 + 2 * PERIOD
+    assert np.max(np.abs(positions[-1] - approach)) <= params.arrival_tolerance + 1e-9
+
+
+def test_a_planned_path_that_starts_elsewhere_is_not_followed(rng):
+    escape = Escape(RETRACE_FIRST)
+    walk = random_walk(rng, 100)
+    for q in walk:
+        escape.record(q)
+    approach = walk[0] + 0.3
+    assert escape.begin("a stall", walk[-1], approach, planning=True)
+    elsewhere = np.array([walk[0] + 0.5, approach])
+    run_escape(escape, walk[-1].copy(), (elsewhere, ""))
+    assert escape.path_note == (
+        "the straight segment (the retrace ended away from the planned path's start)"
+    )
+
+
+def offer_when_asked(escape: Escape, answers: list, q: np.ndarray, t_limit: float = 60.0):
+    """Tick the escape from ``q``, answering each path it asks for with the next of
+    ``answers`` (path, note) one tick later; returns the positions, phases and starts asked."""
+    t, positions, phases, asked, pending = 0.0, [q.copy()], [], [], False
+    while escape.following and t < t_limit:
+        if pending:
+            escape.offer_path(*answers.pop(0))
+            pending = False
+        if escape.path_wanted:
+            asked.append(escape.path_start.copy())
+            escape.path_asked()
+            pending = True
+        velocity = escape.velocity(q, t)
+        if velocity is None:
+            break
+        q, t = q + velocity * PERIOD, t + PERIOD
+        positions.append(q.copy())
+        phases.append(escape.phase)
+    return np.array(positions), phases, asked
+
+
+def test_planning_from_the_stall_skips_the_retrace_when_a_path_is_found(rng):
+    escape = Escape(PARAMS)
+    walk = random_walk(rng, 200)
+    for q in walk:
+        escape.record(q)
+    stall, approach = walk[-1].copy(), walk[0] + 0.4
+    assert escape.begin("a stall", stall, approach, planning=True)
+    assert escape.phase == "await_path" and escape.path_wanted
+    via = stall + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    positions, phases, asked = offer_when_asked(
+        escape, [(np.array([stall, via, approach]), "")], stall
+    )
+    assert len(asked) == 1
+    np.testing.assert_array_equal(asked[0], stall)
+    assert "retrace" not in phases and escape.phase == "reapproach"
+    assert escape.path_note == "the planned path (3 waypoints)"
+    assert np.max(np.abs(positions[-1] - approach)) <= PARAMS.arrival_tolerance + 1e-9
+
+
+def test_no_path_from_the_stall_retraces_and_asks_again_from_the_retraces_end(rng):
+    escape = Escape(PARAMS)
+    walk = random_walk(rng, 200)
+    for q in walk:
+        escape.record(q)
+    stall, approach = walk[-1].copy(), walk[0] + 0.4
+    assert escape.begin("a stall", stall, approach, planning=True)
+    answers = [(None, "no path found in 20000 checks"), (np.array([walk[0], approach]), "")]
+    positions, phases, asked = offer_when_asked(escape, answers, stall)
+    assert len(asked) == 2 and not answers
+    np.testing.assert_array_equal(asked[0], stall)
+    np.testing.assert_array_equal(asked[1], walk[0])
+    # asked again as the retrace began (planned while it retraces): no wait at its end
+    order = [p for k, p in enumerate(phases) if k == 0 or phases[k - 1] != p]
+    assert order[:3] == ["await_path", "retrace", "joint_path"], order
+    assert escape.path_note == "the planned path (2 waypoints)"
+    assert np.max(np.abs(positions[-1] - approach)) <= PARAMS.arrival_tolerance + 1e-9

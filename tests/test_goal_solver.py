@@ -26,6 +26,7 @@ from aapf_service.goal_solver import (
     ProcessGoalSolver,
     solve_goal_configuration,
 )
+from aapf_service.joint_paths import PathRequest
 from aapf_service.kinematics import ModelParams
 from aapf_service.loop import SOLVING_NOTE
 from aapf_service.obstacles import ObstacleArrays
@@ -101,6 +102,34 @@ def test_the_worker_finds_what_the_inline_solve_finds(dense_robot, worker):
     np.testing.assert_array_equal(result.configuration, expected.configuration)
     np.testing.assert_array_equal(result.pregrasp_configuration, expected.pregrasp_configuration)
     assert worker.poll() is None and not worker.busy  # taken once
+
+
+def test_the_worker_plans_escape_paths_beside_goal_configurations(dense_robot, worker):
+    """A path request and a goal request sent together: both are answered, the goal's first;
+    the path goes around the ball on the straight motion and every point of it is clear."""
+    from test_joint_paths import TURN, ball_on_the_way, dense_points
+
+    start = np.array(START)
+    obstacles = ball_on_the_way(dense_robot, start, start + TURN)
+    worker.submit_path(PathRequest(4, start, start + TURN, obstacles))
+    request, _ = blocked_request(dense_robot, ticket=5)
+    worker.submit(request)
+    deadline = time.monotonic() + WAIT
+    answers: list = []
+    while len(answers) < 2 and time.monotonic() < deadline:
+        for answer in (worker.poll(), worker.poll_path()):
+            if answer is not None:
+                answers.append(answer)
+        time.sleep(0.01)
+    assert [type(a).__name__ for a in answers] == ["GoalSolveResult", "PathResult"], answers
+    solved, planned = answers
+    assert solved.ticket == 5 and solved.configuration is not None
+    assert planned.ticket == 4 and planned.note == "" and planned.path is not None
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    assert len(planned.path) > 2
+    for q in dense_points(planned.path):
+        assert pairs.clear(pairs.measure(dense_robot.configuration(q, False), obstacles))
+    assert worker.poll() is None and worker.poll_path() is None and not worker.busy
 
 
 def test_only_the_newest_of_requests_sent_together_counts(dense_robot, worker):
@@ -416,11 +445,12 @@ def test_by_seeds_a_goal_whose_near_solutions_all_collide_gets_one_from_another_
     assert pairs.clear(pairs.measure(at, request.obstacles))
 
 
-def test_the_exact_search_answers_the_clear_branch_nearest_the_seed(dense_robot):
-    """On the UR arm the closed form's branches are judged nearest the seed first: the answer
-    is at the goal pose, clear, and no other clear branch is nearer the seed; on the reach-around
-    scene (every near solution collides) and the blocked free goal alike, and never farther
-    from the seed than what damped least squares from seeds finds."""
+def test_the_exact_search_answers_the_clear_branch_that_sweeps_the_arm_least(dense_robot):
+    """On the UR arm the closed form's branches are judged by how far the straight joint motion
+    from the seed can move the arm (``sweep``), least first: the answer is at the goal pose,
+    clear, and no other clear branch sweeps less; on the reach-around scene (every near
+    solution collides) and the blocked free goal alike, and never more than what damped least
+    squares from seeds finds."""
     from aapf_service.analytic_ik import AnalyticIk
 
     pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
@@ -437,14 +467,35 @@ def test_the_exact_search_answers_the_clear_branch_nearest_the_seed(dense_robot)
         assert pairs.clear(pairs.measure(at, request.obstacles))
         branches = ik.nearest_turns(ik.solutions(request.position, request.rotation), request.seed)
         assert len(branches) >= 4
-        distance = np.linalg.norm(result.configuration - request.seed)
+        sweep = exact.sweep(result.configuration, request.seed)
         for q in branches:
-            if np.linalg.norm(q - request.seed) < distance - 1e-9:  # a nearer branch collides
+            if exact.sweep(q, request.seed) < sweep - 1e-9:  # one that sweeps less collides
                 near = dense_robot.configuration(q, jacobians=False)
                 assert not pairs.clear(pairs.measure(near, request.obstacles))
         by_seeds = seeded.solve(request)
         assert by_seeds.configuration is not None
-        assert distance <= np.linalg.norm(by_seeds.configuration - request.seed) + 1e-9
+        assert sweep <= exact.sweep(by_seeds.configuration, request.seed) + 1e-9
+
+
+def test_the_sweep_bounds_how_far_the_straight_motion_moves_every_sphere(dense_robot, rng):
+    """``sweep`` is an upper bound of every control sphere's displacement along the straight
+    joint motion (sampled finely), and a radian of the shoulder sweeps more than one of the
+    last wrist joint."""
+    search = ConfigurationSearch(dense_robot, ArmClearance(dense_robot, ServiceConfig().clearance))
+    for _ in range(20):
+        seed = rng.uniform(-np.pi, np.pi, 6)
+        q = seed + rng.uniform(-1.5, 1.5, 6)
+        start = dense_robot.configuration(seed, jacobians=False).point_positions
+        moved = 0.0
+        for s in np.linspace(0.0, 1.0, 41):
+            at = dense_robot.configuration(seed + s * (q - seed), jacobians=False)
+            moved = max(moved, float(np.max(np.linalg.norm(at.point_positions - start, axis=1))))
+        assert moved <= search.sweep(q, seed) + 1e-9
+    seed, turn = np.zeros(6), np.zeros(6)
+    turn[0] = 1.0
+    wrist = np.zeros(6)
+    wrist[5] = 1.0
+    assert search.sweep(turn, seed) > 3.0 * search.sweep(wrist, seed)
 
 
 def test_a_goal_every_exact_branch_of_which_collides_is_refused_with_that_reason(dense_robot):

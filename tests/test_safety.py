@@ -16,6 +16,7 @@ from test_loop import START, Bench
 
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import PlannerError
+from aapf_service.joint_paths import PathParams
 from aapf_service.loop import PlannerLoop
 from aapf_service.method import FieldParams
 from aapf_service.protocol import GoalRequest, ObstacleSet, Sphere
@@ -75,7 +76,9 @@ def test_no_commanded_position_comes_closer_than_the_safety_distance_whatever_th
     fields = FieldParams(attractive_gain=float(rng.uniform(5e3, 5e4)), repulsive_gain=1e-7)
     base = ServiceConfig()
     clearance = replace(base.clearance, arm_prediction_horizon=0.0)
-    config = ServiceConfig(fields=fields, clearance=clearance)
+    # (the escape's path searches, inline here, held to a tenth of their budget: an escape's
+    # planned motion is checked like any other, and a search that finds nothing costs seconds)
+    config = ServiceConfig(fields=fields, clearance=clearance, paths=PathParams(max_checks=2000))
     bench = approach_among_spheres(dense_robot, config, rng, 8.0)
     bound = [o.clearance.binding for _, o in bench.outputs if o.clearance is not None]
     assert max(bound) > 0, "no damper ever bound: the scene never tested the layer"

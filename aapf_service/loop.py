@@ -107,6 +107,13 @@ CONFIGURATION_WAIT = 5.0
 for cores answers later; its configuration still applies when it comes). Found in session 21:
 two robots' stacks on this 2-core machine, the first solve came 2.5 s after ``converged``, and
 the arm moved 14 mm in converging again on it."""
+CONVERGED_GRACE = 0.5
+"""How long the arm may be outside the goal's tolerances (inside twice them) while still said
+to be ``converged`` [s]: a brief excursion does not flip the state, an arm that settles outside
+is no longer said to be there. Found in session 23: two robots' stacks on this 2-core machine,
+the goal solver's worker starved, the grasp point's field alone settled 1.9 cm from the
+printer goal and the status said ``converged`` (the hold band was twice the tolerance, with no
+time limit)."""
 SEGMENT_CHECK_STEP = 0.01
 """The final path's segment is checked for clearance at points this far apart (any joint)
 [rad]; the clearance layer and the shield still guard every tick of it."""
@@ -242,6 +249,8 @@ class PlannerLoop:
         self._path_ticket = 0
         """The escape's newest path request (:mod:`aapf_service.joint_paths`)."""
         self._at_goal_since: float | None = None
+        self._outside_since: float | None = None
+        """Since when the converged arm has been outside the goal's tolerances [s]."""
         """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
         self._awaited: tuple[int, bool, int] | None = None
         """The solve the goal waits for: its ticket, whether it is the goal's first, and the
@@ -681,15 +690,7 @@ class PlannerLoop:
         self.last_clearance = result
         clear = self.clearance.pairs.clear(result.clearance)
         if self.state == PlannerState.CONVERGED:
-            drifted = (
-                not clear
-                or evaluation.position_error > 2 * goal.position_tolerance
-                or (
-                    goal.rotation is not None
-                    and evaluation.orientation_error > 2 * goal.orientation_tolerance
-                )
-                or not self._arm_at_goal(measured, goal, 2.0)
-            )
+            drifted = not clear or self._left_goal(evaluation, measured, goal, now)
             if not drifted:
                 # Keep following the field: near the goal it is a well, so the arm settles at
                 # its bottom instead of freezing on the edge of the tolerance.
@@ -702,6 +703,7 @@ class PlannerLoop:
                 if self._awaiting_first_configuration(now):
                     self._set_state(PlannerState.MOVING, WAITING_FOR_CONFIGURATION)
                     return self._track(result.velocity, result), evaluation
+                self._outside_since = None
                 self._set_state(PlannerState.CONVERGED, "")
                 return self._track(result.velocity, result), evaluation
             # the commanded state is there, the arm not yet: hold on the goal (no stall count)
@@ -1080,6 +1082,30 @@ class PlannerLoop:
         if self._at_goal_since is None:
             self._at_goal_since = now
         return now - self._at_goal_since < CONFIGURATION_WAIT
+
+    def _left_goal(
+        self, evaluation: FieldEvaluation, measured: FloatArray, goal: Goal, now: float
+    ) -> bool:
+        """Whether the converged arm has left ``goal``: outside twice its tolerances, or outside
+        them for longer than ``CONVERGED_GRACE`` (the commanded state's ``evaluation``, the
+        ``measured`` arm; ``now`` [s])."""
+
+        def within(factor: float) -> bool:
+            return (
+                evaluation.position_error <= factor * goal.position_tolerance
+                and (
+                    goal.rotation is None
+                    or evaluation.orientation_error <= factor * goal.orientation_tolerance
+                )
+                and self._arm_at_goal(measured, goal, factor)
+            )
+
+        if within(1.0):
+            self._outside_since = None
+            return False
+        if self._outside_since is None:
+            self._outside_since = now
+        return now - self._outside_since > CONVERGED_GRACE or not within(2.0)
 
     def _arm_at_goal(self, measured: FloatArray, goal: Goal, factor: float) -> bool:
         """Whether the measured arm is at ``goal`` within ``factor`` times its tolerances.

@@ -11,7 +11,13 @@ from test_rate_and_smoothing import check_limits
 from aapf_service.config import LoopParams, ServiceConfig
 from aapf_service.goal_solver import GoalSolveResult
 from aapf_service.inbox import DecodedSet
-from aapf_service.loop import NO_INPUTS, WAITING_FOR_ARM, PlannerLoop, TickInputs
+from aapf_service.loop import (
+    CONVERGED_GRACE,
+    NO_INPUTS,
+    WAITING_FOR_ARM,
+    PlannerLoop,
+    TickInputs,
+)
 from aapf_service.method import PROJECT_METHOD
 from aapf_service.perception import pack_set
 from aapf_service.protocol import (
@@ -304,6 +310,33 @@ def test_converged_is_said_of_the_measured_arm_not_only_of_the_commanded_state(d
     assert output.status.evaluation.position_error < 0.01  # the commanded state is there
     bench.offset = np.zeros(6)
     assert bench.run(0.5).state == "converged"
+
+
+def test_an_arm_that_settles_outside_the_tolerance_is_no_longer_said_converged(dense_robot):
+    """Converged on a free goal, the arm then follows 0.03 rad off on the base joint: its grasp
+    point sits between one and two tolerances from the goal. A moment of that stays
+    ``converged`` (no flip on a brief excursion); longer than ``CONVERGED_GRACE`` and the
+    status says moving, waiting for the arm (before: held ``converged`` anywhere inside twice the
+    tolerance, for ever). Back on the commands, converged again."""
+    bench = Bench(dense_robot)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    assert bench.run(8.0, until=lambda o: o.state == "converged").state == "converged"
+    lag = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
+    measured = dense_robot.configuration(tuple(bench.q + lag), jacobians=False).grasp_position
+    off = float(np.linalg.norm(measured - np.array(FREE_GOAL.position)))
+    tolerance = ServiceConfig().loop.position_tolerance
+    assert tolerance < off < 2 * tolerance, off  # between one and two tolerances
+    bench.offset = lag
+    assert bench.run(0.6 * CONVERGED_GRACE).state == "converged"  # a brief excursion
+    bench.offset = np.zeros(6)
+    assert bench.run(0.2).state == "converged"
+    bench.offset = lag
+    output = bench.run(CONVERGED_GRACE + 0.1)
+    assert output.state == "moving", output.status.message
+    assert output.status.message == WAITING_FOR_ARM  # the commanded state is there, not the arm
+    bench.offset = np.zeros(6)
+    assert bench.run(1.0, until=lambda o: o.state == "converged").state == "converged"
 
 
 def test_a_robot_found_on_the_stop_of_a_recent_command_is_rejoined_on_it(dense_robot, caplog):

@@ -25,17 +25,37 @@ from aapf_service.smoothing import SmoothedState, StopPlanner, state_at
 TOOL_DOWN = (np.pi, 0.0, 0.0)
 
 
-def commanded_clearance(bench: Bench) -> tuple[float, float]:
-    """Smallest obstacle and self clearance over every commanded position [m]."""
-    arm = bench.loop.clearance.pairs
-    robot = bench.loop.robot
+def insides(arm, robot, q: np.ndarray, obstacles) -> dict[str, float]:
+    """How far each kind of pair is inside its safety distance at ``q`` [m] (negative: clear):
+    obstacles, the arm's sphere pairs, the near body pairs, the floor. Exact where it matters:
+    the near pairs are measured on their meshes where their bounding spheres are within their
+    safety distance, and elsewhere count with that bound (a lower bound, itself outside)."""
+    p = arm.params
+    config = robot.configuration(q, jacobians=False)
+    obstacle = config.obstacle_distances(obstacles)
+    inside = {
+        "obstacle": p.safety_distance - (float(obstacle.min()) if obstacle.size else np.inf),
+        "self": p.self_safety_distance - float(arm.self_distances(config.point_positions).min()),
+    }
+    near = arm.near_distances(config.joint_placements, cutoff=p.near_safety_distance)
+    if near is not None:
+        inside["near"] = p.near_safety_distance - float(near.distance.min())
+    if arm.floor is not None:
+        heights = arm.floor.distances(config.joint_placements).distance
+        inside["floor"] = p.floor_safety_distance - float(heights.min())
+    return inside
+
+
+def commanded_clearance(bench: Bench) -> dict[str, float]:
+    """The deepest each kind of pair went inside its safety distance over every commanded
+    position [m] (negative: it stayed that far outside)."""
+    arm, robot = bench.loop.clearance.pairs, bench.loop.robot
     obstacles = bench.loop.obstacles.arrays
-    worst_obstacle = worst_self = np.inf
+    deepest = dict.fromkeys(insides(arm, robot, bench.q, obstacles), -np.inf)
     for command in bench.commands():
-        measured = arm.measure(robot.configuration(command.position, jacobians=False), obstacles)
-        worst_obstacle = min(worst_obstacle, measured.min_obstacle)
-        worst_self = min(worst_self, measured.min_self)
-    return worst_obstacle, worst_self
+        for kind, inside in insides(arm, robot, command.position, obstacles).items():
+            deepest[kind] = max(deepest[kind], inside)
+    return deepest
 
 
 def spheres_on_the_way(
@@ -99,10 +119,8 @@ def approach_among_spheres(
     bench.loop.on_goal(GoalRequest("g", tuple(goal), rpy=TOOL_DOWN), bench.t)
     bench.run(seconds, until=lambda o: o.state in ("converged", "stalled", "fault"))
     assert bench.loop.state != "fault", bench.loop.message
-    worst_obstacle, worst_self = commanded_clearance(bench)
-    p = config.clearance
-    assert worst_obstacle >= p.safety_distance - 1e-5
-    assert worst_self >= p.self_safety_distance - 1e-5
+    deepest = commanded_clearance(bench)
+    assert max(deepest.values()) <= 1e-5, deepest
     return bench
 
 
@@ -185,7 +203,7 @@ def assert_stops_keep_the_clearance(bench: Bench) -> None:
     """Every command carries its stop (the robot side's, should nothing follow): the stop
     passes through the command, and along it every clearance holds, on the shield's ticks."""
     loop = bench.loop
-    arm, robot, p = loop.clearance.pairs, loop.robot, loop.config.clearance
+    arm, robot = loop.clearance.pairs, loop.robot
     planner = StopPlanner(loop.config.limits)
     obstacles = loop.obstacles.arrays
     intervened = 0
@@ -206,9 +224,8 @@ def assert_stops_keep_the_clearance(bench: Bench) -> None:
         times = np.arange(stop.elapsed, trajectory.duration + 0.008, 0.008)
         for t in times:
             q = state_at(trajectory, float(t)).position
-            measured = arm.measure(robot.configuration(q, jacobians=False), obstacles)
-            assert measured.min_obstacle >= p.safety_distance - 1e-5
-            assert measured.min_self >= p.self_safety_distance - 1e-5
+            inside = insides(arm, robot, q, obstacles)
+            assert max(inside.values()) <= 1e-5, (k, float(t), inside)
     assert intervened > 0, "the shield never intervened: the stops' origins went untested"
 
 

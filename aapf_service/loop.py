@@ -12,7 +12,8 @@ status snapshot (:class:`TickOutput`). States (:class:`~aapf_service.protocol.Pl
 - ``moving``: following the fields toward the goal.
 - ``converged``: within the goal's tolerances and every clearance above its safety distance; the
   arm keeps following the field, which near the goal is a well, and settles at its bottom.
-  Beyond twice the tolerance, or closer than a safety distance, it is ``moving`` again.
+  Outside the tolerance for longer than ``CONVERGED_GRACE``, at once beyond twice it, or
+  closer than a safety distance, it is ``moving`` again.
 - ``stalled``: no progress over ``loop.stall_window`` while not converged; the arm stops and
   holds; the message says which forces balance. A change of the obstacles or a new goal retries.
 - ``halted``: no joint state for ``loop.state_timeout``, or a required perception source is

@@ -5,9 +5,9 @@ The escape used to go there along the straight joint-space segment, which crosse
 between two folds of the arm (in the scenario benchmark, the upper arm held over a table's
 spheres 68 cm from the goal). RRT-Connect searches the joint space with the same collision
 model as the goal solver (every sphere pair, the arm itself, the floor), each configuration
-held ``margin`` further from the obstacles than the safety distance so that the clearance
-layer's dampers do not hold the arm on the way, each motion checked every ``resolution``; the
-path is then shortened by OMPL's simplifier with the same checks.
+held ``margin`` further from the obstacles and the floor than their safety distances so that
+the clearance layer's dampers do not hold the arm on the way, each motion checked every
+``resolution``; the path is then shortened by OMPL's simplifier with the same checks.
 
 It runs where the goal solver runs (its worker process in the service, at once offline: see
 :mod:`aapf_service.goal_solver`), never inside a tick, and its budget is counted in
@@ -52,7 +52,7 @@ class PathParams:
         resolution: Motions are checked at points at most this far apart [rad] (Euclidean in
             joint space, so every joint moves less).
         margin: Configurations on the path keep this much more than the safety distance from
-            every obstacle [m] (0: just the safety distance).
+            every obstacle and from the floor [m] (0: just the safety distance).
         seed: OMPL's random seed, set by the process's first planner (its generators are
             process-wide): the same requests in the same order, the same paths.
     """
@@ -130,15 +130,23 @@ class JointPathPlanner:
         self.upper = np.minimum(robot.upper_limits, 2.0 * math.pi)
 
     def clearance(self, q: FloatArray, obstacles: ObstacleArrays) -> float:
-        """How far ``q`` [rad] keeps the obstacles beyond the safety distance [m]: -inf outside
-        the limits or where any pair (the arm's own and the floor's included) is inside its
-        safety distance."""
+        """How far ``q`` [rad] keeps the obstacles and the floor beyond their safety distances
+        [m], the nearer of the two: -inf outside the limits or where any pair (the arm's own
+        included) is inside its safety distance. (The floor counts since session 23: a path
+        that skimmed the floor at its safety distance left the fields following it held there,
+        1 cm over the floor, in one of 66 scenes.)"""
         if np.any(q < self.lower) or np.any(q > self.upper):
             return -math.inf
         distances = self.pairs.measure(self.robot.configuration(q, jacobians=False), obstacles)
         if not self.pairs.clear(distances):
             return -math.inf
-        return float(distances.min_obstacle - self.pairs.params.safety_distance)
+        p = self.pairs.params
+        return float(
+            min(
+                distances.min_obstacle - p.safety_distance,
+                distances.min_floor - p.floor_safety_distance,
+            )
+        )
 
     def plan(self, request: PathRequest) -> PathResult:
         """A path from ``request.start`` to ``request.goal`` whose every point keeps every

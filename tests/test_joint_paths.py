@@ -109,3 +109,24 @@ def test_the_planners_parameters_are_checked():
         with pytest.raises(ConfigError) as error:
             replace(PathParams(), **{name: value})
         assert f"paths.{name}" in str(error.value)
+
+
+def test_the_floor_counts_in_a_configurations_clearance_as_the_obstacles_do(dense_robot, planner):
+    """A configuration with the arm low over the floor and no obstacle near: its clearance is
+    its height over the floor's safety distance (a path of such points would skim the floor,
+    the fields following it held there); with a ball on it, none (-inf)."""
+    pairs, p = planner.pairs, planner.pairs.params
+    rng = np.random.default_rng(3)
+    nothing = ObstacleArrays.pack((), 1.0)
+    low = None
+    while low is None:
+        q = np.array(START) + rng.uniform(-1.5, 1.5, 6)
+        measured = pairs.measure(dense_robot.configuration(q, False), nothing)
+        if pairs.clear(measured) and measured.min_floor - p.floor_safety_distance < 0.01:
+            low = q
+    floor_slack = measured.min_floor - p.floor_safety_distance
+    assert planner.clearance(low, nothing) == pytest.approx(floor_slack)
+    assert planner.clearance(low, nothing) < PathParams().margin  # inside the path's margin
+    on_it = ball_on_the_way(dense_robot, low, low, radius=0.03)  # at the grasp point
+    assert not pairs.clear(pairs.measure(dense_robot.configuration(low, False), on_it))
+    assert planner.clearance(low, on_it) == -np.inf

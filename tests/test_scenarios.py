@@ -421,3 +421,17 @@ def test_the_end_to_end_table_says_each_run_and_its_offline_twin():
     assert "| gnron-001 | stand-in | error: no summary (exit 1) |" in lines
     assert "stand-in: 1 of 2 reached without contact" in lines
     assert "camera: 0 of 1 reached without contact" in lines
+
+
+def test_each_run_is_a_process_of_its_own_and_a_run_that_raises_is_an_error_row() -> None:
+    """``run_all`` yields one row a task, as they finish, ``jobs`` processes at a time; a run
+    that raises (an unknown family here) is a row with its error, never a lost task."""
+    from aapf_service.scenarios.__main__ import run_all
+
+    todo = [("no_such_family", 0, "project"), ("no_such_family", 1, "apf")]
+    rows = list(run_all(todo, 2, Tolerance()))
+    assert sorted((r["scenario"], r["method"]) for r in rows) == [
+        ("no_such_family-000", "project"),
+        ("no_such_family-001", "apf"),
+    ]
+    assert all("no_such_family" in r["error"] for r in rows), rows

@@ -1,9 +1,10 @@
 """``python -m aapf_service.scenarios`` (``make scenarios``): the scenario benchmark.
 
 Generates ``--per-family`` scenarios of each family (:mod:`aapf_service.scenarios.families`),
-runs each method on each (:mod:`aapf_service.scenarios.runner`) in ``--jobs`` worker processes,
-and writes ``results/scenarios/runs.jsonl`` (one judged run a line, appended as runs finish, so
-an interrupted benchmark keeps what it measured; ``--resume`` skips the runs already there),
+runs each method on each (:mod:`aapf_service.scenarios.runner`), each run in a process of its
+own, ``--jobs`` at a time, and writes ``results/scenarios/runs.jsonl`` (one judged run a line,
+appended as runs finish, so an interrupted benchmark keeps what it measured; ``--resume`` skips
+the runs already there),
 ``summary.json``, ``summary.md`` and one plot per family (:mod:`aapf_service.scenarios.report`).
 """
 
@@ -15,13 +16,13 @@ import multiprocessing
 import queue
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from aapf_service.processes import unwind_on_sigterm
 from aapf_service.scenarios.families import FAMILIES
-from aapf_service.scenarios.runner import METHODS, Task, Tolerance, serve
+from aapf_service.scenarios.runner import METHODS, Task, Tolerance, error_row, serve_one
 
 
 def _done(path: Path) -> set[tuple[str, str]]:
@@ -30,16 +31,42 @@ def _done(path: Path) -> set[tuple[str, str]]:
     return {(r["scenario"], r["method"]) for r in map(json.loads, path.read_text().splitlines())}
 
 
-def _next_result(
-    results: multiprocessing.Queue[Any], workers: Sequence[multiprocessing.process.BaseProcess]
-) -> Any:
-    """The next finished run; raises if every worker died without one."""
-    while True:
-        try:
-            return results.get(timeout=5.0)
-        except queue.Empty:
-            if not any(w.is_alive() for w in workers):
-                raise RuntimeError("every scenario worker exited") from None
+def run_all(todo: list[Task], jobs: int, tolerance: Tolerance) -> Iterator[dict[str, Any]]:
+    """Every task's result as it finishes, each run in a process of its own, ``jobs`` at a
+    time (a process that dies without a result yields an error row); no process outlives
+    the iteration, finished or interrupted."""
+    context = multiprocessing.get_context("spawn")
+    results: multiprocessing.Queue[Any] = context.Queue()
+    pending = list(todo)
+    running: dict[str, tuple[multiprocessing.process.BaseProcess, Task]] = {}
+
+    def key(row: dict[str, Any]) -> str:
+        return f"{row['scenario']} {row['method']}"
+
+    try:
+        while pending or running:
+            while pending and len(running) < max(1, jobs):
+                task = pending.pop(0)
+                process = context.Process(target=serve_one, args=(task, results, tolerance))
+                process.start()
+                running[key(error_row(task, ""))] = (process, task)
+            try:
+                row = results.get(timeout=2.0)
+            except queue.Empty:
+                for name, (worker, task) in list(running.items()):
+                    if not worker.is_alive() and worker.exitcode != 0:
+                        del running[name]
+                        yield error_row(task, f"the run's process exited with {worker.exitcode}")
+                continue
+            entry = running.pop(key(row), None)
+            if entry is None:
+                continue  # already given up on (its process died after sending it)
+            entry[0].join()
+            yield row
+    finally:
+        for worker, _ in running.values():
+            worker.terminate()
+            worker.join()
 
 
 def tasks_of(families: list[str], seeds: range, methods: list[str]) -> Iterator[Task]:
@@ -116,38 +143,18 @@ def main(argv: list[str] | None = None) -> int:
             if (f"{t[0]}-{t[1]:03d}", t[2]) not in done
         ]
         tolerance = Tolerance(*args.tolerance)
-        context = multiprocessing.get_context("spawn")
-        tasks: multiprocessing.Queue[Task | None] = context.Queue()
-        results: multiprocessing.Queue[Any] = context.Queue()
-        for task in todo:
-            tasks.put(task)
-        workers = [
-            context.Process(target=serve, args=(tasks, results, tolerance))
-            for _ in range(max(1, args.jobs))
-        ]
-        for worker in workers:
-            tasks.put(None)
-            worker.start()
         started = time.monotonic()
-        try:
-            with runs_path.open("a") as out:
-                for count in range(1, len(todo) + 1):
-                    row = _next_result(results, workers)
-                    out.write(json.dumps(row) + "\n")
-                    out.flush()
-                    verdict = "error" if "error" in row else ("ok" if row["success"] else "FAIL")
-                    print(
-                        f"[{count}/{len(todo)} {time.monotonic() - started:6.0f} s] "
-                        f"{row['scenario']} {row['method']}: {verdict} "
-                        f"{row.get('reason', row.get('error', ''))[:100]}",
-                        flush=True,
-                    )
-        finally:
-            for worker in workers:  # done or interrupted: no worker outlives the benchmark
-                worker.join(timeout=5)
-                if worker.is_alive():
-                    worker.terminate()
-                    worker.join()
+        with runs_path.open("a") as out:
+            for count, row in enumerate(run_all(todo, args.jobs, tolerance), start=1):
+                out.write(json.dumps(row) + "\n")
+                out.flush()
+                verdict = "error" if "error" in row else ("ok" if row["success"] else "FAIL")
+                print(
+                    f"[{count}/{len(todo)} {time.monotonic() - started:6.0f} s] "
+                    f"{row['scenario']} {row['method']}: {verdict} "
+                    f"{row.get('reason', row.get('error', ''))[:100]}",
+                    flush=True,
+                )
     from aapf_service.scenarios.report import write_report
 
     rows = [json.loads(line) for line in runs_path.read_text().splitlines()]

@@ -389,31 +389,31 @@ class MethodRunner:
         )
 
 
-def serve(
-    tasks: multiprocessing.Queue[Task | None],
-    results: multiprocessing.Queue[Any],
-    tolerance: Tolerance | None = None,
+def serve_one(
+    task: Task, results: multiprocessing.Queue[Any], tolerance: Tolerance | None = None
 ) -> None:
-    """A worker process: run tasks until ``None``, judged against ``tolerance``; a run that
-    raises is a result with its error, never a lost worker."""
+    """A worker process for one run, judged against ``tolerance``: its result goes on
+    ``results``; a run that raises is a result with its error. One process a run, so that a
+    run does not depend on the runs before it: OMPL's random numbers are process-wide, seeded
+    once (:mod:`aapf_service.joint_paths`), and with workers that ran several scenes the same
+    scene's escape paths depended on which worker took it after what (session 23: clutter-001
+    converged in one batch and stopped 9.4 or 20.2 cm short in others, on the same code)."""
     import warnings
 
     from aapf_service.scenarios.families import ScenarioBuilder
 
     warnings.simplefilter("ignore")
     logging.disable(logging.WARNING)
-    robot = RobotModel()
-    builder, runner = ScenarioBuilder(robot), MethodRunner(robot, tolerance=tolerance)
-    while (task := tasks.get()) is not None:
+    try:
+        robot = RobotModel()
+        builder, runner = ScenarioBuilder(robot), MethodRunner(robot, tolerance=tolerance)
         family, seed, method = task
-        try:
-            results.put(runner.run(builder.build(family, seed), method).as_dict())
-        except Exception as error:
-            results.put(
-                {
-                    "scenario": f"{family}-{seed:03d}",
-                    "family": family,
-                    "method": method,
-                    "error": f"{type(error).__name__}: {error}",
-                }
-            )
+        results.put(runner.run(builder.build(family, seed), method).as_dict())
+    except Exception as error:
+        results.put(error_row(task, f"{type(error).__name__}: {error}"))
+
+
+def error_row(task: Task, error: str) -> dict[str, Any]:
+    """The result of a run that did not finish: its scenario, method and why."""
+    family, seed, method = task
+    return {"scenario": f"{family}-{seed:03d}", "family": family, "method": method, "error": error}

@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from aapf_service.analytic_ik import AnalyticIk
+from aapf_service.blas import single_blas_thread
 from aapf_service.clearance import ArmClearance, ClearanceParams
 from aapf_service.errors import ModelError
 from aapf_service.inverse_kinematics import solve_grasp_pose
@@ -469,6 +470,7 @@ def _serve(
     process group: the worker leaves it to the service, and ends when the service's end of the
     pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    single_blas_thread()  # its products are small too, and the loop's cores are not its own
     wake = threading.Condition()
     newest: dict[type, GoalSolveRequest | PathRequest] = {}
     open_ = [True]

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from aapf_service.blas import single_blas_thread
 from aapf_service.clearance import ClearanceResult
 from aapf_service.config import ServiceConfig
 from aapf_service.errors import AapfError
@@ -181,6 +182,7 @@ class PlannerService:
             loop.trigger,
             self.keys.ns,
         )
+        single_blas_thread()
         freeze_startup_heap()
         try:
             if loop.trigger == "state":

@@ -8,6 +8,7 @@ import argparse
 import logging
 import sys
 
+from aapf_service.blas import single_blas_thread
 from aapf_service.errors import AapfError
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.session import add_zenoh_arguments, client_options, zenoh_options_from_args
@@ -148,6 +149,7 @@ def cli(argv: list[str] | None = None) -> int:
         parser().error(str(error))
 
     def main() -> int:
+        single_blas_thread()
         frames = FrameObstacles(params)
         stop = stop_on_signals()
         with zenoh_options.open() as session:

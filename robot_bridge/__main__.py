@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import zenoh
 
+from aapf_service.blas import single_blas_thread
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
@@ -177,6 +178,7 @@ def main(config: BridgeConfig) -> int:
         publish(supervisor.step(None, None, time.monotonic()).status)
         # before connecting: its one full collection (0.1 s) would expire the controller's
         # watchdog, which the connection sets
+        single_blas_thread()
         freeze_startup_heap()
         try:
             robot = URReceiver(config.robot, config.rate)

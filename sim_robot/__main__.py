@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aapf_service.blas import single_blas_thread
 from aapf_service.errors import AapfError
 from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
@@ -82,6 +83,7 @@ def main(config: SimConfig) -> int:
             len(backend.bodies),
             config.node.rate,
         )
+        single_blas_thread()
         freeze_startup_heap()
         while not stop.is_set():
             node.cycle()

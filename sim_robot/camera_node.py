@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from aapf_service.blas import single_blas_thread
 from aapf_service.errors import AapfError
 from aapf_service.inbox import LatestSample
 from aapf_service.processes import (
@@ -145,6 +146,7 @@ class CameraNode:
 
 
 def main(config: CameraNodeConfig) -> int:
+    single_blas_thread()
     stop = stop_on_signals()
     with client_options(config.zenoh).open() as session:
         node = CameraNode(session, config)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
+from aapf_service.blas import single_blas_thread
 from aapf_service.kinematics import ModelParams, RobotModel
 
 settings.register_profile("aapf", derandomize=True, database=None, deadline=None, max_examples=60)
@@ -24,6 +25,9 @@ def pytest_configure(config: pytest.Config) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
     signal.signal(signal.SIGTERM, interrupt)
+    # as every process of the cell does (aapf_service/blas.py): the planner's code runs here
+    # at the cost it has there, and two test workers do not run four BLAS threads on two cores
+    single_blas_thread()
 
 
 @pytest.fixture(scope="session")

@@ -167,9 +167,10 @@ class ConfigurationSearch:
                 log.info("goal configurations by damped least squares only: %s", error)
 
     def solve(self, request: GoalSolveRequest) -> GoalSolveResult:
-        """The configuration nearest ``request.seed`` among those that put the grasp frame at
-        the goal pose within the joint limits and keep every clearance, and the pre-grasp's
-        nearest that one (if asked and clear)."""
+        """A configuration that puts the grasp frame at the goal pose within the joint limits
+        and keeps every clearance (of the closed form's, the one of least :meth:`sweep` from
+        ``request.seed``; of damped least squares', the nearest it), and the pre-grasp's on its
+        branch (if asked and clear)."""
         started = time.perf_counter()
         seed = np.asarray(request.seed, dtype=np.float64)
         nearest, note = self._exact(request.position, request.rotation, seed, request.obstacles)
@@ -216,7 +217,8 @@ class ConfigurationSearch:
         seed: FloatArray,
         obstacles: ObstacleArrays,
     ) -> tuple[FloatArray | None, str | None]:
-        """The closed form's clear configuration nearest ``seed``, or ``None`` and why;
+        """The closed form's clear configuration of least :meth:`sweep` from ``seed``, or
+        ``None`` and why;
         ``(None, None)`` where it cannot say: the seeds are to be asked."""
         candidates = self._candidates(position, rotation, seed)
         if candidates is None:

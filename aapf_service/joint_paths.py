@@ -132,9 +132,9 @@ class JointPathPlanner:
     def clearance(self, q: FloatArray, obstacles: ObstacleArrays) -> float:
         """How far ``q`` [rad] keeps the obstacles and the floor beyond their safety distances
         [m], the nearer of the two: -inf outside the limits or where any pair (the arm's own
-        included) is inside its safety distance. (The floor counts since session 23: a path
-        that skimmed the floor at its safety distance left the fields following it held there,
-        1 cm over the floor, in one of 66 scenes.)"""
+        included) is inside its safety distance. (The floor counts as the obstacles do since
+        session 23: a path along the floor's safety distance would have the clearance layer's
+        dampers hold the arm that follows it.)"""
         if np.any(q < self.lower) or np.any(q > self.upper):
             return -math.inf
         distances = self.pairs.measure(self.robot.configuration(q, jacobians=False), obstacles)

@@ -250,9 +250,9 @@ class PlannerLoop:
         self._path_ticket = 0
         """The escape's newest path request (:mod:`aapf_service.joint_paths`)."""
         self._at_goal_since: float | None = None
+        """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
         self._outside_since: float | None = None
         """Since when the converged arm has been outside the goal's tolerances [s]."""
-        """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
         self._awaited: tuple[int, bool, int] | None = None
         """The solve the goal waits for: its ticket, whether it is the goal's first, and the
         obstacles' version it was asked with."""
@@ -700,7 +700,7 @@ class PlannerLoop:
             self._set_state(PlannerState.MOVING, f"{reason}: moving back")
             self._progress.clear()
         elif step.converged and clear:
-            if self._arm_at_goal(measured, goal, 1.0):
+            if self._arm_factor(measured, goal) <= 1.0:
                 if self._awaiting_first_configuration(now):
                     self._set_state(PlannerState.MOVING, WAITING_FOR_CONFIGURATION)
                     return self._track(result.velocity, result), evaluation
@@ -1090,37 +1090,32 @@ class PlannerLoop:
         """Whether the converged arm has left ``goal``: outside twice its tolerances, or outside
         them for longer than ``CONVERGED_GRACE`` (the commanded state's ``evaluation``, the
         ``measured`` arm; ``now`` [s])."""
-
-        def within(factor: float) -> bool:
-            return (
-                evaluation.position_error <= factor * goal.position_tolerance
-                and (
-                    goal.rotation is None
-                    or evaluation.orientation_error <= factor * goal.orientation_tolerance
-                )
-                and self._arm_at_goal(measured, goal, factor)
-            )
-
-        if within(1.0):
+        factor = evaluation.position_error / goal.position_tolerance
+        if goal.rotation is not None:
+            factor = max(factor, evaluation.orientation_error / goal.orientation_tolerance)
+        factor = max(factor, self._arm_factor(measured, goal))
+        if factor <= 1.0:
             self._outside_since = None
             return False
         if self._outside_since is None:
             self._outside_since = now
-        return now - self._outside_since > CONVERGED_GRACE or not within(2.0)
+        return factor > 2.0 or now - self._outside_since > CONVERGED_GRACE
 
-    def _arm_at_goal(self, measured: FloatArray, goal: Goal, factor: float) -> bool:
-        """Whether the measured arm is at ``goal`` within ``factor`` times its tolerances.
-        The fields run on the commanded state: an arm that lags it (a loaded host, a robot
-        side stopping on its own) must not be reported converged where it is not."""
+    def _arm_factor(self, measured: FloatArray, goal: Goal) -> float:
+        """How many times its tolerances the measured arm is from ``goal``, the larger of the
+        position's and the orientation's (0 where the fields run on the measured state: their
+        evaluation is of it already). The fields run on the commanded state: an arm that lags
+        it (a loaded host, a robot side stopping on its own) must not be reported converged
+        where it is not."""
         if self.config.loop.plan_from == "measured":
-            return True  # the evaluation is of the measured state already
+            return 0.0
         config = self.robot.configuration(measured, jacobians=False)
-        if np.linalg.norm(config.grasp_position - goal.position) > factor * goal.position_tolerance:
-            return False
-        return goal.rotation is None or (
-            angle_between(config.grasp_rotation, goal.rotation)
-            <= factor * goal.orientation_tolerance
-        )
+        factor = float(np.linalg.norm(config.grasp_position - goal.position))
+        factor /= goal.position_tolerance
+        if goal.rotation is not None:
+            angle = angle_between(config.grasp_rotation, goal.rotation)
+            factor = max(factor, angle / goal.orientation_tolerance)
+        return factor
 
     def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
         """No progress over the stall window; ``now`` is the planner's motion time [s]."""

@@ -23,6 +23,15 @@ def random_walk(rng: np.random.Generator, steps: int, size: float = 0.01) -> np.
     return np.cumsum(rng.normal(0.0, size, (steps, 6)), axis=0)
 
 
+def recorded(params: EscapeParams, rng: np.random.Generator, steps: int):
+    """An escape that recorded a random walk of ``steps`` points, and the walk."""
+    escape = Escape(params)
+    walk = random_walk(rng, steps)
+    for q in walk:
+        escape.record(q)
+    return escape, walk
+
+
 def follow(follower: PathFollower, start: np.ndarray, ticks: int) -> list[np.ndarray]:
     """Integrate the follower's velocity like an arm that tracks it exactly."""
     q, positions = start.copy(), [start.copy()]
@@ -83,10 +92,7 @@ def test_a_follower_held_in_place_is_stuck_after_its_stuck_time():
 
 
 def test_escape_phases_retrace_then_joint_path_then_the_fields(rng):
-    escape = Escape(PARAMS)
-    walk = random_walk(rng, 300)
-    for q in walk:
-        escape.record(q)
+    escape, walk = recorded(PARAMS, rng, 300)
     approach = walk[0] + 0.3
     assert escape.begin("a stall", walk[-1], approach)
     assert escape.phase == "retrace" and escape.following
@@ -292,10 +298,7 @@ def run_escape(escape: Escape, q: np.ndarray, offer=None, offer_at: float = 0.0)
 def test_the_joint_path_follows_the_planned_path_after_holding_for_it(rng):
     """Planning from the retrace's end: the arm retraces, holds at the retrace's end until the
     path comes (2 s later here), then follows its waypoints to the approach configuration."""
-    escape = Escape(RETRACE_FIRST)
-    walk = random_walk(rng, 200)
-    for q in walk:
-        escape.record(q)
+    escape, walk = recorded(RETRACE_FIRST, rng, 200)
     approach = walk[0] + 0.4
     assert escape.begin("a stall", walk[-1], approach, planning=True)
     assert escape.path_wanted and escape.phase == "retrace"
@@ -321,10 +324,7 @@ def test_without_a_planned_path_the_joint_path_is_the_straight_segment(rng, answ
     """No path found, or none within ``path_wait``: straight to the approach configuration,
     and the note says why."""
     params = EscapeParams(path_wait=1.0, plan_from_stall=False)
-    escape = Escape(params)
-    walk = random_walk(rng, 100)
-    for q in walk:
-        escape.record(q)
+    escape, walk = recorded(params, rng, 100)
     approach = walk[0] + 0.3
     assert escape.begin("a stall", walk[-1], approach, planning=True)
     offer = (None, "no path found in 20000 checks") if answer == "none found" else None
@@ -341,10 +341,7 @@ def test_without_a_planned_path_the_joint_path_is_the_straight_segment(rng, answ
 
 
 def test_a_planned_path_that_starts_elsewhere_is_not_followed(rng):
-    escape = Escape(RETRACE_FIRST)
-    walk = random_walk(rng, 100)
-    for q in walk:
-        escape.record(q)
+    escape, walk = recorded(RETRACE_FIRST, rng, 100)
     approach = walk[0] + 0.3
     assert escape.begin("a stall", walk[-1], approach, planning=True)
     elsewhere = np.array([walk[0] + 0.5, approach])
@@ -376,10 +373,7 @@ def offer_when_asked(escape: Escape, answers: list, q: np.ndarray, t_limit: floa
 
 
 def test_planning_from_the_stall_skips_the_retrace_when_a_path_is_found(rng):
-    escape = Escape(PARAMS)
-    walk = random_walk(rng, 200)
-    for q in walk:
-        escape.record(q)
+    escape, walk = recorded(PARAMS, rng, 200)
     stall, approach = walk[-1].copy(), walk[0] + 0.4
     assert escape.begin("a stall", stall, approach, planning=True)
     assert escape.phase == "await_path" and escape.path_wanted
@@ -395,10 +389,7 @@ def test_planning_from_the_stall_skips_the_retrace_when_a_path_is_found(rng):
 
 
 def test_no_path_from_the_stall_retraces_and_asks_again_from_the_retraces_end(rng):
-    escape = Escape(PARAMS)
-    walk = random_walk(rng, 200)
-    for q in walk:
-        escape.record(q)
+    escape, walk = recorded(PARAMS, rng, 200)
     stall, approach = walk[-1].copy(), walk[0] + 0.4
     assert escape.begin("a stall", stall, approach, planning=True)
     answers = [(None, "no path found in 20000 checks"), (np.array([walk[0], approach]), "")]

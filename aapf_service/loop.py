@@ -7,7 +7,8 @@ the clearance layer, turns it into a smooth command with Ruckig and lets the shi
 (``docs/safety.md``); the output carries the command, with the stop that goes with it, and a
 status snapshot (:class:`TickOutput`). States (:class:`~aapf_service.protocol.PlannerState`):
 
-- ``waiting_for_robot``: no joint state yet; nothing is commanded.
+- ``waiting_for_robot``: no joint state yet, or a goal taken after a fault while the robot is
+  still away; nothing but the stop is commanded, and the goal is followed once it is back.
 - ``idle``: no goal; the arm holds (a smooth stop first if it was moving).
 - ``moving``: following the fields toward the goal.
 - ``converged``: within the goal's tolerances and every clearance above its safety distance; the
@@ -267,6 +268,7 @@ class PlannerLoop:
         self.message = "no joint state received yet"
         self.goal: AcceptedGoal | None = None
         self.last_goal_id = ""
+        self._fault_reason = ""  # what the last fault was, said again once the robot is back
         self.planner: FieldPlanner | None = None
         self.joint_state: JointState | None = None
         self.joint_state_time = -math.inf
@@ -382,7 +384,13 @@ class PlannerLoop:
         self._ik_interval = IK_RETRY_INTERVAL
         note = _join(accepted.note, self._ask_goal_configuration(first=True))
         note = f": {note}" if note else ""
-        if self.state in (
+        away = self._robot_away(now)
+        if away:
+            self._set_state(
+                PlannerState.WAITING_FOR_ROBOT,
+                f"goal {accepted.id} accepted{note}; waiting for the robot ({away})",
+            )
+        elif self.state in (
             PlannerState.IDLE,
             PlannerState.CONVERGED,
             PlannerState.STALLED,
@@ -390,6 +398,18 @@ class PlannerLoop:
             PlannerState.MOVING,
         ):
             self._set_state(PlannerState.MOVING, f"goal {accepted.id} accepted{note}")
+
+    def _robot_away(self, now: float) -> str:
+        """Why the robot counts as away (its joint states stale past the fault timeout, after
+        a fault), else ``""``. Before the first joint state the state is already
+        ``waiting_for_robot``."""
+        waiting = (PlannerState.FAULT, PlannerState.WAITING_FOR_ROBOT)
+        if self.joint_state is None or self.state not in waiting:
+            return ""
+        age = now - self.joint_state_time
+        if age <= self.config.loop.fault_timeout:
+            return ""
+        return f"no joint state for {age:.2f} s"
 
     def reject(self, error: AapfError, now: float) -> None:
         """Count and report a malformed or refused message; nothing else changes."""
@@ -604,8 +624,9 @@ class PlannerLoop:
     def _fail(self, error: Exception) -> SmoothedState | None:
         """A tick failed: say why once, drop the goal, stop smoothly from the last command."""
         reason = f"internal error in a tick: {type(error).__name__}: {error}"
-        if self.state != PlannerState.FAULT or self.message != reason:
+        if self.state != PlannerState.FAULT or self._fault_reason != reason:
             log.exception("tick failed; stopping")
+        self._fault_reason = reason
         self._drop_goal()
         self._set_state(PlannerState.FAULT, f"{reason}: stopping; send a new goal")
         # This stop does not go through the shield: its verified stop no longer continues
@@ -630,11 +651,13 @@ class PlannerLoop:
         if age > loop.state_timeout:
             self._reseed = True
         if age > loop.fault_timeout:
-            if self.state != PlannerState.FAULT:
+            # A goal taken while the robot was away waits for it (as at start-up); the goal
+            # under way when the robot went away is dropped.
+            if self.state not in (PlannerState.FAULT, PlannerState.WAITING_FOR_ROBOT):
                 self._drop_goal()
+                self._fault_reason = f"no joint state for {age:.2f} s"
                 self._set_state(
-                    PlannerState.FAULT,
-                    f"no joint state for {age:.2f} s: goal dropped, send a new goal",
+                    PlannerState.FAULT, f"{self._fault_reason}: goal dropped, send a new goal"
                 )
             return self._stop(), None
         if age > loop.state_timeout:
@@ -654,7 +677,7 @@ class PlannerLoop:
         if self.state in (PlannerState.WAITING_FOR_ROBOT, PlannerState.HALTED):
             self._set_state(PlannerState.MOVING if self.goal else PlannerState.IDLE, "")
         if self.state == PlannerState.FAULT and self.goal is None:
-            self.message = "robot is back after a fault: send a new goal"
+            self.message = f"robot is back after a fault ({self._fault_reason}): send a new goal"
             return self._stop(), None
         if self.goal is None or self.planner is None:
             if self.state != PlannerState.IDLE:

@@ -158,9 +158,33 @@ def test_fault_drops_the_goal_and_needs_a_new_one(bench):
     output = bench.run(0.5)
     assert output.state == "fault" and "new goal" in output.message
     assert np.allclose(output.command.velocity, 0.0)
+    assert "no joint state for" in output.message  # the back-again status keeps the reason
     bench.loop.on_goal(replace(FREE_GOAL, id="again"), bench.t)
     output = bench.run(20.0, until=lambda o: o.state == "converged")
     assert output.state == "converged"
+
+
+def test_a_goal_sent_while_the_robot_is_away_waits_for_it_and_is_not_dropped(bench):
+    """After a fault the robot can come back later than a new goal does (a restarted router
+    carries the goal before the joint states): the goal is taken, waits for the robot, with
+    nothing commanded beyond the stop, and is followed once the robot is back; it is not
+    dropped by the same fault again."""
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(1.0)
+    bench.disconnect()
+    bench.run(2.2)
+    assert bench.states()[-1] == "fault"
+    bench.loop.on_goal(replace(FREE_GOAL, id="again"), bench.t)
+    output = bench.run(3.0)  # the fault timeout again, and more, still without the robot
+    assert output.state == "waiting_for_robot", output.message
+    assert output.status.goal_id == "again" and bench.loop.goal is not None
+    assert "waiting for the robot" in output.message
+    assert np.allclose(output.command.velocity, 0.0)
+    bench.robot_alive = True
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    assert output.state == "converged", output.message
+    assert "moving" in bench.states()
 
 
 def test_required_source_gates_motion(dense_robot):

@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import ConvexHull
 
+from aapf_service import kernels
 from aapf_service.errors import ModelError
 from aapf_service.kinematics import RobotModel
 from aapf_service.self_collision import ConvexPiece
@@ -134,7 +135,30 @@ class FloorModel:
 
     def distances(self, joint_placements: FloatArray) -> FloorDistances:
         """Each body's height above the floor and its lowest point, with the joints at
-        ``joint_placements`` (njoints, 4, 4)."""
+        ``joint_placements`` (njoints, 4, 4) (one compiled pass: :func:`kernels.floor_lowest`;
+        :meth:`distances_reference` is its NumPy twin)."""
+        heights, lowest = self._lowest(joint_placements[None])
+        placements = joint_placements[self.joints]
+        point = placements[:, :3, :3] @ self._all_points[lowest[0]][:, :, None]
+        return FloorDistances(heights[0], point[:, :, 0] + placements[:, :3, 3])
+
+    def distances_batch(self, joint_placements: FloatArray) -> FloatArray:
+        """Each body's height above the floor for a batch of configurations, shape (K, B) [m],
+        the joints at ``joint_placements`` (K, njoints, 4, 4)."""
+        return self._lowest(joint_placements)[0]
+
+    def _lowest(self, joint_placements: FloatArray) -> tuple[FloatArray, IntArray]:
+        return kernels.floor_lowest(
+            np.ascontiguousarray(joint_placements, dtype=np.float64),
+            self.joints,
+            self._starts,
+            self._counts,
+            self._all_points,
+            self._offsets,
+        )
+
+    def distances_reference(self, joint_placements: FloatArray) -> FloorDistances:
+        """:meth:`distances` in NumPy: every point's height by one matrix product."""
         heights = self._heights(joint_placements)
         distance = np.minimum.reduceat(heights, self._starts)
         # Each body's lowest point: the first point of its run at its minimum.
@@ -146,9 +170,8 @@ class FloorModel:
         point = placements[:, :3, :3] @ self._all_points[lowest][:, :, None]
         return FloorDistances(distance, point[:, :, 0] + placements[:, :3, 3])
 
-    def distances_batch(self, joint_placements: FloatArray) -> FloatArray:
-        """Each body's height above the floor for a batch of configurations, shape (K, B) [m],
-        the joints at ``joint_placements`` (K, njoints, 4, 4)."""
+    def distances_batch_reference(self, joint_placements: FloatArray) -> FloatArray:
+        """:meth:`distances_batch` in NumPy."""
         return np.asarray(
             np.minimum.reduceat(self._heights(joint_placements), self._starts, axis=-1),
             dtype=np.float64,

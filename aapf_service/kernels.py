@@ -445,3 +445,128 @@ def piece_screen(
                 rotations[row, r, m] = value
             translations[row, r] = translation
     return distance, close, close_gaps, used, rotations, translations
+
+
+@njit(
+    "Tuple((f8[:, ::1], i8[:, ::1]))(f8[:, :, :, ::1], i8[::1], i8[::1], i8[::1], f8[:, ::1], "
+    "f8[::1])",
+    cache=True,
+    nogil=True,
+)
+def floor_lowest(
+    joint_placements: FloatArray,
+    body_joints: IntArray,
+    starts: IntArray,
+    counts: IntArray,
+    points: FloatArray,
+    offsets: FloatArray,
+) -> tuple[FloatArray, IntArray]:
+    """Each body's height above the floor and the index of its lowest support point, at K
+    configurations: shapes (K, B) [m] and (K, B) (the first point at the minimum, as NumPy's
+    ``reduceat`` then ``where`` find it: :meth:`FloorModel.distances_reference`).
+
+    ``joint_placements`` (K, njoints, 4, 4); ``body_joints`` (B,): each body's joint;
+    ``starts``, ``counts`` (B,): its run in ``points`` (V, 3), the support points in the
+    joint's frame [m]; ``offsets`` (V,): what each point's height is lowered by (the floor's
+    height and the sampling's shortfall) [m].
+    """
+    configurations, bodies = joint_placements.shape[0], body_joints.shape[0]
+    heights = np.empty((configurations, bodies))
+    lowest = np.empty((configurations, bodies), dtype=np.int64)
+    for k in range(configurations):
+        for b in range(bodies):
+            j = body_joints[b]
+            rx = joint_placements[k, j, 2, 0]
+            ry = joint_placements[k, j, 2, 1]
+            rz = joint_placements[k, j, 2, 2]
+            tz = joint_placements[k, j, 2, 3]
+            best, at = np.inf, starts[b]
+            for v in range(starts[b], starts[b] + counts[b]):
+                h = rx * points[v, 0] + ry * points[v, 1] + rz * points[v, 2] + tz - offsets[v]
+                if h < best:
+                    best, at = h, v
+            heights[k, b] = best
+            lowest[k, b] = at
+    return heights, lowest
+
+
+@njit(
+    "Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1]))("
+    "f8[::1], i8[::1], f8[:, :, ::1], f8[:, ::1], i8[::1], i8[::1], f8[:, ::1], i8, f8[:, ::1])",
+    cache=True,
+    nogil=True,
+)
+def chain_kinematics(
+    q: FloatArray,
+    parents: IntArray,
+    joint_rotations: FloatArray,
+    joint_translations: FloatArray,
+    axes: IntArray,
+    point_joints: IntArray,
+    point_local: FloatArray,
+    grasp_joint: int,
+    grasp_in_joint: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Forward kinematics and Jacobians of a serial chain of revolute joints at one
+    configuration ``q`` [rad], in one pass: what ``Configuration`` takes from Pinocchio
+    (``computeJointJacobians``, ``getFrameJacobian``) and from NumPy, its reference.
+
+    Returns the joint placements (njoints, 4, 4); the points' positions (N, 3) [m] and linear
+    Jacobians (N, 3, nv) [m/rad] (point ``n`` at ``point_local[n]`` in joint
+    ``point_joints[n]``'s frame); the joint Jacobian (6, nv) as Pinocchio's ``data.J`` (world
+    frame: per joint, the velocity of the point at the world origin, then the angular velocity);
+    the grasp frame's placement (4, 4) (``grasp_in_joint`` in joint ``grasp_joint``'s frame)
+    and its Jacobian (6, nv), ``LOCAL_WORLD_ALIGNED`` (its origin's velocity, then the angular
+    velocity). Column ``c`` is joint ``c + 1``, which moves what joint ``j >= c + 1`` carries.
+    """
+    placements = chain_placements(
+        q.reshape(1, -1), parents, joint_rotations, joint_translations, axes
+    )[0]
+    nv = q.shape[0]
+    joint_jacobian = np.zeros((6, nv))
+    for c in range(nv):
+        i = c + 1
+        a = axes[c]
+        wx, wy, wz = placements[i, 0, a], placements[i, 1, a], placements[i, 2, a]
+        px, py, pz = placements[i, 0, 3], placements[i, 1, 3], placements[i, 2, 3]
+        # the world origin moves at w x (0 - p) = p x w
+        joint_jacobian[0, c] = py * wz - pz * wy
+        joint_jacobian[1, c] = pz * wx - px * wz
+        joint_jacobian[2, c] = px * wy - py * wx
+        joint_jacobian[3, c] = wx
+        joint_jacobian[4, c] = wy
+        joint_jacobian[5, c] = wz
+    points = point_joints.shape[0]
+    positions = np.empty((points, 3))
+    point_jacobians = np.zeros((points, 3, nv))
+    for n in range(points):
+        j = point_joints[n]
+        for r in range(3):
+            value = placements[j, r, 3]
+            for m in range(3):
+                value += placements[j, r, m] * point_local[n, m]
+            positions[n, r] = value
+        x, y, z = positions[n, 0], positions[n, 1], positions[n, 2]
+        for c in range(min(j, nv)):
+            wx, wy, wz = joint_jacobian[3, c], joint_jacobian[4, c], joint_jacobian[5, c]
+            point_jacobians[n, 0, c] = joint_jacobian[0, c] + wy * z - wz * y
+            point_jacobians[n, 1, c] = joint_jacobian[1, c] + wz * x - wx * z
+            point_jacobians[n, 2, c] = joint_jacobian[2, c] + wx * y - wy * x
+    grasp = np.zeros((4, 4))
+    for r in range(4):
+        for m in range(4):
+            value = 0.0
+            for n in range(4):
+                value += placements[grasp_joint, r, n] * grasp_in_joint[n, m]
+            grasp[r, m] = value
+    grasp_jacobian = np.zeros((6, nv))
+    x, y, z = grasp[0, 3], grasp[1, 3], grasp[2, 3]
+    for c in range(min(grasp_joint, nv)):
+        wx, wy, wz = joint_jacobian[3, c], joint_jacobian[4, c], joint_jacobian[5, c]
+        grasp_jacobian[0, c] = joint_jacobian[0, c] + wy * z - wz * y
+        grasp_jacobian[1, c] = joint_jacobian[1, c] + wz * x - wx * z
+        grasp_jacobian[2, c] = joint_jacobian[2, c] + wx * y - wy * x
+        grasp_jacobian[3, c] = wx
+        grasp_jacobian[4, c] = wy
+        grasp_jacobian[5, c] = wz
+    return placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian

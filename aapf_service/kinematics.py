@@ -308,6 +308,25 @@ class RobotModel:
             )
         )
 
+    def kinematics(
+        self, q: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Joint placements, control point positions and Jacobians, joint Jacobian, grasp
+        placement and grasp Jacobian at ``q`` [rad], in one compiled pass
+        (:func:`aapf_service.kernels.chain_kinematics`; :func:`pinocchio_kinematics` is its
+        reference)."""
+        return kernels.chain_kinematics(
+            np.ascontiguousarray(q, dtype=np.float64),
+            self._parents,
+            self._joint_rotations,
+            self._joint_translations,
+            self.joint_axes,
+            self.point_joints,
+            self.point_local,
+            self.grasp_parent_joint,
+            self.grasp_in_parent,
+        )
+
     def joint_placements_reference(self, qs: FloatArray) -> FloatArray:
         """:meth:`joint_placements_batch` in NumPy (the reference the tests compare with)."""
         rotations, translations = self._joint_poses_batch(qs)
@@ -507,38 +526,26 @@ class Configuration:
         self.robot = robot
         self.key = b""
         self.q: FloatArray = q_array
-        model, data = robot.model, robot.data
-        if jacobians:
-            pin.computeJointJacobians(model, data, q_array)
-            placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
-        else:  # the compiled chain (equal to Pinocchio's to round-off; tested)
-            placements = robot.joint_placements_batch(q_array[None])[0]
-        self.joint_placements: FloatArray = placements
-        # Each control point frame is a fixed translation in its parent joint's frame, so its
-        # position is that joint's placement applied to it (what updateFramePlacements does),
-        # here for all of them in one step; the grasp frame likewise.
-        positions = robot.point_positions_at(placements[None])[0]
-        self.point_positions: FloatArray = positions
-        grasp = placements[robot.grasp_parent_joint] @ robot.grasp_in_parent
-        self.grasp_position: FloatArray = grasp[:3, 3].copy()
-        self.grasp_rotation: FloatArray = grasp[:3, :3].copy()
         self.point_jacobians: FloatArray | None = None
         self.grasp_jacobian: FloatArray | None = None
         self.joint_jacobian: FloatArray | None = None
         self._distances: tuple[ObstacleArrays, FloatArray] | None = None
         if jacobians:
-            # data.J holds every joint's motion in the world frame, as the velocity of the point
-            # at the world origin and the angular velocity: a point p moves at v + w x p. One
-            # vectorised step for all the control points, masked by the chain's support.
-            joint_jacobian = np.array(data.J)
+            # One compiled pass (equal to Pinocchio's to round-off: pinocchio_kinematics, tested)
+            placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian = (
+                robot.kinematics(q_array)
+            )
+            self.point_jacobians = point_jacobians
             self.joint_jacobian = joint_jacobian
-            w = joint_jacobian[3:]
-            x, y, z = positions[:, 0:1], positions[:, 1:2], positions[:, 2:3]
-            w_cross_p = np.stack((w[1] * z - w[2] * y, w[2] * x - w[0] * z, w[0] * y - w[1] * x), 1)
-            moved = joint_jacobian[:3][None] + w_cross_p
-            self.point_jacobians = np.where(robot.point_support[:, None, :], moved, 0.0)
-            frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            self.grasp_jacobian = pin.getFrameJacobian(model, data, robot.grasp_frame_id, frame)
+            self.grasp_jacobian = grasp_jacobian
+        else:  # the compiled chain
+            placements = robot.joint_placements_batch(q_array[None])[0]
+            positions = robot.point_positions_at(placements[None])[0]
+            grasp = placements[robot.grasp_parent_joint] @ robot.grasp_in_parent
+        self.joint_placements: FloatArray = placements
+        self.point_positions: FloatArray = positions
+        self.grasp_position: FloatArray = grasp[:3, 3].copy()
+        self.grasp_rotation: FloatArray = grasp[:3, :3].copy()
 
     def frame_position(self, frame_id: int) -> FloatArray:
         """Position of a Pinocchio frame of the model in the world frame [m]."""
@@ -555,3 +562,28 @@ class Configuration:
             )
             self._distances = (obstacles, matrix)
         return self._distances[1]
+
+
+def pinocchio_kinematics(
+    robot: RobotModel, q: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:meth:`RobotModel.kinematics` by Pinocchio and NumPy (the reference the tests compare
+    the compiled pass with): ``computeJointJacobians``, the frames' placements, and each point
+    moving at ``v + w x p`` with ``data.J``'s columns, masked by the chain's support."""
+    model, data = robot.model, robot.data
+    q = np.asarray(q, dtype=np.float64)
+    pin.computeJointJacobians(model, data, q)
+    placements = np.array([data.oMi[j].homogeneous for j in range(model.njoints)])
+    positions = robot.point_positions_at(placements[None])[0]
+    joint_jacobian = np.array(data.J)
+    w = joint_jacobian[3:]
+    x, y, z = positions[:, 0:1], positions[:, 1:2], positions[:, 2:3]
+    w_cross_p = np.stack((w[1] * z - w[2] * y, w[2] * x - w[0] * z, w[0] * y - w[1] * x), 1)
+    point_jacobians = np.where(
+        robot.point_support[:, None, :], joint_jacobian[:3][None] + w_cross_p, 0.0
+    )
+    pin.updateFramePlacements(model, data)
+    grasp = data.oMf[robot.grasp_frame_id].homogeneous.copy()
+    frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    grasp_jacobian = pin.getFrameJacobian(model, data, robot.grasp_frame_id, frame)
+    return placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian

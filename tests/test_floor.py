@@ -60,6 +60,32 @@ def test_heights_are_the_meshes_lowest_points(dense_robot, judge, floor, rng):
     assert 5 < below < 55  # both sides of the plane were visited
 
 
+def test_the_compiled_heights_are_their_numpy_twins(dense_robot, floor, rng):
+    """The compiled pass (:func:`kernels.floor_lowest`) against the NumPy reference: the same
+    heights to round-off, and the same lowest point wherever one vertex is lowest by more than
+    round-off (at the zero configuration 17 of wrist 1's vertices lie within 1e-12 m of its
+    lowest: either may be named, at the same height), at seeded random configurations."""
+    qs = np.vstack((np.zeros((1, 6)), random_configurations(dense_robot, rng, 40)))
+    placements = dense_robot.joint_placements_batch(qs)
+    np.testing.assert_allclose(
+        floor.distances_batch(placements), floor.distances_batch_reference(placements), atol=1e-12
+    )
+    unique = 0
+    for k in range(len(qs)):
+        compiled = floor.distances(placements[k])
+        reference = floor.distances_reference(placements[k])
+        np.testing.assert_allclose(compiled.distance, reference.distance, atol=1e-12)
+        np.testing.assert_allclose(compiled.point[:, 2], reference.point[:, 2], atol=1e-12)
+        heights = floor._heights(placements[k])
+        for b, (start, count) in enumerate(zip(floor._starts, floor._counts, strict=True)):
+            run = np.sort(heights[start : start + count])
+            if run[1] - run[0] > 1e-9:
+                np.testing.assert_allclose(compiled.point[b], reference.point[b], atol=1e-12)
+                unique += 1
+    assert unique > 100  # most lowest points were compared
+    assert floor.distances_batch(placements[:0]).shape == (0, len(floor))
+
+
 def test_a_raised_floor_lowers_every_height_by_as_much(dense_robot, floor, rng):
     raised = FloorModel(dense_robot, 0.3)
     for q in random_configurations(dense_robot, rng, 10):

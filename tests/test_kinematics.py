@@ -13,6 +13,7 @@ from aapf_service.kinematics import (
     Configuration,
     ModelParams,
     RobotModel,
+    pinocchio_kinematics,
 )
 
 
@@ -55,6 +56,30 @@ def test_grasp_jacobian_matches_finite_differences(rng, dense_robot):
             angular = pin.log3(plus.grasp_rotation @ minus.grasp_rotation.T) / (2 * h)
             np.testing.assert_allclose(config.grasp_jacobian[:3, i], linear, atol=1e-7)
             np.testing.assert_allclose(config.grasp_jacobian[3:, i], angular, atol=1e-7)
+
+
+@pytest.mark.parametrize("layout", ["collision", "paper"])
+def test_the_compiled_kinematics_equal_pinocchios(layout, rng, dense_robot, paper_robot):
+    """One compiled pass (placements, points and their Jacobians, ``data.J``, the grasp frame
+    and its Jacobian) against Pinocchio's ``computeJointJacobians`` and ``getFrameJacobian``
+    at seeded random configurations: equal to round-off, zeros where a joint does not move a
+    point included."""
+    robot = dense_robot if layout == "collision" else paper_robot
+    for q in random_configurations(rng, 20):
+        compiled = robot.kinematics(q)
+        reference = pinocchio_kinematics(robot, q)
+        for name, a, b in zip(
+            ("placements", "positions", "point Jacobians", "data.J", "grasp", "grasp Jacobian"),
+            compiled,
+            reference,
+            strict=True,
+        ):
+            np.testing.assert_allclose(a, b, atol=1e-12, err_msg=name)
+        config = Configuration(robot, q)
+        np.testing.assert_array_equal(config.point_jacobians, compiled[2])
+        np.testing.assert_array_equal(config.grasp_rotation, compiled[4][:3, :3])
+    # the points on the first links do not move with the wrist: those columns are zero
+    assert np.any(compiled[2][:, :, 5] == 0.0) and np.any(compiled[2][:, :, 5] != 0.0)
 
 
 def test_positions_equal_pinocchio_frame_placements(rng, dense_robot):

@@ -147,7 +147,7 @@ class FieldTerms:
         angle = math.nan
         if goal.rotation is not None:
             rotation_error = orientation_error(config.grasp_rotation, goal.rotation)
-            angle = float(np.linalg.norm(rotation_error))
+            angle = math.sqrt(float(rotation_error @ rotation_error))
             if goal.orientation_control:
                 orientation_potential = parabolic_conic_potential(
                     -rotation_error, f.orientation_gain, f.orientation_distance
@@ -192,8 +192,8 @@ class FieldTerms:
             attractive_torque=attractive_torque,
             orientation_torque=orientation_torque,
             repulsive_torque=repulsive_torque,
-            position_error=float(np.linalg.norm(grasp_position - goal.position)),
-            target_distance=float(np.linalg.norm(error)),
+            position_error=math.dist(grasp_position, goal.position),
+            target_distance=math.sqrt(float(error @ error)),
             orientation_error=angle,
             min_clearance=min_clearance,
             closest=closest,

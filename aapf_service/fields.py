@@ -12,6 +12,7 @@ in joules; orientation errors [rad], orientation gain [N m/rad].
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ def parabolic_conic_potential(error: FloatArray, gain: float, switch_distance: f
     ``1/2 zeta |e|^2`` within ``d`` of the goal (the parabolic well), ``zeta d |e| - 1/2 zeta d^2``
     beyond (the conic well); value and gradient are continuous at ``|e| = d``.
     """
-    distance = float(np.linalg.norm(error))
+    distance = math.sqrt(float(error @ error))  # np.linalg.norm, without its call cost
     if distance <= switch_distance:
         return 0.5 * gain * distance**2
     return gain * switch_distance * distance - 0.5 * gain * switch_distance**2
@@ -40,7 +41,7 @@ def parabolic_conic_force(error: FloatArray, gain: float, switch_distance: float
 
     ``-zeta e`` within ``d``, ``-zeta d e/|e|`` beyond: its magnitude never exceeds ``zeta d``.
     """
-    distance = float(np.linalg.norm(error))
+    distance = math.sqrt(float(error @ error))  # np.linalg.norm, without its call cost
     if distance <= switch_distance:
         return -gain * error
     return -gain * switch_distance * error / distance

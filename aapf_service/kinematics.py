@@ -530,18 +530,15 @@ class Configuration:
         self.grasp_jacobian: FloatArray | None = None
         self.joint_jacobian: FloatArray | None = None
         self._distances: tuple[ObstacleArrays, FloatArray] | None = None
+        # One compiled pass (equal to Pinocchio's to round-off: pinocchio_kinematics, tested);
+        # the Jacobians cost little more than the placements in it.
+        placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian = (
+            robot.kinematics(q_array)
+        )
         if jacobians:
-            # One compiled pass (equal to Pinocchio's to round-off: pinocchio_kinematics, tested)
-            placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian = (
-                robot.kinematics(q_array)
-            )
             self.point_jacobians = point_jacobians
             self.joint_jacobian = joint_jacobian
             self.grasp_jacobian = grasp_jacobian
-        else:  # the compiled chain
-            placements = robot.joint_placements_batch(q_array[None])[0]
-            positions = robot.point_positions_at(placements[None])[0]
-            grasp = placements[robot.grasp_parent_joint] @ robot.grasp_in_parent
         self.joint_placements: FloatArray = placements
         self.point_positions: FloatArray = positions
         self.grasp_position: FloatArray = grasp[:3, 3].copy()

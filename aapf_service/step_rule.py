@@ -76,7 +76,7 @@ class StepRule:
                 s.approach_gain,
                 s.approach_min_speed,
             )
-            caps.append((float(np.linalg.norm(twist[:3])), cap))
+            caps.append((math.sqrt(float(twist[:3] @ twist[:3])), cap))
         if s.approach_angular_deceleration > 0.0 and goal.orientation_control:
             cap = _approach_cap(
                 angle + distance / length,
@@ -84,7 +84,7 @@ class StepRule:
                 s.approach_angular_gain,
                 s.approach_min_angular_speed,
             )
-            caps.append((float(np.linalg.norm(twist[3:])), cap))
+            caps.append((math.sqrt(float(twist[3:] @ twist[3:])), cap))
         return min([1.0] + [cap / speed for speed, cap in caps if speed > cap])
 
     def proposals(
@@ -109,7 +109,7 @@ class StepRule:
         repulsion = self.direction(config, evaluation.repulsive_torque, goal)
         whole = self.joint_cap(attraction + repulsion)
         proposals = [whole * self.approach_scale(whole, config, evaluation, goal)]
-        if np.linalg.norm(repulsion) > EVASION_RATIO * np.linalg.norm(attraction):
+        if float(repulsion @ repulsion) > EVASION_RATIO**2 * float(attraction @ attraction):
             scale = self.approach_scale(self.joint_cap(attraction), config, evaluation, goal)
             if scale < 1.0:
                 proposals.insert(0, self.joint_cap(scale * attraction + repulsion))

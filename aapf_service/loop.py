@@ -17,6 +17,8 @@ status snapshot (:class:`TickOutput`). States (:class:`~aapf_service.protocol.Pl
   closer than a safety distance, it is ``moving`` again.
 - ``stalled``: no progress over ``loop.stall_window`` while not converged; the arm stops and
   holds; the message says which forces balance. A change of the obstacles or a new goal retries.
+  While the goal's first whole-arm solve is under way the arm holds as ``moving`` instead
+  (``STALL_WAIT_FOR_CONFIGURATION``).
 - ``halted``: no joint state for ``loop.state_timeout``, or a required perception source is
   stale: the command stream brings the arm to a smooth stop. Fresh inputs resume the motion
   from the measured state.
@@ -104,11 +106,21 @@ WAITING_FOR_CONFIGURATION = (
 goal's first whole-arm solve is still under way: ``converged`` is where the arm stays, and the
 solved configuration moves it (the grasp field's equilibrium near an obstacle is millimetres
 to centimetres off the whole-arm one)."""
+HELD_FOR_CONFIGURATION = "held until its whole-arm configuration is solved"
+"""Said after the stall's balance while a stalled arm waits for the goal's first whole-arm
+solve (``STALL_WAIT_FOR_CONFIGURATION``)."""
 CONFIGURATION_WAIT = 5.0
 """The longest such wait [s]: then ``converged`` on the grasp point's field (a solver starved
 for cores answers later; its configuration still applies when it comes). Found in session 21:
 two robots' stacks on this 2-core machine, the first solve came 2.5 s after ``converged``, and
 the arm moved 14 mm in converging again on it."""
+STALL_WAIT_FOR_CONFIGURATION = 30.0
+"""The longest an arm held on the grasp point's field waits for the goal's first whole-arm solve
+before it is said to be ``stalled`` [s]: the solve is something left to try (the grasp field's
+equilibrium near an obstacle is centimetres off the whole-arm one), and a solver starved of
+cores answers late. Found in session 23: two robots' stacks on this 2-core machine, the idle-
+class worker got no core for 14 s, and the arm, held 1.9 cm from the printer goal, would have
+been called stalled after the 3 s stall window."""
 CONVERGED_GRACE = 0.5
 """How long the arm may be outside the goal's tolerances (inside twice them) while still said
 to be ``converged`` [s]: a brief excursion does not flip the state, an arm that settles outside
@@ -251,6 +263,7 @@ class PlannerLoop:
         self._path_ticket = 0
         """The escape's newest path request (:mod:`aapf_service.joint_paths`)."""
         self._at_goal_since: float | None = None
+        self._held_for_configuration_since: float | None = None
         """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
         self._outside_since: float | None = None
         """Since when the converged arm has been outside the goal's tolerances [s]."""
@@ -439,6 +452,7 @@ class PlannerLoop:
         self._awaited = (self._solve_ticket, first, self.obstacles.version)
         if first:
             self._at_goal_since = None
+            self._held_for_configuration_since = None
         self._ik_version = self.obstacles.version
         pregrasp = self.planner.pregrasp_position() if self.planner is not None else None
         self.goal_solver.submit(
@@ -501,6 +515,8 @@ class PlannerLoop:
             ),
         )
         planner.set_goal_configuration(result.configuration)
+        if found:
+            self._progress.clear()  # a new field: the stall window starts again
         return said
 
     def _goal_configuration_arrived(self) -> None:
@@ -511,6 +527,9 @@ class PlannerLoop:
         first = self._awaited[1]
         said = self._take_goal_configuration()
         if said is None or not first or self.goal is None:
+            return
+        if self.state == PlannerState.MOVING and self.message.endswith(HELD_FOR_CONFIGURATION):
+            self.message = f"{said or 'whole-arm configuration solved'}: moving on from the hold"
             return
         if self.state == PlannerState.MOVING and self.message.endswith(SOLVING_NOTE):
             self.message = self.message[: -len(SOLVING_NOTE)] + (
@@ -743,6 +762,9 @@ class PlannerLoop:
             self._motion_ticks * loop.period, evaluation
         ):
             reason = self._stall_reason(evaluation, step.config)
+            if self._holding_for_configuration(now):
+                self._set_state(PlannerState.MOVING, f"{reason}: {HELD_FOR_CONFIGURATION}")
+                return self._stop(), evaluation
             if self._start_escape(reason, step.config.q, result.clearance):
                 return self._stop(), evaluation
             if self._escape.phase:
@@ -1096,6 +1118,17 @@ class PlannerLoop:
                 self._resynced = True
                 return True
         return False
+
+    def _holding_for_configuration(self, now: float) -> bool:
+        """Whether a stalled arm is held instead of ``stalled``: the goal's first whole-arm
+        solve is under way, for less than ``STALL_WAIT_FOR_CONFIGURATION`` since the hold began
+        (``now`` [s]). Its answer, when it comes, starts the stall window again."""
+        if self._awaited is None or not self._awaited[1]:
+            self._held_for_configuration_since = None
+            return False
+        if self._held_for_configuration_since is None:
+            self._held_for_configuration_since = now
+        return now - self._held_for_configuration_since < STALL_WAIT_FOR_CONFIGURATION
 
     def _awaiting_first_configuration(self, now: float) -> bool:
         """Whether the goal's first whole-arm solve is still under way, the arm having been at

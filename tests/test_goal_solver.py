@@ -600,3 +600,64 @@ def test_the_arm_at_the_goal_waits_for_its_first_whole_arm_configuration(dense_r
     output = never.run(2.0 * CONFIGURATION_WAIT, until=lambda o: o.state == "converged")
     assert output.state == "converged", output.message
     assert CONFIGURATION_WAIT - 0.1 <= never.t - waiting_from <= CONFIGURATION_WAIT + 0.1
+
+
+def test_an_arm_held_by_an_obstacle_waits_for_its_first_whole_arm_configuration(
+    dense_robot, monkeypatch
+):
+    """Held against a block on the grasp point's field while the goal's first whole-arm solve
+    is still under way (a solver starved of cores), the arm is not called ``stalled``: it holds
+    and says what it waits for, up to ``STALL_WAIT_FOR_CONFIGURATION``. The answer, when it
+    comes, starts the stall window again; a solve that never answers ends in ``stalled``."""
+    from aapf_service import loop
+    from aapf_service.config import LoopParams
+    from aapf_service.loop import HELD_FOR_CONFIGURATION
+    from aapf_service.protocol import ObstacleSet, Sphere
+
+    assert loop.STALL_WAIT_FOR_CONFIGURATION >= 15.0  # longer than the starvation seen
+    monkeypatch.setattr(loop, "STALL_WAIT_FOR_CONFIGURATION", 4.0)  # shorter here: the same rule
+    wait = loop.STALL_WAIT_FOR_CONFIGURATION
+    config = ServiceConfig(loop=LoopParams(stall_window=1.5))
+    # A big sphere just above the pre-grasp point: on the grasp point's field the arm stalls
+    # against it (tests/test_loop.py's stall, whole-arm AAPF on).
+    block = Sphere("block", (0.4, 0.2, 0.68), 0.08, 0.15, gain=2e-3)
+
+    def held_bench(solver):
+        bench = Bench(dense_robot, config, goal_solver=solver)
+        bench.run(0.1)
+        bench.loop.on_obstacles("camera", ObstacleSet(0.0, 600.0, (block,)), bench.t)
+        bench.loop.on_goal(FREE_GOAL, bench.t)
+        output = bench.run(20.0, until=lambda o: HELD_FOR_CONFIGURATION in o.message)
+        assert HELD_FOR_CONFIGURATION in output.message, output.message
+        assert output.state == "moving" and "balanced by repulsion" in output.message
+        return bench
+
+    never = held_bench(Held())
+    held_from = never.t
+    output = never.run(3.0 * wait, until=lambda o: o.state == "stalled")
+    assert output.state == "stalled", output.message
+    assert wait - 0.1 <= never.t - held_from <= wait + 0.1
+    assert np.max(np.abs(never.commands(since=held_from + 1.0)[-1].velocity)) < 1e-9  # it held
+
+    held = Held()
+    bench = held_bench(held)
+    bench.run(0.5 * wait)
+    assert "stalled" not in bench.states()
+    pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
+    goal = bench.loop.goal.goal
+    # the goal's configuration as solved without the block (which lies above the pre-grasp
+    # point, clear of the arm at the goal)
+    request = GoalSolveRequest(
+        1, goal.position, goal.rotation, bench.q.copy(), ObstacleArrays.pack((), 1.0)
+    )
+    answer = solve_goal_configuration(dense_robot, pairs, request).configuration
+    assert answer is not None
+    held.release(answer)
+    released = bench.t
+    output = bench.run(0.5 * wait)  # past the old hold's end: a new stall window, not a stall
+    assert "stalled" not in bench.states(), output.message
+    assert bench.loop.goal.goal.configuration is not None
+    assert HELD_FOR_CONFIGURATION not in output.message, output.message
+    # it moved on from where it was held
+    at_release = next(o.command.position for t, o in bench.outputs if t >= released)
+    assert np.max(np.abs(bench.q - np.array(at_release))) > 0.01

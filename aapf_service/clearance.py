@@ -41,6 +41,7 @@ import daqp
 import numpy as np
 import numpy.typing as npt
 
+from aapf_service import kernels
 from aapf_service.errors import ConfigError
 from aapf_service.fields import surface_distance_matrix
 from aapf_service.floor import FloorDistances, FloorModel
@@ -287,6 +288,8 @@ class ArmClearance:
         self.self_pairs: IntArray = (
             robot.self_pairs if params.self_collision else np.zeros((0, 2), dtype=np.int64)
         )
+        self._first = np.ascontiguousarray(self.self_pairs[:, 0], dtype=np.int64)
+        self._second = np.ascontiguousarray(self.self_pairs[:, 1], dtype=np.int64)
         self.near = robot.near_pairs if params.self_collision else None
         self.floor = (
             FloorModel(robot, params.floor_height)
@@ -296,7 +299,13 @@ class ArmClearance:
         """The floor pairs (``None``: no floor, or the paper's layout, which has no meshes)."""
 
     def self_distances(self, positions: FloatArray) -> FloatArray:
-        """Surface distances of the self-collision pairs, shape (P,) [m]."""
+        """Surface distances of the self-collision pairs, shape (P,) [m] (compiled:
+        :func:`kernels.pair_gaps`; :meth:`self_distances_reference` is its NumPy twin)."""
+        centres = self.robot.sphere_centers(positions)
+        return kernels.pair_gaps(centres, centres, self._first, self._second, self.all_radii)
+
+    def self_distances_reference(self, positions: FloatArray) -> FloatArray:
+        """:meth:`self_distances` in NumPy."""
         centres = self.robot.sphere_centers(positions)
         a, b = self.self_pairs[:, 0], self.self_pairs[:, 1]
         return np.asarray(

@@ -570,3 +570,26 @@ def chain_kinematics(
         grasp_jacobian[4, c] = wy
         grasp_jacobian[5, c] = wz
     return placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian
+
+
+@njit("f8[::1](f8[:, :], f8[:, :], i8[::1], i8[::1], f8[::1])", cache=True, nogil=True)
+def pair_gaps(
+    first_centres: FloatArray,
+    second_centres: FloatArray,
+    first: IntArray,
+    second: IntArray,
+    radii: FloatArray,
+) -> FloatArray:
+    """Surface distances of sphere pairs, shape (P,) [m]: ``|c_a - c_b| - r_a - r_b`` for
+    ``a = first[k]`` among ``first_centres`` (..., 3) and ``b = second[k]`` among
+    ``second_centres``; ``radii`` of the first set's spheres then the second's, indexed alike
+    (the self pairs: both sets are the arm's spheres then the base's)."""
+    count = first.shape[0]
+    out = np.empty(count)
+    for k in range(count):
+        a, b = first[k], second[k]
+        dx = first_centres[a, 0] - second_centres[b, 0]
+        dy = first_centres[a, 1] - second_centres[b, 1]
+        dz = first_centres[a, 2] - second_centres[b, 2]
+        out[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - radii[a] - radii[b]
+    return out

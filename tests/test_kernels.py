@@ -165,3 +165,19 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         assert len(kernel.signatures) == 1, kernel
     with pytest.raises(TypeError):
         kernels.largest_displacements(np.zeros((2, 3, 3), dtype=np.float32), np.zeros((3, 3)))
+
+
+def test_self_pair_gaps_are_their_numpy_twins(dense_robot, rng):
+    """The self pairs' surface distances, compiled and in NumPy, at seeded random
+    configurations: equal to round-off, overlapping and apart pairs among them."""
+    from aapf_service.clearance import ArmClearance
+    from aapf_service.config import ServiceConfig
+
+    arm = ArmClearance(dense_robot, ServiceConfig().clearance)
+    signs = set()
+    for q in rng.uniform(-np.pi, np.pi, (20, 6)):
+        positions = dense_robot.configuration(q, jacobians=False).point_positions
+        compiled = arm.self_distances(positions)
+        np.testing.assert_allclose(compiled, arm.self_distances_reference(positions), atol=1e-14)
+        signs |= set(np.sign(compiled).tolist())
+    assert {-1.0, 1.0} <= signs

@@ -24,3 +24,16 @@ def test_unknown_benchmark_is_an_error(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli(["nonsense", "--out", str(tmp_path)])
     assert "unknown benchmark" in capsys.readouterr().err
+
+
+def test_a_scenario_whose_goal_is_refused_is_a_rejected_row_with_the_reason():
+    """The printer goal 5 cm higher: its wrist's spheres overlap the printer's at the goal pose
+    (the sphere models' conservatism, docs/scenarios.md), so the planner refuses it at once; the
+    row says so, with the reason, instead of an idle run to the time limit."""
+    from aapf_service.bench.scenarios import family, run_one
+    from aapf_service.config import ServiceConfig
+
+    goals = dict((goal.id, goal) for scene, goal in family() if goal is not None)
+    row = run_one("printer", goals["printer_+0.05m_+0.00rad"], ServiceConfig())
+    assert row["outcome"] == "rejected" and row["time_s"] == 0.0
+    assert "goal pose" in str(row["message"]) and "wrist_3" in str(row["message"])

@@ -65,7 +65,21 @@ def run_one(scene_name: str, goal: GoalRequest | None, config: ServiceConfig) ->
     for _ in range(5):
         bench.tick()
     goal = goal if goal is not None else goal_of(scene_name, robot)
+    rejected = bench.loop.rejected
     bench.loop.on_goal(goal, bench.t)
+    if bench.loop.rejected > rejected:  # refused at once (a goal pose in collision): said so
+        return {
+            "scene": scene_name,
+            "goal": goal.id,
+            "outcome": "rejected",
+            "message": bench.loop.last_rejection,
+            "time_s": 0.0,
+            "position_error_m": math.nan,
+            "orientation_error_rad": math.nan,
+            "mesh_scene_min_m": math.nan,
+            "mesh_self_min_m": math.nan,
+            "contact": False,
+        }
     start, commanded, state, output = bench.t, [], "", None
     while bench.t - start < TIMEOUT:
         output, _ = bench.tick()
@@ -100,6 +114,7 @@ def scenarios(config: ServiceConfig | None = None) -> dict[str, object]:
         "name": "scenarios",
         "runs": len(rows),
         "converged": sum(r["outcome"] == "converged" for r in rows),
+        "rejected": sum(r["outcome"] == "rejected" for r in rows),
         "contacts": sum(bool(r["contact"]) for r in rows),
         "rows": rows,
     }

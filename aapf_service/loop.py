@@ -263,8 +263,9 @@ class PlannerLoop:
         self._path_ticket = 0
         """The escape's newest path request (:mod:`aapf_service.joint_paths`)."""
         self._at_goal_since: float | None = None
-        self._held_for_configuration_since: float | None = None
         """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
+        self._held_for_configuration_since: float | None = None
+        """Since when a stalled arm has been held for the first whole-arm solve [s]."""
         self._outside_since: float | None = None
         """Since when the converged arm has been outside the goal's tolerances [s]."""
         self._awaited: tuple[int, bool, int] | None = None

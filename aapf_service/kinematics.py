@@ -4,8 +4,10 @@
 collision model's spheres to its collision meshes (:mod:`aapf_service.collision_model`) and adds
 one operational frame per control point and one for the grasp point (TCP). ``Configuration`` runs
 forward kinematics (and, when asked, the frame Jacobians) once for a joint vector; the fields read
-poses and Jacobians only through it. Nothing here is hand-derived: every position and Jacobian
-comes from Pinocchio.
+poses and Jacobians only through it. They come from one compiled pass over the serial chain
+(:func:`aapf_service.kernels.chain_kinematics`, built from Pinocchio's model: its joint
+placements and axes), which the tests compare with Pinocchio's own ``computeJointJacobians`` and
+``getFrameJacobian`` (:func:`pinocchio_kinematics`) to round-off.
 
 Frames: the world frame is the URDF's ``base_link``. Jacobians are ``LOCAL_WORLD_ALIGNED``: the
 linear rows give the velocity of the point in the world frame [m/s per rad/s], the angular rows

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from aapf_service import kernels
+from aapf_service import convex_distance, kernels
 from aapf_service.collision_model import (
     BODY_CHAIN,
     LINK_BODIES,
@@ -190,6 +190,36 @@ class NearDistances:
     normal: FloatArray
 
 
+def _shape_tables(
+    pieces: tuple[ConvexPiece, ...],
+) -> tuple[IntArray, IntArray, FloatArray, FloatArray]:
+    """The pieces' shapes as :mod:`aapf_service.convex_distance` reads them: kind per piece,
+    vertex ranges, vertices (their frames) [m], and (radius, half length) of the cylinders."""
+    kinds = np.zeros(len(pieces), dtype=np.int64)
+    starts = np.zeros(len(pieces) + 1, dtype=np.int64)
+    cylinders = np.zeros((len(pieces), 2))
+    chunks: list[FloatArray] = []
+    for k, piece in enumerate(pieces):
+        shape = piece.shape
+        if isinstance(shape, coal.Cylinder):
+            kinds[k] = convex_distance.KIND_CYLINDER
+            cylinders[k] = shape.radius, shape.halfLength
+            points = np.zeros((0, 3))
+        elif isinstance(shape, coal.Box):
+            half = np.array(shape.halfSide, dtype=np.float64)
+            points = np.array(np.meshgrid(*([-1.0, 1.0],) * 3)).reshape(3, -1).T * half
+        elif hasattr(shape, "points"):
+            points = np.array(shape.points(), dtype=np.float64).reshape(-1, 3)
+        else:
+            raise ModelError(type(shape).__name__, "no support function for this piece's shape")
+        if shape.getSweptSphereRadius() != 0.0:
+            raise ModelError(type(shape).__name__, "swept-sphere pieces are not supported")
+        chunks.append(points)
+        starts[k + 1] = starts[k] + len(points)
+    vertices = np.ascontiguousarray(np.vstack(chunks), dtype=np.float64).reshape(-1, 3)
+    return kinds, starts, vertices, cylinders
+
+
 class NearPairs:
     """The body pairs two or three joints apart, measured on convex pieces of their meshes.
 
@@ -242,6 +272,12 @@ class NearPairs:
             coal.ComputeDistance(pieces[i].shape, pieces[j].shape)
             for i, j in zip(self._first, self._second, strict=True)
         ]
+        self._kinds, self._starts, self._vertices, self._cylinders = _shape_tables(pieces)
+        """The pieces' shapes for the compiled GJK (:mod:`aapf_service.convex_distance`)."""
+        self._simplices = np.zeros((len(self._first), 4, 6))
+        self._simplex_sizes = np.zeros((len(self._first), 1), dtype=np.int64)
+        """Each piece pair's last GJK simplex (its points on both pieces, in their frames, and
+        how many), where its next GJK starts."""
         joint_of = {p.body: p.joint for p in pieces}
         self.joints = np.array(
             [(joint_of[a], joint_of[b]) for a, b in self.body_pairs], dtype=np.int64
@@ -387,15 +423,15 @@ class NearPairs:
         Piece pairs whose bounding spheres are within ``cutoff`` [m] are measured by GJK; the
         others count with their bounding-sphere distance. ``only``: body pairs to measure
         (the others are ``inf``).
+
+        The pieces apart are measured by the compiled GJK
+        (:func:`aapf_service.convex_distance.pair_distances`, one pass over every close piece
+        pair); a body pair with a piece pair that overlaps (a penetration depth) is measured
+        again with coal, as :meth:`measure_reference` measures every pair.
         """
-        count = len(self.body_pairs)
-        measured = np.zeros(count, dtype=bool)
-        point_a = np.zeros((count, 3))
-        point_b = np.zeros((count, 3))
-        normal = np.zeros((count, 3))
         index = self._subset(only)
-        first, second = self._first[index], self._second[index]
-        distance, close, gaps, pieces, rotations, translations = kernels.piece_screen(
+        first, second, owner = self._first[index], self._second[index], self._owner[index]
+        bounds, close, gaps, pieces, rotations, translations = kernels.piece_screen(
             joint_placements,
             self._piece_joint,
             self._piece_center,
@@ -403,32 +439,122 @@ class NearPairs:
             self._piece_placement,
             first,
             second,
-            self._owner[index],
+            owner,
             cutoff,
-            count,
+            len(self.body_pairs),
         )
-        # Every piece a close pair may need, placed in one compiled pass (per-piece 4x4
-        # products and new coal objects cost more than the GJK calls themselves).
+        row_of = np.full(len(self.pieces), -1, dtype=np.int64)
+        row_of[pieces] = np.arange(len(pieces))
+        distance, measured, point_a, point_b, normal, needs_depth = convex_distance.pair_distances(
+            first[close],
+            second[close],
+            owner[close],
+            index[close],
+            gaps,
+            bounds,
+            row_of,
+            rotations,
+            translations,
+            self._kinds,
+            self._starts,
+            self._vertices,
+            self._cylinders,
+            convex_distance.TOLERANCE,
+            self._simplices,
+            self._simplex_sizes,
+        )
+        if needs_depth.any():
+            again = needs_depth[owner[close]]
+            depth = self._measure_with_coal(
+                first[close[again]],
+                second[close[again]],
+                owner[close[again]],
+                gaps[again],
+                index[close[again]],
+                bounds,
+                pieces,
+                rotations,
+                translations,
+            )
+            for field, value in (
+                (distance, depth.distance),
+                (measured, depth.measured),
+                (point_a, depth.point_a),
+                (point_b, depth.point_b),
+                (normal, depth.normal),
+            ):
+                field[needs_depth] = value[needs_depth]
+        return NearDistances(distance, measured, point_a, point_b, normal)
+
+    def measure_reference(
+        self, joint_placements: FloatArray, cutoff: float, only: IntArray | None = None
+    ) -> NearDistances:
+        """:meth:`measure` with coal's GJK and EPA on every close piece pair (the reference
+        the tests compare with)."""
+        index = self._subset(only)
+        first, second, owner = self._first[index], self._second[index], self._owner[index]
+        bounds, close, gaps, pieces, rotations, translations = kernels.piece_screen(
+            joint_placements,
+            self._piece_joint,
+            self._piece_center,
+            self._piece_radius,
+            self._piece_placement,
+            first,
+            second,
+            owner,
+            cutoff,
+            len(self.body_pairs),
+        )
+        return self._measure_with_coal(
+            first[close],
+            second[close],
+            owner[close],
+            gaps,
+            index[close],
+            bounds,
+            pieces,
+            rotations,
+            translations,
+        )
+
+    def _measure_with_coal(
+        self,
+        first: IntArray,
+        second: IntArray,
+        owner: IntArray,
+        gaps: FloatArray,
+        functors: IntArray,
+        bounds: FloatArray,
+        pieces: IntArray,
+        rotations: FloatArray,
+        translations: FloatArray,
+    ) -> NearDistances:
+        """Branch and bound over piece pairs (nearest bounding gap first) with coal: piece pair
+        ``k`` joins pieces ``first[k]``, ``second[k]`` of body pair ``owner[k]`` through functor
+        ``functors[k]``; ``pieces`` placed at ``rotations``, ``translations``."""
+        count = len(self.body_pairs)
+        measured = np.zeros(count, dtype=bool)
+        point_a = np.zeros((count, 3))
+        point_b = np.zeros((count, 3))
+        normal = np.zeros((count, 3))
         for row, piece in enumerate(pieces.tolist()):
             self._transforms[piece].setTransform(rotations[row], translations[row])
-        owner = self._owner[index]
         # The loop works on Python lists: numpy scalars cost more than the GJK calls do.
-        best = distance.tolist()
+        best = bounds.tolist()
         nearest: dict[int, tuple[FloatArray, FloatArray, FloatArray]] = {}
         result, request, transforms = self._result, self._request, self._transforms
-        functors = self._functors
         for i, j, pair, gap, functor in zip(
-            first[close].tolist(),
-            second[close].tolist(),
-            owner[close].tolist(),
+            first.tolist(),
+            second.tolist(),
+            owner.tolist(),
             gaps.tolist(),
-            index[close].tolist(),
+            functors.tolist(),
             strict=True,
         ):
             if gap >= best[pair]:
                 continue
             result.clear()
-            d = functors[functor](transforms[i], transforms[j], request, result)
+            d = self._functors[functor](transforms[i], transforms[j], request, result)
             if d < best[pair]:
                 best[pair] = d
                 # coal's normal points from the first shape to the second, overlapping or not

@@ -446,14 +446,93 @@ class ArmClearance:
         the speed allowed. ``arm_velocity``: the joint velocity the arm is commanded at now
         [rad/s], for ``arm_prediction_horizon`` (``None``: at rest)."""
         p = self.params
+        distances = self.distances(config, obstacles)
+        if arm_velocity is None:
+            arm_velocity = np.zeros(config.q.shape[0])
+        sphere_rows, sphere_bounds = self.sphere_rows(config, obstacles, distances, arm_velocity)
+        rows: list[FloatArray] = [sphere_rows]
+        bounds: list[FloatArray] = [sphere_bounds]
+        detail = distances.near_detail
+        if detail is not None and self.near is not None:
+            close = np.flatnonzero(detail.measured & (detail.distance < p.near_influence_distance))
+            if close.size:
+                assert config.joint_jacobian is not None
+                rows.append(-self.near.rows(detail, close, config.joint_jacobian))
+                bounds.append(
+                    self._allowed(
+                        detail.distance[close], p.near_safety_distance, p.near_influence_distance
+                    )
+                )
+        floor = distances.floor_detail
+        if floor is not None and self.floor is not None:
+            close = np.flatnonzero(floor.distance < p.floor_influence_distance)
+            if close.size:
+                assert config.joint_jacobian is not None
+                rows.append(-self.floor.rows(floor, close, config.joint_jacobian))
+                bounds.append(
+                    self._allowed(
+                        floor.distance[close],
+                        p.floor_safety_distance,
+                        p.floor_influence_distance,
+                    )
+                )
+        if len(rows) == 1:
+            return sphere_rows, sphere_bounds, distances
+        return np.vstack(rows), np.concatenate(bounds), distances
+
+    def sphere_rows(
+        self,
+        config: Configuration,
+        obstacles: ObstacleArrays,
+        distances: PairDistances,
+        arm_velocity: FloatArray,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The dampers of the sphere pairs (obstacle pairs, then self pairs) inside their
+        influence at their predicted distance, ``A v <= b`` (compiled:
+        :func:`kernels.sphere_damper_rows`; :meth:`sphere_rows_reference` is its NumPy twin)."""
+        jacobians = config.point_jacobians
+        assert jacobians is not None
+        p = self.params
+        return kernels.sphere_damper_rows(
+            np.ascontiguousarray(config.point_positions),
+            np.ascontiguousarray(jacobians),
+            np.ascontiguousarray(arm_velocity, dtype=np.float64),
+            np.ascontiguousarray(distances.obstacles).reshape(len(self.radii), -1),
+            np.ascontiguousarray(obstacles.centers).reshape(-1, 3),
+            np.ascontiguousarray(obstacles.velocities).reshape(-1, 3),
+            self.robot.sphere_centers(config.point_positions),
+            self._first,
+            self._second,
+            np.ascontiguousarray(distances.self),
+            np.array(
+                (
+                    p.influence_distance,
+                    p.safety_distance,
+                    p.self_influence_distance,
+                    p.self_safety_distance,
+                    p.prediction_horizon,
+                    p.arm_prediction_horizon,
+                    p.approach_speed,
+                    p.damper_margin,
+                    p.max_separation_speed,
+                )
+            ),
+        )
+
+    def sphere_rows_reference(
+        self,
+        config: Configuration,
+        obstacles: ObstacleArrays,
+        distances: PairDistances,
+        arm_velocity: FloatArray,
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`sphere_rows` in NumPy."""
+        p = self.params
         jacobians = config.point_jacobians
         assert jacobians is not None
         positions = config.point_positions
-        distances = self.distances(config, obstacles)
-        rows: list[FloatArray] = []
-        bounds: list[FloatArray] = []
-        if arm_velocity is None:
-            arm_velocity = np.zeros(jacobians.shape[2])
+        rows: list[FloatArray] = [np.zeros((0, jacobians.shape[2]))]
+        bounds: list[FloatArray] = [np.zeros(0)]
         horizon = p.arm_prediction_horizon
         # Each sphere's speed at the commanded velocity [m/s]: it closes on nothing faster.
         sphere_speeds = np.linalg.norm(jacobians @ arm_velocity, axis=1)
@@ -496,33 +575,7 @@ class ArmClearance:
             bounds.append(
                 self._allowed(predicted, p.self_safety_distance, p.self_influence_distance)
             )
-        detail = distances.near_detail
-        if detail is not None and self.near is not None:
-            close = np.flatnonzero(detail.measured & (detail.distance < p.near_influence_distance))
-            if close.size:
-                assert config.joint_jacobian is not None
-                rows.append(-self.near.rows(detail, close, config.joint_jacobian))
-                bounds.append(
-                    self._allowed(
-                        detail.distance[close], p.near_safety_distance, p.near_influence_distance
-                    )
-                )
-        floor = distances.floor_detail
-        if floor is not None and self.floor is not None:
-            close = np.flatnonzero(floor.distance < p.floor_influence_distance)
-            if close.size:
-                assert config.joint_jacobian is not None
-                rows.append(-self.floor.rows(floor, close, config.joint_jacobian))
-                bounds.append(
-                    self._allowed(
-                        floor.distance[close],
-                        p.floor_safety_distance,
-                        p.floor_influence_distance,
-                    )
-                )
-        if not rows:
-            return np.zeros((0, 6)), np.zeros(0), distances
-        return np.vstack(rows), np.concatenate(bounds), distances
+        return np.vstack(rows), np.concatenate(bounds)
 
     def _allowed(self, distance: FloatArray, safety: float, influence: float) -> FloatArray:
         """Approach speed allowed at ``distance`` [m/s] (negative: separation required): zero

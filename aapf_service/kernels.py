@@ -593,3 +593,138 @@ def pair_gaps(
         dz = first_centres[a, 2] - second_centres[b, 2]
         out[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - radii[a] - radii[b]
     return out
+
+
+@njit(cache=True, nogil=True)
+def _allowed_speed(
+    distance: float,
+    safety: float,
+    influence: float,
+    approach_speed: float,
+    margin: float,
+    max_separation: float,
+) -> float:
+    """A damper's allowed approach speed at ``distance`` [m/s] (``ArmClearance._allowed``)."""
+    rest = safety + margin
+    return max(approach_speed * (distance - rest) / (influence - rest), -max_separation)
+
+
+@njit(
+    "Tuple((f8[:, ::1], f8[::1]))(f8[:, ::1], f8[:, :, ::1], f8[::1], f8[:, ::1], f8[:, ::1], "
+    "f8[:, ::1], f8[:, ::1], i8[::1], i8[::1], f8[::1], f8[::1])",
+    cache=True,
+    nogil=True,
+)
+def sphere_damper_rows(
+    positions: FloatArray,
+    jacobians: FloatArray,
+    arm_velocity: FloatArray,
+    obstacle_distances: FloatArray,
+    obstacle_centers: FloatArray,
+    obstacle_velocities: FloatArray,
+    sphere_centers: FloatArray,
+    first: IntArray,
+    second: IntArray,
+    self_distances: FloatArray,
+    params: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """The velocity dampers ``A v <= b`` of the sphere pairs inside their influence (obstacle
+    pairs in row-major order of ``obstacle_distances`` (N, M), then the self pairs
+    ``first``/``second`` over ``sphere_centers`` (the control spheres, then the base's) with
+    ``self_distances`` (P,)): the rows :meth:`ArmClearance.sphere_rows_reference` builds in
+    NumPy, in the same order. ``positions`` (N, 3) and ``jacobians`` (N, 3, nv) of the control
+    spheres; ``arm_velocity`` (nv,) [rad/s]. ``params``: influence, safety, self influence,
+    self safety distances [m], prediction horizon and arm prediction horizon [s], approach
+    speed [m/s], damper margin [m], max separation speed [m/s].
+    """
+    influence, safety, self_influence, self_safety = params[0], params[1], params[2], params[3]
+    horizon_obstacle, horizon_arm = params[4], params[5]
+    approach_speed, margin, max_separation = params[6], params[7], params[8]
+    spheres, joints = jacobians.shape[0], jacobians.shape[2]
+    obstacles = obstacle_centers.shape[0]
+    pairs = first.shape[0]
+    speeds = np.zeros(sphere_centers.shape[0])  # the base spheres do not move
+    for n in range(spheres):
+        sx = sy = sz = 0.0
+        for j in range(joints):
+            sx += jacobians[n, 0, j] * arm_velocity[j]
+            sy += jacobians[n, 1, j] * arm_velocity[j]
+            sz += jacobians[n, 2, j] * arm_velocity[j]
+        speeds[n] = math.sqrt(sx * sx + sy * sy + sz * sz)
+    obstacle_speed = np.empty(obstacles)
+    for m in range(obstacles):
+        vx, vy, vz = obstacle_velocities[m, 0], obstacle_velocities[m, 1], obstacle_velocities[m, 2]
+        obstacle_speed[m] = math.sqrt(vx * vx + vy * vy + vz * vz)
+    count = 0
+    for n in range(spheres):
+        for m in range(obstacles):
+            reach = influence + obstacle_speed[m] * horizon_obstacle + horizon_arm * speeds[n]
+            if obstacle_distances[n, m] < reach:
+                count += 1
+    for k in range(pairs):
+        if self_distances[k] < self_influence + horizon_arm * (
+            speeds[first[k]] + speeds[second[k]]
+        ):
+            count += 1
+    rows = np.empty((count, joints))
+    bounds = np.empty(count)
+    normal = np.empty(3)
+    r = 0
+    for n in range(spheres):
+        for m in range(obstacles):
+            distance = obstacle_distances[n, m]
+            reach = influence + obstacle_speed[m] * horizon_obstacle + horizon_arm * speeds[n]
+            if not distance < reach:
+                continue
+            length = 0.0
+            for d in range(3):
+                normal[d] = positions[n, d] - obstacle_centers[m, d]
+                length += normal[d] * normal[d]
+            length = max(math.sqrt(length), 1e-12)
+            toward = 0.0
+            for d in range(3):
+                normal[d] /= length
+                toward += normal[d] * obstacle_velocities[m, d]
+            closing = 0.0
+            for j in range(joints):
+                value = -(
+                    normal[0] * jacobians[n, 0, j]
+                    + normal[1] * jacobians[n, 1, j]
+                    + normal[2] * jacobians[n, 2, j]
+                )
+                rows[r, j] = value
+                closing += value * arm_velocity[j]
+            predicted = (
+                distance - max(toward, 0.0) * horizon_obstacle - max(closing, 0.0) * horizon_arm
+            )
+            bounds[r] = (
+                _allowed_speed(predicted, safety, influence, approach_speed, margin, max_separation)
+                - toward
+            )
+            r += 1
+    for k in range(pairs):
+        a, b = first[k], second[k]
+        if not self_distances[k] < self_influence + horizon_arm * (speeds[a] + speeds[b]):
+            continue
+        length = 0.0
+        for d in range(3):
+            normal[d] = sphere_centers[a, d] - sphere_centers[b, d]
+            length += normal[d] * normal[d]
+        length = max(math.sqrt(length), 1e-12)
+        for d in range(3):
+            normal[d] /= length
+        closing = 0.0
+        for j in range(joints):
+            value = 0.0
+            for d in range(3):
+                ja = jacobians[a, d, j] if a < spheres else 0.0
+                jb = jacobians[b, d, j] if b < spheres else 0.0
+                value -= normal[d] * (ja - jb)
+            rows[r, j] = value
+            closing += value * arm_velocity[j]
+        predicted = self_distances[k] - max(closing, 0.0) * horizon_arm
+        bounds[r] = _allowed_speed(
+            predicted, self_safety, self_influence, approach_speed, margin, max_separation
+        )
+        r += 1
+    return rows, bounds

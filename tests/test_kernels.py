@@ -181,3 +181,49 @@ def test_self_pair_gaps_are_their_numpy_twins(dense_robot, rng):
         np.testing.assert_allclose(compiled, arm.self_distances_reference(positions), atol=1e-14)
         signs |= set(np.sign(compiled).tolist())
     assert {-1.0, 1.0} <= signs
+
+
+def test_sphere_damper_rows_are_their_numpy_twins(dense_robot, rng):
+    """The sphere pairs' dampers, compiled and in NumPy, at seeded random configurations
+    among moving obstacles, with the arm commanded at random velocities: the same rows in the
+    same order, obstacle and self pairs both present, obstacles closing and receding."""
+    import dataclasses
+
+    from aapf_service.clearance import ArmClearance
+    from aapf_service.config import ServiceConfig
+    from aapf_service.obstacles import ObstacleArrays
+    from aapf_service.protocol import Sphere
+
+    arm = ArmClearance(dense_robot, ServiceConfig().clearance)
+    obstacle_rows = self_rows = closing = 0
+    for k, q in enumerate(rng.uniform(-np.pi, np.pi, (30, 6))):
+        config = dense_robot.configuration(q)
+        spheres = [
+            Sphere(
+                f"s{i}",
+                tuple(rng.uniform(-0.6, 0.6, 3)),
+                float(rng.uniform(0.01, 0.1)),
+                0.1,
+                velocity=tuple(rng.normal(0.0, 0.3, 3)),
+            )
+            for i in range(40 if k % 5 else 0)  # some configurations without obstacles
+        ]
+        obstacles = ObstacleArrays.pack(spheres, 1e-4)
+        velocity = rng.normal(0.0, 0.5, 6)
+        distances = arm.distances(config, obstacles)
+        rows, bounds = arm.sphere_rows(config, obstacles, distances, velocity)
+        rows_ref, bounds_ref = arm.sphere_rows_reference(config, obstacles, distances, velocity)
+        assert rows.shape == rows_ref.shape
+        np.testing.assert_allclose(rows, rows_ref, atol=1e-12)
+        np.testing.assert_allclose(bounds, bounds_ref, atol=1e-12)
+        # how many rows each kind of pair gave: the same call with the other kind out of reach
+        no_self = dataclasses.replace(distances, self=np.full_like(distances.self, np.inf))
+        from_obstacles = len(arm.sphere_rows(config, obstacles, no_self, velocity)[1])
+        obstacle_rows += from_obstacles
+        self_rows += len(bounds) - from_obstacles
+        closing += int(np.sum(bounds < 0.0))
+    assert obstacle_rows > 50 and self_rows > 50 and closing > 10, (
+        obstacle_rows,
+        self_rows,
+        closing,
+    )

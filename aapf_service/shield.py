@@ -107,6 +107,9 @@ class StopShield:
         self._verified_time = 0.0
         self.interventions = 0
         self._sampled: dict[tuple[int, float], tuple[Trajectory, FloatArray]] = {}
+        self._sampled_kinematics: dict[
+            tuple[int, float], tuple[Trajectory, tuple[FloatArray, FloatArray]]
+        ] = {}
         pairs = len(clearance.near) if clearance.near is not None else 0
         joints = self.robot.model.njoints
         self._anchor_placements = np.zeros((NEAR_ANCHORS, joints, 4, 4))
@@ -146,7 +149,15 @@ class StopShield:
         """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
         ticks checked: :meth:`path_violation` of its positions at every tick."""
         samples = self._sample(trajectory, start)
-        return self.path_violation(samples, obstacles, allowance, near_reference, near, first_found)
+        return self.path_violation(
+            samples,
+            obstacles,
+            allowance,
+            near_reference,
+            near,
+            first_found,
+            lambda: self._sample_kinematics(trajectory, start),
+        )
 
     def path_violation(
         self,
@@ -156,6 +167,7 @@ class StopShield:
         near_reference: NearReference | None = None,
         near: bool = True,
         first_found: bool = False,
+        kinematics: Callable[[], tuple[FloatArray, FloatArray]] | None = None,
     ) -> tuple[float, int]:
         """Deepest incursion below a safety distance at the joint positions ``samples`` (K, 6)
         [rad] (a stop's ticks, or points along a joint path) [m], and the samples checked.
@@ -166,6 +178,8 @@ class StopShield:
         check the near body pairs and the floor (a stop verified before needs no new check of
         them: the arm's own geometry does not change). ``first_found``: return as soon as an
         incursion is found, with the deepest found so far (a lower bound; 0 still means none).
+        ``kinematics``: gives the samples' joint placements and control sphere centres when
+        they are known already (else they are computed here, if needed).
 
         Three stages, each exact for what it lets pass: the joint excursions from the first
         sample bound how far each sphere can move (``lever_bounds``); where that bound leaves a
@@ -217,8 +231,11 @@ class StopShield:
             and floor_bodies.size == 0
         ):
             return 0.0, 0
-        placements = self.robot.joint_placements_batch(samples)
-        positions = self.robot.point_positions_at(placements)  # (K, N, 3)
+        if kinematics is not None:
+            placements, positions = kinematics()
+        else:
+            placements = self.robot.joint_placements_batch(samples)
+            positions = self.robot.point_positions_at(placements)  # (K, N, 3)
         moved = kernels.largest_displacements(positions, start_positions)
         obstacle_pairs, self_pairs = doubtful(
             np.concatenate((moved, np.zeros(len(self.robot.base_radii))))
@@ -330,15 +347,53 @@ class StopShield:
         self._anchor_distances[slot] = np.where(np.isinf(distances), -np.inf, distances)
         self._anchor_count += 1
 
-    def _reach(self, position: FloatArray, stops: list[Trajectory]) -> float:
-        """Bound of how far any control sphere gets from where it is at ``position`` along
-        any of ``stops`` [m] (lever bounds of the joint excursions)."""
+    def _reach(
+        self,
+        position: FloatArray,
+        start_positions: FloatArray,
+        stops: list[Trajectory],
+        enough: float,
+    ) -> float:
+        """How far any control sphere gets from where it is at ``position`` (its centres
+        ``start_positions`` (N, 3)) at the ticks of any of ``stops`` [m], or a bound of that
+        which is below ``enough`` [m]: the ticks are where the check looks, and every obstacle
+        further than this plus the safety distance stays clear at all of them.
+
+        First the cheap bound (the joints' excursions times the levers); where that is not
+        below ``enough``, the displacements at the stops' ticks themselves (forward
+        kinematics of their positions). The bound alone reached 0.27-0.75 m (median 0.59) on
+        the printer approach among 10,000 spheres, past the near list's skin, so a quarter of
+        the ticks checked their stops against the shield's wide list (5,400 spheres)."""
         excursion = np.zeros(N_JOINTS)
         for stop in stops:
             samples = self._sample(stop, 0.0)
             excursion = np.maximum(excursion, np.max(np.abs(samples - position[None]), axis=0))
         n = len(self.clearance.radii)
-        return float(np.max(self.robot.lever_bounds[:n] @ excursion))
+        bound = float(np.max(self.robot.lever_bounds[:n] @ excursion))
+        if bound < enough:
+            return bound
+        moved = 0.0
+        for stop in stops:
+            _, positions = self._sample_kinematics(stop, 0.0)
+            moved = max(
+                moved, float(np.max(kernels.largest_displacements(positions, start_positions)))
+            )
+        return moved
+
+    def _sample_kinematics(
+        self, trajectory: Trajectory, start: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """The joint placements (K, njoints, 4, 4) and control sphere centres (K, N, 3) [m] at
+        :meth:`_sample`'s positions, remembered as they are (the reach and the check of a
+        candidate's stop both need them)."""
+        key = (id(trajectory), start)
+        if key not in self._sampled_kinematics:
+            placements = self.robot.joint_placements_batch(self._sample(trajectory, start))
+            self._sampled_kinematics[key] = (
+                trajectory,
+                (placements, self.robot.point_positions_at(placements)),
+            )
+        return self._sampled_kinematics[key][1]
 
     def allowance(self, distances: PairDistances) -> PairDistances:
         """How far each pair is inside its safety distance (0 when clear) [m]."""
@@ -374,11 +429,20 @@ class StopShield:
         if not self.clearance.params.enabled:
             return ShieldDecision(candidate, False, 0.0, 0, candidate)
         self._sampled = {k: v for k, v in self._sampled.items() if v[0] is self._verified}
+        self._sampled_kinematics = {
+            k: v for k, v in self._sampled_kinematics.items() if v[0] is self._verified
+        }
         candidate_stop = self.stop_trajectory(candidate)
         config = self.robot.configuration(current.position, jacobians=False)
         if math.isfinite(omitted_clearance):
             stops = [candidate_stop] + ([self._verified] if self._verified is not None else [])
-            reach = self._reach(current.position, stops) + self.clearance.params.safety_distance
+            safety = self.clearance.params.safety_distance
+            reach = (
+                self._reach(
+                    current.position, config.point_positions, stops, omitted_clearance - safety
+                )
+                + safety
+            )
             if reach >= omitted_clearance:
                 if within is None:
                     raise PlannerError("shield", "the stop reaches obstacles it was not given")

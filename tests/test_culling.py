@@ -176,3 +176,49 @@ def test_the_store_gives_the_shield_every_obstacle_within_reach_of_every_source(
     moved = dense_robot.configuration(q + 0.01, jacobians=False).point_positions
     assert store.within(moved, dense_robot.radii, 0.4) is given
     assert store.within(positions, dense_robot.radii, 0.7) is merged
+
+
+def test_the_shields_reach_is_how_far_its_stops_carry_a_sphere(dense_robot):
+    """Seeded random states: the reach the shield asks with is the largest displacement of a
+    control sphere at its stops' ticks (each placed afresh by forward kinematics), or the
+    joints' lever bound where that already leaves enough room; a selection bound between the
+    two no longer sends the shield to the wide list."""
+    from aapf_service.clearance import ArmClearance, ClearanceParams
+    from aapf_service.obstacles import ObstacleArrays
+    from aapf_service.shield import StopShield
+    from aapf_service.smoothing import MotionLimits, SmoothedState, sample_every
+
+    shield = StopShield(ArmClearance(dense_robot, ClearanceParams()), MotionLimits(), 0.008)
+    rng = np.random.default_rng(31)
+    empty = ObstacleArrays.pack((), 1e-4)
+    spared = 0
+    for _ in range(20):
+        q = rng.uniform(-2.5, 2.5, 6)
+        velocity = rng.uniform(-1.0, 1.0, 6)
+        current = SmoothedState(q, velocity, np.zeros(6))
+        candidate = SmoothedState(q + velocity * 0.008, velocity, np.zeros(6))
+        stops = [shield.stop_trajectory(candidate), shield.stop_trajectory(current)]
+        start = dense_robot.configuration(q, jacobians=False).point_positions
+        moved = 0.0
+        for stop in stops:
+            for position in sample_every(stop, 0.0, 0.008)[1]:
+                at = dense_robot.configuration(position, jacobians=False).point_positions
+                moved = max(moved, float(np.max(np.linalg.norm(at - start, axis=1))))
+        exact = shield._reach(q, start, stops, enough=0.0)
+        bound = shield._reach(q, start, stops, enough=np.inf)
+        assert exact == pytest.approx(moved, abs=1e-9)
+        assert bound >= exact - 1e-12 and bound > 1.2 * exact
+        between = (exact + bound) / 2.0
+        assert shield._reach(q, start, stops, enough=between) == pytest.approx(exact)
+        # a selection that leaves out nothing within the exact reach is not widened
+        safety = shield.clearance.params.safety_distance
+        asked: list[float] = []
+
+        def within(positions: np.ndarray, reach: float) -> ObstacleArrays:
+            asked.append(reach)
+            return empty
+
+        shield.reset()
+        shield.choose(current, candidate, empty, None, 1, between + safety, within)
+        spared += int(not asked)
+    assert spared == 20

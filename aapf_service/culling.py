@@ -141,12 +141,15 @@ def within_reach(
     """Indices of the source's obstacles whose surface is within ``reach`` [m] (one value, or
     one per obstacle) of the surface of a sphere at ``positions`` (N, 3) with ``radii`` (N,),
     and every obstacle with a velocity. Exact, in one compiled pass over the set
-    (:func:`aapf_service.kernels.nearest_gaps`: 100,000 spheres against 42 in about 18 ms
-    here, where a rebuild with SciPy's k-d tree took 76 ms at the near skin and 0.5 s at the
-    shield's wider one)."""
+    (:func:`aapf_service.kernels.within_reach_mask`: the spheres' bounding box rules out most
+    of a cloud at once; 10,000 spheres against 42 in 0.05 ms on session 25's machine, where
+    computing every gap took 0.5 ms, and a rebuild with SciPy's k-d tree took 76 ms at the
+    near skin and 0.5 s at the shield's wider one for 100,000)."""
     arrays = entry.arrays
     if len(arrays) == 0:
         return np.zeros(0, dtype=np.int64)
-    gaps = kernels.nearest_gaps(arrays.centers, arrays.radii, positions, radii)
+    reaches = np.empty(len(arrays))
+    reaches[:] = reach
+    inside = kernels.within_reach_mask(arrays.centers, arrays.radii, reaches, positions, radii)
     moving = np.flatnonzero(np.any(arrays.velocities != 0.0, axis=1))
-    return np.asarray(np.union1d(np.flatnonzero(gaps <= reach), moving), dtype=np.int64)
+    return np.asarray(np.union1d(np.flatnonzero(inside), moving), dtype=np.int64)

@@ -241,6 +241,52 @@ def nearest_gaps(
     return out
 
 
+@njit("b1[::1](f8[:, :], f8[:], f8[::1], f8[:, :], f8[:])", cache=True, nogil=True)
+def within_reach_mask(
+    centers: FloatArray,
+    radii: FloatArray,
+    reach: FloatArray,
+    points: FloatArray,
+    point_radii: FloatArray,
+) -> npt.NDArray[np.bool_]:
+    """Whether each obstacle's surface is within ``reach`` (M,) [m] of any sphere's: the test
+    ``nearest_gaps(...) <= reach`` without computing every gap. An obstacle outside the
+    spheres' bounding box grown by its reach and radius is out at once (most of a camera's
+    cloud); the others compare squared centre distances and stop at the first sphere in
+    reach."""
+    obstacles, count = centers.shape[0], points.shape[0]
+    out = np.zeros(obstacles, dtype=np.bool_)
+    if count == 0:
+        return out
+    low = np.full(3, np.inf)
+    high = np.full(3, -np.inf)
+    for n in range(count):
+        for d in range(3):
+            low[d] = min(low[d], points[n, d] - point_radii[n])
+            high[d] = max(high[d], points[n, d] + point_radii[n])
+    for m in range(obstacles):
+        grow = reach[m] + radii[m]
+        x, y, z = centers[m, 0], centers[m, 1], centers[m, 2]
+        if (
+            x < low[0] - grow
+            or x > high[0] + grow
+            or y < low[1] - grow
+            or y > high[1] + grow
+            or z < low[2] - grow
+            or z > high[2] + grow
+        ):
+            continue
+        for n in range(count):
+            limit = grow + point_radii[n]
+            if limit < 0.0:
+                continue
+            dx, dy, dz = x - points[n, 0], y - points[n, 1], z - points[n, 2]
+            if dx * dx + dy * dy + dz * dz <= limit * limit:
+                out[m] = True
+                break
+    return out
+
+
 @njit("f8[::1](f8[:, :, :], f8[:, :])", cache=True, nogil=True)
 def largest_displacements(positions: FloatArray, start: FloatArray) -> FloatArray:
     """Each point's largest distance from ``start`` (N, 3) over ``positions`` (K, N, 3) [m]."""

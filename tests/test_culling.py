@@ -191,6 +191,12 @@ def test_the_shields_reach_is_how_far_its_stops_carry_a_sphere(dense_robot):
     shield = StopShield(ArmClearance(dense_robot, ClearanceParams()), MotionLimits(), 0.008)
     rng = np.random.default_rng(31)
     empty = ObstacleArrays.pack((), 1e-4)
+    asked: list[float] = []
+
+    def within(positions: np.ndarray, reach: float) -> ObstacleArrays:
+        asked.append(reach)
+        return empty
+
     spared = 0
     for _ in range(20):
         q = rng.uniform(-2.5, 2.5, 6)
@@ -212,12 +218,7 @@ def test_the_shields_reach_is_how_far_its_stops_carry_a_sphere(dense_robot):
         assert shield._reach(q, start, stops, enough=between) == pytest.approx(exact)
         # a selection that leaves out nothing within the exact reach is not widened
         safety = shield.clearance.params.safety_distance
-        asked: list[float] = []
-
-        def within(positions: np.ndarray, reach: float) -> ObstacleArrays:
-            asked.append(reach)
-            return empty
-
+        asked.clear()
         shield.reset()
         shield.choose(current, candidate, empty, None, 1, between + safety, within)
         spared += int(not asked)

@@ -40,6 +40,21 @@ def test_nearest_gaps_are_the_column_minima_of_the_distance_matrix(rng):
     assert kernels.nearest_gaps(centers[:0], radii[:0], points, point_radii).shape == (0,)
 
 
+def test_the_reach_mask_is_the_gaps_within_reach(rng):
+    """Whether an obstacle is within its reach of a sphere, with the bounding-box shortcut:
+    the same as its gap compared with the reach, for obstacles inside and outside the box,
+    reaches of zero and far, and no spheres at all."""
+    points, centers = rng.uniform(-0.3, 0.3, (9, 3)), rng.uniform(-1.5, 1.5, (3000, 3))
+    point_radii, radii = rng.uniform(0, 0.1, 9), rng.uniform(0, 0.05, 3000)
+    gaps = kernels.nearest_gaps(centers, radii, points, point_radii)
+    for reach in (np.zeros(3000), np.full(3000, 0.3), rng.uniform(0.0, 1.0, 3000)):
+        mask = kernels.within_reach_mask(centers, radii, reach, points, point_radii)
+        np.testing.assert_array_equal(mask, gaps <= reach)
+        assert 0 < mask.sum() < 3000
+    none = kernels.within_reach_mask(centers, radii, np.ones(3000), points[:0], point_radii[:0])
+    assert not none.any()
+
+
 def test_nearest_centers_are_numpys_argmin_and_its_distance(rng):
     points, centers = rng.uniform(-1, 1, (500, 3)), rng.uniform(-1, 1, (7, 3))
     centers[3] = centers[1]  # a duplicate centre: the first of a tie owns, as argmin says
@@ -161,6 +176,11 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         kernels.motion_bounds,
         kernels.nearest_centers,
         kernels.piece_screen,
+        kernels.within_reach_mask,
+        kernels.sphere_damper_rows,
+        kernels.chain_kinematics,
+        kernels.floor_lowest,
+        kernels.pair_gaps,
     ):
         assert len(kernel.signatures) == 1, kernel
     with pytest.raises(TypeError):

@@ -142,17 +142,26 @@ class FloorModel:
         point = placements[:, :3, :3] @ self._all_points[lowest[0]][:, :, None]
         return FloorDistances(heights[0], point[:, :, 0] + placements[:, :3, 3])
 
-    def distances_batch(self, joint_placements: FloatArray) -> FloatArray:
+    def distances_batch(
+        self, joint_placements: FloatArray, bodies: IntArray | None = None
+    ) -> FloatArray:
         """Each body's height above the floor for a batch of configurations, shape (K, B) [m],
-        the joints at ``joint_placements`` (K, njoints, 4, 4)."""
-        return self._lowest(joint_placements)[0]
+        the joints at ``joint_placements`` (K, njoints, 4, 4); ``bodies``: only those (their
+        indices; shape (K, len(bodies)))."""
+        return self._lowest(joint_placements, bodies)[0]
 
-    def _lowest(self, joint_placements: FloatArray) -> tuple[FloatArray, IntArray]:
+    def _lowest(
+        self, joint_placements: FloatArray, bodies: IntArray | None = None
+    ) -> tuple[FloatArray, IntArray]:
+        if bodies is None:
+            joints, starts, counts = self.joints, self._starts, self._counts
+        else:
+            joints, starts, counts = self.joints[bodies], self._starts[bodies], self._counts[bodies]
         return kernels.floor_lowest(
             np.ascontiguousarray(joint_placements, dtype=np.float64),
-            self.joints,
-            self._starts,
-            self._counts,
+            np.ascontiguousarray(joints),
+            np.ascontiguousarray(starts),
+            np.ascontiguousarray(counts),
             self._all_points,
             self._offsets,
         )

@@ -277,7 +277,7 @@ class StopShield:
             )
         if floor_bodies.size and not (first_found and worst > TOLERANCE):
             assert arm.floor is not None
-            heights = arm.floor.distances_batch(placements)[:, floor_bodies]
+            heights = arm.floor.distances_batch(placements, floor_bodies)
             allowed = p.floor_safety_distance - allowance.floor[floor_bodies]
             worst = max(worst, float(np.max(allowed[None] - heights)))
         if near_pairs.size and not (first_found and worst > TOLERANCE):

@@ -84,6 +84,11 @@ def test_the_compiled_heights_are_their_numpy_twins(dense_robot, floor, rng):
                 unique += 1
     assert unique > 100  # most lowest points were compared
     assert floor.distances_batch(placements[:0]).shape == (0, len(floor))
+    # a subset of the bodies: their columns of the whole
+    some = np.array([len(floor) - 1, 0, 3])
+    np.testing.assert_array_equal(
+        floor.distances_batch(placements, some), floor.distances_batch(placements)[:, some]
+    )
 
 
 def test_a_raised_floor_lowers_every_height_by_as_much(dense_robot, floor, rng):

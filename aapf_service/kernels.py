@@ -413,6 +413,53 @@ def motion_bounds(
 
 
 @njit(
+    "b1[:, ::1](f8[:, :, :, ::1], f8[:, ::1], f8[:, :, :, ::1], i8[::1], i8[::1], f8[:, ::1], "
+    "f8[::1], f8[::1])",
+    cache=True,
+    nogil=True,
+)
+def anchor_coverage(
+    references: FloatArray,
+    known: FloatArray,
+    placements: FloatArray,
+    first: IntArray,
+    second: IntArray,
+    centre: FloatArray,
+    radius: FloatArray,
+    allowed: FloatArray,
+) -> npt.NDArray[np.bool_]:
+    """Whether some anchor vouches for each pair at each configuration, shape (K, P): pair
+    ``q`` measured ``known[a, q]`` [m] with the joints at ``references[a]`` keeps ``allowed[q]``
+    at ``placements[k]`` if ``known[a, q]`` minus the pair's :func:`motion_bounds` from there
+    is at least ``allowed[q]``. The same as ``any(known[:, None] - motion_bounds(...) >=
+    allowed, axis=0)``, stopping at the first anchor that vouches (and skipping those whose
+    measurement is already below ``allowed``)."""
+    rotation_0, moved_0 = _relative_poses(references, first, second, centre)
+    rotation, moved = _relative_poses(placements, first, second, centre)
+    anchors, count, pairs = references.shape[0], placements.shape[0], first.shape[0]
+    out = np.zeros((count, pairs), dtype=np.bool_)
+    for k in range(count):
+        for q in range(pairs):
+            for back in range(anchors):
+                a = anchors - 1 - back
+                if known[a, q] - allowed[q] < 0.0:
+                    continue  # this anchor cannot vouch however little the arm moved
+                trace = 0.0
+                for r in range(3):
+                    for m in range(3):
+                        trace += rotation_0[a, q, r, m] * rotation[k, q, r, m]
+                dx = moved[k, q, 0] - moved_0[a, q, 0]
+                dy = moved[k, q, 1] - moved_0[a, q, 1]
+                dz = moved[k, q, 2] - moved_0[a, q, 2]
+                turn = math.sqrt(max(3.0 - trace, 0.0))
+                bound = math.sqrt(dx * dx + dy * dy + dz * dz) + radius[q] * turn
+                if known[a, q] - bound >= allowed[q]:
+                    out[k, q] = True
+                    break
+    return out
+
+
+@njit(
     "Tuple((f8[::1], i8[::1], f8[::1], i8[::1], f8[:, :, ::1], f8[:, ::1]))(f8[:, :, :], "
     "i8[::1], f8[:, ::1], f8[::1], f8[:, :, ::1], i8[::1], i8[::1], i8[::1], f8, i8)",
     cache=True,

@@ -346,6 +346,45 @@ class NearPairs:
         )
         return np.asarray(bound[0] if single else bound)
 
+    def coverage(
+        self,
+        references: FloatArray,
+        known: FloatArray,
+        joint_placements: FloatArray,
+        pairs: IntArray,
+        allowed: FloatArray,
+    ) -> npt.NDArray[np.bool_]:
+        """Whether the distances ``known`` (A, len(pairs)) [m] measured at ``references``
+        (A, njoints, 4, 4) vouch that each of ``pairs`` keeps ``allowed`` (len(pairs),) [m] at
+        each of ``joint_placements`` (K, njoints, 4, 4): shape (K, len(pairs)), true where some
+        measurement minus its :meth:`motion_bound` is at least ``allowed``. Compiled
+        (:func:`aapf_service.kernels.anchor_coverage`); :meth:`coverage_reference` is its
+        NumPy twin."""
+        return np.asarray(
+            kernels.anchor_coverage(
+                np.ascontiguousarray(references),
+                np.ascontiguousarray(known, dtype=np.float64),
+                np.ascontiguousarray(joint_placements),
+                self.joints[pairs, 0],
+                self.joints[pairs, 1],
+                self._second_center[pairs],
+                self._second_radius[pairs],
+                np.ascontiguousarray(allowed, dtype=np.float64),
+            )
+        )
+
+    def coverage_reference(
+        self,
+        references: FloatArray,
+        known: FloatArray,
+        joint_placements: FloatArray,
+        pairs: IntArray,
+        allowed: FloatArray,
+    ) -> npt.NDArray[np.bool_]:
+        """:meth:`coverage` in NumPy."""
+        bound = self.motion_bound(references, joint_placements, pairs)
+        return np.asarray(np.any(known[:, None, :] - bound >= allowed[None, None, :], axis=0))
+
     def motion_bound_reference(
         self, reference: FloatArray, joint_placements: FloatArray, pairs: IntArray
     ) -> FloatArray:

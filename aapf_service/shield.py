@@ -318,9 +318,8 @@ class StopShield:
         allowed = safety - allowance.near[pairs]
         self._remember(reference.placements, reference.distances)
         count = min(self._anchor_count, NEAR_ANCHORS)
-        bound = near.motion_bound(self._anchor_placements[:count], placements, pairs)
         known = self._anchor_distances[:count][:, pairs]
-        covered = np.any(known[:, None, :] - bound >= allowed[None, None, :], axis=0)
+        covered = near.coverage(self._anchor_placements[:count], known, placements, pairs, allowed)
         worst = 0.0
         for _ in range(NEAR_MEASUREMENTS):
             open_ticks = np.flatnonzero(~np.all(covered, axis=1))
@@ -332,8 +331,9 @@ class StopShield:
             self._remember(placements[k], measured)
             if first_found and worst > TOLERANCE:
                 return worst
-            fresh = near.motion_bound(placements[k], placements, pairs)
-            covered |= measured[pairs][None] - fresh >= allowed[None]
+            covered |= near.coverage(
+                placements[k][None], measured[pairs][None], placements, pairs, allowed
+            )
             covered[k] = True
         if np.all(covered):
             return worst

@@ -225,3 +225,26 @@ def test_motion_bounds_from_several_references_and_pair_subsets_agree_with_one_a
         assert np.allclose(batched[a], one[:, subset], rtol=0.0, atol=1e-12)
     assert near.motion_bound(references[0], moved, every[:0]).shape == (7, 0)
     assert near.motion_bound(references, moved, every[:0]).shape == (4, 7, 0)
+
+
+def test_anchor_coverage_is_its_numpy_twin(dense_robot):
+    """Which ticks of a motion some measured configuration vouches for, compiled and in
+    NumPy, at seeded random anchors, motions, pair subsets and allowances: the same answer,
+    with covered and uncovered ticks, and anchors that cannot vouch at all (-inf)."""
+    near = dense_robot.near_pairs
+    rng = np.random.default_rng(17)
+    covered = uncovered = 0
+    for _ in range(30):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        anchors = dense_robot.joint_placements_batch(q + rng.normal(0.0, 0.1, (5, 6)))
+        ticks = dense_robot.joint_placements_batch(q + rng.normal(0.0, 0.1, (12, 6)))
+        pairs = np.sort(rng.choice(len(near), int(rng.integers(1, len(near) + 1)), replace=False))
+        known = np.array([near.measure(a, cutoff=np.inf).distance[pairs] for a in anchors])
+        known[rng.random(known.shape) < 0.2] = -np.inf  # not measured there
+        allowed = rng.uniform(-0.01, 0.05, len(pairs))
+        compiled = near.coverage(anchors, known, ticks, pairs, allowed)
+        reference = near.coverage_reference(anchors, known, ticks, pairs, allowed)
+        np.testing.assert_array_equal(compiled, reference)
+        covered += int(compiled.sum())
+        uncovered += int((~compiled).sum())
+    assert covered > 100 and uncovered > 100, (covered, uncovered)

@@ -46,6 +46,11 @@ class StepRule:
         self.robot = robot
         self.params = params
         self.method = method
+        self._weights = np.repeat(
+            [1.0 / params.linear_velocity_gain, 1.0 / params.angular_velocity_gain], 3
+        )
+        """The metric's task weights ``diag(I / c_v, I / c_w)``."""
+        self._damping = params.dls_damping**2 * np.eye(6)
 
     def joint_cap(self, velocity: FloatArray) -> FloatArray:
         """``velocity`` scaled down as a whole (direction kept) to the joint speed cap."""
@@ -103,10 +108,17 @@ class StepRule:
             evaluation.attractive_torque is not None and evaluation.orientation_torque is not None
         )
         assert evaluation.repulsive_torque is not None
-        attraction = self.direction(
-            config, evaluation.attractive_torque + evaluation.orientation_torque, goal
-        )
-        repulsion = self.direction(config, evaluation.repulsive_torque, goal)
+        attraction, repulsion = self.directions(
+            config,
+            np.stack(
+                (
+                    evaluation.attractive_torque + evaluation.orientation_torque,
+                    evaluation.repulsive_torque,
+                ),
+                axis=1,
+            ),
+            goal,
+        ).T
         whole = self.joint_cap(attraction + repulsion)
         proposals = [whole * self.approach_scale(whole, config, evaluation, goal)]
         if float(repulsion @ repulsion) > EVASION_RATIO**2 * float(attraction @ attraction):
@@ -117,9 +129,14 @@ class StepRule:
 
     def direction(self, config: Configuration, torque: FloatArray, goal: Goal) -> FloatArray:
         """Joint velocity [rad/s] along which the arm descends ``U``, before the speed cap."""
+        return self.directions(config, torque[:, None], goal)[:, 0]
+
+    def directions(self, config: Configuration, torques: FloatArray, goal: Goal) -> FloatArray:
+        """:meth:`direction` of each column of ``torques`` (6, T), shape (6, T) [rad/s] (one
+        factorisation of the metric for all of them)."""
         s = self.params
         if self.method.attraction_mapping == "transpose":
-            return s.joint_mobility * torque
+            return s.joint_mobility * torques
         # Levenberg-Marquardt preconditioning with the grasp frame's Jacobian:
         #   v = (J^T G J + lambda^2 I)^-1 tau,   G = diag(I/c_v, I/c_w).
         # For the attractive and orientation terms (tau = J^T F) this is exactly the damped
@@ -130,12 +147,12 @@ class StepRule:
         jacobian = config.grasp_jacobian
         assert jacobian is not None
         if goal.orientation_control:
-            weights = np.repeat([1.0 / s.linear_velocity_gain, 1.0 / s.angular_velocity_gain], 3)
+            weights = self._weights
         else:
             jacobian = jacobian[:3]
-            weights = np.full(3, 1.0 / s.linear_velocity_gain)
-        metric = jacobian.T @ (weights[:, None] * jacobian) + s.dls_damping**2 * np.eye(6)
-        return np.asarray(np.linalg.solve(metric, torque), dtype=np.float64)
+            weights = self._weights[:3]
+        metric = jacobian.T @ (weights[:, None] * jacobian) + self._damping
+        return np.asarray(np.linalg.solve(metric, torques), dtype=np.float64)
 
     def take(
         self,

@@ -136,37 +136,26 @@ class FieldTerms:
             raise PlannerError("fields", "no goal: set one before evaluating the fields")
         f = self.fields
         grasp_position = config.grasp_position
-        error = grasp_position - target
-        attractive_potential = parabolic_conic_potential(
-            error, f.attractive_gain, f.attractive_distance
-        )
+        terms = self._attraction(config, target)
+        error = terms.error
+        attractive_potential = terms.attractive
         attractive_force = parabolic_conic_force(error, f.attractive_gain, f.attractive_distance)
 
         orientation_force = np.zeros(3)
-        orientation_potential = 0.0
-        angle = math.nan
-        if goal.rotation is not None:
-            rotation_error = orientation_error(config.grasp_rotation, goal.rotation)
-            angle = math.sqrt(float(rotation_error @ rotation_error))
-            if goal.orientation_control:
-                orientation_potential = parabolic_conic_potential(
-                    -rotation_error, f.orientation_gain, f.orientation_distance
-                )
-                orientation_force = parabolic_conic_force(
-                    -rotation_error, f.orientation_gain, f.orientation_distance
-                )
+        orientation_potential = terms.orientation
+        angle = terms.angle
+        if terms.rotation_error is not None and goal.orientation_control:
+            orientation_force = parabolic_conic_force(
+                -terms.rotation_error, f.orientation_gain, f.orientation_distance
+            )
 
         repulsive_forces, repulsive_potential, min_clearance, closest = self._repulsion(config)
 
-        configuration_potential = 0.0
+        configuration_potential = terms.configuration
         configuration_torque = np.zeros(len(config.q))
-        if goal.configuration is not None and self._goal_points is not None:
-            offset = config.q - goal.configuration
-            configuration_potential = parabolic_conic_potential(
-                offset, f.configuration_gain, f.configuration_distance
-            )
+        if terms.offset is not None:
             configuration_torque = parabolic_conic_force(
-                offset, f.configuration_gain, f.configuration_distance
+                terms.offset, f.configuration_gain, f.configuration_distance
             )
 
         torque = attractive_torque = orientation_torque = repulsive_torque = None
@@ -178,10 +167,7 @@ class FieldTerms:
             torque = attractive_torque + orientation_torque + repulsive_torque
 
         return FieldEvaluation(
-            potential=attractive_potential
-            + configuration_potential
-            + orientation_potential
-            + repulsive_potential,
+            potential=_total(terms, repulsive_potential),
             attractive_potential=attractive_potential + configuration_potential,
             orientation_potential=orientation_potential,
             repulsive_potential=repulsive_potential,
@@ -307,5 +293,66 @@ class FieldTerms:
         return forces, float(potential.sum()), clearance, closest
 
     def potential(self, q: FloatArray, target: FloatArray) -> float:
-        """Total potential at ``q`` [J] (forward kinematics only, no Jacobians)."""
-        return self.evaluate(self.robot.configuration(q, jacobians=False), target).potential
+        """Total potential at ``q`` [J] (forward kinematics only, no Jacobians, no forces): the
+        same sum as :meth:`evaluate`'s ``potential``, to the bit."""
+        config = self.robot.configuration(q, jacobians=False)
+        return _total(self._attraction(config, target), self._repulsion(config)[1])
+
+    def _attraction(self, config: Configuration, target: FloatArray) -> _AttractionTerms:
+        """The attractive, orientation and configuration potentials at ``config`` with the grasp
+        point attracted to ``target`` [m], and the errors their forces need."""
+        goal = self.goal
+        assert goal is not None
+        f = self.fields
+        error = config.grasp_position - target
+        attractive = parabolic_conic_potential(error, f.attractive_gain, f.attractive_distance)
+        rotation_error = None
+        orientation = 0.0
+        angle = math.nan
+        if goal.rotation is not None:
+            rotation_error = orientation_error(config.grasp_rotation, goal.rotation)
+            angle = math.sqrt(float(rotation_error @ rotation_error))
+            if goal.orientation_control:
+                orientation = parabolic_conic_potential(
+                    -rotation_error, f.orientation_gain, f.orientation_distance
+                )
+        offset = None
+        configuration = 0.0
+        if goal.configuration is not None and self._goal_points is not None:
+            offset = config.q - goal.configuration
+            configuration = parabolic_conic_potential(
+                offset, f.configuration_gain, f.configuration_distance
+            )
+        return _AttractionTerms(
+            error, attractive, rotation_error, angle, orientation, offset, configuration
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class _AttractionTerms:
+    """The goal's terms at one configuration (:meth:`FieldTerms._attraction`).
+
+    Attributes:
+        error: Grasp point minus the target [m].
+        attractive: Its potential [J].
+        rotation_error: The orientation error (``log3``) [rad], ``None`` without a goal
+            orientation.
+        angle: Its norm [rad] (``nan`` without one).
+        orientation: The orientation potential [J] (0 without orientation control).
+        offset: Joint positions minus the goal configuration [rad], ``None`` without one.
+        configuration: Its potential [J].
+    """
+
+    error: FloatArray
+    attractive: float
+    rotation_error: FloatArray | None
+    angle: float
+    orientation: float
+    offset: FloatArray | None
+    configuration: float
+
+
+def _total(terms: _AttractionTerms, repulsive: float) -> float:
+    """The total potential [J]: one sum, in one order, for :meth:`FieldTerms.evaluate` and
+    :meth:`FieldTerms.potential`."""
+    return terms.attractive + terms.configuration + terms.orientation + repulsive

@@ -80,6 +80,22 @@ def test_torque_is_minus_gradient_of_total_potential(method, dense_robot, rng):
     assert checked_inside >= 3, "the sample must exercise the repulsive fields"
 
 
+@pytest.mark.parametrize("whole_arm", [False, True], ids=["grasp-goal", "whole-arm"])
+def test_the_line_searchs_potential_is_the_evaluations_to_the_bit(whole_arm, dense_robot, rng):
+    """``potential(q)`` (no forces, no Jacobians) is the very sum ``evaluate`` gives, near the
+    obstacles, with the goal's orientation and (whole arm) its configuration in the sum: the
+    monotone step compares the two."""
+    planner = make_planner(dense_robot, PROJECT)
+    if whole_arm:
+        planner.set_goal_configuration(goal_configuration(dense_robot))
+    terms = []
+    for q in near_obstacles(rng, dense_robot, planner, 12):
+        evaluation = planner.evaluate(dense_robot.configuration(q))
+        assert planner.potential(q) == evaluation.potential
+        terms.append((evaluation.repulsive_potential, evaluation.orientation_potential))
+    assert any(r > 0.0 for r, _ in terms) and all(o > 0.0 for _, o in terms)
+
+
 @pytest.mark.parametrize(
     ("method", "whole_arm"),
     [(PROJECT, False), (PROJECT, True), (replace(PROJECT, adaptive=False), False)],

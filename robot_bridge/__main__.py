@@ -25,7 +25,7 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import zenoh
 
@@ -36,10 +36,8 @@ from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import (
     ProtocolError,
-    RobotStatus,
     decode_joint_command,
     encode_joint_state,
-    encode_robot_status,
 )
 from aapf_service.rate import Rate
 from aapf_service.session import (
@@ -49,12 +47,11 @@ from aapf_service.session import (
     zenoh_options_from_args,
 )
 from robot_bridge.bridge import BridgeLoop
+from robot_bridge.status import StatusPublisher
 from robot_bridge.supervisor import BridgeSupervisor, Received, SupervisorParams
 from robot_bridge.ur_rtde import ServoParams, URControl, URReceiver
 
 log = logging.getLogger("robot_bridge")
-STATUS_PERIOD = 0.1
-"""``{ns}/robot_status`` goes out this often [s], and at once on every change."""
 RECONNECT_PERIOD = 1.0
 """After the connection to the controller dropped, try again this often [s]."""
 PACINGS = ("deadline", "rtde")
@@ -159,20 +156,7 @@ def main(config: BridgeConfig) -> int:
                 dry_run=config.dry_run,
             )
         )
-        last: tuple[RobotStatus | None, float] = (None, -math.inf)
-
-        def publish(status: RobotStatus) -> None:
-            """On any change but the stamp at once, else every STATUS_PERIOD."""
-            nonlocal last
-            previous, sent = last
-            changed = previous is None or replace(previous, stamp=status.stamp) != status
-            if changed and status.state == "error":
-                log.error("robot status: error: %s", status.reason)
-            elif changed and status.state == "stopping":
-                log.warning("robot status: stopping: %s", status.reason)
-            if changed or status.stamp - sent >= STATUS_PERIOD:
-                statuses.put(encode_robot_status(status))
-                last = (status, status.stamp)
+        publish = StatusPublisher(statuses).publish
 
         # Say so on the wire while connecting, and why if it fails, before exiting.
         publish(supervisor.step(None, None, time.monotonic()).status)

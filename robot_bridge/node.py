@@ -29,6 +29,8 @@ from aapf_service.protocol import (
     JointState,
     Keys,
     ProtocolError,
+    RobotSideState,
+    RobotStatus,
     decode_joint_command,
     encode_joint_state,
 )
@@ -37,7 +39,9 @@ from aapf_service.smoothing import (
     MotionSmoother,
 )
 from robot_bridge.backend import RobotBackend
+from robot_bridge.command_rules import limits_problem
 from robot_bridge.command_stop import PlannedStop
+from robot_bridge.status import StatusPublisher
 
 log = logging.getLogger("robot_bridge")
 OFFSET_CREEP = 1e-3
@@ -68,6 +72,8 @@ class NodeParams:
             steps up to this much robot time in one cycle [s]: a real arm keeps moving while
             our process pauses, so dropping that time would leave the simulated arm behind its
             commands.
+        rest_speed: Below this joint speed (every joint) a stopped arm is at rest: its status
+            goes from ``stopping`` to ``ready`` [rad/s].
     """
 
     rate: float = 125.0
@@ -77,6 +83,7 @@ class NodeParams:
     stop_tracking_tolerance: float = 0.05
     resume_tolerance: float = 0.01
     max_catch_up: float = 0.25
+    rest_speed: float = 0.005
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
@@ -93,6 +100,8 @@ class NodeParams:
             raise ConfigError("robot.resume_tolerance", self.resume_tolerance, "> 0 rad")
         if not (math.isfinite(self.max_catch_up) and self.max_catch_up > 0.0):
             raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
+        if not (math.isfinite(self.rest_speed) and self.rest_speed > 0.0):
+            raise ConfigError("robot.rest_speed", self.rest_speed, "> 0 rad/s")
 
 
 class RobotNode:
@@ -117,8 +126,13 @@ class RobotNode:
             keys.joint_command, zenoh.handlers.RingChannel(1)
         )
         self._states = session.declare_publisher(keys.joint_states, express=True)
+        self._status = StatusPublisher(session.declare_publisher(keys.robot_status))
         self._token = session.liveliness().declare_token(keys.alive_robot)
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
+        self._lower = np.asarray(lower, dtype=np.float64)
+        self._upper = np.asarray(upper, dtype=np.float64)
+        self.reason = "waiting for a command"
+        """Why the node is in its mode, in words (its ``{ns}/robot_status``)."""
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
         """Arrival time [s], position [rad] and velocity [rad/s] of the newest command."""
         self._command_stop: PlannedStop | None = None
@@ -153,6 +167,9 @@ class RobotNode:
             log.warning("rejected: %s", error)
             return
         target = np.array(command.position)
+        problem = limits_problem(target, self._lower, self._upper)
+        if not self._accepts("limits", not problem, "not following a command: %s", problem):
+            return
         if (not self._followed or self._told_stale) and not self._resumes(
             command, target, position
         ):
@@ -215,6 +232,7 @@ class RobotNode:
             self._told_refusing.discard(rule)
             return True
         self.refused += 1
+        self.reason = "command not followed: " + warning % args
         if rule not in self._told_refusing:
             self._told_refusing.add(rule)
             log.warning(warning, *args)
@@ -255,8 +273,24 @@ class RobotNode:
         )
         self._take_command(now, position)
         self._steer(now, position, velocity)
+        self._status.publish(self.status(now, velocity))
         self._robot_time += 1.0 / self.params.rate
         self.backend.advance(1.0 / self.params.rate)
+
+    def status(self, now: float, velocity: np.ndarray) -> RobotStatus:
+        """The node's state in the bridge's words (``{ns}/robot_status``): ``servoing`` while
+        it follows commands, ``stopping`` along a stop, ``ready`` waiting or at rest; a
+        simulator's controller always runs in its normal safety mode."""
+        if self.mode == "following":
+            state = RobotSideState.SERVOING
+        elif self.mode == "waiting" or float(np.max(np.abs(velocity))) < self.params.rest_speed:
+            state = RobotSideState.READY
+        else:
+            state = RobotSideState.STOPPING
+        reason = "" if state == RobotSideState.SERVOING and not self._told_refusing else self.reason
+        if state == RobotSideState.READY and self.mode != "waiting":
+            reason = f"at rest after: {reason}"
+        return RobotStatus(now, state.value, reason, "running", "normal", False, self.refused)
 
     def _catch_up(self, now: float) -> None:
         """Robot time keeps up with wall-clock time: after a late cycle (the process was
@@ -295,6 +329,7 @@ class RobotNode:
             _, target, target_velocity = self._last_command
             self.backend.command(target, target_velocity, self._due - now)
             self.mode, self._followed = "following", True
+            self.reason = ""
         elif self.mode == "following" and now + period <= self._due:
             pass  # the backend is still on its way to the last command
         elif self.mode in ("following", "command_stop") and self._follow_command_stop(
@@ -302,7 +337,8 @@ class RobotNode:
         ):
             if not fresh and not self._told_stale:
                 self._told_stale, self._stale_seq = True, self.seq
-                log.warning("no fresh joint command: following the planner's stop to rest")
+                self.reason = "no fresh joint command: following the planner's stop to rest"
+                log.warning(self.reason)
         elif self.mode == "following" and fresh and self._command_stop is None:
             pass  # no stop came with the commands: follow the last one on until the timeout
         else:
@@ -312,7 +348,8 @@ class RobotNode:
                 self._stopper.reset(position, velocity)
                 if self.mode != "waiting":
                     self._told_stale, self._stale_seq = True, self.seq
-                    log.warning("no fresh joint command: stopping smoothly and holding")
+                    self.reason = "no fresh joint command: stopping smoothly and holding"
+                    log.warning(self.reason)
                 self.mode = "own_stop"
             state = self._stopper.stop()
             self.backend.command(state.position, state.velocity, period)

@@ -36,6 +36,7 @@ import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import JointCommand, RobotSideState, RobotStatus
+from robot_bridge.command_rules import jump_problem, limits_problem
 from robot_bridge.command_stop import PlannedStop
 from robot_bridge.ur_rtde import ControllerState
 
@@ -275,14 +276,7 @@ class BridgeSupervisor:
         return received.command
 
     def _limits_problem(self, q: FloatArray) -> str:
-        outside = np.flatnonzero((q < self._lower) | (q > self._upper))
-        if outside.size:
-            j = int(outside[0])
-            return (
-                f"joint {j} at {q[j]:.4f} rad is outside its limits "
-                f"[{self._lower[j]:.4f}, {self._upper[j]:.4f}]"
-            )
-        return ""
+        return limits_problem(q, self._lower, self._upper)
 
     @staticmethod
     def _gap(target: FloatArray, reading: ControllerState) -> float:
@@ -302,16 +296,9 @@ class BridgeSupervisor:
         if self._last_target is None or command.seq == self._last_seq:
             return ""
         elapsed = max(command.stamp - self._last_target_stamp, self.params.period)
-        allowed = self._max_velocity * elapsed * self.params.jump_margin
-        step = np.abs(target - self._last_target)
-        over = np.flatnonzero(step > allowed)
-        if over.size:
-            j = int(over[0])
-            return (
-                f"the command jumps joint {j} by {step[j]:.4f} rad in {elapsed:.4f} s "
-                f"(at most {allowed[j]:.4f} rad at {self._max_velocity[j]} rad/s)"
-            )
-        return ""
+        return jump_problem(
+            target - self._last_target, elapsed, self._max_velocity, self.params.jump_margin
+        )
 
     def _tracking_problem(self, target: FloatArray, reading: ControllerState) -> str:
         gap = self._gap(target, reading)

@@ -14,7 +14,9 @@ from aapf_service.protocol import (
     CommandStop,
     JointCommand,
     Keys,
+    RobotStatus,
     decode_joint_state,
+    decode_robot_status,
     encode_joint_command,
 )
 from aapf_service.scene import Body, load_scene
@@ -517,5 +519,102 @@ def test_a_command_far_from_the_arm_is_not_followed():
         assert node.refused == 1 and not followed(far)
         again = send(0.008)
         assert followed(again) and node.refused == 1
+    finally:
+        session.close()
+
+
+def statuses_of(subscriber) -> list[RobotStatus]:
+    out = []
+    while (sample := subscriber.try_recv()) is not None:
+        out.append(decode_robot_status(str(sample.key_expr), sample.payload.to_bytes()))
+    return out
+
+
+def test_the_node_says_its_state_in_the_bridges_words(sim):
+    """``{ns}/robot_status`` from the simulated robot, as the real robot's bridge publishes
+    it: ``ready`` before any command, ``servoing`` while commands come, ``stopping`` with the
+    reason once they stop, ``ready`` again at rest; the controller always running normally."""
+    keys = Keys("status_test")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        statuses = session.declare_subscriber(keys.robot_status, zenoh.handlers.FifoChannel(10000))
+        commands = session.declare_publisher(keys.joint_command)
+        node, clock = node_on_robot_time(sim, session, keys)
+
+        def cycle() -> None:
+            node.cycle()
+            clock[0] += 0.008
+
+        for _ in range(5):
+            cycle()
+        smoother = MotionSmoother(MotionLimits(), 0.008, -np.full(6, 6.0), np.full(6, 6.0))
+        smoother.reset(START)
+        for seq in range(100):
+            state = smoother.track(np.array([0.0, 0.0, 0.8, 0.0, 0.0, 0.0]))
+            command = JointCommand(
+                clock[0], seq, -1, tuple(state.position), tuple(state.velocity), (0.0,) * 6
+            )
+            commands.put(encode_joint_command(command))
+            time.sleep(0.002)
+            cycle()
+        for _ in range(250):  # no more commands: the node's own stop, then at rest
+            cycle()
+        time.sleep(0.2)
+        seen = statuses_of(statuses)
+        order = [s.state for s in seen]
+        changes = [state for state, _ in itertools.groupby(order)]
+        assert changes == ["ready", "servoing", "stopping", "ready"], changes
+        stopping = next(s for s in seen if s.state == "stopping")
+        assert "no fresh joint command" in stopping.reason
+        assert seen[-1].reason.startswith("at rest after: no fresh joint command")
+        assert all(s.robot_mode == "running" and s.safety_mode == "normal" for s in seen)
+        assert not any(s.dry_run for s in seen) and seen[-1].refused == 0
+        # 10 Hz of robot time while nothing changes, and at once on each change
+        periodic = (seen[-1].stamp - seen[0].stamp) / 0.1
+        assert periodic - 2 <= len(seen) <= periodic + 5, (len(seen), periodic)
+    finally:
+        session.close()
+
+
+def test_a_command_outside_the_joint_limits_is_not_followed():
+    """As the bridge refuses one: counted, said on the status, never sent to the arm; the
+    next command inside the limits is followed."""
+    keys = Keys("limits_test")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        statuses = session.declare_subscriber(keys.robot_status, zenoh.handlers.FifoChannel(10000))
+        commands = session.declare_publisher(keys.joint_command)
+        backend = RecordingBackend()
+        node, clock = node_on_robot_time(backend, session, keys, start=1.0)
+
+        def send(target: np.ndarray) -> None:
+            command = JointCommand(
+                clock[0], node.seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6
+            )
+            before = node.refused + len(backend.commands)
+            commands.put(encode_joint_command(command))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
+                time.sleep(0.002)
+                node.cycle()
+                clock[0] += 0.008
+
+        inside = START + np.array([0.0, 0.004, 0.0, 0.0, 0.0, 0.0])
+        send(inside)
+        assert node.refused == 0 and np.allclose(backend.commands[-1][0], inside)
+        outside = inside.copy()
+        outside[5] = 6.3  # the node's limits are +-6.28 rad here
+        send(outside)
+        assert node.refused == 1
+        assert not any(np.allclose(position, outside) for position, _ in backend.commands)
+        for _ in range(3):
+            node.cycle()
+            clock[0] += 0.008
+        time.sleep(0.1)
+        reasons = [s.reason for s in statuses_of(statuses)]
+        assert any("joint 5 at 6.3000 rad is outside its limits" in r for r in reasons), reasons
+        again = inside + np.array([0.0, 0.002, 0.0, 0.0, 0.0, 0.0])
+        send(again)
+        assert np.allclose(backend.commands[-1][0], again) and node.refused == 1
     finally:
         session.close()

@@ -227,6 +227,29 @@ class TickOutput:
         return self.status.clearance
 
 
+class FirstSolveWait:
+    """A wait on the goal's first whole-arm solve that lasts at most ``limit`` [s] from the tick
+    it began (the loop has two: at the goal on the grasp point's field, and stalled)."""
+
+    def __init__(self, limit: float) -> None:
+        self.limit = limit
+        self._since: float | None = None
+
+    def reset(self) -> None:
+        """A new first solve was asked for: the next wait starts afresh."""
+        self._since = None
+
+    def waiting(self, awaited: bool, now: float) -> bool:
+        """Whether to go on waiting at ``now`` [s]: the solve is ``awaited`` and the wait,
+        begun at the first such tick, is younger than ``limit``."""
+        if not awaited:
+            self._since = None
+            return False
+        if self._since is None:
+            self._since = now
+        return now - self._since < self.limit
+
+
 class PlannerLoop:
     """The planner's state machine and motion pipeline (fields, then Ruckig)."""
 
@@ -262,10 +285,11 @@ class PlannerLoop:
         self._solve_ticket = 0
         self._path_ticket = 0
         """The escape's newest path request (:mod:`aapf_service.joint_paths`)."""
-        self._at_goal_since: float | None = None
-        """Since when the arm has been at the goal waiting for the first whole-arm solve [s]."""
-        self._held_for_configuration_since: float | None = None
-        """Since when a stalled arm has been held for the first whole-arm solve [s]."""
+        self._at_goal_wait = FirstSolveWait(CONFIGURATION_WAIT)
+        """The arm at the goal on the grasp point's field, waiting for the first whole-arm
+        solve."""
+        self._stall_wait = FirstSolveWait(STALL_WAIT_FOR_CONFIGURATION)
+        """A stalled arm held for the first whole-arm solve."""
         self._outside_since: float | None = None
         """Since when the converged arm has been outside the goal's tolerances [s]."""
         self._awaited: tuple[int, bool, int] | None = None
@@ -452,8 +476,8 @@ class PlannerLoop:
         self._solve_ticket += 1
         self._awaited = (self._solve_ticket, first, self.obstacles.version)
         if first:
-            self._at_goal_since = None
-            self._held_for_configuration_since = None
+            self._at_goal_wait.reset()
+            self._stall_wait.reset()
         self._ik_version = self.obstacles.version
         pregrasp = self.planner.pregrasp_position() if self.planner is not None else None
         self.goal_solver.submit(
@@ -1124,22 +1148,16 @@ class PlannerLoop:
         """Whether a stalled arm is held instead of ``stalled``: the goal's first whole-arm
         solve is under way, for less than ``STALL_WAIT_FOR_CONFIGURATION`` since the hold began
         (``now`` [s]). Its answer, when it comes, starts the stall window again."""
-        if self._awaited is None or not self._awaited[1]:
-            self._held_for_configuration_since = None
-            return False
-        if self._held_for_configuration_since is None:
-            self._held_for_configuration_since = now
-        return now - self._held_for_configuration_since < STALL_WAIT_FOR_CONFIGURATION
+        return self._stall_wait.waiting(self._first_solve_awaited(), now)
 
     def _awaiting_first_configuration(self, now: float) -> bool:
         """Whether the goal's first whole-arm solve is still under way, the arm having been at
         the goal on the grasp point's field for less than ``CONFIGURATION_WAIT`` (``now`` [s])."""
-        if self._awaited is None or not self._awaited[1]:
-            self._at_goal_since = None
-            return False
-        if self._at_goal_since is None:
-            self._at_goal_since = now
-        return now - self._at_goal_since < CONFIGURATION_WAIT
+        return self._at_goal_wait.waiting(self._first_solve_awaited(), now)
+
+    def _first_solve_awaited(self) -> bool:
+        """Whether the goal's first whole-arm solve was asked for and not yet answered."""
+        return self._awaited is not None and self._awaited[1]
 
     def _left_goal(
         self, evaluation: FieldEvaluation, measured: FloatArray, goal: Goal, now: float

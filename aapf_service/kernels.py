@@ -583,6 +583,20 @@ def floor_lowest(
     return heights, lowest
 
 
+@njit(cache=True, nogil=True)
+def _point_velocities(
+    joint_jacobian: FloatArray, x: float, y: float, z: float, columns: int, out: FloatArray
+) -> None:
+    """The linear velocity of the point ``(x, y, z)`` [m] per joint, ``v + w x p`` with ``v``
+    and ``w`` the columns of ``joint_jacobian`` (6, nv), into rows 0-2 of ``out`` for the first
+    ``columns`` joints (those that carry the point)."""
+    for c in range(columns):
+        wx, wy, wz = joint_jacobian[3, c], joint_jacobian[4, c], joint_jacobian[5, c]
+        out[0, c] = joint_jacobian[0, c] + wy * z - wz * y
+        out[1, c] = joint_jacobian[1, c] + wz * x - wx * z
+        out[2, c] = joint_jacobian[2, c] + wx * y - wy * x
+
+
 @njit(
     "Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1]))("
     "f8[::1], i8[::1], f8[:, :, ::1], f8[:, ::1], i8[::1], i8[::1], f8[:, ::1], i8, f8[:, ::1])",
@@ -639,12 +653,14 @@ def chain_kinematics(
             for m in range(3):
                 value += placements[j, r, m] * point_local[n, m]
             positions[n, r] = value
-        x, y, z = positions[n, 0], positions[n, 1], positions[n, 2]
-        for c in range(min(j, nv)):
-            wx, wy, wz = joint_jacobian[3, c], joint_jacobian[4, c], joint_jacobian[5, c]
-            point_jacobians[n, 0, c] = joint_jacobian[0, c] + wy * z - wz * y
-            point_jacobians[n, 1, c] = joint_jacobian[1, c] + wz * x - wx * z
-            point_jacobians[n, 2, c] = joint_jacobian[2, c] + wx * y - wy * x
+        _point_velocities(
+            joint_jacobian,
+            positions[n, 0],
+            positions[n, 1],
+            positions[n, 2],
+            min(j, nv),
+            point_jacobians[n],
+        )
     grasp = np.zeros((4, 4))
     for r in range(4):
         for m in range(4):
@@ -653,15 +669,11 @@ def chain_kinematics(
                 value += placements[grasp_joint, r, n] * grasp_in_joint[n, m]
             grasp[r, m] = value
     grasp_jacobian = np.zeros((6, nv))
-    x, y, z = grasp[0, 3], grasp[1, 3], grasp[2, 3]
-    for c in range(min(grasp_joint, nv)):
-        wx, wy, wz = joint_jacobian[3, c], joint_jacobian[4, c], joint_jacobian[5, c]
-        grasp_jacobian[0, c] = joint_jacobian[0, c] + wy * z - wz * y
-        grasp_jacobian[1, c] = joint_jacobian[1, c] + wz * x - wx * z
-        grasp_jacobian[2, c] = joint_jacobian[2, c] + wx * y - wy * x
-        grasp_jacobian[3, c] = wx
-        grasp_jacobian[4, c] = wy
-        grasp_jacobian[5, c] = wz
+    carried = min(grasp_joint, nv)
+    _point_velocities(
+        joint_jacobian, grasp[0, 3], grasp[1, 3], grasp[2, 3], carried, grasp_jacobian
+    )
+    grasp_jacobian[3:, :carried] = joint_jacobian[3:, :carried]
     return placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian
 
 

@@ -107,9 +107,7 @@ class StopShield:
         self._verified_time = 0.0
         self.interventions = 0
         self._sampled: dict[tuple[int, float], tuple[Trajectory, FloatArray]] = {}
-        self._sampled_kinematics: dict[
-            tuple[int, float], tuple[Trajectory, tuple[FloatArray, FloatArray]]
-        ] = {}
+        self._sampled_kinematics: dict[int, tuple[Trajectory, tuple[FloatArray, FloatArray]]] = {}
         pairs = len(clearance.near) if clearance.near is not None else 0
         joints = self.robot.model.njoints
         self._anchor_placements = np.zeros((NEAR_ANCHORS, joints, 4, 4))
@@ -149,6 +147,8 @@ class StopShield:
         """Deepest incursion below a safety distance along the stop from ``start`` [m], and the
         ticks checked: :meth:`path_violation` of its positions at every tick."""
         samples = self._sample(trajectory, start)
+        # from its start a stop's kinematics are shared with the reach's check (a verified
+        # stop checked from later on, tick after tick, is placed afresh: not kept)
         return self.path_violation(
             samples,
             obstacles,
@@ -156,7 +156,7 @@ class StopShield:
             near_reference,
             near,
             first_found,
-            lambda: self._sample_kinematics(trajectory, start),
+            (lambda: self._sample_kinematics(trajectory)) if start == 0.0 else None,
         )
 
     def path_violation(
@@ -374,21 +374,20 @@ class StopShield:
             return bound
         moved = 0.0
         for stop in stops:
-            _, positions = self._sample_kinematics(stop, 0.0)
+            _, positions = self._sample_kinematics(stop)
             moved = max(
                 moved, float(np.max(kernels.largest_displacements(positions, start_positions)))
             )
         return moved
 
-    def _sample_kinematics(
-        self, trajectory: Trajectory, start: float
-    ) -> tuple[FloatArray, FloatArray]:
+    def _sample_kinematics(self, trajectory: Trajectory) -> tuple[FloatArray, FloatArray]:
         """The joint placements (K, njoints, 4, 4) and control sphere centres (K, N, 3) [m] at
-        :meth:`_sample`'s positions, remembered as they are (the reach and the check of a
-        candidate's stop both need them)."""
-        key = (id(trajectory), start)
+        :meth:`_sample`'s positions from the stop's start, remembered while the stop is this
+        tick's candidate or the verified one (the reach and the check of a candidate's stop
+        both need them)."""
+        key = id(trajectory)
         if key not in self._sampled_kinematics:
-            placements = self.robot.joint_placements_batch(self._sample(trajectory, start))
+            placements = self.robot.joint_placements_batch(self._sample(trajectory, 0.0))
             self._sampled_kinematics[key] = (
                 trajectory,
                 (placements, self.robot.point_positions_at(placements)),

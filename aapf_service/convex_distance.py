@@ -278,6 +278,7 @@ def _gjk(
         count = 1
         weights[0] = 1.0
     status = NEEDS_DEPTH
+    lower = 0.0
     for _ in range(MAX_ITERATIONS):
         vv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
         if vv < 1e-24:
@@ -300,7 +301,9 @@ def _gjk(
         )
         w0, w1, w2 = sa[0] - sb[0], sa[1] - sb[1], sa[2] - sb[2]
         # |v| bounds the distance from above, v.w / |v| from below
-        if vv - (v[0] * w0 + v[1] * w1 + v[2] * w2) <= tolerance * math.sqrt(vv):
+        vw = v[0] * w0 + v[1] * w1 + v[2] * w2
+        lower = vw / math.sqrt(vv)
+        if vv - vw <= tolerance * math.sqrt(vv):
             status = SEPARATED
             break
         repeated = False
@@ -354,7 +357,12 @@ def _gjk(
                     la += rotation_a[r, m] * (on_a[i, r] - translation_a[r])
                     lb += rotation_b[r, m] * (on_b[i, r] - translation_b[r])
                 cache[i, m], cache[i, 3 + m] = la, lb
-    return status, math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    # The answer is the lower bound, v.w / |v| with w a support point the pieces really have:
+    # it holds for any v, so the distance is never read too large, whatever the simplex was
+    # started from (within the tolerance of |v| when all is well).
+    if status == SEPARATED and not lower > 0.0:
+        status = NEEDS_DEPTH
+    return status, lower
 
 
 @njit(
@@ -441,7 +449,8 @@ def pair_distances(
         if d < distance[pair]:
             distance[pair] = d
             measured[pair] = True
+            gap = math.sqrt((pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2)
             for r in range(3):
                 point_a[pair, r], point_b[pair, r] = pa[r], pb[r]
-                normal[pair, r] = (pa[r] - pb[r]) / max(d, 1e-12)
+                normal[pair, r] = (pa[r] - pb[r]) / max(gap, 1e-12)
     return distance, measured, point_a, point_b, normal, needs_depth

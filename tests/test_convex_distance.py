@@ -174,3 +174,21 @@ def test_measure_equals_its_coal_reference_also_where_pieces_overlap(dense_robot
             gap = fast.point_a[clear] - fast.point_b[clear]
             np.testing.assert_allclose(np.linalg.norm(gap, axis=1), fast.distance[clear], atol=1e-9)
     assert overlaps > 20 and apart > 100, (overlaps, apart)
+
+
+def test_a_wrong_warm_start_never_reads_a_distance_too_large(near):
+    """The answer is GJK's lower bound (a real support point along the final direction), so
+    even a cached simplex that is not the pieces' (points 5 cm off them, as a bug or a stale
+    cache could leave) gives a distance at most the true one: never optimistic."""
+    rng = np.random.default_rng(24)
+    first, second, placements, caches, cached = run_pairs(near, rng, 200, 0.15)
+    caches[:] = rng.normal(0.0, 0.05, caches.shape)
+    cached[:] = rng.integers(1, 4, cached.shape)
+    checked = 0
+    for k, d, needs_depth, *_ in compiled(near, first, second, placements, caches, cached):
+        if needs_depth:
+            continue
+        exact = coal_distance(near, int(first[k]), int(second[k]), *placements[2 * k : 2 * k + 2])
+        assert d <= exact + 2e-6
+        checked += 1
+    assert checked > 50

@@ -375,6 +375,30 @@ def _relative_poses(
     return rotation, moved
 
 
+@njit(cache=True, nogil=True)
+def _pair_motion(
+    rotation_0: FloatArray,
+    moved_0: FloatArray,
+    rotation: FloatArray,
+    moved: FloatArray,
+    radius: FloatArray,
+    a: int,
+    k: int,
+    q: int,
+) -> float:
+    """Pair ``q``'s bound from reference ``a`` to configuration ``k`` (:func:`motion_bounds`),
+    from their relative poses (:func:`_relative_poses`) [m]."""
+    trace = 0.0
+    for r in range(3):
+        for m in range(3):
+            trace += rotation_0[a, q, r, m] * rotation[k, q, r, m]
+    dx = moved[k, q, 0] - moved_0[a, q, 0]
+    dy = moved[k, q, 1] - moved_0[a, q, 1]
+    dz = moved[k, q, 2] - moved_0[a, q, 2]
+    turn = math.sqrt(max(3.0 - trace, 0.0))
+    return math.sqrt(dx * dx + dy * dy + dz * dz) + radius[q] * turn
+
+
 @njit(
     "f8[:, :, ::1](f8[:, :, :, :], f8[:, :, :, :], i8[::1], i8[::1], f8[:, ::1], f8[::1])",
     cache=True,
@@ -400,15 +424,7 @@ def motion_bounds(
     for a in range(anchors):
         for k in range(count):
             for q in range(pairs):
-                trace = 0.0
-                for r in range(3):
-                    for m in range(3):
-                        trace += rotation_0[a, q, r, m] * rotation[k, q, r, m]
-                dx = moved[k, q, 0] - moved_0[a, q, 0]
-                dy = moved[k, q, 1] - moved_0[a, q, 1]
-                dz = moved[k, q, 2] - moved_0[a, q, 2]
-                turn = math.sqrt(max(3.0 - trace, 0.0))
-                out[a, k, q] = math.sqrt(dx * dx + dy * dy + dz * dz) + radius[q] * turn
+                out[a, k, q] = _pair_motion(rotation_0, moved_0, rotation, moved, radius, a, k, q)
     return out
 
 
@@ -444,15 +460,7 @@ def anchor_coverage(
                 a = anchors - 1 - back
                 if known[a, q] - allowed[q] < 0.0:
                     continue  # this anchor cannot vouch however little the arm moved
-                trace = 0.0
-                for r in range(3):
-                    for m in range(3):
-                        trace += rotation_0[a, q, r, m] * rotation[k, q, r, m]
-                dx = moved[k, q, 0] - moved_0[a, q, 0]
-                dy = moved[k, q, 1] - moved_0[a, q, 1]
-                dz = moved[k, q, 2] - moved_0[a, q, 2]
-                turn = math.sqrt(max(3.0 - trace, 0.0))
-                bound = math.sqrt(dx * dx + dy * dy + dz * dz) + radius[q] * turn
+                bound = _pair_motion(rotation_0, moved_0, rotation, moved, radius, a, k, q)
                 if known[a, q] - bound >= allowed[q]:
                     out[k, q] = True
                     break

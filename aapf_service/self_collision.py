@@ -220,6 +220,32 @@ def _shape_tables(
     return kinds, starts, vertices, cylinders
 
 
+@dataclass(frozen=True, eq=False)
+class _Screen:
+    """The close piece pairs of one bounding-sphere screen (:meth:`NearPairs._screen`), nearest
+    first.
+
+    Attributes:
+        piece_pairs: Their indices among all piece pairs (each one's coal functor and cache).
+        first, second: Their pieces.
+        owner: Their body pairs.
+        gaps: Their bounding spheres' gaps [m].
+        bounds: Per body pair, the bound of its piece pairs not listed [m].
+        pieces: The pieces the listed pairs need, with their world ``rotations`` (C, 3, 3) and
+            ``translations`` (C, 3) [m].
+    """
+
+    piece_pairs: IntArray
+    first: IntArray
+    second: IntArray
+    owner: IntArray
+    gaps: FloatArray
+    bounds: FloatArray
+    pieces: IntArray
+    rotations: FloatArray
+    translations: FloatArray
+
+
 class NearPairs:
     """The body pairs two or three joints apart, measured on convex pieces of their meshes.
 
@@ -468,32 +494,19 @@ class NearPairs:
         pair); a body pair with a piece pair that overlaps (a penetration depth) is measured
         again with coal, as :meth:`measure_reference` measures every pair.
         """
-        index = self._subset(only)
-        first, second, owner = self._first[index], self._second[index], self._owner[index]
-        bounds, close, gaps, pieces, rotations, translations = kernels.piece_screen(
-            joint_placements,
-            self._piece_joint,
-            self._piece_center,
-            self._piece_radius,
-            self._piece_placement,
-            first,
-            second,
-            owner,
-            cutoff,
-            len(self.body_pairs),
-        )
+        screen = self._screen(joint_placements, cutoff, only)
         row_of = np.full(len(self.pieces), -1, dtype=np.int64)
-        row_of[pieces] = np.arange(len(pieces))
+        row_of[screen.pieces] = np.arange(len(screen.pieces))
         distance, measured, point_a, point_b, normal, needs_depth = convex_distance.pair_distances(
-            first[close],
-            second[close],
-            owner[close],
-            index[close],
-            gaps,
-            bounds,
+            screen.first,
+            screen.second,
+            screen.owner,
+            screen.piece_pairs,
+            screen.gaps,
+            screen.bounds,
             row_of,
-            rotations,
-            translations,
+            screen.rotations,
+            screen.translations,
             self._kinds,
             self._starts,
             self._vertices,
@@ -503,18 +516,7 @@ class NearPairs:
             self._simplex_sizes,
         )
         if needs_depth.any():
-            again = needs_depth[owner[close]]
-            depth = self._measure_with_coal(
-                first[close[again]],
-                second[close[again]],
-                owner[close[again]],
-                gaps[again],
-                index[close[again]],
-                bounds,
-                pieces,
-                rotations,
-                translations,
-            )
+            depth = self._measure_with_coal(screen, needs_depth[screen.owner])
             for field, value in (
                 (distance, depth.distance),
                 (measured, depth.measured),
@@ -530,6 +532,13 @@ class NearPairs:
     ) -> NearDistances:
         """:meth:`measure` with coal's GJK and EPA on every close piece pair (the reference
         the tests compare with)."""
+        return self._measure_with_coal(self._screen(joint_placements, cutoff, only))
+
+    def _screen(
+        self, joint_placements: FloatArray, cutoff: float, only: IntArray | None
+    ) -> _Screen:
+        """The bounding-sphere screen (:func:`kernels.piece_screen`) of the body pairs
+        ``only`` (all: ``None``)."""
         index = self._subset(only)
         first, second, owner = self._first[index], self._second[index], self._owner[index]
         bounds, close, gaps, pieces, rotations, translations = kernels.piece_screen(
@@ -544,12 +553,12 @@ class NearPairs:
             cutoff,
             len(self.body_pairs),
         )
-        return self._measure_with_coal(
+        return _Screen(
+            index[close],
             first[close],
             second[close],
             owner[close],
             gaps,
-            index[close],
             bounds,
             pieces,
             rotations,
@@ -557,37 +566,28 @@ class NearPairs:
         )
 
     def _measure_with_coal(
-        self,
-        first: IntArray,
-        second: IntArray,
-        owner: IntArray,
-        gaps: FloatArray,
-        functors: IntArray,
-        bounds: FloatArray,
-        pieces: IntArray,
-        rotations: FloatArray,
-        translations: FloatArray,
+        self, screen: _Screen, keep: npt.NDArray[np.bool_] | None = None
     ) -> NearDistances:
-        """Branch and bound over piece pairs (nearest bounding gap first) with coal: piece pair
-        ``k`` joins pieces ``first[k]``, ``second[k]`` of body pair ``owner[k]`` through functor
-        ``functors[k]``; ``pieces`` placed at ``rotations``, ``translations``."""
+        """Branch and bound over the screen's close piece pairs (nearest bounding gap first)
+        with coal, each through its reused functor (``keep``: only those piece pairs)."""
+        picked = np.ones(len(screen.gaps), dtype=bool) if keep is None else keep
         count = len(self.body_pairs)
         measured = np.zeros(count, dtype=bool)
         point_a = np.zeros((count, 3))
         point_b = np.zeros((count, 3))
         normal = np.zeros((count, 3))
-        for row, piece in enumerate(pieces.tolist()):
-            self._transforms[piece].setTransform(rotations[row], translations[row])
+        for row, piece in enumerate(screen.pieces.tolist()):
+            self._transforms[piece].setTransform(screen.rotations[row], screen.translations[row])
         # The loop works on Python lists: numpy scalars cost more than the GJK calls do.
-        best = bounds.tolist()
+        best = screen.bounds.tolist()
         nearest: dict[int, tuple[FloatArray, FloatArray, FloatArray]] = {}
         result, request, transforms = self._result, self._request, self._transforms
         for i, j, pair, gap, functor in zip(
-            first.tolist(),
-            second.tolist(),
-            owner.tolist(),
-            gaps.tolist(),
-            functors.tolist(),
+            screen.first[picked].tolist(),
+            screen.second[picked].tolist(),
+            screen.owner[picked].tolist(),
+            screen.gaps[picked].tolist(),
+            screen.piece_pairs[picked].tolist(),
             strict=True,
         ):
             if gap >= best[pair]:

@@ -485,6 +485,19 @@ def test_after_a_silence_commands_from_before_it_are_not_jumped_to():
         session.close()
 
 
+def send_until_handled(node, clock, commands, backend, target: np.ndarray) -> None:
+    """Publish a command to ``target`` [rad] from the node's newest state and cycle the node
+    on robot time until it followed or refused it (at most 2 s)."""
+    command = JointCommand(clock[0], node.seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6)
+    before = node.refused + len(backend.commands)
+    commands.put(encode_joint_command(command))
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
+        time.sleep(0.002)
+        node.cycle()
+        clock[0] += 0.008
+
+
 def test_a_command_far_from_the_arm_is_not_followed():
     """While following, a command that starts further than ``stop_tracking_tolerance`` from
     the measured arm (computed for an arm elsewhere) is not driven to: counted as refused;
@@ -498,16 +511,7 @@ def test_a_command_far_from_the_arm_is_not_followed():
 
         def send(offset: float) -> np.ndarray:
             target = START + np.array([0.0, offset, 0.0, 0.0, 0.0, 0.0])
-            command = JointCommand(
-                clock[0], node.seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6
-            )
-            before = node.refused + len(backend.commands)
-            commands.put(encode_joint_command(command))
-            deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
-                time.sleep(0.002)
-                node.cycle()
-                clock[0] += 0.008
+            send_until_handled(node, clock, commands, backend, target)
             return target
 
         def followed(target: np.ndarray) -> bool:
@@ -588,16 +592,7 @@ def test_a_command_outside_the_joint_limits_is_not_followed():
         node, clock = node_on_robot_time(backend, session, keys, start=1.0)
 
         def send(target: np.ndarray) -> None:
-            command = JointCommand(
-                clock[0], node.seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6
-            )
-            before = node.refused + len(backend.commands)
-            commands.put(encode_joint_command(command))
-            deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
-                time.sleep(0.002)
-                node.cycle()
-                clock[0] += 0.008
+            send_until_handled(node, clock, commands, backend, target)
 
         inside = START + np.array([0.0, 0.004, 0.0, 0.0, 0.0, 0.0])
         send(inside)

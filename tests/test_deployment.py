@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import shutil
 import subprocess
 import time
 from collections.abc import Iterator
@@ -747,6 +748,10 @@ def test_across_hosts_with_tls_and_access_control_only_the_planners_commands_mov
     assert "tls/" in log  # the sim said where it connected
 
 
+@pytest.mark.skipif(
+    shutil.which("iptables") is None,
+    reason="no iptables (the random packet loss): make test installs it when run as root",
+)
 def test_a_link_with_delay_and_loss_still_reaches_the_goal_within_the_limits(cell):
     """The planner host's link delays every byte by 5 ms each way and loses 1 % of the packets
     both ways (iptables' random drop, and a relay that holds the bytes: this kernel has no

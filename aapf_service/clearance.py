@@ -290,6 +290,21 @@ class ArmClearance:
         )
         self._first = np.ascontiguousarray(self.self_pairs[:, 0], dtype=np.int64)
         self._second = np.ascontiguousarray(self.self_pairs[:, 1], dtype=np.int64)
+        self._damper_params = np.array(
+            (
+                params.influence_distance,
+                params.safety_distance,
+                params.self_influence_distance,
+                params.self_safety_distance,
+                params.prediction_horizon,
+                params.arm_prediction_horizon,
+                params.approach_speed,
+                params.damper_margin,
+                params.max_separation_speed,
+            )
+        )
+        """The parameters :func:`kernels.sphere_damper_rows` reads, in its order (made once,
+        not every tick)."""
         self.near = robot.near_pairs if params.self_collision else None
         self.floor = (
             FloorModel(robot, params.floor_height)
@@ -492,7 +507,6 @@ class ArmClearance:
         :func:`kernels.sphere_damper_rows`; :meth:`sphere_rows_reference` is its NumPy twin)."""
         jacobians = config.point_jacobians
         assert jacobians is not None
-        p = self.params
         return kernels.sphere_damper_rows(
             np.ascontiguousarray(config.point_positions),
             np.ascontiguousarray(jacobians),
@@ -504,19 +518,7 @@ class ArmClearance:
             self._first,
             self._second,
             np.ascontiguousarray(distances.self),
-            np.array(
-                (
-                    p.influence_distance,
-                    p.safety_distance,
-                    p.self_influence_distance,
-                    p.self_safety_distance,
-                    p.prediction_horizon,
-                    p.arm_prediction_horizon,
-                    p.approach_speed,
-                    p.damper_margin,
-                    p.max_separation_speed,
-                )
-            ),
+            self._damper_params,
         )
 
     def sphere_rows_reference(

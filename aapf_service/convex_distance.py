@@ -2,8 +2,9 @@
 
 The near body pairs (``self_collision.NearPairs``) are measured on convex pieces of the arm's
 meshes, some thirty piece pairs a measurement and one or two measurements a tick. Through coal's
-Python bindings each GJK call costs a few microseconds of C++ and several more of the binding
-and of the loop around it (``docs/performance.md``, session 25). Here the whole loop is one
+Python bindings the loop took 46 us for some twenty GJK calls at one printer configuration
+(about 2 us a call with the binding and the loop around it; ``docs/performance.md``, session
+25). Here the whole loop is one
 compiled pass: the Gilbert-Johnson-Keerthi distance between two convex sets given by their
 support functions, with the closest point of each simplex found by enumerating its faces (at
 most 15 for a tetrahedron; each face's affine projection of the origin kept when it lies inside
@@ -224,7 +225,10 @@ def _gjk(
     ``cache`` (4, 6) and ``cached[0]``: the last answer's simplex, as its points on ``a`` and
     ``b`` in their own frames (rewritten here; count 0: none). Placed where the pieces are now
     they are points of the pieces' difference still, so GJK starts from a simplex next to the
-    answer (the arm moved little since): one or two steps instead of five to twelve.
+    answer (the arm moved little since). Started from nothing it took 3 to 12 steps (5 on
+    average) on the pairs of one printer configuration; the warm start's own step count was
+    not measured, its effect was: 28 us a measurement against 46 us started from nothing
+    (``docs/performance.md``, session 25).
     ``work`` (37, 3), ``weights`` (4,) and ``index`` (4,): scratch space."""
     simplex = work[0:4]
     on_a = work[4:8]

@@ -142,8 +142,8 @@ def within_reach(
     one per obstacle) of the surface of a sphere at ``positions`` (N, 3) with ``radii`` (N,),
     and every obstacle with a velocity. Exact, in one compiled pass over the set
     (:func:`aapf_service.kernels.within_reach_mask`: the spheres' bounding box rules out most
-    of a cloud at once; 10,000 spheres against 42 in 0.05 ms on session 25's machine, where
-    computing every gap took 0.5 ms, and a rebuild with SciPy's k-d tree took 76 ms at the
+    of a cloud at once; 10,000 spheres against 42 in 0.028 ms on session 25's machine, where
+    computing every gap took 0.74 ms, and a rebuild with SciPy's k-d tree took 76 ms at the
     near skin and 0.5 s at the shield's wider one for 100,000)."""
     arrays = entry.arrays
     if len(arrays) == 0:

@@ -126,7 +126,9 @@ class RobotNode:
             keys.joint_command, zenoh.handlers.RingChannel(1)
         )
         self._states = session.declare_publisher(keys.joint_states, express=True)
-        self._status = StatusPublisher(session.declare_publisher(keys.robot_status))
+        self._status = StatusPublisher(
+            session.declare_publisher(keys.robot_status), log_changes=False
+        )
         self._token = session.liveliness().declare_token(keys.alive_robot)
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
         self._lower = np.asarray(lower, dtype=np.float64)

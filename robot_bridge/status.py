@@ -26,20 +26,24 @@ class Publisher(Protocol):
 
 class StatusPublisher:
     """Publishes a robot side's status: each change (anything but the stamp) at once, else
-    every ``period`` [s]; an ``error`` or ``stopping`` is also logged once when it starts."""
+    every ``period`` [s]; with ``log_changes``, an ``error`` or ``stopping`` is also logged once
+    when it starts (the bridge's log; the sim's node logs its own events where they happen)."""
 
-    def __init__(self, publisher: Publisher, period: float = STATUS_PERIOD) -> None:
+    def __init__(
+        self, publisher: Publisher, period: float = STATUS_PERIOD, log_changes: bool = True
+    ) -> None:
         self._publisher = publisher
         self._period = period
+        self._log_changes = log_changes
         self._last: RobotStatus | None = None
         self._sent = -math.inf
 
     def publish(self, status: RobotStatus) -> None:
         previous = self._last
         changed = previous is None or replace(previous, stamp=status.stamp) != status
-        if changed and status.state == "error":
+        if changed and self._log_changes and status.state == "error":
             log.error("robot status: error: %s", status.reason)
-        elif changed and status.state == "stopping":
+        elif changed and self._log_changes and status.state == "stopping":
             log.warning("robot status: stopping: %s", status.reason)
         if changed or status.stamp - self._sent >= self._period:
             self._publisher.put(encode_robot_status(status))

@@ -56,6 +56,15 @@ class LoopParams:
             robot's clock, states faster than ``rate`` are decimated), and after one period
             without any (the watchdog: the loop still ticks, and halts on a stale stream);
             ``"clock"``: on absolute deadlines of the loop's own clock.
+        answer: With ``trigger = "state"``: ``"prepared"``: a joint state is answered at once
+            with the command the previous tick prepared, if the state confirms it (the robot
+            is on the commanded path: the check ``resync_threshold`` makes; else the answer is
+            computed from the state), and the tick then prepares the next one; the command
+            reaches the robot within the answer's time instead of a whole tick's, and the
+            obstacles and goals a command was computed with are one period older.
+            ``"computed"``: every answer is computed by a tick after the state arrives.
+            ``"prepared"`` needs ``plan_from = "command"`` (with ``"measured"`` the fields
+            would run on the state before the one answered). Ignored with ``"clock"``.
     """
 
     rate: float = 125.0
@@ -72,6 +81,7 @@ class LoopParams:
     goal_reach_margin: float = 1.02
     plan_from: Literal["command", "measured"] = "command"
     trigger: Literal["state", "clock"] = "state"
+    answer: Literal["prepared", "computed"] = "prepared"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
@@ -99,6 +109,20 @@ class LoopParams:
             raise ConfigError("loop.trigger", self.trigger, '"state" or "clock"')
         if self.plan_from not in ("command", "measured"):
             raise ConfigError("loop.plan_from", self.plan_from, '"command" or "measured"')
+        if self.answer not in ("prepared", "computed"):
+            raise ConfigError("loop.answer", self.answer, '"prepared" or "computed"')
+        if self.answer == "prepared" and self.plan_from != "command":
+            raise ConfigError(
+                "loop.answer",
+                self.answer,
+                '"computed" with loop.plan_from = "measured" (a prepared command was planned '
+                "from the state before the one it answers)",
+            )
+
+    @property
+    def prepares(self) -> bool:
+        """Whether the service answers joint states with prepared commands."""
+        return self.trigger == "state" and self.answer == "prepared"
 
     @property
     def period(self) -> float:

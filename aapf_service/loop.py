@@ -629,6 +629,29 @@ class PlannerLoop:
         self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
         return TickOutput(command, self.state != previous, self.snapshot(now), evaluation)
 
+    def release(
+        self, prepared: JointCommand, state: JointState | None, now: float
+    ) -> JointCommand | None:
+        """The command the last tick prepared, as the answer to ``state`` (arrived at ``now``
+        [s, loop clock]; ``None``: none arrived), if the state confirms it; else ``None``, and
+        the answer must be computed from the state by a tick (``loop.answer``).
+
+        With the fields on the commanded state (``loop.plan_from = "command"``) a tick uses a
+        new measurement only to check that the robot is on the commanded path, and re-seeds
+        the motion where it is not; this makes the same check, with the same threshold (the
+        looser one after a silence), and lets the command go at once, restamped (``stamp``:
+        ``now``; ``state_seq``: the state's). The loop is not changed: the tick that follows
+        takes the state. Refused exactly when that tick will re-seed the commanded state from
+        the measurement, so the command stream never skips the refused command's step."""
+        if not self.smoother.seeded:
+            return None
+        if state is None or (state.seq == self._checked_seq and not self._reseed):
+            return replace(prepared, stamp=now)  # nothing new measured: the tick's command
+        threshold = RESUME_TOLERANCE if self._reseed else self.config.loop.resync_threshold
+        if self._divergence(np.asarray(state.position, dtype=float)) > threshold:
+            return None
+        return replace(prepared, stamp=now, state_seq=state.seq)
+
     def _take(self, inputs: TickInputs, now: float) -> None:
         for error in inputs.rejections:
             self.reject(error, now)
@@ -1093,10 +1116,7 @@ class PlannerLoop:
         if seq == self._checked_seq:
             return
         self._checked_seq = seq
-        recent = self._recent_commands[: min(self._recent_count, len(self._recent_commands))]
-        divergence = float(np.max(np.abs(self.smoother.state().position - measured)))
-        if len(recent):
-            divergence = min(divergence, float(np.min(np.max(np.abs(recent - measured), axis=1))))
+        divergence = self._divergence(measured)
         if divergence > threshold:
             if self._rejoin_stop(measured):
                 log.warning(
@@ -1110,6 +1130,15 @@ class PlannerLoop:
                 divergence,
             )
             self._reset_smoother(measured, velocity)
+
+    def _divergence(self, measured: FloatArray) -> float:
+        """How far ``measured`` [rad] is from the commanded state and from the nearest recent
+        command, on its worst joint [rad]."""
+        recent = self._recent_commands[: min(self._recent_count, len(self._recent_commands))]
+        divergence = float(np.max(np.abs(self.smoother.state().position - measured)))
+        if len(recent):
+            divergence = min(divergence, float(np.min(np.max(np.abs(recent - measured), axis=1))))
+        return divergence
 
     def _rejoin_stop(self, measured: FloatArray) -> bool:
         """Whether the robot is on the stop sent with a recent command, and if so, go on from

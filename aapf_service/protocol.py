@@ -252,7 +252,9 @@ class JointCommand:
     Attributes:
         stamp: Planner clock when sent [s].
         seq: Increasing sequence number.
-        state_seq: ``seq`` of the joint state it was computed from (-1: none).
+        state_seq: ``seq`` of the joint state it answers (-1: none): the newest when it was
+            computed, or, answered with a prepared command (``loop.answer``), the state that
+            confirmed it (the robot on the commanded path).
         position: Commanded joint positions [rad].
         velocity: Commanded joint velocities [rad/s].
         acceleration: Commanded joint accelerations [rad/s^2].

@@ -1,8 +1,9 @@
 """The planner service: the loop wired to Zenoh.
 
-The loop ticks when a joint state arrives (``loop.trigger = "state"``, the default: the command
-answers the state it was computed from within the tick's compute time) or on its own clock
-(``"clock"``). Inputs are latest values: the joint state is a one-slot mailbox
+The loop ticks when a joint state arrives (``loop.trigger = "state"``, the default) or on its
+own clock (``"clock"``). A state is answered at once with the command the previous tick prepared
+when the state confirms it (``loop.answer = "prepared"``, the default; :mod:`aapf_service.answers`),
+else with the one its tick computes. Inputs are latest values: the joint state is a one-slot mailbox
 (:class:`~aapf_service.inbox.LatestSample`); obstacle sets are kept per source, newest only,
 and decoded and packed on a worker thread (:class:`~aapf_service.inbox.ObstacleInbox`), so a
 busy perception source costs a tick at most one set; goals go through a bounded FIFO channel
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from aapf_service.answers import Answers
 from aapf_service.blas import single_blas_thread
 from aapf_service.clearance import ClearanceResult
 from aapf_service.config import ServiceConfig
@@ -35,6 +37,7 @@ from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox
 from aapf_service.loop import PlannerLoop, StatusSnapshot, TickInputs
 from aapf_service.processes import Stoppable
 from aapf_service.protocol import (
+    JointCommand,
     ProtocolError,
     Status,
     decode_goal,
@@ -52,6 +55,9 @@ MAX_QUEUED_MESSAGES = 256
 DECIMATION = 0.75
 """State-triggered loop: a state arriving sooner than this many periods after the last tick
 waits for the next one (a 500 Hz robot drives a 125 Hz loop at 125 Hz)."""
+SEND_HANDOFF = 1e-4
+"""Sleep after sending a command when a tick follows at once [s]: the transmitting thread runs
+before the tick (``PlannerService._send``)."""
 SHUTDOWN_STOP_TIME = 3.0
 """Longest smooth stop on shutdown [s]."""
 
@@ -104,6 +110,7 @@ class PlannerService:
         self._token = session.liveliness().declare_token(keys.alive_planner)
         self.timing: TickStatistics | None = None
         self._next_status = -math.inf
+        self._answers = Answers(self.loop, config.loop.prepares)
 
     # -- inputs -----------------------------------------------------------------------------------
     def _read_inputs(self) -> TickInputs:
@@ -221,22 +228,33 @@ class PlannerService:
             ticks += 1
 
     def _cycle(self, now: float) -> None:
-        """Decode, tick, encode, publish. Only the tick decides; nothing here may end the loop."""
+        """Decode, tick, encode, publish. Only the tick decides; nothing here may end the loop.
+        The command answering the state goes out as soon as it is known (``Answers``)."""
         try:
-            output = self.loop.tick(self._read_inputs(), now)
-            if output.command is not None:
-                self._commands.put(encode_joint_command(output.command))
+            output = self._answers.cycle(self._read_inputs(), now, self._send)
             if output.state_changed or now >= self._next_status:
                 self._status.put(encode_status(self._status_message(now, output.status)))
                 self._next_status = now + 1.0 / self.config.loop.status_rate
         except Exception:  # the tick itself never raises; this is the wiring around it
             log.exception("planner cycle failed outside the tick; continuing")
 
+    def _send(self, command: JointCommand) -> None:
+        self._commands.put(encode_joint_command(command))
+        if self._answers.prepares:
+            # A tick follows at once. Zenoh's put wakes its transmitting thread, which Linux
+            # tends to queue on this thread's core behind the tick: measured at 500 Hz here, the
+            # answer's latency p90 1.1 ms with the tick right after the put, 0.3 ms with this.
+            time.sleep(SEND_HANDOFF)
+
     def shutdown(self) -> None:
         """Bring the commanded motion to a smooth stop, say so, and leave the network."""
         loop = self.loop
         rate = Rate(self.config.loop.period, self._clock)
         deadline = self._clock() + SHUTDOWN_STOP_TIME
+        prepared = self._answers.take_prepared(self._clock())
+        if prepared is not None:  # sent first: the stop goes on from it
+            self._send(prepared)
+            rate.sleep()
         while self._clock() < deadline:
             command = loop.stop_tick(self._clock())
             if command is None:

@@ -1,8 +1,10 @@
 """Benchmarks over Zenoh on loopback: the planner service as its own process, a robot stand-in
 in this one that stamps every joint state it publishes and every command it receives.
 
-Latency is measured from a joint state being published to the first command computed from it
-(its ``state_seq``) being received, on one clock (both ends are in this process).
+Latency is measured from a joint state being published to the first command answering it (its
+``state_seq``) being received, on one clock (both ends are in this process): with
+``loop.answer = "prepared"`` that command was prepared by the tick before and confirmed by the
+state (:mod:`aapf_service.answers`); with ``"computed"``, a tick computed it after the state.
 """
 
 from __future__ import annotations
@@ -123,11 +125,23 @@ class StatusLog:
 
 
 def _run_goal(
-    port: int, rate: float, trigger: str, seconds: float, sources: int = 0, source_rate: float = 0
+    port: int,
+    rate: float,
+    trigger: str,
+    seconds: float,
+    sources: int = 0,
+    source_rate: float = 0,
+    answer: str = "prepared",
 ) -> dict[str, Any]:
     keys = Keys("ur5")
-    overrides = [f"loop.rate={rate}", f"loop.trigger={trigger}", "loop.status_rate=20"]
-    log = Path("results/bench") / f"planner_{trigger}_{int(rate)}.log"
+    overrides = [
+        f"loop.rate={rate}",
+        f"loop.trigger={trigger}",
+        f"loop.answer={answer}",
+        "loop.status_rate=20",
+    ]
+    name = trigger if trigger == "clock" else f"{trigger}_{answer}"
+    log = Path("results/bench") / f"planner_{name}_{int(rate)}.log"
     with child_process(planner_command(port, overrides), log):
         session = open_client(port)
         status = StatusLog()
@@ -171,6 +185,7 @@ def _run_goal(
     return {
         "rate_hz": rate,
         "trigger": trigger,
+        "answer": answer if trigger == "state" else "computed",
         "latency": percentiles(latencies) if latencies else {},
         "latency_ms": [v * 1e3 for v in latencies],
         "status_rate_hz": (len(statuses) - 1) / span if span > 0 else 0.0,
@@ -184,11 +199,16 @@ def _run_goal(
 
 
 def latency(seconds: float) -> dict[str, Any]:
-    """End-to-end latency at 125 and 500 Hz, the loop on its own clock and on the robot's."""
+    """End-to-end latency at 125 and 500 Hz, the loop on its own clock and on the robot's
+    (each state answered by a prepared command, or by one computed after it)."""
     runs = []
     for rate in (125.0, 500.0):
-        for trigger in ("clock", "state"):
-            run = _run_goal(free_port(), rate, trigger, seconds)
+        for trigger, answer in (
+            ("clock", "computed"),
+            ("state", "computed"),
+            ("state", "prepared"),
+        ):
+            run = _run_goal(free_port(), rate, trigger, seconds, answer=answer)
             run.pop("latency_ms")
             runs.append(run)
     return {"name": "latency", "rows": runs}

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -55,9 +56,6 @@ MAX_QUEUED_MESSAGES = 256
 DECIMATION = 0.75
 """State-triggered loop: a state arriving sooner than this many periods after the last tick
 waits for the next one (a 500 Hz robot drives a 125 Hz loop at 125 Hz)."""
-SEND_HANDOFF = 1e-4
-"""Sleep after sending a command when a tick follows at once [s]: the transmitting thread runs
-before the tick (``PlannerService._send``)."""
 SHUTDOWN_STOP_TIME = 3.0
 """Longest smooth stop on shutdown [s]."""
 
@@ -242,9 +240,13 @@ class PlannerService:
         self._commands.put(encode_joint_command(command))
         if self._answers.prepares:
             # A tick follows at once. Zenoh's put wakes its transmitting thread, which Linux
-            # tends to queue on this thread's core behind the tick: measured at 500 Hz here, the
-            # answer's latency p90 1.1 ms with the tick right after the put, 0.3 ms with this.
-            time.sleep(SEND_HANDOFF)
+            # tends to queue on this thread's core behind the tick: yield the core to it.
+            # Measured at 500 Hz (15 s runs, docs/performance.md): the answer's latency p50
+            # 0.78 ms with the tick right after the put, 0.21 ms with this; a 0.1 ms sleep
+            # instead hands the interpreter to the obstacle decoder for its whole switch
+            # interval (209 and 217 overruns with one 512-sphere source at 30 Hz, against 65
+            # and 41 with the yield).
+            os.sched_yield()
 
     def shutdown(self) -> None:
         """Bring the commanded motion to a smooth stop, say so, and leave the network."""

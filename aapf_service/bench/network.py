@@ -9,6 +9,7 @@ state (:mod:`aapf_service.answers`); with ``"computed"``, a tick computed it aft
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass, field
@@ -19,18 +20,15 @@ import numpy as np
 import zenoh
 
 from aapf_service.bench.inprocess import percentiles
-from aapf_service.bench.scenes import surface_cloud
 from aapf_service.kinematics import HOME
 from aapf_service.processes import child_process, free_port
 from aapf_service.protocol import (
     GoalRequest,
     Keys,
-    ObstacleSet,
     decode_joint_command,
     decode_status,
     encode_goal,
     encode_joint_state,
-    encode_obstacles,
 )
 from aapf_service.protocol import JointState as JointStateMessage
 from aapf_service.session import ZenohOptions
@@ -142,42 +140,35 @@ def _run_goal(
     ]
     name = trigger if trigger == "clock" else f"{trigger}_{answer}"
     log = Path("results/bench") / f"planner_{name}_{int(rate)}.log"
-    with child_process(planner_command(port, overrides), log):
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(child_process(planner_command(port, overrides), log))
         session = open_client(port)
+        stack.callback(session.close)
         status = StatusLog()
         subscriber = session.declare_subscriber(keys.status, status.on)
+        stack.callback(subscriber.undeclare)
         robot = StampingRobot(session, keys, rate).start()
-        publishers = [
-            session.declare_publisher(f"{keys.obstacles_prefix}cam{k}") for k in range(sources)
-        ]
-        clouds = [surface_cloud(512, seed=k) for k in range(sources)]
-        try:
-            deadline = time.monotonic() + 30.0
-            while time.monotonic() < deadline and not any(
-                s["state"] == "idle" for s in status.statuses
+        stack.callback(robot.stop)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not any(
+            s["state"] == "idle" for s in status.statuses
+        ):
+            time.sleep(0.05)
+        session.put(keys.goal, encode_goal(FREE_GOAL))
+        started = time.monotonic()
+        if sources:  # in a process of their own: encoding them here would delay the robot's
+            arguments = ["-m", "aapf_service.bench.sources", "--connect"]
+            arguments += [f"tcp/127.0.0.1:{port}", "--sources", f"{sources}"]
+            arguments += ["--rate", f"{source_rate:g}"]
+            stack.enter_context(child_process(arguments, log.with_suffix(".sources.log")))
+        reached = None
+        while time.monotonic() - started < seconds:
+            if reached is None and any(
+                s["state"] == "converged" and s.get("goal_id") == "free"
+                for s in status.statuses[-5:]
             ):
-                time.sleep(0.05)
-            session.put(keys.goal, encode_goal(FREE_GOAL))
-            started = time.monotonic()
-            next_publish = started
-            reached = None
-            while time.monotonic() - started < seconds:
-                if sources and time.monotonic() >= next_publish:
-                    for publisher, cloud in zip(publishers, clouds, strict=True):
-                        publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, cloud)))
-                    next_publish += 1.0 / source_rate
-                if reached is None and any(
-                    s["state"] == "converged" and s.get("goal_id") == "free"
-                    for s in status.statuses[-5:]
-                ):
-                    reached = time.monotonic() - started
-                time.sleep(0.001)
-        finally:
-            robot.stop()
-            subscriber.undeclare()
-            for publisher in publishers:
-                publisher.undeclare()
-            session.close()
+                reached = time.monotonic() - started
+            time.sleep(0.01)
     latencies = robot.latencies()
     statuses = status.statuses
     last = statuses[-1] if statuses else {}

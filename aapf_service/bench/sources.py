@@ -1,0 +1,53 @@
+"""Perception sources for the network benchmarks, in a process of their own.
+
+``python -m aapf_service.bench.sources --connect ENDPOINT --sources N --rate HZ``: ``N`` sets of
+spheres spread over the cell's surfaces (:func:`~aapf_service.bench.scenes.surface_cloud`, seed
+``k`` for source ``camK``), each published on ``{ns}/obstacles/camK`` at ``HZ`` until SIGINT or
+SIGTERM. Encoding a few thousand spheres a frame is interpreter work: done in the robot
+stand-in's process it delayed that process's own timestamps (the robot's publishing thread was
+32 ms late at p99 in one 60 s run), so the measuring process does not do it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from aapf_service.bench.scenes import surface_cloud
+from aapf_service.processes import stop_on_signals
+from aapf_service.protocol import Keys, ObstacleSet, encode_obstacles
+from aapf_service.session import ZenohOptions
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="aapf-bench-sources", description=__doc__)
+    parser.add_argument("--connect", required=True, metavar="ENDPOINT")
+    parser.add_argument("--sources", type=int, required=True)
+    parser.add_argument("--rate", type=float, required=True, help="[Hz], each source")
+    parser.add_argument("--spheres", type=int, default=512, help="a set")
+    parser.add_argument("--ns", default="ur5")
+    args = parser.parse_args(argv)
+    stop = stop_on_signals()
+    keys = Keys(args.ns)
+    session = ZenohOptions(connect=(args.connect,)).open()
+    try:
+        publishers = [
+            session.declare_publisher(f"{keys.obstacles_prefix}cam{k}") for k in range(args.sources)
+        ]
+        clouds = [surface_cloud(args.spheres, seed=k) for k in range(args.sources)]
+        period = 1.0 / args.rate
+        deadline = time.monotonic()
+        while not stop.is_set():
+            for publisher, cloud in zip(publishers, clouds, strict=True):
+                publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, cloud)))
+            deadline += period
+            time.sleep(max(0.0, deadline - time.monotonic()))
+            deadline = max(deadline, time.monotonic() - period)  # no catch-up bursts
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -4,7 +4,7 @@ Perception may publish thousands of spheres per message, from many sources, fast
 loop ticks. Decoding and validating each queued message inside the tick let one busy source
 stall the loop for seconds. Here the Zenoh callback only keeps the raw bytes of the newest
 message of each source (a per-source latest value: an older set is superseded, not queued); a
-worker thread decodes, validates and packs them (:func:`~aapf_service.perception.pack_set`);
+worker thread decodes, validates and packs them (:func:`~aapf_service.perception.pack_body`);
 the tick takes what is ready, at most one set per source, already packed. So the work any input
 adds to a tick is bounded by the number of sources, and a malformed message is still rejected
 with its reason (the last good set of its source stays). A set whose spheres are those of the
@@ -22,11 +22,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from aapf_service.obstacles import ObstacleArrays
-from aapf_service.perception import pack_set
+from aapf_service.perception import pack_body
 from aapf_service.protocol import (
     ProtocolError,
     obstacle_header,
-    obstacles_from_body,
     unpack_message,
 )
 
@@ -146,10 +145,9 @@ class ObstacleInbox:
             if last is not None and spheres == last[0]:
                 _, ttl = obstacle_header(key, body)
                 return DecodedSet(source, last[1], ttl, received)
-            message = obstacles_from_body(key, body)
-            arrays = pack_set(source, message, self._default_gain)
+            arrays, ttl = pack_body(key, source, body, self._default_gain)
             self._last[source] = (spheres, arrays)
-            return DecodedSet(source, arrays, message.ttl, received)
+            return DecodedSet(source, arrays, ttl, received)
         except ProtocolError as error:
             return RejectedSet(source, error, received)
         except Exception as error:  # a bug here must not kill the decoder: say what it was

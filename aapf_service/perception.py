@@ -12,13 +12,21 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from aapf_service.culling import CullParams, NearbyObstacles, SourceObstacles
 from aapf_service.obstacles import Obstacle, ObstacleArrays
-from aapf_service.protocol import ObstacleSet
+from aapf_service.protocol import (
+    MAX_ID_LENGTH,
+    MAX_SPHERES,
+    ObstacleSet,
+    obstacle_header,
+    obstacles_from_body,
+)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -39,6 +47,82 @@ def pack_set(source: str, message: ObstacleSet, default_gain: float) -> Obstacle
             for s in message.spheres
         ],
         default_gain,
+    )
+
+
+_NUMBERS = frozenset((int, float))
+_NO_VELOCITY = (0.0, 0.0, 0.0)
+
+
+def pack_body(
+    topic: str, source: str, body: dict[str, Any], default_gain: float
+) -> tuple[ObstacleArrays, float]:
+    """An unpacked obstacle message of ``source`` (``protocol.unpack_message``) straight to
+    its arrays and ``ttl`` [s]: what :func:`~aapf_service.protocol.obstacles_from_body` then
+    :func:`pack_set` give, without a Python object per sphere (0.37 ms for 512 spheres here,
+    against 2.0-2.2 ms that way). A message this cannot take whole under the same rules goes that
+    way instead, which raises the :class:`~aapf_service.protocol.ProtocolError` that says
+    what is wrong (or packs it, if this was only stricter)."""
+    _, ttl = obstacle_header(topic, body)
+    fast = _pack_fast(source, body.get("spheres"), default_gain)
+    if fast is not None:
+        return fast, ttl
+    message = obstacles_from_body(topic, body)
+    return pack_set(source, message, default_gain), message.ttl
+
+
+def _pack_fast(source: str, raw: object, default_gain: float) -> ObstacleArrays | None:
+    """``raw`` packed if every sphere is well formed (else ``None``: the slow path says why)."""
+    if not isinstance(raw, list) or len(raw) > MAX_SPHERES:
+        return None
+    try:
+        ids = [item["id"] for item in raw]
+        centers = [item["center"] for item in raw]
+        radii = [item["radius"] for item in raw]
+        influences = [item["influence"] for item in raw]
+        gains = [item.get("gain", default_gain) for item in raw]
+        adaptive = [item.get("adaptive", False) for item in raw]
+        velocities = [item.get("velocity", _NO_VELOCITY) for item in raw]
+    except (TypeError, KeyError, AttributeError):  # not a map, or a field missing
+        return None
+    if (
+        not set(map(type, ids)) <= {str}
+        or len(set(ids)) != len(ids)
+        or not all(0 < len(i) <= MAX_ID_LENGTH for i in ids)
+        or not set(map(type, adaptive)) <= {bool}
+        or not set(map(type, centers)) <= {list}
+        or not set(map(type, velocities)) <= {list, tuple}
+        or not set(map(len, centers)) <= {3}
+        or not set(map(len, velocities)) <= {3}
+    ):
+        return None
+    scalars = (radii, influences, gains)
+    if not all(set(map(type, values)) <= _NUMBERS for values in scalars):
+        return None
+    if not all(
+        set(map(type, chain.from_iterable(vectors))) <= _NUMBERS
+        for vectors in (centers, velocities)
+    ):
+        return None
+    count = len(raw)
+    center_array = np.array(centers, dtype=np.float64).reshape(count, 3)
+    velocity_array = np.array(velocities, dtype=np.float64).reshape(count, 3)
+    radius_array, influence_array, gain_array = (
+        np.array(values, dtype=np.float64) for values in scalars
+    )
+    every = (center_array, velocity_array, radius_array, influence_array, gain_array)
+    if not all(np.isfinite(a).all() for a in every):
+        return None
+    if (radius_array < 0.0).any() or (influence_array <= 0.0).any() or (gain_array < 0.0).any():
+        return None
+    return ObstacleArrays(
+        ids=tuple(f"{source}/{i}" for i in ids),
+        centers=center_array,
+        radii=radius_array,
+        influences=influence_array,
+        gains=gain_array,
+        adaptive=np.array(adaptive, dtype=np.bool_),
+        velocities=velocity_array,
     )
 
 

@@ -5,10 +5,19 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox, RejectedSet
-from aapf_service.protocol import Keys, ObstacleSet, Sphere, encode_obstacles
+from aapf_service.perception import _pack_fast, pack_body, pack_set
+from aapf_service.protocol import (
+    Keys,
+    ObstacleSet,
+    ProtocolError,
+    Sphere,
+    encode_obstacles,
+    obstacles_from_body,
+)
 
 KEYS = Keys("ur5")
 
@@ -103,3 +112,99 @@ def test_a_fixed_scene_published_again_is_not_decoded_again(inbox):
     inbox.put(key, message(64, x=0.6))
     (third,) = wait_for(inbox, 3)
     assert third.arrays is not first.arrays and third.arrays.centers[0, 0] == pytest.approx(0.6)
+
+
+def _random_body(rng: np.random.Generator, count: int) -> dict:
+    """An unpacked obstacle message of ``count`` spheres, each with or without the optional
+    fields, numbers as ints or floats."""
+    spheres = []
+    for k in range(count):
+        sphere: dict = {
+            "id": f"s{k}",
+            "center": [float(v) for v in rng.uniform(-1, 1, 3)],
+            "radius": float(rng.uniform(0, 0.1)) if k % 7 else 0,
+            "influence": float(rng.uniform(0.01, 0.3)),
+        }
+        if k % 3 == 0:
+            sphere["gain"] = float(rng.uniform(0, 2)) if k % 2 else 1
+        if k % 4 == 0:
+            sphere["adaptive"] = bool(k % 8)
+        if k % 5 == 0:
+            sphere["velocity"] = [float(v) for v in rng.uniform(-0.5, 0.5, 3)]
+        spheres.append(sphere)
+    return {"v": 1, "stamp": 1.5, "ttl": 0.5, "spheres": spheres}
+
+
+def _arrays_equal(a, b) -> bool:
+    return a.ids == b.ids and all(
+        np.array_equal(getattr(a, name), getattr(b, name))
+        for name in ("centers", "radii", "influences", "gains", "adaptive", "velocities")
+    )
+
+
+KEY = "ur5/obstacles/cam"
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_packing_a_message_directly_gives_what_decoding_then_packing_gives(seed):
+    """``pack_body`` (no object per sphere) against ``obstacles_from_body`` + ``pack_set``, on
+    seeded messages of 0 to 512 spheres with every optional field present or absent."""
+    rng = np.random.default_rng(seed)
+    count = [0, 1, 17, 200, 511, 512][seed]
+    body = _random_body(rng, count)
+    arrays, ttl = pack_body(KEY, "cam", body, 0.7)
+    reference = pack_set("cam", obstacles_from_body(KEY, body), 0.7)
+    assert ttl == 0.5 and len(arrays) == count
+    assert _arrays_equal(arrays, reference)
+    assert _pack_fast("cam", body["spheres"], 0.7) is not None  # the fast path took it
+
+
+BROKEN = [
+    ("a sphere not a map", lambda s: s.__setitem__(3, [1, 2, 3])),
+    ("id missing", lambda s: s[3].pop("id")),
+    ("id not a string", lambda s: s[3].__setitem__("id", 7)),
+    ("id empty", lambda s: s[3].__setitem__("id", "")),
+    ("id too long", lambda s: s[3].__setitem__("id", "x" * 200)),
+    ("duplicate id", lambda s: s[3].__setitem__("id", "s1")),
+    ("centre of two numbers", lambda s: s[3].__setitem__("center", [0.1, 0.2])),
+    ("centre with a string", lambda s: s[3].__setitem__("center", [0.1, "0.2", 0.3])),
+    ("centre with a bool", lambda s: s[3].__setitem__("center", [0.1, True, 0.3])),
+    ("centre not a list", lambda s: s[3].__setitem__("center", 0.3)),
+    ("centre NaN", lambda s: s[3].__setitem__("center", [0.1, float("nan"), 0.3])),
+    ("radius negative", lambda s: s[3].__setitem__("radius", -0.01)),
+    ("radius a bool", lambda s: s[3].__setitem__("radius", True)),
+    ("radius a string", lambda s: s[3].__setitem__("radius", "0.1")),
+    ("radius infinite", lambda s: s[3].__setitem__("radius", float("inf"))),
+    ("influence zero", lambda s: s[3].__setitem__("influence", 0.0)),
+    ("influence missing", lambda s: s[3].pop("influence")),
+    ("gain negative", lambda s: s[3].__setitem__("gain", -1.0)),
+    ("gain null", lambda s: s[3].__setitem__("gain", None)),
+    ("adaptive a number", lambda s: s[3].__setitem__("adaptive", 1)),
+    ("velocity of four", lambda s: s[3].__setitem__("velocity", [0.0, 0.0, 0.0, 0.0])),
+    ("velocity NaN", lambda s: s[3].__setitem__("velocity", [0.0, float("nan"), 0.0])),
+    ("too many spheres", lambda s: s.extend(dict(s[0], id=f"x{k}") for k in range(600))),
+]
+
+
+@pytest.mark.parametrize("what, breaks", BROKEN, ids=[what for what, _ in BROKEN])
+def test_a_malformed_message_packed_directly_is_refused_with_the_decoders_reason(what, breaks):
+    """Every way a sphere can be wrong: refused by the direct packing with the error the
+    field-by-field decoder gives (the fast path declines, the decoder says why)."""
+    body = _random_body(np.random.default_rng(1), 20)
+    breaks(body["spheres"])
+    with pytest.raises(ProtocolError) as expected:
+        obstacles_from_body(KEY, body)
+    assert _pack_fast("cam", body["spheres"], 0.7) is None
+    with pytest.raises(ProtocolError) as raised:
+        pack_body(KEY, "cam", body, 0.7)
+    assert str(raised.value) == str(expected.value), what
+
+
+def test_what_only_the_direct_packing_declines_is_packed_the_decoders_way():
+    """A centre given as a tuple (no msgpack decoder makes one, the decoder takes it): packed
+    all the same, through the decoder."""
+    body = _random_body(np.random.default_rng(2), 5)
+    body["spheres"][2]["center"] = (0.1, 0.2, 0.3)
+    assert _pack_fast("cam", body["spheres"], 0.7) is None
+    arrays, _ = pack_body(KEY, "cam", body, 0.7)
+    assert _arrays_equal(arrays, pack_set("cam", obstacles_from_body(KEY, body), 0.7))

@@ -3,7 +3,10 @@
 ``python -m aapf_service.bench.sources --connect ENDPOINT --sources N --rate HZ``: ``N`` sets of
 spheres spread over the cell's surfaces (:func:`~aapf_service.bench.scenes.surface_cloud`, seed
 ``k`` for source ``camK``), each published on ``{ns}/obstacles/camK`` at ``HZ`` until SIGINT or
-SIGTERM. Encoding a few thousand spheres a frame is interpreter work: done in the robot
+SIGTERM. Each frame moves every centre by seeded noise (``--noise``, 2 mm by default), as a
+camera's spheres change from frame to frame: a set equal to its source's last one is only
+re-stamped by the planner's inbox, which would leave its decoding out of the measurement.
+Encoding a few thousand spheres a frame is interpreter work: done in the robot
 stand-in's process it delayed that process's own timestamps (the robot's publishing thread was
 32 ms late at p99 in one 60 s run), so the measuring process does not do it.
 """
@@ -13,6 +16,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
+
+import numpy as np
 
 from aapf_service.bench.scenes import surface_cloud
 from aapf_service.processes import stop_on_signals
@@ -26,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sources", type=int, required=True)
     parser.add_argument("--rate", type=float, required=True, help="[Hz], each source")
     parser.add_argument("--spheres", type=int, default=512, help="a set")
+    parser.add_argument("--noise", type=float, default=0.002, help="[m] per frame, each axis")
     parser.add_argument("--ns", default="ur5")
     args = parser.parse_args(argv)
     stop = stop_on_signals()
@@ -36,14 +43,36 @@ def main(argv: list[str] | None = None) -> int:
             session.declare_publisher(f"{keys.obstacles_prefix}cam{k}") for k in range(args.sources)
         ]
         clouds = [surface_cloud(args.spheres, seed=k) for k in range(args.sources)]
+        rng = np.random.default_rng(0)
         period = 1.0 / args.rate
-        deadline = time.monotonic()
+        deadline = started = time.monotonic()
+        frames = 0
         while not stop.is_set():
+            frames += 1
             for publisher, cloud in zip(publishers, clouds, strict=True):
-                publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, cloud)))
+                noise = (
+                    rng.normal(0.0, args.noise, (len(cloud), 3)).tolist() if args.noise else None
+                )
+                frame = (
+                    cloud
+                    if noise is None
+                    else tuple(
+                        replace(
+                            s, center=(s.center[0] + n[0], s.center[1] + n[1], s.center[2] + n[2])
+                        )
+                        for s, n in zip(cloud, noise, strict=True)
+                    )
+                )
+                publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, frame)))
             deadline += period
             time.sleep(max(0.0, deadline - time.monotonic()))
             deadline = max(deadline, time.monotonic() - period)  # no catch-up bursts
+        elapsed = time.monotonic() - started
+        print(  # what the sources managed: at high rates, fewer frames than asked for
+            f"{frames} frames of {args.sources} sets in {elapsed:.1f} s: "
+            f"{frames / max(elapsed, 1e-9):.1f} Hz a source (asked {args.rate:g})",
+            flush=True,
+        )
     finally:
         session.close()
     return 0

@@ -131,6 +131,10 @@ def test_reaches_a_free_space_goal_within_the_limits(system):
     status = client.wait_for(lambda s: True, 5)
     assert status["state"] == "converged"
     assert status["period"] == pytest.approx(0.008)
+    # the states are answered with prepared commands; a tick computes one after its state
+    # only at the start and where the robot was found off the commanded path
+    assert status["answer"] == "prepared"
+    assert status["prepared_answers"] > 200 and status["computed_answers"] <= 5, status
     check_command_stream(robot.commands)
     assert len(robot.commands) > 200
 

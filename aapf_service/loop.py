@@ -642,15 +642,21 @@ class PlannerLoop:
         looser one after a silence), and lets the command go at once, restamped (``stamp``:
         ``now``; ``state_seq``: the state's). The loop is not changed: the tick that follows
         takes the state. Refused exactly when that tick will re-seed the commanded state from
-        the measurement, so the command stream never skips the refused command's step."""
+        the measurement, so the command stream never skips the refused command's step. The
+        stamp is the preparing tick's plus a period (``now`` is when it is released)."""
         if not self.smoother.seeded:
             return None
+        # Stamped a period after the tick that prepared it: the time its position is the
+        # reference for (a tick after a late state advances by the periods that passed; stamped
+        # when released, such a command would reach the robot as a step of several periods a
+        # period after the one before, and the UR bridge's jump check stopped the arm on it).
+        stamp = prepared.stamp + self.config.loop.period
         if state is None or (state.seq == self._checked_seq and not self._reseed):
-            return replace(prepared, stamp=now)  # nothing new measured: the tick's command
+            return replace(prepared, stamp=stamp)  # nothing new measured: the tick's command
         threshold = RESUME_TOLERANCE if self._reseed else self.config.loop.resync_threshold
         if self._divergence(np.asarray(state.position, dtype=float)) > threshold:
             return None
-        return replace(prepared, stamp=now, state_seq=state.seq)
+        return replace(prepared, stamp=stamp, state_seq=state.seq)
 
     def _take(self, inputs: TickInputs, now: float) -> None:
         for error in inputs.rejections:

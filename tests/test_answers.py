@@ -72,6 +72,10 @@ class EchoRun:
             self.q = np.array(self.sent[-1].position)
         self.t += self.period
 
+    def late(self, periods: int) -> None:
+        """The next state comes ``periods`` late (the robot's host paused it)."""
+        self.t += periods * self.period
+
     def run(self, seconds: float) -> None:
         for _ in range(round(seconds / self.period)):
             self.cycle()
@@ -81,14 +85,16 @@ class EchoRun:
 
 
 def assert_unbroken(run: EchoRun) -> None:
-    """Every command sent is one step of the commanded motion from the one before (at most a
-    period at the velocity limit on every joint), unless it re-seeds the motion."""
-    limit = np.array(run.loop.config.limits.max_velocity) * run.period * (1 + 1e-6) + 1e-12
+    """Every command sent is within the velocity limit of the one before over the time between
+    their stamps (at least a period: the UR bridge's jump check), unless it re-seeds the
+    motion."""
+    velocity = np.array(run.loop.config.limits.max_velocity)
     positions = run.positions()
     for k in range(1, len(positions)):
         if not run.sent[k].resync:
+            elapsed = max(run.sent[k].stamp - run.sent[k - 1].stamp, run.period)
             step = np.abs(positions[k] - positions[k - 1])
-            assert np.all(step <= limit), (k, step, run.sent[k].seq)
+            assert np.all(step <= velocity * elapsed * (1 + 1e-6) + 1e-12), (k, step, elapsed)
 
 
 @pytest.mark.parametrize("scene", [None, "printer"])
@@ -121,7 +127,7 @@ def test_prepared_answers_are_the_commands_computed_answers_would_be(dense_robot
         atol=1e-9,
     )
     assert [c.state_seq for c in prepared.sent] == [seq for seq, _ in prepared.answered]
-    assert [c.stamp for c in prepared.sent] == pytest.approx(
+    assert [c.stamp for c in prepared.sent] == pytest.approx(  # prompt states: their times
         [k * prepared.period for k in range(len(prepared.sent))]
     )
     assert prepared.loop.state == computed.loop.state == "converged"
@@ -144,6 +150,24 @@ def test_goals_and_cancels_under_way_never_break_the_command_stream(dense_robot)
     run.run(1.5)
     assert run.loop.state == "idle"
     assert np.max(np.abs(run.sent[-1].velocity)) < 1e-9
+    assert run.answers.computed == 1
+    assert_unbroken(run)
+
+
+def test_a_late_state_never_makes_the_next_answer_a_step_of_several_periods(dense_robot):
+    """States coming two and five periods late, at full speed: the tick after a late state
+    advances by the periods that passed, and its command, sent a period later right after
+    the one before, is stamped for when it is the reference (its tick's time plus a period),
+    so it is within the velocity limit over the time between the stamps (stamped when sent,
+    it was a step of several periods in one)."""
+    run = EchoRun(dense_robot, prepares=True)
+    run.run(0.1)
+    run.cycle(goals=(FREE_GOAL,))
+    run.run(1.0)
+    assert np.max(np.abs(run.sent[-1].velocity)) > 0.3  # under way
+    for lateness in (2, 5, 1, 3):
+        run.late(lateness)
+        run.run(5 * run.period)
     assert run.answers.computed == 1
     assert_unbroken(run)
 

@@ -3,14 +3,14 @@
 A state-triggered service (``loop.trigger = "state"``) answers each joint state with a command.
 ``"computed"``: the tick that takes the state computes it. ``"prepared"`` (the default): the
 previous tick already computed it; the state only has to confirm it
-(:meth:`~aapf_service.loop.PlannerLoop.release`: the robot is on the commanded path, nothing is
-to be resumed), so it goes out at once, and the tick that takes the state then prepares the
-next. With the fields on the commanded state a tick uses a new measurement only for that check,
-so the commands are the same ones; what changes is when they leave, and that each was computed
-with the inputs of one period before (a new obstacle set, goal or cancel acts on the command
-after the one it arrived with). A state that does not confirm it (the robot off the commanded
-path: the tick re-seeds the motion where the robot is) is answered by the tick that takes it,
-and a second tick (with nothing new) prepares the next.
+(:meth:`~aapf_service.loop.PlannerLoop.release`: the robot is on the commanded path), so it
+goes out at once, and the tick that takes the state then prepares the next. With the fields
+on the commanded state a tick uses a new measurement only for that check, so the commands are
+the same ones; what changes is when they leave, and that each was computed with the inputs of
+one period before (a new obstacle set, goal or cancel acts on the command after the one it
+arrived with). A state that does not confirm it (the robot off the commanded path: the tick
+re-seeds the motion where the robot is) is answered by the tick that takes it, and a second
+tick (with nothing new) prepares the next.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class Answers:
         loop = self.loop
         prepared, self.prepared = self.prepared, None
         if prepared is not None:
-            released = loop.release(prepared, inputs.joint_state, now)
+            released = loop.release(prepared, inputs.joint_state)
             if released is not None:
                 send(released)
                 self.released += 1
@@ -69,8 +69,8 @@ class Answers:
             return dataclasses.replace(ahead, state_changed=True)
         return ahead
 
-    def take_prepared(self, now: float) -> JointCommand | None:
-        """The prepared command, restamped at ``now``, for the stop that follows it (shutting
-        down); ``None`` if there is none. It is then no longer prepared."""
+    def take_prepared(self) -> JointCommand | None:
+        """The prepared command, released as when no state came, for the stop that follows it
+        (shutting down); ``None`` if there is none. It is then no longer prepared."""
         prepared, self.prepared = self.prepared, None
-        return dataclasses.replace(prepared, stamp=now) if prepared is not None else None
+        return self.loop.release(prepared, None) if prepared is not None else None

@@ -629,33 +629,32 @@ class PlannerLoop:
         self.last_evaluation = evaluation if evaluation is not None else self.last_evaluation
         return TickOutput(command, self.state != previous, self.snapshot(now), evaluation)
 
-    def release(
-        self, prepared: JointCommand, state: JointState | None, now: float
-    ) -> JointCommand | None:
-        """The command the last tick prepared, as the answer to ``state`` (arrived at ``now``
-        [s, loop clock]; ``None``: none arrived), if the state confirms it; else ``None``, and
-        the answer must be computed from the state by a tick (``loop.answer``).
+    def release(self, prepared: JointCommand, state: JointState | None) -> JointCommand | None:
+        """The command the last tick prepared, as the answer to ``state`` (``None``: none
+        arrived), if the state confirms it; else ``None``, and the answer must be computed
+        from the state by a tick (``loop.answer``).
 
         With the fields on the commanded state (``loop.plan_from = "command"``) a tick uses a
         new measurement only to check that the robot is on the commanded path, and re-seeds
         the motion where it is not; this makes the same check, with the same threshold (the
-        looser one after a silence), and lets the command go at once, restamped (``stamp``:
-        ``now``; ``state_seq``: the state's). The loop is not changed: the tick that follows
-        takes the state. Refused exactly when that tick will re-seed the commanded state from
-        the measurement, so the command stream never skips the refused command's step. The
-        stamp is the preparing tick's plus a period (``now`` is when it is released)."""
+        looser one after a silence), and lets the command go at once with the state's
+        ``state_seq``. Refused exactly when the tick that takes the state will re-seed the
+        commanded state from it, so the command stream never skips the refused command's
+        step; a check passed here is recorded, and that tick does not repeat it. Stamped a
+        period after the tick that prepared it, the time its position is the reference for: a
+        tick after a late state advances by the periods that passed, and stamped when sent,
+        its command would reach the robot as a step of several periods a period after the one
+        before (the UR bridge's jump check stopped the arm on it)."""
         if not self.smoother.seeded:
             return None
-        # Stamped a period after the tick that prepared it: the time its position is the
-        # reference for (a tick after a late state advances by the periods that passed; stamped
-        # when released, such a command would reach the robot as a step of several periods a
-        # period after the one before, and the UR bridge's jump check stopped the arm on it).
         stamp = prepared.stamp + self.config.loop.period
         if state is None or (state.seq == self._checked_seq and not self._reseed):
             return replace(prepared, stamp=stamp)  # nothing new measured: the tick's command
         threshold = RESUME_TOLERANCE if self._reseed else self.config.loop.resync_threshold
         if self._divergence(np.asarray(state.position, dtype=float)) > threshold:
             return None
+        if not self._reseed:  # after a silence the tick checks again, as it must (_resync)
+            self._checked_seq = state.seq
         return replace(prepared, stamp=stamp, state_seq=state.seq)
 
     def _take(self, inputs: TickInputs, now: float) -> None:

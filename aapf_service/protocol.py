@@ -250,7 +250,8 @@ class JointCommand:
     """``{ns}/joint_command`` (planner -> robot), one per planner tick.
 
     Attributes:
-        stamp: Planner clock when sent [s].
+        stamp: Planner clock [s]: the tick that computed it, or, answered with a command
+            prepared the tick before (``loop.answer``), that tick's plus a period.
         seq: Increasing sequence number.
         state_seq: ``seq`` of the joint state it answers (-1: none): the newest when it was
             computed, or, answered with a prepared command (``loop.answer``), the state that

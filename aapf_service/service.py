@@ -244,11 +244,11 @@ class PlannerService:
         if self._answers.prepares:
             # A tick follows at once. Zenoh's put wakes its transmitting thread, which Linux
             # tends to queue on this thread's core behind the tick: yield the core to it.
-            # Measured at 500 Hz (15 s runs, docs/performance.md): the answer's latency p50
-            # 0.78 ms with the tick right after the put, 0.21 ms with this; a 0.1 ms sleep
-            # instead hands the interpreter to the obstacle decoder for its whole switch
-            # interval (209 and 217 overruns with one 512-sphere source at 30 Hz, against 65
-            # and 41 with the yield).
+            # Measured at 500 Hz with one 512-sphere source at 30 Hz (15 s runs,
+            # docs/performance.md): the answer's latency p50 0.78 ms with the tick right after
+            # the put, 0.21-0.24 ms with this; a 0.1 ms sleep instead hands the interpreter to
+            # the obstacle decoder for its whole switch interval (209 and 217 overruns, against
+            # 65 and 41 with the yield).
             os.sched_yield()
 
     def shutdown(self) -> None:
@@ -256,7 +256,7 @@ class PlannerService:
         loop = self.loop
         rate = Rate(self.config.loop.period, self._clock)
         deadline = self._clock() + SHUTDOWN_STOP_TIME
-        prepared = self._answers.take_prepared(self._clock())
+        prepared = self._answers.take_prepared()
         if prepared is not None:  # sent first: the stop goes on from it
             self._send(prepared)
             rate.sleep()

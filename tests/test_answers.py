@@ -231,9 +231,9 @@ def test_the_prepared_command_is_taken_once_for_the_stop_that_follows_it(dense_r
     run.run(0.1)
     prepared = run.answers.prepared
     assert prepared is not None
-    taken = run.answers.take_prepared(42.0)
-    assert taken == replace(prepared, stamp=42.0)
-    assert run.answers.take_prepared(43.0) is None and run.answers.prepared is None
+    taken = run.answers.take_prepared()
+    assert taken == replace(prepared, stamp=prepared.stamp + run.period)
+    assert run.answers.take_prepared() is None and run.answers.prepared is None
 
 
 def test_prepared_answers_need_the_fields_on_the_commanded_state():

@@ -50,19 +50,13 @@ def main(argv: list[str] | None = None) -> int:
         while not stop.is_set():
             frames += 1
             for publisher, cloud in zip(publishers, clouds, strict=True):
-                noise = (
-                    rng.normal(0.0, args.noise, (len(cloud), 3)).tolist() if args.noise else None
-                )
-                frame = (
-                    cloud
-                    if noise is None
-                    else tuple(
-                        replace(
-                            s, center=(s.center[0] + n[0], s.center[1] + n[1], s.center[2] + n[2])
-                        )
-                        for s, n in zip(cloud, noise, strict=True)
+                frame = cloud
+                if args.noise:
+                    noise = rng.normal(0.0, args.noise, (len(cloud), 3)).tolist()
+                    frame = tuple(
+                        replace(s, center=(s.center[0] + x, s.center[1] + y, s.center[2] + z))
+                        for s, (x, y, z) in zip(cloud, noise, strict=True)
                     )
-                )
                 publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, frame)))
             deadline += period
             time.sleep(max(0.0, deadline - time.monotonic()))

@@ -140,9 +140,9 @@ class ObstacleInbox:
             return RejectedSet(key, error, received)
         try:
             body = unpack_message(key, payload)
-            spheres = body.get("spheres")
+            spheres = body.get("sphere_columns", body.get("spheres"))
             last = self._last.get(source)
-            if last is not None and spheres == last[0]:
+            if last is not None and spheres is not None and spheres == last[0]:
                 _, ttl = obstacle_header(key, body)
                 return DecodedSet(source, last[1], ttl, received)
             arrays, ttl = pack_body(key, source, body, self._default_gain)

@@ -10,6 +10,7 @@ when something needs all of it (a goal's checks, the status).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -24,8 +25,10 @@ from aapf_service.protocol import (
     MAX_ID_LENGTH,
     MAX_SPHERES,
     ObstacleSet,
+    SphereColumns,
     obstacle_header,
     obstacles_from_body,
+    sphere_columns_from_body,
 )
 
 FloatArray = npt.NDArray[np.float64]
@@ -50,6 +53,32 @@ def pack_set(source: str, message: ObstacleSet, default_gain: float) -> Obstacle
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _index_ids(source: str) -> tuple[str, ...]:
+    """``source/0`` ... ``source/{MAX_SPHERES - 1}``: the ids of spheres sent without ids."""
+    return tuple(f"{source}/{i}" for i in range(MAX_SPHERES))
+
+
+def pack_columns(source: str, columns: SphereColumns, default_gain: float) -> ObstacleArrays:
+    """A message's validated :class:`~aapf_service.protocol.SphereColumns` packed for the
+    fields, ids prefixed with the source (the compact layout: no work per sphere but its id)."""
+    count = len(columns)
+    ids = (
+        _index_ids(source)[:count]
+        if columns.ids is None
+        else tuple(f"{source}/{i}" for i in columns.ids)
+    )
+    return ObstacleArrays(
+        ids=ids,
+        centers=columns.centers,
+        radii=columns.radii,
+        influences=columns.influences,
+        gains=np.full(count, default_gain) if columns.gains is None else columns.gains,
+        adaptive=np.zeros(count, np.bool_) if columns.adaptive is None else columns.adaptive,
+        velocities=np.zeros((count, 3)) if columns.velocities is None else columns.velocities,
+    )
+
+
 _NUMBERS = frozenset((int, float))
 _NO_VELOCITY = (0.0, 0.0, 0.0)
 
@@ -58,12 +87,16 @@ def pack_body(
     topic: str, source: str, body: dict[str, Any], default_gain: float
 ) -> tuple[ObstacleArrays, float]:
     """An unpacked obstacle message of ``source`` (``protocol.unpack_message``) straight to
-    its arrays and ``ttl`` [s]: what :func:`~aapf_service.protocol.obstacles_from_body` then
-    :func:`pack_set` give, without a Python object per sphere (0.37 ms for 512 spheres here,
-    against 2.0-2.2 ms that way). A message this cannot take whole under the same rules goes that
+    its arrays and ``ttl`` [s]. The compact layout is validated and packed as columns
+    (:func:`pack_columns`, 0.03 ms for 512 spheres here); a list of spheres gives what
+    :func:`~aapf_service.protocol.obstacles_from_body` then :func:`pack_set` give, without a
+    Python object per sphere (0.37 ms for 512 spheres in session 26, against 2.0-2.2 ms that
+    way). A message this cannot take whole under the same rules goes that
     way instead, which raises the :class:`~aapf_service.protocol.ProtocolError` that says
     what is wrong (or packs it, if this was only stricter)."""
     _, ttl = obstacle_header(topic, body)
+    if "sphere_columns" in body:
+        return pack_columns(source, sphere_columns_from_body(topic, body), default_gain), ttl
     fast = _pack_fast(source, body.get("spheres"), default_gain)
     if fast is not None:
         return fast, ttl

@@ -3,9 +3,10 @@
 Every process of the project (planner, sim robot, bridge, tools) imports this module; nothing
 else names a key or a field. ``docs/protocol.md`` describes the same contract for people.
 
-All payloads are msgpack maps with string keys and ``"v": 1``; arrays are lists of floats; SI
-units, radians; positions in the robot's world frame (the URDF's ``base_link``); joint order
-:data:`aapf_service.JOINT_NAMES`.
+All payloads are msgpack maps with string keys and ``"v": 1``; arrays are lists of floats, or
+little-endian binary where a message carries many (depth images, point clouds, the compact
+obstacle layout); SI units, radians; positions in the robot's world frame (the URDF's
+``base_link``); joint order :data:`aapf_service.JOINT_NAMES`.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import msgpack
 import numpy as np
@@ -348,6 +349,114 @@ class ObstacleSet:
     spheres: tuple[Sphere, ...]
 
 
+SPHERE_COLUMNS: Final = {
+    "centers": 3,
+    "radii": 1,
+    "influences": 1,
+    "gains": 1,
+    "velocities": 3,
+}
+"""The float columns of the compact obstacle layout (``sphere_columns``) and their widths:
+little-endian float64 (the publisher's numbers exactly), one row per sphere. ``adaptive`` is
+one byte per sphere (0 or 1)."""
+REQUIRED_SPHERE_COLUMNS: Final = ("centers", "radii", "influences")
+
+
+@dataclass(frozen=True, eq=False)
+class SphereColumns:
+    """An obstacle message's spheres as one array per field: the compact layout.
+
+    A camera's perception publishes hundreds of spheres per message many times a second; as a
+    list of maps each sphere is a dozen msgpack objects to build and to read, as columns each
+    field is one binary string (``docs/protocol.md``). Validated when decoded.
+
+    Attributes:
+        centers: Centres in the world frame, shape (N, 3) [m], finite.
+        radii: Shape (N,) [m], >= 0.
+        influences: ``rho0`` beyond the surface, shape (N,) [m], > 0.
+        ids: N distinct identifiers, or ``None``: the spheres are named by their index
+            (``"0"``, ``"1"``, ...).
+        gains: ``eta``, shape (N,) [N m^3] >= 0, or ``None``: the planner's default for all.
+        adaptive: Shape (N,) bool, or ``None``: none is adaptive.
+        velocities: Velocities of the centres, shape (N, 3) [m/s], or ``None``: all at rest.
+    """
+
+    centers: npt.NDArray[np.float64]
+    radii: npt.NDArray[np.float64]
+    influences: npt.NDArray[np.float64]
+    ids: tuple[str, ...] | None = None
+    gains: npt.NDArray[np.float64] | None = None
+    adaptive: npt.NDArray[np.bool_] | None = None
+    velocities: npt.NDArray[np.float64] | None = None
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    @classmethod
+    def of(cls, spheres: tuple[Sphere, ...]) -> SphereColumns:
+        """``spheres`` as columns (the optional ones only where some sphere needs them).
+
+        Raises:
+            ValueError: Some spheres have a gain and some have none (the compact layout gives
+                every sphere of a message one, or none of them).
+        """
+        count = len(spheres)
+        gains = [s.gain for s in spheres]
+        if None in gains and count and any(g is not None for g in gains):
+            raise ValueError("the compact layout gives every sphere a gain or none")
+        velocities = np.array([s.velocity for s in spheres], dtype=np.float64).reshape(count, 3)
+        adaptive = np.array([s.adaptive for s in spheres], dtype=np.bool_)
+        return cls(
+            centers=np.array([s.center for s in spheres], dtype=np.float64).reshape(count, 3),
+            radii=np.array([s.radius for s in spheres], dtype=np.float64),
+            influences=np.array([s.influence for s in spheres], dtype=np.float64),
+            ids=tuple(s.id for s in spheres),
+            gains=None if not count or gains[0] is None else np.array(gains, dtype=np.float64),
+            adaptive=adaptive if adaptive.any() else None,
+            velocities=velocities if velocities.any() else None,
+        )
+
+    def names(self) -> tuple[str, ...]:
+        """The spheres' ids (their indices as text when the message carries none)."""
+        return self.ids if self.ids is not None else tuple(map(str, range(len(self))))
+
+    def spheres(self) -> tuple[Sphere, ...]:
+        """One :class:`Sphere` per row (for tools; the planner packs the columns directly)."""
+        n = len(self)
+        gains = [None] * n if self.gains is None else self.gains.tolist()
+        adaptive = [False] * n if self.adaptive is None else self.adaptive.tolist()
+        velocities = [(0.0, 0.0, 0.0)] * n if self.velocities is None else self.velocities.tolist()
+        return tuple(
+            Sphere(i, tuple(c), r, rho, g, a, tuple(v))
+            for i, c, r, rho, g, a, v in zip(
+                self.names(),
+                self.centers.tolist(),
+                self.radii.tolist(),
+                self.influences.tolist(),
+                gains,
+                adaptive,
+                velocities,
+                strict=True,
+            )
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleColumns:
+    """``{ns}/obstacles/{source}`` in the compact layout: what :class:`ObstacleSet` says, the
+    spheres as :class:`SphereColumns`.
+
+    Attributes:
+        stamp: Perception clock [s].
+        ttl: The set expires this long after it is received unless refreshed [s].
+        spheres: The spheres; none clears the source.
+    """
+
+    stamp: float
+    ttl: float
+    spheres: SphereColumns
+
+
 @dataclass(frozen=True)
 class GoalRequest:
     """``{ns}/goal`` (client -> planner): where the grasp point should go.
@@ -660,7 +769,18 @@ def encode_point_cloud(message: PointCloud) -> bytes:
     )
 
 
-def encode_obstacles(message: ObstacleSet) -> bytes:
+ObstacleLayout = Literal["maps", "columns"]
+"""How an obstacle message carries its spheres: a list of maps, or columns (compact)."""
+
+
+def encode_obstacles(message: ObstacleSet, layout: ObstacleLayout = "maps") -> bytes:
+    """``layout``: ``"maps"``, a list of one map per sphere (readable by any msgpack tool), or
+    ``"columns"``, the compact layout (:func:`encode_obstacle_columns`; for many spheres)."""
+    if layout == "columns":
+        columns = SphereColumns.of(message.spheres)
+        return encode_obstacle_columns(ObstacleColumns(message.stamp, message.ttl, columns))
+    if layout != "maps":
+        raise ValueError(f"unknown obstacle layout {layout!r}: expected maps or columns")
     spheres = []
     for s in message.spheres:
         sphere: dict[str, Any] = {
@@ -676,6 +796,22 @@ def encode_obstacles(message: ObstacleSet) -> bytes:
             sphere["velocity"] = list(s.velocity)
         spheres.append(sphere)
     return _pack({"stamp": message.stamp, "ttl": message.ttl, "spheres": spheres})
+
+
+def encode_obstacle_columns(message: ObstacleColumns) -> bytes:
+    """The compact layout: ``sphere_columns`` instead of ``spheres``."""
+    columns = message.spheres
+    count = len(columns)
+    body: dict[str, Any] = {"count": count}
+    for name, width in SPHERE_COLUMNS.items():
+        values = getattr(columns, name)
+        if values is not None:
+            body[name] = np.asarray(values, dtype="<f8").reshape(count, width).tobytes()
+    if columns.adaptive is not None:
+        body["adaptive"] = np.asarray(columns.adaptive, dtype=np.uint8).reshape(count).tobytes()
+    if columns.ids is not None:
+        body["ids"] = list(columns.ids)
+    return _pack({"stamp": message.stamp, "ttl": message.ttl, "sphere_columns": body})
 
 
 def encode_goal(message: GoalRequest) -> bytes:
@@ -960,9 +1096,12 @@ def obstacle_header(topic: str, body: dict[str, Any]) -> tuple[float, float]:
 
 
 def obstacles_from_body(topic: str, body: dict[str, Any]) -> ObstacleSet:
-    """An unpacked obstacle message, validated field by field."""
+    """An unpacked obstacle message, validated field by field (either layout)."""
     r = _Reader(topic, body)
     _, ttl = obstacle_header(topic, body)
+    if "sphere_columns" in body:
+        columns = sphere_columns_from_body(topic, body)
+        return ObstacleSet(stamp=r.number("stamp"), ttl=ttl, spheres=columns.spheres())
     raw = r.body.get("spheres")
     if not isinstance(raw, list):
         raise r.error("spheres", "expected a list" if "spheres" in r.body else "missing")
@@ -995,6 +1134,67 @@ def obstacles_from_body(topic: str, body: dict[str, Any]) -> ObstacleSet:
         seen.add(sphere_id)
         spheres.append(Sphere(sphere_id, center, radius, influence, gain, adaptive, velocity))  # type: ignore[arg-type]
     return ObstacleSet(stamp=r.number("stamp"), ttl=ttl, spheres=tuple(spheres))
+
+
+def sphere_columns_from_body(topic: str, body: dict[str, Any]) -> SphereColumns:
+    """The ``sphere_columns`` of an unpacked obstacle message (the compact layout), validated:
+    every column the right size, every number finite and in range, the ids distinct."""
+    r = _Reader(topic, body)
+    if "spheres" in body:
+        raise r.error("spheres", "a message carries spheres or sphere_columns, not both")
+    raw = body.get("sphere_columns")
+    if not isinstance(raw, dict):
+        raise r.error("sphere_columns", "expected a map of columns")
+    sub = _Reader(topic, raw, prefix="sphere_columns.")
+    count = sub.integer("count")
+    if not 0 <= count <= MAX_SPHERES:
+        raise sub.error("count", f"expected 0 to {MAX_SPHERES} spheres, got {count}")
+    unknown = sorted(set(raw) - {"count", "ids", "adaptive", *SPHERE_COLUMNS})
+    if unknown:
+        raise sub.error(unknown[0], "unknown column")
+    floats: dict[str, npt.NDArray[np.float64] | None] = {}
+    for name, width in SPHERE_COLUMNS.items():
+        if name not in raw:
+            if name in REQUIRED_SPHERE_COLUMNS:
+                raise sub.error(name, "missing")
+            floats[name] = None
+            continue
+        data = _binary(sub, name, count * width * 8)
+        values = np.frombuffer(data, dtype="<f8").astype(np.float64)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if len(bad):
+            raise sub.error(name, f"row {bad[0] // width} is not finite")
+        floats[name] = values.reshape(count, 3) if width == 3 else values
+    checks = (("radii", ">= 0 m", np.less), ("influences", "> 0 m", np.less_equal))
+    for name, rule, wrong in (*checks, ("gains", ">= 0 N m^3", np.less)):
+        column = floats[name]
+        if column is not None and (bad := np.flatnonzero(wrong(column, 0.0))).size:
+            raise sub.error(name, f"must be {rule}, row {bad[0]} is {column[bad[0]]}")
+    adaptive = None
+    if "adaptive" in raw:
+        flags = np.frombuffer(_binary(sub, "adaptive", count), dtype=np.uint8)
+        if (flags > 1).any():
+            raise sub.error("adaptive", "expected bytes 0 or 1")
+        adaptive = flags.astype(np.bool_)
+    ids = None
+    if "ids" in raw:
+        ids = raw["ids"]
+        if not isinstance(ids, list) or len(ids) != count:
+            raise sub.error("ids", f"expected a list of {count} strings")
+        if not set(map(type, ids)) <= {str} or not all(0 < len(i) <= MAX_ID_LENGTH for i in ids):
+            raise sub.error("ids", f"expected strings of 1 to {MAX_ID_LENGTH} characters")
+        if len(set(ids)) != count:
+            raise sub.error("ids", "must be distinct")
+        ids = tuple(ids)
+    return SphereColumns(
+        centers=floats["centers"],  # type: ignore[arg-type]
+        radii=floats["radii"],  # type: ignore[arg-type]
+        influences=floats["influences"],  # type: ignore[arg-type]
+        ids=ids,
+        gains=floats["gains"],
+        adaptive=adaptive,
+        velocities=floats["velocities"],
+    )
 
 
 def decode_goal(topic: str, payload: bytes) -> GoalRequest | GoalCancel:

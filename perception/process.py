@@ -255,7 +255,7 @@ class PerceptionNode:
             if publisher is None:
                 publisher = self._session.declare_publisher(self._keys.obstacles(source))
                 self._publishers[source] = publisher
-            publisher.put(encode_obstacles(message))
+            publisher.put(encode_obstacles(message, layout="columns"))
 
     def run(self, stop: Stoppable, report_every: float = 10.0) -> None:
         """Until ``stop``: each frame as it comes (the newest one when several came)."""

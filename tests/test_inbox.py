@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -12,9 +13,12 @@ from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox, Rejected
 from aapf_service.perception import _pack_fast, pack_body, pack_set
 from aapf_service.protocol import (
     Keys,
+    ObstacleColumns,
     ObstacleSet,
     ProtocolError,
     Sphere,
+    SphereColumns,
+    encode_obstacle_columns,
     encode_obstacles,
     obstacles_from_body,
 )
@@ -208,3 +212,55 @@ def test_what_only_the_direct_packing_declines_is_packed_the_decoders_way():
     assert _pack_fast("cam", body["spheres"], 0.7) is None
     arrays, _ = pack_body(KEY, "cam", body, 0.7)
     assert _arrays_equal(arrays, pack_set("cam", obstacles_from_body(KEY, body), 0.7))
+
+
+def _uniform_gains(body: dict, gain: float | None) -> dict:
+    """``body`` with every sphere given ``gain`` (or none): the compact layout's rule."""
+    for sphere in body["spheres"]:
+        sphere.pop("gain", None)
+        if gain is not None:
+            sphere["gain"] = gain
+    return body
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compact_layout_packs_to_what_the_list_of_maps_packs_to(seed):
+    """The same seeded spheres (0 to 512, optional fields present or absent) sent as columns
+    and as maps: the same arrays, bit for bit, and the same ttl."""
+    rng = np.random.default_rng(seed)
+    count = [0, 1, 17, 200, 511, 512][seed]
+    body = _uniform_gains(_random_body(rng, count), None if seed % 2 else 0.3)
+    message = obstacles_from_body(KEY, body)
+    compact = msgpack.unpackb(encode_obstacles(message, layout="columns"))
+    assert "sphere_columns" in compact and "spheres" not in compact
+    arrays, ttl = pack_body(KEY, "cam", compact, 0.7)
+    assert ttl == 0.5
+    assert _arrays_equal(arrays, pack_set("cam", message, 0.7))
+
+
+def test_spheres_sent_as_columns_without_ids_are_named_by_their_index():
+    columns = SphereColumns(
+        centers=np.zeros((3, 3)), radii=np.full(3, 0.01), influences=np.full(3, 0.1)
+    )
+    body = msgpack.unpackb(encode_obstacle_columns(ObstacleColumns(0.0, 1.0, columns)))
+    arrays, _ = pack_body(KEY, "cam", body, 0.7)
+    assert arrays.ids == ("cam/0", "cam/1", "cam/2")
+    assert np.array_equal(arrays.gains, np.full(3, 0.7)) and not arrays.adaptive.any()
+    assert np.array_equal(arrays.velocities, np.zeros((3, 3)))
+
+
+def test_the_inbox_takes_columns_re_stamps_a_repeat_and_refuses_a_message_without_spheres(inbox):
+    """A set sent again in the compact layout is only re-stamped; a later message with
+    neither ``spheres`` nor ``sphere_columns`` is refused (the repeat check must not take it
+    for a repeat of the last good set)."""
+    key = f"{KEYS.obstacles_prefix}camera"
+    spheres = tuple(Sphere(f"s{k}", (0.5, 0.01 * k, 0.3), 0.02, 0.05) for k in range(64))
+    inbox.put(key, encode_obstacles(ObstacleSet(0.0, 1.0, spheres), layout="columns"))
+    (first,) = wait_for(inbox, 1)
+    assert isinstance(first, DecodedSet) and first.arrays.ids[63] == "camera/s63"
+    inbox.put(key, encode_obstacles(ObstacleSet(5.0, 2.5, spheres), layout="columns"))
+    (second,) = wait_for(inbox, 2)
+    assert second.arrays is first.arrays and second.ttl == 2.5
+    inbox.put(key, msgpack.packb({"v": 1, "stamp": 6.0}))
+    (third,) = wait_for(inbox, 3)
+    assert isinstance(third, RejectedSet) and third.error.field == "spheres"

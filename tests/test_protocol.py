@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import msgpack
+import numpy as np
 import pytest
 
 from aapf_service.protocol import (
@@ -15,9 +17,11 @@ from aapf_service.protocol import (
     JointCommand,
     JointState,
     Keys,
+    ObstacleColumns,
     ObstacleSet,
     ProtocolError,
     Sphere,
+    SphereColumns,
     Status,
     decode_goal,
     decode_joint_command,
@@ -28,6 +32,7 @@ from aapf_service.protocol import (
     encode_goal,
     encode_joint_command,
     encode_joint_state,
+    encode_obstacle_columns,
     encode_obstacles,
     encode_status,
 )
@@ -283,3 +288,87 @@ def test_malformed_goals_are_rejected(body, field):
 def test_unknown_status_state_is_rejected():
     with pytest.raises(ProtocolError):
         decode_status("t", pack({"v": 1, "state": "dancing"}))
+
+
+def test_obstacles_round_trip_in_the_compact_layout():
+    """Spheres with and without the optional fields, sent as columns: decoded to the same
+    spheres (the floats exactly), to the spheres named by their index when sent without ids."""
+    spheres = (
+        Sphere("a", (1.0, 2.0, 3.0), 0.1, 0.2, velocity=(0.1, 0.0, -0.3)),
+        Sphere("b", (0.1 / 3, 0, 0), 0, 0.1, None, True),
+    )
+    message = ObstacleSet(3.0, 0.5, spheres)
+    assert decode_obstacles("t", encode_obstacles(message, layout="columns")) == message
+    with_gains = ObstacleSet(3.0, 0.5, tuple(replace(s, gain=2e-4) for s in spheres))
+    assert decode_obstacles("t", encode_obstacles(with_gains, layout="columns")) == with_gains
+    columns = SphereColumns.of(spheres)
+    anonymous = replace(columns, ids=None)
+    decoded = decode_obstacles("t", encode_obstacle_columns(ObstacleColumns(3.0, 0.5, anonymous)))
+    assert decoded.spheres == tuple(replace(s, id=str(k)) for k, s in enumerate(spheres))
+    empty = ObstacleSet(1.0, 1.0, ())
+    assert decode_obstacles("t", encode_obstacles(empty, layout="columns")) == empty
+    many = ObstacleSet(
+        0.0, 1.0, tuple(Sphere(f"s{k}", (k / 7, 0.5, 0.25), 0.02, 0.05) for k in range(100))
+    )
+    assert len(encode_obstacles(many, layout="columns")) < len(encode_obstacles(many))
+    with pytest.raises(ValueError, match="gain"):  # some with a gain, some without
+        encode_obstacles(ObstacleSet(0.0, 1.0, (with_gains.spheres[0], spheres[1])), "columns")
+
+
+def columns_body(**changes) -> dict:
+    """Three spheres in the compact layout, with ``changes`` to its columns."""
+    count = 3
+    rng = np.random.default_rng(3)
+    columns = {
+        "count": count,
+        "centers": rng.uniform(-1, 1, (count, 3)).astype("<f8").tobytes(),
+        "radii": np.full(count, 0.02, "<f8").tobytes(),
+        "influences": np.full(count, 0.05, "<f8").tobytes(),
+    }
+    columns.update(changes)
+    return {"v": 1, "stamp": 0.0, "sphere_columns": columns}
+
+
+def f8(*values: float) -> bytes:
+    return np.array(values, "<f8").tobytes()
+
+
+@pytest.mark.parametrize(
+    ("body", "field", "reason"),
+    [
+        ({"v": 1, "stamp": 0.0, "sphere_columns": [1, 2]}, "sphere_columns", "map"),
+        ({**columns_body(), "spheres": []}, "spheres", "not both"),
+        (columns_body(count=-1), "sphere_columns.count", "0 to 512"),
+        (columns_body(count=513), "sphere_columns.count", "0 to 512"),
+        (columns_body(count=2.0), "sphere_columns.count", "integer"),
+        (columns_body(centers=f8(0, 0, 0)), "sphere_columns.centers", "expected 72 bytes"),
+        (columns_body(radii=[0.1, 0.1, 0.1]), "sphere_columns.radii", "binary"),
+        (columns_body(radii=f8(0.1, -0.1, 0.1)), "sphere_columns.radii", "row 1 is -0.1"),
+        (columns_body(influences=f8(0.1, 0.1, 0.0)), "sphere_columns.influences", "> 0"),
+        (columns_body(radii=f8(0.1, math.nan, 0.1)), "sphere_columns.radii", "row 1"),
+        (
+            columns_body(centers=f8(0, 0, 0, 0, math.inf, 0, 0, 0, 0)),
+            "sphere_columns.centers",
+            "row 1",
+        ),
+        (columns_body(gains=f8(1, 1, -1)), "sphere_columns.gains", "row 2"),
+        (columns_body(velocities=f8(0, 0, 0)), "sphere_columns.velocities", "bytes"),
+        (columns_body(adaptive=b"\x00\x02\x00"), "sphere_columns.adaptive", "0 or 1"),
+        (columns_body(adaptive=b"\x00"), "sphere_columns.adaptive", "expected 3 bytes"),
+        (columns_body(ids=["a", "b"]), "sphere_columns.ids", "3 strings"),
+        (columns_body(ids=["a", "b", "a"]), "sphere_columns.ids", "distinct"),
+        (columns_body(ids=["a", "", "c"]), "sphere_columns.ids", "1 to 128"),
+        (columns_body(ids=["a", 2, "c"]), "sphere_columns.ids", "strings"),
+        (columns_body(colour=b""), "sphere_columns.colour", "unknown"),
+        (
+            {"v": 1, "stamp": 0.0, "sphere_columns": {"count": 0, "radii": b"", "influences": b""}},
+            "sphere_columns.centers",
+            "missing",
+        ),
+    ],
+)
+def test_malformed_sphere_columns_are_rejected_naming_the_column(body, field, reason):
+    with pytest.raises(ProtocolError) as error:
+        decode_obstacles("ur5/obstacles/cam", pack(body))
+    assert error.value.field == field
+    assert reason in str(error.value)

@@ -10,6 +10,7 @@ state (:mod:`aapf_service.answers`); with ``"computed"``, a tick computed it aft
 from __future__ import annotations
 
 import contextlib
+import re
 import threading
 import time
 from dataclasses import dataclass, field
@@ -130,6 +131,7 @@ def _run_goal(
     sources: int = 0,
     source_rate: float = 0,
     answer: str = "prepared",
+    layout: str = "columns",
 ) -> dict[str, Any]:
     keys = Keys("ur5")
     overrides = [
@@ -140,6 +142,7 @@ def _run_goal(
     ]
     name = trigger if trigger == "clock" else f"{trigger}_{answer}"
     log = Path("results/bench") / f"planner_{name}_{int(rate)}.log"
+    sources_log = log.with_suffix(".sources.log")
     with contextlib.ExitStack() as stack:
         stack.enter_context(child_process(planner_command(port, overrides), log))
         session = open_client(port)
@@ -159,8 +162,8 @@ def _run_goal(
         if sources:  # in a process of their own: encoding them here would delay the robot's
             arguments = ["-m", "aapf_service.bench.sources", "--connect"]
             arguments += [f"tcp/127.0.0.1:{port}", "--sources", f"{sources}"]
-            arguments += ["--rate", f"{source_rate:g}"]
-            stack.enter_context(child_process(arguments, log.with_suffix(".sources.log")))
+            arguments += ["--rate", f"{source_rate:g}", "--layout", layout]
+            stack.enter_context(child_process(arguments, sources_log))
         reached = None
         while time.monotonic() - started < seconds:
             if reached is None and any(
@@ -171,6 +174,10 @@ def _run_goal(
             time.sleep(0.01)
     latencies = robot.latencies()
     statuses = status.statuses
+    delivered = None  # what the sources said they managed (they print it when stopped)
+    if sources and sources_log.exists():
+        found = re.search(r"([0-9.]+) Hz a source", sources_log.read_text())
+        delivered = float(found.group(1)) if found else None
     last = statuses[-1] if statuses else {}
     span = (statuses[-1]["stamp"] - statuses[0]["stamp"]) if len(statuses) > 1 else 0.0
     return {
@@ -183,6 +190,8 @@ def _run_goal(
         "overruns": last.get("overruns"),
         "compute_p99_ms": 1e3 * last.get("compute_p99", float("nan")),
         "reached_s": reached,
+        "layout": layout if sources else None,
+        "sources_delivered_hz": delivered,
         "robot_lateness_p99_ms": float(np.percentile(robot.lateness, 99)) * 1e3
         if robot.lateness
         else 0.0,
@@ -206,11 +215,14 @@ def latency(seconds: float) -> dict[str, Any]:
 
 
 def input_load(quick: bool) -> dict[str, Any]:
-    """1, 5 and 20 perception sources of 512 spheres at 30 and 100 Hz while moving to a goal."""
+    """1, 5 and 20 perception sources of 512 spheres at 30 and 100 Hz while moving to a goal, in
+    the compact layout; 5 and 20 at 100 Hz also as lists of maps."""
     rows = []
-    cases = [(5, 100.0)] if quick else [(n, r) for n in (1, 5, 20) for r in (30.0, 100.0)]
-    for sources, source_rate in cases:
-        run = _run_goal(free_port(), 500.0, "state", 8.0 if quick else 15.0, sources, source_rate)
+    cases = [(n, r, "columns") for n in (1, 5, 20) for r in (30.0, 100.0)]
+    cases += [(5, 100.0, "maps"), (20, 100.0, "maps")]  # as a hand-written client may send
+    for sources, source_rate, layout in [(5, 100.0, "columns")] if quick else cases:
+        seconds = 8.0 if quick else 15.0
+        run = _run_goal(free_port(), 500.0, "state", seconds, sources, source_rate, layout=layout)
         run.pop("latency_ms")
         rows.append({"sources": sources, "source_rate_hz": source_rate, **run})
     return {"name": "input_load", "rows": rows}

@@ -8,7 +8,9 @@ camera's spheres change from frame to frame: a set equal to its source's last on
 re-stamped by the planner's inbox, which would leave its decoding out of the measurement.
 Encoding a few thousand spheres a frame is interpreter work: done in the robot
 stand-in's process it delayed that process's own timestamps (the robot's publishing thread was
-32 ms late at p99 in one 60 s run), so the measuring process does not do it.
+32 ms late at p99 in one 60 s run), so the measuring process does not do it. ``--layout``: the
+compact layout (``sphere_columns``, as ``aapf-perception`` publishes; the default) or a list of
+one map per sphere (as a hand-written client may).
 """
 
 from __future__ import annotations
@@ -19,11 +21,38 @@ import time
 from dataclasses import replace
 
 import numpy as np
+import numpy.typing as npt
 
 from aapf_service.bench.scenes import surface_cloud
 from aapf_service.processes import stop_on_signals
-from aapf_service.protocol import Keys, ObstacleSet, encode_obstacles
+from aapf_service.protocol import (
+    Keys,
+    ObstacleColumns,
+    ObstacleSet,
+    Sphere,
+    SphereColumns,
+    encode_obstacle_columns,
+    encode_obstacles,
+)
 from aapf_service.session import ZenohOptions
+
+
+def encode_frame(
+    layout: str,
+    cloud: tuple[Sphere, ...],
+    columns: SphereColumns,
+    noise: npt.NDArray[np.float64],
+    stamp: float,
+) -> bytes:
+    """One frame of a source: its spheres moved by ``noise`` (N, 3) [m], in ``layout``."""
+    if layout == "columns":
+        moved = replace(columns, centers=columns.centers + noise)
+        return encode_obstacle_columns(ObstacleColumns(stamp, 1.0, moved))
+    frame = tuple(
+        replace(s, center=(s.center[0] + x, s.center[1] + y, s.center[2] + z))
+        for s, (x, y, z) in zip(cloud, noise.tolist(), strict=True)
+    )
+    return encode_obstacles(ObstacleSet(stamp, 1.0, frame))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,6 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spheres", type=int, default=512, help="a set")
     parser.add_argument("--noise", type=float, default=0.002, help="[m] per frame, each axis")
     parser.add_argument("--ns", default="ur5")
+    parser.add_argument(
+        "--layout",
+        choices=("columns", "maps"),
+        default="columns",
+        help="the compact layout (as aapf-perception publishes) or a list of maps",
+    )
     args = parser.parse_args(argv)
     stop = stop_on_signals()
     keys = Keys(args.ns)
@@ -43,21 +78,16 @@ def main(argv: list[str] | None = None) -> int:
             session.declare_publisher(f"{keys.obstacles_prefix}cam{k}") for k in range(args.sources)
         ]
         clouds = [surface_cloud(args.spheres, seed=k) for k in range(args.sources)]
+        columns = [SphereColumns.of(cloud) for cloud in clouds]
         rng = np.random.default_rng(0)
         period = 1.0 / args.rate
         deadline = started = time.monotonic()
         frames = 0
         while not stop.is_set():
             frames += 1
-            for publisher, cloud in zip(publishers, clouds, strict=True):
-                frame = cloud
-                if args.noise:
-                    noise = rng.normal(0.0, args.noise, (len(cloud), 3)).tolist()
-                    frame = tuple(
-                        replace(s, center=(s.center[0] + x, s.center[1] + y, s.center[2] + z))
-                        for s, (x, y, z) in zip(cloud, noise, strict=True)
-                    )
-                publisher.put(encode_obstacles(ObstacleSet(time.monotonic(), 1.0, frame)))
+            for publisher, cloud, fields in zip(publishers, clouds, columns, strict=True):
+                noise = rng.normal(0.0, args.noise, (len(cloud), 3))
+                publisher.put(encode_frame(args.layout, cloud, fields, noise, time.monotonic()))
             deadline += period
             time.sleep(max(0.0, deadline - time.monotonic()))
             deadline = max(deadline, time.monotonic() - period)  # no catch-up bursts

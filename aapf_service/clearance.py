@@ -410,20 +410,30 @@ class ArmClearance:
         """Distance of the spheres fixed to the grasp frame (flange, tool) to the obstacles at
         a goal pose [m], with that pair; ``(inf, "", "")`` without obstacles. Without a goal
         orientation only the sphere at the grasp point has a known position."""
-        points = self.robot.control_points
-        if rotation is None:
-            rows = [self.robot.grasp_point_index]
-        else:
-            rows = [k for k, p in enumerate(points) if p.offset_in_grasp is not None]
         if not len(obstacles):
             return math.inf, "", ""
-        offsets = np.array([points[k].offset_in_grasp for k in rows], dtype=np.float64)
-        centres = position + offsets @ rotation.T if rotation is not None else position[None]
-        distance = surface_distance_matrix(
-            centres, self.radii[rows], obstacles.centers, obstacles.radii
-        )
+        rows = self._goal_pose_rows(rotation)
+        centres, radii = self.goal_pose_spheres(position, rotation)
+        distance = surface_distance_matrix(centres, radii, obstacles.centers, obstacles.radii)
         n, m = divmod(int(np.argmin(distance)), distance.shape[1])
         return float(distance[n, m]), self.names[rows[n]], obstacles.ids[m]
+
+    def _goal_pose_rows(self, rotation: FloatArray | None) -> list[int]:
+        points = self.robot.control_points
+        if rotation is None:
+            return [self.robot.grasp_point_index]
+        return [k for k, p in enumerate(points) if p.offset_in_grasp is not None]
+
+    def goal_pose_spheres(
+        self, position: FloatArray, rotation: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Centres (K, 3) [m] and radii (K,) [m] of the control spheres whose place a goal pose
+        fixes (see :meth:`goal_pose_clearance`)."""
+        rows = self._goal_pose_rows(rotation)
+        points = self.robot.control_points
+        offsets = np.array([points[k].offset_in_grasp for k in rows], dtype=np.float64)
+        centres = position + offsets @ rotation.T if rotation is not None else position[None]
+        return centres, self.radii[rows]
 
     def goal_pose_floor_clearance(
         self, position: FloatArray, rotation: FloatArray | None

@@ -88,7 +88,8 @@ class NearbyObstacles:
     def __init__(self, params: CullParams | None = None) -> None:
         self.params = params if params is not None else CullParams()
         self._reference: FloatArray | None = None
-        self._kept: dict[str, tuple[int, IntArray]] = {}
+        self._kept: dict[str, tuple[int, IntArray, ObstacleArrays]] = {}
+        """Per source: the version screened, the indices kept and those obstacles."""
         self._merged: tuple[tuple[tuple[str, int], ...], ObstacleArrays] | None = None
         self.rebuilds = 0
         """How many times the list was rebuilt for every source (the arm moved)."""
@@ -120,13 +121,14 @@ class NearbyObstacles:
             entry = sources[name]
             kept = self._kept.get(name)
             if kept is None or kept[0] != entry.version:
-                kept = (entry.version, self._screen(entry, self._reference, radii))
+                indices = self._screen(entry, self._reference, radii)
+                kept = (entry.version, indices, entry.arrays.take(indices))
                 self._kept[name] = kept
             omitted = omitted or len(kept[1]) < len(entry.arrays)
             key.append((name, entry.version))
         signature = tuple(key)
         if self._merged is None or self._merged[0] != signature:
-            parts = [sources[name].arrays.take(self._kept[name][1]) for name, _ in signature]
+            parts = [self._kept[name][2] for name, _ in signature]
             self._merged = (signature, ObstacleArrays.concatenate(parts))
         return self._merged[1], (p.skin - moved) if omitted else math.inf
 
@@ -151,5 +153,8 @@ def within_reach(
     reaches = np.empty(len(arrays))
     reaches[:] = reach
     inside = kernels.within_reach_mask(arrays.centers, arrays.radii, reaches, positions, radii)
-    moving = np.flatnonzero(np.any(arrays.velocities != 0.0, axis=1))
-    return np.asarray(np.union1d(np.flatnonzero(inside), moving), dtype=np.int64)
+    moving = arrays.moving
+    if moving.size == 0:
+        return np.flatnonzero(inside).astype(np.int64, copy=False)
+    inside[moving] = True
+    return np.flatnonzero(inside).astype(np.int64, copy=False)

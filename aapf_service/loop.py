@@ -575,7 +575,12 @@ class PlannerLoop:
         if current is not None:
             pairs = self.clearance.pairs
             at_goal = self.robot.configuration(current, jacobians=False)
-            if pairs.clear(pairs.measure(at_goal, self.obstacles.arrays)):
+            near, omitted = self.obstacles.near(
+                at_goal.point_positions, self.robot.radii, place="goal configuration"
+            )
+            if omitted <= self.config.clearance.safety_distance:
+                near = self.obstacles.arrays  # one left out might be within: check them all
+            if pairs.clear(pairs.measure(at_goal, near)):
                 return
         if self.obstacles.version == self._ik_version:
             return  # asked among these very obstacles already
@@ -588,10 +593,12 @@ class PlannerLoop:
     def _goal_pose_problem(self, goal: Goal) -> str:
         """Why the arm may not be at ``goal`` among the known obstacles, or ``""``."""
         pairs = self.clearance.pairs
-        distance, point, obstacle = pairs.goal_pose_clearance(
-            goal.position, goal.rotation, self.obstacles.arrays
-        )
         safety = self.config.clearance.safety_distance
+        centres, radii = pairs.goal_pose_spheres(goal.position, goal.rotation)
+        near, omitted = self.obstacles.near(centres, radii, place="goal pose")
+        if omitted <= safety:
+            near = self.obstacles.arrays  # one left out might be within: check them all
+        distance, point, obstacle = pairs.goal_pose_clearance(goal.position, goal.rotation, near)
         if distance <= safety:
             return (
                 f"at the goal pose {point} would be {distance:.3f} m from obstacle {obstacle}, "

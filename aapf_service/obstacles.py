@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import numpy.typing as npt
@@ -93,6 +95,11 @@ class ObstacleArrays:
     def __len__(self) -> int:
         return len(self.ids)
 
+    @functools.cached_property
+    def moving(self) -> npt.NDArray[np.int64]:
+        """Indices of the obstacles with a velocity, in order (found once per set)."""
+        return np.flatnonzero(np.any(self.velocities != 0.0, axis=1))
+
     def take(self, indices: npt.NDArray[np.int64]) -> ObstacleArrays:
         """The obstacles at ``indices``, in that order."""
         return ObstacleArrays(
@@ -113,7 +120,7 @@ class ObstacleArrays:
         if not parts:
             return cls.pack((), 0.0)
         return cls(
-            ids=tuple(i for part in parts for i in part.ids),
+            ids=tuple(chain.from_iterable(part.ids for part in parts)),
             centers=np.concatenate([p.centers for p in parts]).reshape(-1, 3),
             radii=np.concatenate([p.radii for p in parts]),
             influences=np.concatenate([p.influences for p in parts]),

@@ -191,7 +191,8 @@ class ObstacleStore:
         self.required_sources = tuple(required_sources)
         self._entries: dict[str, _Entry] = {}
         self._merged: tuple[int, ObstacleArrays] | None = None
-        self._near = NearbyObstacles(cull)
+        self._cull = cull
+        self._near: dict[str, NearbyObstacles] = {}
         self._near_stops = NearbyObstacles((cull if cull is not None else CullParams()).for_stops())
         self.version = 0
         """Incremented whenever the merged set changes."""
@@ -234,12 +235,21 @@ class ObstacleStore:
         """How many obstacles all sources hold."""
         return sum(len(e.source.arrays) for e in self._entries.values())
 
-    def near(self, positions: FloatArray, radii: FloatArray) -> tuple[ObstacleArrays, float]:
+    def near(
+        self, positions: FloatArray, radii: FloatArray, place: str = "arm"
+    ) -> tuple[ObstacleArrays, float]:
         """The obstacles near control spheres at ``positions`` (N, 3) with ``radii``, and a
         lower bound of every other one's distance to them [m] (see
-        :class:`~aapf_service.culling.NearbyObstacles`)."""
+        :class:`~aapf_service.culling.NearbyObstacles`). ``place`` names the selection: the
+        arm as commanded (``"arm"``), and the places it is checked at whenever the obstacles
+        change (the whole-arm goal configuration, the goal pose) each keep their own, so that
+        none is rebuilt for another. A camera's sets change every frame: checking the goal
+        against every sphere of every source then cost more than the tick's own fields."""
+        selection = self._near.get(place)
+        if selection is None:
+            selection = self._near[place] = NearbyObstacles(self._cull)
         sources = {name: entry.source for name, entry in self._entries.items()}
-        return self._near.select(sources, positions, radii)
+        return selection.select(sources, positions, radii)
 
     def within(self, positions: FloatArray, radii: FloatArray, reach: float) -> ObstacleArrays:
         """A set holding every obstacle whose surface is within ``reach`` [m] of a control

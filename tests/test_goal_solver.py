@@ -309,6 +309,36 @@ def test_an_answer_to_obstacles_that_changed_meanwhile_is_checked_against_the_ne
     assert len(late.requests[1].obstacles) == 1  # asked among the new obstacles
 
 
+def test_a_goal_configuration_is_asked_again_only_when_an_obstacle_comes_onto_it(dense_robot):
+    """A camera's sets change every tick far from the goal configuration (a thousand spheres
+    behind the robot): the taken answer stays, nothing is asked again. Then one sphere of that
+    camera lands on the answer's upper arm: it collides, and the loop asks again, among the new
+    obstacles (the check is on the obstacles near the goal configuration, with every other one
+    provably beyond the safety distance)."""
+    request, free = blocked_request(dense_robot)
+    late = Late(after=1, configuration=free.configuration)
+    bench = Bench(dense_robot, goal_solver=late)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(5 * bench.period)
+    np.testing.assert_array_equal(bench.loop.goal.goal.configuration, free.configuration)
+    rng = np.random.default_rng(4)
+    far = rng.uniform((-1.2, -1.2, 0.0), (-0.9, -0.9, 0.8), (1000, 3))  # behind the base
+    for frame in range(20):
+        spheres = tuple(
+            Sphere(f"p{k}", tuple(c + 0.001 * frame), 0.02, 0.05) for k, c in enumerate(far)
+        )
+        bench.loop.on_obstacles("camera", ObstacleSet(bench.t, 60.0, spheres), bench.t)
+        bench.run(bench.period)
+    assert len(late.requests) == 1, "asked again for obstacles nowhere near the goal"
+    on_arm = tuple(request.obstacles.centers[0])
+    landed = (*spheres[:-1], Sphere("p999", on_arm, 0.03, 0.05))
+    bench.loop.on_obstacles("camera", ObstacleSet(bench.t, 60.0, landed), bench.t)
+    bench.run(1.5)
+    assert len(late.requests) == 2, "a sphere on the goal configuration went unnoticed"
+    assert len(late.requests[1].obstacles) == 1000
+
+
 def test_the_worker_yields_the_cores_to_the_loop(dense_robot, worker):
     """The worker runs in the idle scheduling class and nicer than the service from its first
     instant (its start, seconds of imports and the model's load, and its solves must not take

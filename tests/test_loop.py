@@ -239,16 +239,26 @@ def test_unreachable_goal_is_rejected_and_nothing_changes(bench):
     assert "out of reach" in output.message and "far" in output.message
 
 
-def test_a_goal_whose_tool_pose_is_in_collision_is_rejected(bench):
+@pytest.mark.parametrize("crowd", [0, 400], ids=["alone", "among-400-far-spheres"])
+def test_a_goal_whose_tool_pose_is_in_collision_is_rejected(bench, crowd):
+    """Also among spheres of the same source far from the goal (behind the base), which the
+    check at the goal pose leaves out with a bound on their distance."""
     bench.run(0.1)
     # The tool at the goal would pass through this sphere (tool down, flange at z = 0.45).
     block = Sphere("block", (0.4, 0.2, 0.5), 0.08, 0.15)
-    bench.loop.on_obstacles("camera", ObstacleSet(0.0, 60.0, (block,)), bench.t)
+    far = np.random.default_rng(2).uniform((-1.2, -1.2, 0.0), (-0.9, -0.9, 0.8), (crowd, 3))
+    spheres = (*(Sphere(f"p{k}", tuple(c), 0.02, 0.05) for k, c in enumerate(far)), block)
+    bench.loop.on_obstacles("camera", ObstacleSet(0.0, 60.0, spheres), bench.t)
     bench.loop.on_goal(FREE_GOAL, bench.t)
     output = bench.run(0.1)
     assert bench.loop.rejected == 1 and bench.loop.goal is None
     assert output.state == "idle"
     assert "camera/block" in output.message and "safety distance" in output.message
+    accepted = bench.loop.validator.accept(FREE_GOAL)
+    pairs = bench.loop.clearance.pairs
+    centres, radii = pairs.goal_pose_spheres(accepted.goal.position, accepted.goal.rotation)
+    near, omitted = bench.loop.obstacles.near(centres, radii, place="goal pose")
+    assert len(near) == 1 and omitted > 0.1  # the crowd was left out, with its bound
 
 
 def test_stalled_reports_the_balance_and_retries_when_obstacles_change(dense_robot):

@@ -153,8 +153,6 @@ def within_reach(
     reaches = np.empty(len(arrays))
     reaches[:] = reach
     inside = kernels.within_reach_mask(arrays.centers, arrays.radii, reaches, positions, radii)
-    moving = arrays.moving
-    if moving.size == 0:
-        return np.flatnonzero(inside).astype(np.int64, copy=False)
-    inside[moving] = True
+    if arrays.velocities.any():
+        inside |= np.any(arrays.velocities != 0.0, axis=1)
     return np.flatnonzero(inside).astype(np.int64, copy=False)

@@ -90,6 +90,12 @@ WAITING_FOR_ARM = "the commanded state is at the goal: waiting for the arm to ge
 RESUME_TOLERANCE = 0.005
 """After a stale joint-state stream, the first measurement re-seeds the commanded state if it
 is further than this from every recent command [rad] (one tick at 0.6 rad/s)."""
+GOAL_CHECK_INTERVAL = 0.02
+"""Least time between two checks of the goal (its pose, its whole-arm configuration) against
+obstacles that changed [s]: cameras change their sets every frame, from several sources, and
+at 500 Hz checking on every tick cost more than the fields (the checks say whether the goal
+can be reached; what keeps the arm clear, the clearance layer and the stop shield, takes every
+change at once). A new goal, or an answer to a solve, is checked on its first tick."""
 IK_RETRY_INTERVAL = 1.0
 """Whole-arm AAPF: least time between two IK solves after obstacle changes [s]; it doubles
 after every solve that finds no clear configuration, up to ``IK_RETRY_MAX_INTERVAL`` (a solve
@@ -329,6 +335,11 @@ class PlannerLoop:
         self._refresh_pending = False
         """A re-solve is due once the wait is over (the obstacles changed, the configuration
         collides with them, and the last solve was too recent)."""
+        self._own_clearance: tuple[bytes, bool] | None = None
+        """The whole-arm goal configuration (its bytes) and whether its own pairs (self, near
+        bodies, floor) keep their safety distances: they do not change with the obstacles."""
+        self._floor_problem: tuple[Goal, str] | None = None
+        """A goal pose and what the floor says of it (see :meth:`_goal_pose_problem`)."""
         self._motion_ticks = 0
         """Ticks that followed the fields: the planner's own time, for stall detection."""
         self._command_seq = 0
@@ -338,6 +349,7 @@ class PlannerLoop:
         self._progress: deque[tuple[float, float, float]] = deque()
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
+        self._goal_checked_at = -math.inf
         self._checked_seq = -1
         self._recent_commands = np.zeros((max(1, round(RESYNC_WINDOW / loop.period)), 6))
         """Positions commanded over the last ``RESYNC_WINDOW`` [rad] (a ring, filled up to
@@ -578,9 +590,15 @@ class PlannerLoop:
             near, omitted = self.obstacles.near(
                 at_goal.point_positions, self.robot.radii, place="goal configuration"
             )
-            if omitted <= self.config.clearance.safety_distance:
+            safety = self.config.clearance.safety_distance
+            if omitted <= safety:
                 near = self.obstacles.arrays  # one left out might be within: check them all
-            if pairs.clear(pairs.measure(at_goal, near)):
+            key = current.tobytes()
+            if self._own_clearance is None or self._own_clearance[0] != key:
+                no_obstacles = ObstacleArrays.pack((), 1.0)
+                self._own_clearance = (key, pairs.clear(pairs.measure(at_goal, no_obstacles)))
+            distances = at_goal.obstacle_distances(near)
+            if self._own_clearance[1] and (distances.size == 0 or distances.min() > safety):
                 return
         if self.obstacles.version == self._ik_version:
             return  # asked among these very obstacles already
@@ -604,14 +622,17 @@ class PlannerLoop:
                 f"at the goal pose {point} would be {distance:.3f} m from obstacle {obstacle}, "
                 f"within the safety distance of {safety:.3f} m"
             )
-        height, body = pairs.goal_pose_floor_clearance(goal.position, goal.rotation)
-        floor_safety = self.config.clearance.floor_safety_distance
-        if height <= floor_safety:
-            return (
-                f"at the goal pose the {body} would be {height:.3f} m above the floor, within "
-                f"its safety distance of {floor_safety:.3f} m"
-            )
-        return ""
+        if self._floor_problem is None or self._floor_problem[0] is not goal:
+            said = ""
+            height, body = pairs.goal_pose_floor_clearance(goal.position, goal.rotation)
+            floor_safety = self.config.clearance.floor_safety_distance
+            if height <= floor_safety:
+                said = (
+                    f"at the goal pose the {body} would be {height:.3f} m above the floor, "
+                    f"within its safety distance of {floor_safety:.3f} m"
+                )
+            self._floor_problem = (goal, said)  # the floor stays: asked once per goal
+        return self._floor_problem[1]
 
     # -- the tick ---------------------------------------------------------------------------------
     def tick(self, inputs: TickInputs, now: float) -> TickOutput:
@@ -771,8 +792,13 @@ class PlannerLoop:
             planner.set_obstacles(self.near_obstacles)
         if self._refresh_pending:
             self._refresh_goal_configuration(now)
-        if self._planner_obstacles_version != self.obstacles.version:
+        changed = self._planner_obstacles_version != self.obstacles.version
+        if changed and (
+            self._planner_obstacles_version == -1
+            or now - self._goal_checked_at >= GOAL_CHECK_INTERVAL - 1e-9
+        ):
             self._planner_obstacles_version = self.obstacles.version
+            self._goal_checked_at = now
             self._refresh_goal_configuration(now)
             goal = self.goal.goal
             problem = self._goal_pose_problem(goal)

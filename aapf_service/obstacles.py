@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -94,11 +93,6 @@ class ObstacleArrays:
 
     def __len__(self) -> int:
         return len(self.ids)
-
-    @functools.cached_property
-    def moving(self) -> npt.NDArray[np.int64]:
-        """Indices of the obstacles with a velocity, in order (found once per set)."""
-        return np.flatnonzero(np.any(self.velocities != 0.0, axis=1))
 
     def take(self, indices: npt.NDArray[np.int64]) -> ObstacleArrays:
         """The obstacles at ``indices``, in that order."""

@@ -59,15 +59,18 @@ def _index_ids(source: str) -> tuple[str, ...]:
     return tuple(f"{source}/{i}" for i in range(MAX_SPHERES))
 
 
+@functools.lru_cache(maxsize=256)
+def _prefixed(source: str, ids: tuple[str, ...]) -> tuple[str, ...]:
+    """``source/id`` for each of ``ids``: a camera sends the same ids frame after frame, and
+    making 512 strings per set is a tenth of the set's decoding."""
+    return tuple(f"{source}/{i}" for i in ids)
+
+
 def pack_columns(source: str, columns: SphereColumns, default_gain: float) -> ObstacleArrays:
     """A message's validated :class:`~aapf_service.protocol.SphereColumns` packed for the
     fields, ids prefixed with the source (the compact layout: no work per sphere but its id)."""
     count = len(columns)
-    ids = (
-        _index_ids(source)[:count]
-        if columns.ids is None
-        else tuple(f"{source}/{i}" for i in columns.ids)
-    )
+    ids = _index_ids(source)[:count] if columns.ids is None else _prefixed(source, columns.ids)
     return ObstacleArrays(
         ids=ids,
         centers=columns.centers,
@@ -167,14 +170,17 @@ class _Entry:
 
 
 def _same(a: ObstacleArrays, b: ObstacleArrays) -> bool:
+    """Whether two sets hold the same obstacles (the centres first: what a camera's frames
+    change; the ids last, 512 string comparisons when they match)."""
     return (
-        a.ids == b.ids
+        len(a) == len(b)
         and np.array_equal(a.centers, b.centers)
         and np.array_equal(a.radii, b.radii)
         and np.array_equal(a.influences, b.influences)
         and np.array_equal(a.gains, b.gains)
         and np.array_equal(a.adaptive, b.adaptive)
         and np.array_equal(a.velocities, b.velocities)
+        and a.ids == b.ids
     )
 
 

@@ -37,3 +37,23 @@ def test_a_scenario_whose_goal_is_refused_is_a_rejected_row_with_the_reason():
     row = run_one("printer", goals["printer_+0.05m_+0.00rad"], ServiceConfig())
     assert row["outcome"] == "rejected" and row["time_s"] == 0.0
     assert "goal pose" in str(row["message"]) and "wrist_3" in str(row["message"])
+
+
+def test_the_benchmark_sources_send_the_same_spheres_in_either_layout():
+    """A frame of the input-load sources, as columns and as maps: the same spheres, moved by
+    the same noise (the two layouts' rows measure the same load)."""
+    import numpy as np
+
+    from aapf_service.bench.scenes import surface_cloud
+    from aapf_service.bench.sources import encode_frame
+    from aapf_service.protocol import SphereColumns, decode_obstacles
+
+    cloud = surface_cloud(64, seed=3)
+    noise = np.random.default_rng(0).normal(0.0, 0.002, (64, 3))
+    frames = [
+        decode_obstacles("t", encode_frame(layout, cloud, SphereColumns.of(cloud), noise, 2.0))
+        for layout in ("columns", "maps")
+    ]
+    assert frames[0] == frames[1]
+    moved = np.array([s.center for s in frames[0].spheres])
+    np.testing.assert_allclose(moved - np.array([s.center for s in cloud]), noise, atol=1e-12)

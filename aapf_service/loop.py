@@ -802,7 +802,10 @@ class PlannerLoop:
             self._refresh_goal_configuration(now)
             goal = self.goal.goal
             problem = self._goal_pose_problem(goal)
-            if problem and self.state != PlannerState.STALLED:
+            if problem:
+                # Stalled until the obstacles change again (also when stalled already: a
+                # camera's sets change every frame, and retrying on each of them while the goal
+                # pose stays in collision would flap between moving and stalled).
                 self._stalled_obstacles_version = self.obstacles.version
                 self._set_state(
                     PlannerState.STALLED, f"goal pose in collision with the obstacles: {problem}"
@@ -839,7 +842,9 @@ class PlannerLoop:
             self._set_state(PlannerState.MOVING, WAITING_FOR_ARM)
             return self._track(result.velocity, result), evaluation
         if self.state == PlannerState.STALLED:
-            if self.obstacles.version == self._stalled_obstacles_version:
+            unchecked = self._planner_obstacles_version != self.obstacles.version
+            if self.obstacles.version == self._stalled_obstacles_version or unchecked:
+                # (retried once the goal was checked among the changed obstacles)
                 return self._stop(), evaluation
             self._set_state(PlannerState.MOVING, "obstacles changed: retrying")
             self._progress.clear()

@@ -261,6 +261,27 @@ def test_a_goal_whose_tool_pose_is_in_collision_is_rejected(bench, crowd):
     assert len(near) == 1 and omitted > 0.1  # the crowd was left out, with its bound
 
 
+def test_a_goal_pose_a_changing_obstacle_keeps_covering_stays_stalled_until_it_is_clear(bench):
+    """A camera's sphere lands on the accepted goal's tool pose and moves a millimetre every
+    frame without clearing it: stalled throughout, never moving again between the frames
+    (retrying waits for the goal's check among the changed obstacles, which finds it still in
+    collision). Gone: moving again at once."""
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    bench.run(0.2)
+    assert bench.states()[-1] == "moving"
+    for frame in range(60):
+        block = Sphere("block", (0.4, 0.2, 0.5 + 0.001 * (frame % 3)), 0.08, 0.15)
+        bench.loop.on_obstacles("camera", ObstacleSet(bench.t, 60.0, (block,)), bench.t)
+        bench.run(bench.period)
+    states = bench.states()[-59:]
+    assert set(states) == {"stalled"}, states
+    assert "goal pose in collision" in bench.outputs[-1][1].message
+    bench.loop.on_obstacles("camera", ObstacleSet(bench.t, 60.0, ()), bench.t)
+    bench.run(0.1)
+    assert bench.states()[-1] == "moving"
+
+
 def test_stalled_reports_the_balance_and_retries_when_obstacles_change(dense_robot):
     # The state machine under test, with AAPF on the tool against the marked obstacles only:
     # with the default whole-arm method the arm stalls against this block in another pose,

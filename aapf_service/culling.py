@@ -88,8 +88,8 @@ class NearbyObstacles:
     def __init__(self, params: CullParams | None = None) -> None:
         self.params = params if params is not None else CullParams()
         self._reference: FloatArray | None = None
-        self._kept: dict[str, tuple[int, IntArray, ObstacleArrays]] = {}
-        """Per source: the version screened, the indices kept and those obstacles."""
+        self._kept: dict[str, tuple[int, ObstacleArrays]] = {}
+        """Per source: the version screened and the obstacles it kept."""
         self._merged: tuple[tuple[tuple[str, int], ...], ObstacleArrays] | None = None
         self.rebuilds = 0
         """How many times the list was rebuilt for every source (the arm moved)."""
@@ -121,14 +121,16 @@ class NearbyObstacles:
             entry = sources[name]
             kept = self._kept.get(name)
             if kept is None or kept[0] != entry.version:
-                indices = self._screen(entry, self._reference, radii)
-                kept = (entry.version, indices, entry.arrays.take(indices))
+                kept = (
+                    entry.version,
+                    entry.arrays.take(self._screen(entry, self._reference, radii)),
+                )
                 self._kept[name] = kept
             omitted = omitted or len(kept[1]) < len(entry.arrays)
             key.append((name, entry.version))
         signature = tuple(key)
         if self._merged is None or self._merged[0] != signature:
-            parts = [self._kept[name][2] for name, _ in signature]
+            parts = [self._kept[name][1] for name, _ in signature]
             self._merged = (signature, ObstacleArrays.concatenate(parts))
         return self._merged[1], (p.skin - moved) if omitted else math.inf
 

@@ -140,7 +140,8 @@ class ObstacleInbox:
             return RejectedSet(key, error, received)
         try:
             body = unpack_message(key, payload)
-            spheres = body.get("sphere_columns", body.get("spheres"))
+            layouts = [body[k] for k in ("spheres", "sphere_columns") if k in body]
+            spheres = layouts[0] if len(layouts) == 1 else None  # none, or both: refused below
             last = self._last.get(source)
             if last is not None and spheres is not None and spheres == last[0]:
                 _, ttl = obstacle_header(key, body)

@@ -587,12 +587,10 @@ class PlannerLoop:
         if current is not None:
             pairs = self.clearance.pairs
             at_goal = self.robot.configuration(current, jacobians=False)
-            near, omitted = self.obstacles.near(
-                at_goal.point_positions, self.robot.radii, place="goal configuration"
-            )
             safety = self.config.clearance.safety_distance
-            if omitted <= safety:
-                near = self.obstacles.arrays  # one left out might be within: check them all
+            near = self.obstacles.covering(
+                at_goal.point_positions, self.robot.radii, safety, place="goal configuration"
+            )
             key = current.tobytes()
             if self._own_clearance is None or self._own_clearance[0] != key:
                 no_obstacles = ObstacleArrays.pack((), 1.0)
@@ -613,9 +611,7 @@ class PlannerLoop:
         pairs = self.clearance.pairs
         safety = self.config.clearance.safety_distance
         centres, radii = pairs.goal_pose_spheres(goal.position, goal.rotation)
-        near, omitted = self.obstacles.near(centres, radii, place="goal pose")
-        if omitted <= safety:
-            near = self.obstacles.arrays  # one left out might be within: check them all
+        near = self.obstacles.covering(centres, radii, safety, place="goal pose")
         distance, point, obstacle = pairs.goal_pose_clearance(goal.position, goal.rotation, near)
         if distance <= safety:
             return (

@@ -257,6 +257,15 @@ class ObstacleStore:
         sources = {name: entry.source for name, entry in self._entries.items()}
         return selection.select(sources, positions, radii)
 
+    def covering(
+        self, positions: FloatArray, radii: FloatArray, distance: float, place: str
+    ) -> ObstacleArrays:
+        """A set holding every obstacle that may be within ``distance`` [m] of a control sphere
+        at ``positions`` (N, 3) with ``radii`` (N,): :meth:`near` at ``place`` when its bound on
+        the obstacles it leaves out is beyond ``distance``, else every obstacle."""
+        near, omitted = self.near(positions, radii, place)
+        return near if omitted > distance else self.arrays
+
     def within(self, positions: FloatArray, radii: FloatArray, reach: float) -> ObstacleArrays:
         """A set holding every obstacle whose surface is within ``reach`` [m] of a control
         sphere at ``positions`` (N, 3) with ``radii`` (N,): the wider list kept for the

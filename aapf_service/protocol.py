@@ -441,22 +441,6 @@ class SphereColumns:
         )
 
 
-@dataclass(frozen=True, eq=False)
-class ObstacleColumns:
-    """``{ns}/obstacles/{source}`` in the compact layout: what :class:`ObstacleSet` says, the
-    spheres as :class:`SphereColumns`.
-
-    Attributes:
-        stamp: Perception clock [s].
-        ttl: The set expires this long after it is received unless refreshed [s].
-        spheres: The spheres; none clears the source.
-    """
-
-    stamp: float
-    ttl: float
-    spheres: SphereColumns
-
-
 @dataclass(frozen=True)
 class GoalRequest:
     """``{ns}/goal`` (client -> planner): where the grasp point should go.
@@ -778,7 +762,7 @@ def encode_obstacles(message: ObstacleSet, layout: ObstacleLayout = "maps") -> b
     ``"columns"``, the compact layout (:func:`encode_obstacle_columns`; for many spheres)."""
     if layout == "columns":
         columns = SphereColumns.of(message.spheres)
-        return encode_obstacle_columns(ObstacleColumns(message.stamp, message.ttl, columns))
+        return encode_obstacle_columns(message.stamp, message.ttl, columns)
     if layout != "maps":
         raise ValueError(f"unknown obstacle layout {layout!r}: expected maps or columns")
     spheres = []
@@ -798,9 +782,9 @@ def encode_obstacles(message: ObstacleSet, layout: ObstacleLayout = "maps") -> b
     return _pack({"stamp": message.stamp, "ttl": message.ttl, "spheres": spheres})
 
 
-def encode_obstacle_columns(message: ObstacleColumns) -> bytes:
-    """The compact layout: ``sphere_columns`` instead of ``spheres``."""
-    columns = message.spheres
+def encode_obstacle_columns(stamp: float, ttl: float, columns: SphereColumns) -> bytes:
+    """An obstacle message (``stamp`` and ``ttl`` [s] as in :class:`ObstacleSet`) in the compact
+    layout: ``sphere_columns`` instead of ``spheres``."""
     count = len(columns)
     body: dict[str, Any] = {"count": count}
     for name, width in SPHERE_COLUMNS.items():
@@ -811,7 +795,7 @@ def encode_obstacle_columns(message: ObstacleColumns) -> bytes:
         body["adaptive"] = np.asarray(columns.adaptive, dtype=np.uint8).reshape(count).tobytes()
     if columns.ids is not None:
         body["ids"] = list(columns.ids)
-    return _pack({"stamp": message.stamp, "ttl": message.ttl, "sphere_columns": body})
+    return _pack({"stamp": stamp, "ttl": ttl, "sphere_columns": body})
 
 
 def encode_goal(message: GoalRequest) -> bytes:

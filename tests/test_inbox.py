@@ -13,7 +13,6 @@ from aapf_service.inbox import DecodedSet, LatestSample, ObstacleInbox, Rejected
 from aapf_service.perception import _pack_fast, pack_body, pack_set
 from aapf_service.protocol import (
     Keys,
-    ObstacleColumns,
     ObstacleSet,
     ProtocolError,
     Sphere,
@@ -242,7 +241,7 @@ def test_spheres_sent_as_columns_without_ids_are_named_by_their_index():
     columns = SphereColumns(
         centers=np.zeros((3, 3)), radii=np.full(3, 0.01), influences=np.full(3, 0.1)
     )
-    body = msgpack.unpackb(encode_obstacle_columns(ObstacleColumns(0.0, 1.0, columns)))
+    body = msgpack.unpackb(encode_obstacle_columns(0.0, 1.0, columns))
     arrays, _ = pack_body(KEY, "cam", body, 0.7)
     assert arrays.ids == ("cam/0", "cam/1", "cam/2")
     assert np.array_equal(arrays.gains, np.full(3, 0.7)) and not arrays.adaptive.any()
@@ -251,8 +250,8 @@ def test_spheres_sent_as_columns_without_ids_are_named_by_their_index():
 
 def test_the_inbox_takes_columns_re_stamps_a_repeat_and_refuses_a_message_without_spheres(inbox):
     """A set sent again in the compact layout is only re-stamped; a later message with
-    neither ``spheres`` nor ``sphere_columns`` is refused (the repeat check must not take it
-    for a repeat of the last good set)."""
+    neither ``spheres`` nor ``sphere_columns``, or with the repeated columns and a list of
+    spheres, is refused (the repeat check must not take either for a repeat)."""
     key = f"{KEYS.obstacles_prefix}camera"
     spheres = tuple(Sphere(f"s{k}", (0.5, 0.01 * k, 0.3), 0.02, 0.05) for k in range(64))
     inbox.put(key, encode_obstacles(ObstacleSet(0.0, 1.0, spheres), layout="columns"))
@@ -264,3 +263,8 @@ def test_the_inbox_takes_columns_re_stamps_a_repeat_and_refuses_a_message_withou
     inbox.put(key, msgpack.packb({"v": 1, "stamp": 6.0}))
     (third,) = wait_for(inbox, 3)
     assert isinstance(third, RejectedSet) and third.error.field == "spheres"
+    both = msgpack.unpackb(encode_obstacles(ObstacleSet(7.0, 1.0, spheres), layout="columns"))
+    both["spheres"] = []  # the repeated columns and a list: malformed, not a repeat
+    inbox.put(key, msgpack.packb(both))
+    (fourth,) = wait_for(inbox, 4)
+    assert isinstance(fourth, RejectedSet) and "not both" in str(fourth.error)

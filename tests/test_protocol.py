@@ -17,7 +17,6 @@ from aapf_service.protocol import (
     JointCommand,
     JointState,
     Keys,
-    ObstacleColumns,
     ObstacleSet,
     ProtocolError,
     Sphere,
@@ -303,7 +302,7 @@ def test_obstacles_round_trip_in_the_compact_layout():
     assert decode_obstacles("t", encode_obstacles(with_gains, layout="columns")) == with_gains
     columns = SphereColumns.of(spheres)
     anonymous = replace(columns, ids=None)
-    decoded = decode_obstacles("t", encode_obstacle_columns(ObstacleColumns(3.0, 0.5, anonymous)))
+    decoded = decode_obstacles("t", encode_obstacle_columns(3.0, 0.5, anonymous))
     assert decoded.spheres == tuple(replace(s, id=str(k)) for k, s in enumerate(spheres))
     empty = ObstacleSet(1.0, 1.0, ())
     assert decode_obstacles("t", encode_obstacles(empty, layout="columns")) == empty

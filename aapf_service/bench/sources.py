@@ -27,7 +27,6 @@ from aapf_service.bench.scenes import surface_cloud
 from aapf_service.processes import stop_on_signals
 from aapf_service.protocol import (
     Keys,
-    ObstacleColumns,
     ObstacleSet,
     Sphere,
     SphereColumns,
@@ -47,7 +46,7 @@ def encode_frame(
     """One frame of a source: its spheres moved by ``noise`` (N, 3) [m], in ``layout``."""
     if layout == "columns":
         moved = replace(columns, centers=columns.centers + noise)
-        return encode_obstacle_columns(ObstacleColumns(stamp, 1.0, moved))
+        return encode_obstacle_columns(stamp, 1.0, moved)
     frame = tuple(
         replace(s, center=(s.center[0] + x, s.center[1] + y, s.center[2] + z))
         for s, (x, y, z) in zip(cloud, noise.tolist(), strict=True)

@@ -12,10 +12,13 @@ States (:class:`aapf_service.protocol.RobotSideState`):
   of the measured position and lies inside the joint limits: commands sent while nobody
   followed them are never jumped to.
 - ``servoing``: every cycle the newest command's position goes to the controller (servoJ).
-  A command that is late (no newer one a planner period after it arrived) is not held: the
-  arm goes on along the stop that came with it (the planner verified that stop against every
-  obstacle and the arm itself, ``docs/safety.md``), and back onto the commands when the next
-  one comes.
+  A command steps from the previous one by at most a period at the speed limit; one the
+  planner sent after resynchronising with the measured robot (``resync``: re-seeded from
+  where the arm is, e.g. after the controller slowed it in reduced mode) steps that far from
+  the measured position instead. A command that is late (no newer one a planner period
+  after it arrived) is not held: the arm goes on along the stop that came with it (the
+  planner verified that stop against every obstacle and the arm itself, ``docs/safety.md``),
+  and back onto the commands when the next one comes.
 - ``stopping``: the command stream went stale: the arm follows the last command's stop to its
   end (servoJ along it), or, without one or when the arm is not on it, the controller
   decelerates it (servoStop); a command that jumped, left the joint limits or ran away from the
@@ -219,7 +222,7 @@ class BridgeSupervisor:
             return self._decide(Action.SERVO, last_stop.at(now - received.arrived).position)
         problem = (
             self._limits_problem(target)
-            or self._jump_problem(fresh, target)
+            or self._jump_problem(fresh, target, reading)
             or self._tracking_problem(target, reading)
         )
         if problem:
@@ -292,9 +295,23 @@ class BridgeSupervisor:
             )
         return ""
 
-    def _jump_problem(self, command: JointCommand, target: FloatArray) -> str:
+    def _jump_problem(
+        self, command: JointCommand, target: FloatArray, reading: ControllerState
+    ) -> str:
+        """Why ``command`` (to ``target`` [rad]) steps too far: from the previous command, or,
+        when the planner resynchronised with the measured robot before it
+        (``JointCommand.resync``: it does not continue the previous command), from the
+        measured position, by more than one planner period at the speed limit allows."""
         if self._last_target is None or command.seq == self._last_seq:
             return ""
+        if command.resync:
+            period = command.period if command.period is not None else self.params.period
+            return jump_problem(
+                target - reading.position,
+                max(period, self.params.period),
+                self._max_velocity,
+                self.params.jump_margin,
+            )
         elapsed = max(command.stamp - self._last_target_stamp, self.params.period)
         return jump_problem(
             target - self._last_target, elapsed, self._max_velocity, self.params.jump_margin

@@ -49,10 +49,15 @@ def reading(position=START, velocity=None, robot_mode="running", safety_mode="no
 
 
 def command(
-    seq: int, position, stamp: float | None = None, speed: float | None = None
+    seq: int,
+    position,
+    stamp: float | None = None,
+    speed: float | None = None,
+    resync: bool = False,
 ) -> JointCommand:
     """A command to ``position``; with ``speed`` [rad/s of joint 0] it moves and carries its
-    stop (the planner's, from the command's own state)."""
+    stop (the planner's, from the command's own state); ``resync``: the planner re-seeded
+    from the measured robot before it."""
     velocity = (0.0,) * 6 if speed is None else (speed, 0.0, 0.0, 0.0, 0.0, 0.0)
     stop = None
     if speed is not None:
@@ -74,6 +79,7 @@ def command(
         state_seq=seq,
         stop=stop,
         period=PERIOD,
+        resync=resync,
     )
 
 
@@ -225,6 +231,43 @@ def test_a_step_just_inside_the_speed_limit_is_followed():
     stream = servoing(max_velocity=(1.0,) * 6, jump_margin=1.0)
     stream.speed = 0.999
     assert stream.cycle(stream.next_command()).action == Action.SERVO
+
+
+@pytest.mark.parametrize("resync", [False, True])
+def test_a_resynchronised_command_steps_from_the_measured_position_not_from_the_last(resync):
+    """An arm the controller slows (reduced mode) falls behind its commands; the planner
+    re-seeds from the measured state, so its next command lies a period's step from where the
+    arm is, 0.06 rad behind the last command. Marked ``resync`` it is followed; the same
+    command unmarked is a jump from the last one, and stops the arm."""
+    stream = servoing()
+    behind = stream.q.copy()
+    behind[0] -= 0.06  # within the tracking tolerance: the arm follows, late
+    target = behind.copy()
+    target[0] += stream.speed * PERIOD
+    stream.seq += 1
+    decision = stream.cycle(
+        command(stream.seq, target, stamp=stream.now, resync=resync), arm=reading(behind)
+    )
+    if resync:
+        assert decision.action == Action.SERVO and decision.status.state == "servoing"
+        assert decision.target is not None and np.allclose(decision.target, target)
+        # and the stream goes on from there, checked against that command again
+        stream.q = target
+        assert stream.cycle(stream.next_command()).action == Action.SERVO
+    else:
+        assert decision.action == Action.STOP and "jumps joint 0" in decision.status.reason
+
+
+def test_a_resynchronised_command_far_from_the_measured_position_is_a_jump():
+    """``resync`` is no licence: the command must still start within a period's step at the
+    speed limit of where the arm is (here 0.03 rad past it, against 0.012 allowed)."""
+    stream = servoing()
+    target = stream.q.copy()
+    target[3] += 0.03
+    stream.seq += 1
+    decision = stream.cycle(command(stream.seq, target, stamp=stream.now, resync=True))
+    assert decision.action == Action.STOP
+    assert "jumps joint 3" in decision.status.reason and decision.status.refused == 1
 
 
 def test_a_command_outside_the_joint_limits_is_never_sent():

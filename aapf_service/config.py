@@ -43,7 +43,11 @@ class LoopParams:
             over the last ``RESYNC_WINDOW`` (a robot that follows the path late is following).
         stall_window: No progress over this long while not converged: ``stalled`` [s].
         stall_position_progress: Progress means the grasp point got this much closer [m] ...
-        stall_orientation_progress: ... or its orientation error shrank this much [rad].
+        stall_orientation_progress: ... or its orientation error shrank this much [rad] ...
+        stall_configuration_progress: ... or, while the joint attraction pulls the arm to the
+            goal configuration (the escape's second approach), the joint-space distance to it
+            shrank this much [rad]: the arm folding over to the goal's branch can carry the
+            grasp point away from the goal for seconds while it descends that attraction.
         position_tolerance: Default goal tolerance [m].
         orientation_tolerance: Default goal tolerance [rad].
         required_sources: Perception sources that must be fresh for the arm to move.
@@ -75,6 +79,7 @@ class LoopParams:
     stall_window: float = 3.0
     stall_position_progress: float = 0.005
     stall_orientation_progress: float = 0.02
+    stall_configuration_progress: float = 0.05
     position_tolerance: float = 0.01
     orientation_tolerance: float = 0.05
     required_sources: tuple[str, ...] = ()
@@ -95,6 +100,7 @@ class LoopParams:
             "stall_window",
             "stall_position_progress",
             "stall_orientation_progress",
+            "stall_configuration_progress",
             "position_tolerance",
             "orientation_tolerance",
         ):

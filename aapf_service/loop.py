@@ -346,7 +346,7 @@ class PlannerLoop:
         self._resynced = False
         """The commanded state was set from the measured robot since the last command
         (``JointCommand.resync``)."""
-        self._progress: deque[tuple[float, float, float]] = deque()
+        self._progress: deque[tuple[float, float, float, float]] = deque()
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
         self._goal_checked_at = -math.inf
@@ -846,7 +846,7 @@ class PlannerLoop:
             self._progress.clear()
         self._motion_ticks += 1
         if not self._escape.following and self._is_stalled(
-            self._motion_ticks * loop.period, evaluation
+            self._motion_ticks * loop.period, evaluation, step.config.q
         ):
             reason = self._stall_reason(evaluation, step.config)
             if self._holding_for_configuration(now):
@@ -1260,20 +1260,28 @@ class PlannerLoop:
             factor = max(factor, angle / goal.orientation_tolerance)
         return factor
 
-    def _is_stalled(self, now: float, evaluation: FieldEvaluation) -> bool:
-        """No progress over the stall window; ``now`` is the planner's motion time [s]."""
+    def _is_stalled(self, now: float, evaluation: FieldEvaluation, q: FloatArray) -> bool:
+        """No progress over the stall window at ``q`` [rad]; ``now`` is the planner's motion
+        time [s]. Progress: the grasp point nearer its target, its orientation error smaller,
+        or, while the joint attraction acts, the arm nearer the goal configuration."""
         loop = self.config.loop
         orientation = evaluation.orientation_error
         orientation = 0.0 if math.isnan(orientation) else orientation
-        self._progress.append((now, evaluation.target_distance, orientation))
+        joints = self.planner.joint_attraction_distance(q) if self.planner is not None else None
+        joints = math.inf if joints is None else joints
+        self._progress.append((now, evaluation.target_distance, orientation, joints))
         while self._progress and now - self._progress[0][0] > loop.stall_window:
             self._progress.popleft()
-        oldest_time, oldest_distance, oldest_orientation = self._progress[0]
+        oldest_time, oldest_distance, oldest_orientation, oldest_joints = self._progress[0]
         if now - oldest_time < loop.stall_window * 0.95:
             return False
         progressed = (
             oldest_distance - evaluation.target_distance >= loop.stall_position_progress
             or oldest_orientation - orientation >= loop.stall_orientation_progress
+            or (
+                math.isfinite(oldest_joints)
+                and oldest_joints - joints >= loop.stall_configuration_progress
+            )
         )
         return not progressed
 

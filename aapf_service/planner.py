@@ -110,6 +110,15 @@ class FieldPlanner:
         self.terms.set_goal(updated)
         self.approach.goal = updated
 
+    def joint_attraction_distance(self, q: FloatArray) -> float | None:
+        """Joint-space distance [rad] from ``q`` to the goal configuration while the joint
+        attraction pulls toward it (``fields.configuration_gain > 0`` and whole-arm AAPF has
+        solved one), else ``None``: the distance that attraction descends."""
+        goal = self.goal
+        if self.fields.configuration_gain <= 0.0 or goal is None or goal.configuration is None:
+            return None
+        return float(np.linalg.norm(q - goal.configuration))
+
     def pregrasp_position(self) -> FloatArray | None:
         """Pre-grasp point [m], or ``None`` (see :class:`~aapf_service.approach.Approach`)."""
         return self.approach.pregrasp_position()

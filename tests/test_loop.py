@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -18,8 +19,9 @@ from aapf_service.loop import (
     PlannerLoop,
     TickInputs,
 )
-from aapf_service.method import PROJECT_METHOD
+from aapf_service.method import PROJECT_METHOD, FieldParams, Goal
 from aapf_service.perception import pack_set
+from aapf_service.planner import FieldPlanner
 from aapf_service.protocol import (
     GoalCancel,
     GoalRequest,
@@ -602,3 +604,36 @@ def test_a_goal_configuration_that_cannot_be_found_again_is_retried_less_and_les
     gaps = np.diff(solves)
     assert len(solves) == 3, solves  # 1, 3 and 7 s after the goal was accepted
     np.testing.assert_allclose(gaps, [2.0, 4.0], atol=0.1)
+
+
+@pytest.mark.parametrize(
+    ("gain", "joint_speed", "stalls"),
+    [(1.0, 0.2, False), (1.0, 0.01, True), (0.0, 0.2, True)],
+)
+def test_descending_the_joint_attraction_is_progress_though_the_grasp_point_recedes(
+    dense_robot, gain, joint_speed, stalls
+):
+    """On the escape's second approach the joint attraction folds the arm over to the goal's
+    branch, and the grasp point can move away from the goal for seconds while it does (found
+    on a generated table scene: 5.1 -> 2.8 rad nearer the goal configuration in 2.7 s while
+    the grasp point went 36 -> 47 cm from the goal, and the loop called it a stall). Such
+    motion is progress when the joint attraction acts (``gain`` > 0) and the arm gets nearer
+    the goal configuration by ``stall_configuration_progress`` in the window; without the
+    attraction, or creeping slower, it is a stall."""
+    window = 1.0
+    loop = PlannerLoop(ServiceConfig(loop=LoopParams(stall_window=window)), dense_robot)
+    start = np.array([0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0])
+    planner = FieldPlanner(dense_robot, FieldParams(configuration_gain=gain))
+    planner.set_goal(Goal(np.array([0.4, 0.1, 0.4]), orientation_control=False))
+    planner.set_goal_configuration(start + 1.0)
+    loop.planner = planner
+    direction = np.ones(6) / np.sqrt(6.0)
+    period = loop.config.loop.period
+    stalled = []
+    for k in range(int(2.5 * window / period)):
+        t = k * period
+        q = start + joint_speed * t * direction  # toward start + 1.0, every joint
+        evaluation = SimpleNamespace(target_distance=0.3 + 0.01 * t, orientation_error=0.1)
+        stalled.append(loop._is_stalled(t, evaluation, q))
+    assert not any(stalled[: int(0.9 * window / period)])  # the window is not full yet
+    assert any(stalled) == stalls

@@ -13,6 +13,7 @@ import pytest
 from aapf_service.clearance import ArmClearance, ClearanceParams
 from aapf_service.errors import ConfigError
 from aapf_service.experiments.meshes import MeshJudge
+from aapf_service.floor import FloorModel
 from aapf_service.kinematics import RobotModel
 from aapf_service.obstacles import Obstacle, ObstacleArrays
 from aapf_service.orientation import orientation_error, rotation_from_quaternion
@@ -21,7 +22,7 @@ from aapf_service.protocol import ObstacleSet
 from aapf_service.scenarios import families
 from aapf_service.scenarios.export import export, goal_viewpoint, scene_toml
 from aapf_service.scenarios.families import FAMILIES, Scenario, ScenarioBuilder, board_spheres
-from aapf_service.scenarios.neo import NeoController
+from aapf_service.scenarios.neo import NeoController, NeoParams
 from aapf_service.scenarios.report import markdown, summarise
 from aapf_service.scenarios.runner import Tolerance, run
 from aapf_service.scene import OVERVIEW_CAMERA, Body, load_scene
@@ -273,6 +274,33 @@ def test_neo_moves_towards_the_goal_and_keeps_its_collision_dampers(
     after = robot.configuration(q, jacobians=False)
     assert np.linalg.norm(goal_position - after.grasp_position) < 0.8 * error
     assert neo.failed_solves == 0
+
+
+@pytest.mark.parametrize("floor", [True, False])
+def test_neo_keeps_the_floor_as_the_project_does(robot: RobotModel, floor: bool) -> None:
+    """A goal 10 cm below the surface the robot stands on: with its floor dampers NEO brings
+    the arm down to the safety distance and no further (every moving link's lowest point on
+    its meshes, as the project's planner and the judge measure it); without them the arm
+    goes through (so the dampers are what holds)."""
+    neo = NeoController(robot, NeoParams(floor=floor))
+    heights = FloorModel(robot, 0.0)
+    q = np.array((0.3, -1.2, 1.4, -1.7, -1.5, 0.2))
+    start = robot.configuration(q, jacobians=False)
+    goal_position = np.array((start.grasp_position[0], start.grasp_position[1], -0.1))
+    lowest = math.inf
+    for _ in range(600):
+        q = (
+            q
+            + neo.step(q, goal_position, start.grasp_rotation, ObstacleArrays.pack((), 1e-4))
+            * 0.008
+        )
+        config = robot.configuration(q, jacobians=False)
+        lowest = min(lowest, float(heights.distances(config.joint_placements).distance.min()))
+    if floor:
+        assert neo.params.safety_distance - 1e-3 <= lowest < neo.params.safety_distance + 0.01
+        assert neo.failed_solves == 0
+    else:
+        assert lowest < 0.0
 
 
 def test_a_static_scenario_exports_as_a_scene_file_that_loads_back(

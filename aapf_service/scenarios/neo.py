@@ -14,7 +14,12 @@ gains. The only departures, for a fair comparison on the project's scenes: the c
 dampers act between the project's control spheres (the same collision model the project's
 planner uses) and the obstacle spheres, one row per link and obstacle for the link's sphere
 nearest to it (rtb's ``link_collision_damper`` takes the closest points of a link's shape), with
-the project's safety distance as ``d_s``; ``qd_max`` is the project's joint speed cap; the QP is
+the project's safety distance as ``d_s``; the surface the robot stands on (the plane ``z = 0``,
+which the project's planner keeps and the judge counts contacts with) is given to NEO as one
+more obstacle of the same damper form, per link that can move up or down, for the link's
+lowest point on its collision meshes (the project's floor model, :mod:`aapf_service.floor`:
+the control spheres at the shoulder reach below the mounting plane whatever the arm does);
+``qd_max`` is the project's joint speed cap; the QP is
 solved by quadprog through qpsolvers (the solver qpsolvers chose by default when the example
 was written; proxsuite's dense ProxQP reported "not found" on feasible ticks of these
 problems, e.g. with 346 damper rows, where quadprog and sparse ProxQP agree). Like the
@@ -34,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
+from aapf_service.floor import FloorModel
 from aapf_service.kinematics import RobotModel, example_robot_data_dir
 from aapf_service.obstacles import ObstacleArrays
 from aapf_service.orientation import orientation_error
@@ -58,6 +64,9 @@ class NeoParams:
         damper_gain: ``xi``.
         max_joint_velocity: Joint speed cap [rad/s] (the project's).
         slack_bound: Bound on each slack component.
+        floor: Whether the plane ``z = floor_height`` is an obstacle (a damper per link;
+            needs the collision layout's meshes).
+        floor_height: Height of that plane in the world [m] (the project's ``clearance``).
     """
 
     servo_gain: float = 0.5
@@ -70,6 +79,8 @@ class NeoParams:
     damper_gain: float = 1.0
     max_joint_velocity: float = 1.0
     slack_bound: float = 10.0
+    floor: bool = True
+    floor_height: float = 0.0
 
 
 def load_rtb_robot(robot: RobotModel) -> Any:
@@ -114,6 +125,7 @@ class NeoController:
         bodies = robot.point_joints
         self._sphere_body = np.asarray(bodies)
         self._bodies = np.unique(self._sphere_body)
+        self._floor = FloorModel(robot, self.params.floor_height) if self.params.floor else None
         self.failed_solves = 0
         """Ticks whose QP had no solution (the arm was held)."""
 
@@ -169,33 +181,42 @@ class NeoController:
         self, q: FloatArray, obstacles: ObstacleArrays
     ) -> tuple[FloatArray, FloatArray] | None:
         """Rows ``n . J qd <= xi (d - d_s) / (d_i - d_s)``: per link and obstacle within
-        ``d_i``, the link's control sphere nearest the obstacle; ``None`` when none is near."""
-        if len(obstacles) == 0:
-            return None
+        ``d_i``, the link's control sphere nearest the obstacle; with ``floor``, per link that
+        can change height, its lowest point against the floor (``n`` straight down). ``None``
+        when nothing is near."""
         p = self.params
         config = self.robot.configuration(q)
         assert config.point_jacobians is not None
-        positions, radii = config.point_positions, self.robot.radii
-        offsets = obstacles.centers[None, :, :] - positions[:, None, :]  # (N, M, 3)
-        centre_distance = np.linalg.norm(offsets, axis=2)
-        surface = centre_distance - radii[:, None] - obstacles.radii[None, :]
-        rows, bounds = [], []
-        for body in self._bodies:
-            spheres = np.flatnonzero(self._sphere_body == body)
-            nearest = spheres[np.argmin(surface[spheres], axis=0)]  # per obstacle
-            distance = surface[nearest, np.arange(len(obstacles))]
-            close = np.flatnonzero(distance < p.influence_distance)
-            for obstacle in close.tolist():
-                sphere = int(nearest[obstacle])
-                direction = offsets[sphere, obstacle] / max(
-                    float(centre_distance[sphere, obstacle]), 1e-9
-                )
-                rows.append(direction @ config.point_jacobians[sphere])
-                bounds.append(
-                    p.damper_gain
-                    * (float(distance[obstacle]) - p.safety_distance)
-                    / (p.influence_distance - p.safety_distance)
-                )
+        rows: list[FloatArray] = []
+        distances: list[float] = []
+        if self._floor is not None:
+            assert config.joint_jacobian is not None
+            floor = self._floor.distances(config.joint_placements)
+            close = np.flatnonzero(floor.distance < p.influence_distance)
+            # the height's rate, negated: the approach toward the floor, as n . J qd
+            rows.extend(-self._floor.rows(floor, close, config.joint_jacobian))
+            distances.extend(floor.distance[close].tolist())
+        if len(obstacles):
+            positions, radii = config.point_positions, self.robot.radii
+            offsets = obstacles.centers[None, :, :] - positions[:, None, :]  # (N, M, 3)
+            centre_distance = np.linalg.norm(offsets, axis=2)
+            surface = centre_distance - radii[:, None] - obstacles.radii[None, :]
+            for body in self._bodies:
+                spheres = np.flatnonzero(self._sphere_body == body)
+                nearest = spheres[np.argmin(surface[spheres], axis=0)]  # per obstacle
+                distance = surface[nearest, np.arange(len(obstacles))]
+                for obstacle in np.flatnonzero(distance < p.influence_distance).tolist():
+                    sphere = int(nearest[obstacle])
+                    direction = offsets[sphere, obstacle] / max(
+                        float(centre_distance[sphere, obstacle]), 1e-9
+                    )
+                    rows.append(direction @ config.point_jacobians[sphere])
+                    distances.append(float(distance[obstacle]))
         if not rows:
             return None
-        return np.array(rows), np.array(bounds)
+        bounds = (
+            p.damper_gain
+            * (np.array(distances) - p.safety_distance)
+            / (p.influence_distance - p.safety_distance)
+        )
+        return np.array(rows), bounds

@@ -29,9 +29,10 @@ slower, a moving ball avoided less well). So it is the escape, not the default:
    the boards around the wrist and stop centimetres short (in a shelf slot 1.8 to 3.2 cm);
    the goal configuration has no such balance to strike.
 
-A path that gets no nearer its end for ``stuck_time`` (the clearance layer holds the arm) is
-left for the next step; after the final path the fields settle the arm (``settle``). A stall
-after the last step ends the goal ``stalled``. Each goal gets one escape (:class:`Escape`).
+A path that gets no nearer its end for ``stuck_time`` while the clearance layer holds the arm
+(or for ``UNHELD_STUCK_FACTOR`` times that with nothing holding it) is left for the next step;
+after the final path the fields settle the arm (``settle``). A stall after the last step ends
+the goal ``stalled``. Each goal gets one escape (:class:`Escape`).
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ import numpy.typing as npt
 from aapf_service.errors import ConfigError
 
 FloatArray = npt.NDArray[np.float64]
+UNHELD_STUCK_FACTOR = 4.0
+"""A path that gets no nearer its end while nothing holds the arm (the shield stopped it,
+say) is given up after this many ``stuck_time``."""
 
 
 @dataclass(frozen=True)
@@ -61,7 +65,9 @@ class EscapeParams:
         path_gain: Retracing slows within ``path_speed / path_gain`` of the path's end [1/s].
         lookahead: The retrace heads for the first recorded point this far ahead [rad].
         arrival_tolerance: The retrace is done this close to its end (every joint) [rad].
-        stuck_time: A path that gets no nearer its end for this long is given up [s].
+        stuck_time: A path that gets no nearer its end for this long while the clearance layer
+            holds the arm is given up (without a hold, after ``UNHELD_STUCK_FACTOR`` times
+            this) [s].
         final_reach: The final path is taken when the second approach stalls this close to
             the goal configuration (every joint) [rad].
         record_step: Spacing of the recorded path [rad] (largest joint change).
@@ -148,8 +154,9 @@ class PathFollower:
         self.path = _densified(np.asarray(path, dtype=np.float64), params.lookahead / 4.0)
         """The path with points at most a quarter of the lookahead apart (per joint)."""
         self._index = 0
-        self._progress: deque[tuple[float, float]] = deque()
-        """(time [s], length left [rad]) over the last ``stuck_time``."""
+        self._progress: deque[tuple[float, float, bool]] = deque()
+        """(time [s], length left [rad], held) over the last ``UNHELD_STUCK_FACTOR *
+        stuck_time``."""
         lengths = np.max(np.abs(np.diff(self.path, axis=0)), axis=1)
         self._remaining = np.concatenate((np.cumsum(lengths[::-1])[::-1], [0.0]))
         """Path length [rad, largest joint change per segment] from each point to the end."""
@@ -168,25 +175,37 @@ class PathFollower:
         offsets = np.max(np.abs(self.path[self._index :] - position[None]), axis=1)
         self._index += int(np.argmin(offsets))
 
-    def stuck(self, position: FloatArray, now: float) -> bool:
+    def stuck(self, position: FloatArray, now: float, held: bool = True) -> bool:
         """Whether the arm, beyond the arrival tolerance, got less than a quarter of the
         lookahead (or of the length that was left, if that is shorter) nearer the end over the
-        last ``stuck_time`` [s]: the clearance layer holds it. A follower slowing into the end
-        of a short path covers most of what is left in that time, so it is not stuck."""
+        last ``stuck_time`` [s] while the clearance layer held it (``held``: its constraints
+        bound at some tick of that window), or over ``UNHELD_STUCK_FACTOR`` times that long
+        without: an arm that enters a path with the momentum of the approach before spends a
+        second or more turning onto it, which is no hold (session 28: a stall with wrist 3
+        still turning at 0.77 rad/s gave its planned path up after the 1 s, and the goal was
+        lost; followed on, it converged). A follower slowing into the end of a short path
+        covers most of what is left in that time, so it is not stuck."""
         self._advance(position)
         left = float(self._remaining[self._index]) + float(
             np.max(np.abs(self.path[self._index] - position))
         )
-        self._progress.append((now, left))
+        self._progress.append((now, left, held))
         window = self.params.stuck_time
-        while now - self._progress[0][0] > window:
+        while now - self._progress[0][0] > UNHELD_STUCK_FACTOR * window:
             self._progress.popleft()
-        oldest_time, oldest_left = self._progress[0]
-        needed = 0.25 * min(self.params.lookahead, oldest_left)
+        if self.done(position):
+            return False
+        oldest_time, oldest_left, _ = self._progress[0]
+        if now - oldest_time >= 0.95 * UNHELD_STUCK_FACTOR * window and (
+            oldest_left - left < 0.25 * min(self.params.lookahead, oldest_left)
+        ):
+            return True
+        recent = [entry for entry in self._progress if now - entry[0] <= window]
+        recent_time, recent_left, _ = recent[0]
         return (
-            now - oldest_time >= 0.95 * window
-            and oldest_left - left < needed
-            and not self.done(position)
+            now - recent_time >= 0.95 * window
+            and recent_left - left < 0.25 * min(self.params.lookahead, recent_left)
+            and any(entry[2] for entry in recent)
         )
 
     def velocity(self, position: FloatArray) -> FloatArray:
@@ -390,9 +409,10 @@ class Escape:
         self._follower = PathFollower(path, self.params)
         self.phase = "joint_path"
 
-    def velocity(self, position: FloatArray, now: float) -> FloatArray | None:
+    def velocity(self, position: FloatArray, now: float, held: bool = True) -> FloatArray | None:
         """The joint velocity [rad/s] along the current path, or ``None`` once the paths are
-        done (the second approach begins)."""
+        done (the second approach begins); ``held``: whether the clearance layer's constraints
+        bound on the tick before (:meth:`PathFollower.stuck`)."""
         if self.phase == "await_path":
             if self._wanted:  # not asked for yet
                 return np.zeros_like(position)
@@ -411,9 +431,9 @@ class Escape:
         follower = self._follower
         assert follower is not None and self.following
         if self.phase == "final_path":  # held at the goal configuration until it is stuck
-            if not follower.stuck(position, now):
+            if not follower.stuck(position, now, held):
                 return follower.velocity(position)
-        elif not (follower.done(position) or follower.stuck(position, now)):
+        elif not (follower.done(position) or follower.stuck(position, now, held)):
             return follower.velocity(position)
         if self.phase == "retrace":
             self._follower = None

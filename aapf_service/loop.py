@@ -988,7 +988,8 @@ class PlannerLoop:
             self._take_path()
         if self._escape.path_wanted and self._escape.approach is not None:
             self._ask_path(self._escape.approach)
-        velocity = self._escape.velocity(config.q, now)
+        held = self.last_clearance is not None and self.last_clearance.binding > 0
+        velocity = self._escape.velocity(config.q, now, held)
         if velocity is not None:
             if self._escape.phase != phase:
                 after = f"(after a local minimum, {self._escape.note})"

@@ -9,7 +9,13 @@ import pytest
 from aapf_service.config import ServiceConfig
 from aapf_service.demo import goal_of
 from aapf_service.errors import ConfigError
-from aapf_service.escape import Escape, EscapeParams, PathFollower, PathRecorder
+from aapf_service.escape import (
+    UNHELD_STUCK_FACTOR,
+    Escape,
+    EscapeParams,
+    PathFollower,
+    PathRecorder,
+)
 from aapf_service.loop import PlannerLoop, TickInputs
 from aapf_service.protocol import JointState, ObstacleSet, Sphere
 from aapf_service.scene import load_scene
@@ -80,15 +86,44 @@ def test_the_follower_goes_along_the_path_to_its_end_within_its_speed(seed):
     assert max(nearest) <= PARAMS.lookahead + 1e-9
 
 
-def test_a_follower_held_in_place_is_stuck_after_its_stuck_time():
+@pytest.mark.parametrize("held", [True, False])
+def test_a_follower_that_does_not_move_is_stuck_sooner_when_the_clearance_layer_holds_it(held):
+    """Held by the clearance layer, a path is given up after ``stuck_time``; with nothing
+    holding the arm (the shield stopped it, say), after ``UNHELD_STUCK_FACTOR`` times that."""
     follower = PathFollower(np.array([np.zeros(6), np.ones(6)]), PARAMS)
-    held = np.zeros(6)
-    times = np.arange(0.0, 2.0, PERIOD)
-    stuck = [follower.stuck(held, t) for t in times]
+    still = np.zeros(6)
+    times = np.arange(0.0, 2.0 * UNHELD_STUCK_FACTOR * PARAMS.stuck_time, PERIOD)
+    stuck = [follower.stuck(still, t, held) for t in times]
     first = times[stuck.index(True)]
-    assert PARAMS.stuck_time * 0.9 <= first <= PARAMS.stuck_time * 1.1
+    expected = PARAMS.stuck_time * (1.0 if held else UNHELD_STUCK_FACTOR)
+    assert expected * 0.9 <= first <= expected * 1.1
     moving = PathFollower(np.array([np.zeros(6), np.ones(6)]), PARAMS)
-    assert not any(moving.stuck(np.full(6, 0.5 * t), t) for t in times)
+    assert not any(moving.stuck(np.full(6, 0.5 * t), t, held) for t in times if t < 1.9)
+
+
+def test_a_follower_turning_onto_its_path_with_momentum_is_not_stuck():
+    """The arm enters the path with wrist 3 still turning at 1 rad/s away from it and
+    decelerates at 2 rad/s^2 (the smoother's limit), so the follower spends its first second
+    and more bringing that joint back before the other joints get far along the path; nothing
+    holds the arm, so it is not stuck, and it goes on to the path's end."""
+    start, end = np.zeros(6), np.array([2.0, -1.5, 1.0, 0.5, -0.5, -0.3])
+    follower = PathFollower(np.array([start, end]), PARAMS)
+    q, v, t = start.copy(), np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), 0.0
+    while not follower.done(q) and t < 30.0:
+        assert not follower.stuck(q, t, held=False), t
+        wanted = follower.velocity(q)
+        v = v + np.clip(wanted - v, -2.0 * PERIOD, 2.0 * PERIOD)  # acceleration-limited
+        q, t = q + v * PERIOD, t + PERIOD
+    assert follower.done(q)
+    # the first second was mostly that turn: as held, the path would have been given up
+    replay = PathFollower(np.array([start, end]), PARAMS)
+    q, v, t, stuck = start.copy(), np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), 0.0, False
+    while t < 2.0 * PARAMS.stuck_time and not stuck:
+        stuck = replay.stuck(q, t, held=True)
+        wanted = replay.velocity(q)
+        v = v + np.clip(wanted - v, -2.0 * PERIOD, 2.0 * PERIOD)
+        q, t = q + v * PERIOD, t + PERIOD
+    assert stuck
 
 
 def test_escape_phases_retrace_then_joint_path_then_the_fields(rng):

@@ -2,11 +2,12 @@
 
 Attraction of the grasp point (parabolic-conic), orientation attraction of the grasp frame
 (``pin.log3`` of the rotation error), repulsion of every control sphere inside an obstacle's
-influence (classic APF, or AAPF on the spheres with a known goal position), and the optional
-joint-space attraction to the goal configuration. The joint torque is the exact negative
-gradient of the total potential (finite-difference tested). No motion is decided here:
-:mod:`aapf_service.step_rule` turns the torque into a step, :mod:`aapf_service.approach` says
-which target attracts the grasp point.
+influence (classic APF, or AAPF on the spheres with a known goal position), the optional
+joint-space attraction to the goal configuration and the optional repulsion from the joint
+limits (:func:`joint_limit_repulsion`, part of the repulsive potential and torque). The joint
+torque is the exact negative gradient of the total potential (finite-difference tested). No
+motion is decided here: :mod:`aapf_service.step_rule` turns the torque into a step,
+:mod:`aapf_service.approach` says which target attracts the grasp point.
 """
 
 from __future__ import annotations
@@ -150,6 +151,8 @@ class FieldTerms:
             )
 
         repulsive_forces, repulsive_potential, min_clearance, closest = self._repulsion(config)
+        limit_potential, limit_torque = self._joint_limits(config.q)
+        repulsive_potential += limit_potential
 
         configuration_potential = terms.configuration
         configuration_torque = np.zeros(len(config.q))
@@ -163,7 +166,9 @@ class FieldTerms:
             jacobian = config.grasp_jacobian
             attractive_torque = jacobian[:3].T @ attractive_force + configuration_torque
             orientation_torque = jacobian[3:].T @ orientation_force
-            repulsive_torque = np.einsum("nij,ni->j", config.point_jacobians, repulsive_forces)
+            repulsive_torque = (
+                np.einsum("nij,ni->j", config.point_jacobians, repulsive_forces) + limit_torque
+            )
             torque = attractive_torque + orientation_torque + repulsive_torque
 
         return FieldEvaluation(
@@ -296,7 +301,23 @@ class FieldTerms:
         """Total potential at ``q`` [J] (forward kinematics only, no Jacobians, no forces): the
         same sum as :meth:`evaluate`'s ``potential``, to the bit."""
         config = self.robot.configuration(q, jacobians=False)
-        return _total(self._attraction(config, target), self._repulsion(config)[1])
+        repulsive = self._repulsion(config)[1] + self._joint_limits(config.q)[0]
+        return _total(self._attraction(config, target), repulsive)
+
+    def _joint_limits(self, q: FloatArray) -> tuple[float, FloatArray]:
+        """The joint-limit repulsion's potential [J] and torque [N m] at ``q`` (zero when its
+        gain is 0)."""
+        f = self.fields
+        if f.joint_limit_gain <= 0.0:
+            return 0.0, np.zeros(len(q))
+        return joint_limit_repulsion(
+            q,
+            self.robot.lower_limits,
+            self.robot.upper_limits,
+            f.joint_limit_gain,
+            f.joint_limit_distance,
+            f.min_distance,
+        )
 
     def _attraction(self, config: Configuration, target: FloatArray) -> _AttractionTerms:
         """The attractive, orientation and configuration potentials at ``config`` with the grasp
@@ -350,6 +371,41 @@ class _AttractionTerms:
     orientation: float
     offset: FloatArray | None
     configuration: float
+
+
+def joint_limit_repulsion(
+    q: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    gain: float,
+    influence: float,
+    floor: float,
+) -> tuple[float, FloatArray]:
+    """Repulsion of each joint from its nearer limit, Khatib's form in joint space:
+    ``U = sum_j k_l (1/rho_j - 1/rho_0)^2 / 2`` over the joints within ``rho_0`` of a limit,
+    ``rho_j`` the distance to it [rad] (at least ``floor``), and the torque ``-dU/dq``
+    [N m], pointing away from the limit. Zero, with a zero torque, beyond ``rho_0``.
+
+    Args:
+        q: Joint positions [rad].
+        lower, upper: Joint limits [rad].
+        gain: ``k_l`` [N m rad].
+        influence: ``rho_0`` [rad].
+        floor: Smallest ``rho`` used [rad] (the step rule keeps a margin from the limits).
+    """
+    to_lower, to_upper = q - lower, upper - q
+    rho = np.minimum(to_lower, to_upper)
+    inside = rho < influence
+    if not np.any(inside):
+        return 0.0, np.zeros(len(q))
+    clamped = np.maximum(rho, floor)
+    excess = np.where(inside, 1.0 / clamped - 1.0 / influence, 0.0)
+    potential = 0.5 * gain * float(excess @ excess)
+    # d rho / d q = +1 nearer the lower limit, -1 nearer the upper; below the floor the force
+    # is clamped at its value there, as the obstacles' repulsion is (fields.min_distance)
+    away = np.where(to_lower <= to_upper, 1.0, -1.0)
+    torque = gain * excess / (clamped * clamped) * away
+    return potential, np.asarray(torque, dtype=np.float64)
 
 
 def _total(terms: _AttractionTerms, repulsive: float) -> float:

@@ -49,6 +49,11 @@ class FieldParams:
             the joint attraction's potential is conic (its torque no larger than
             ``k_q d_q``) [rad]; inf (the default): parabolic everywhere. Saturating it at 0.3
             to 0.6 rad let the shelf slot stall (docs/safety.md).
+        joint_limit_gain: ``k_l`` of a repulsion from each joint's nearer limit,
+            ``k_l (1/rho - 1/rho_0)^2 / 2`` within ``rho_0`` of it (``rho`` the distance to
+            the limit) [N m rad]; 0 (the default): off (the step rule still keeps
+            ``step.joint_limit_margin`` from the limits).
+        joint_limit_distance: ``rho_0``: that repulsion's influence [rad].
     """
 
     attractive_gain: float = 500.0
@@ -61,6 +66,8 @@ class FieldParams:
     min_distance: float = 1e-3
     configuration_gain: float = 0.0
     configuration_distance: float = math.inf
+    joint_limit_gain: float = 0.0
+    joint_limit_distance: float = 0.3
 
     def __post_init__(self) -> None:
         _check_positive("fields.attractive_gain", self.attractive_gain, "N/m")
@@ -82,6 +89,10 @@ class FieldParams:
             raise ConfigError(
                 "fields.configuration_distance", self.configuration_distance, "> 0 rad (inf: off)"
             )
+        _check_positive(
+            "fields.joint_limit_gain", self.joint_limit_gain, "N m rad", allow_zero=True
+        )
+        _check_positive("fields.joint_limit_distance", self.joint_limit_distance, "rad")
 
 
 @dataclass(frozen=True)
@@ -166,6 +177,12 @@ class StepParams:
         dls_damping: ``lambda`` of the damped least-squares mapping
             ``(J^T G J + lambda^2 I)^-1``; ``1/lambda^2`` is the joint velocity per unit
             torque [rad/s per N m] where the grasp Jacobian is singular.
+        singularity_threshold: ``epsilon``: below this smallest singular value of the
+            weighted grasp Jacobian ``G^(1/2) J`` the DLS damping grows (Nakamura and
+            Hanafusa's variable damping), ``lambda^2 = dls_damping^2 + singularity_damping^2
+            (1 - (sigma / epsilon)^2)``, so that joint speeds along a direction the grasp
+            frame cannot move in stay bounded near a singularity; 0 (the default): off.
+        singularity_damping: ``lambda_max`` of that growth (at ``sigma = 0``).
         max_joint_velocity: Cap on every joint's speed [rad/s].
         joint_limit_margin: Distance kept from the joint limits [rad].
         max_backtracks: Monotone rule: how many times a step may be halved.
@@ -188,6 +205,8 @@ class StepParams:
     linear_velocity_gain: float = 0.05
     angular_velocity_gain: float = 0.5
     dls_damping: float = 0.1
+    singularity_threshold: float = 0.0
+    singularity_damping: float = 0.5
     max_joint_velocity: float = 1.0
     joint_limit_margin: float = 0.02
     max_backtracks: int = 10
@@ -206,6 +225,10 @@ class StepParams:
         _check_positive("step.angular_velocity_gain", self.angular_velocity_gain, "rad/s per N m")
         # 0 would make the DLS mapping singular where the grasp Jacobian is (the upright start).
         _check_positive("step.dls_damping", self.dls_damping, "")
+        _check_positive(
+            "step.singularity_threshold", self.singularity_threshold, "", allow_zero=True
+        )
+        _check_positive("step.singularity_damping", self.singularity_damping, "")
         _check_positive("step.max_joint_velocity", self.max_joint_velocity, "rad/s")
         _check_positive("step.approach_length_per_radian", self.approach_length_per_radian, "m/rad")
         _check_positive("step.joint_limit_margin", self.joint_limit_margin, "rad", allow_zero=True)

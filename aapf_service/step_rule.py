@@ -4,7 +4,8 @@ Joint velocity ``v`` [rad/s] over one period ``dt`` [s]:
 
 - mapping: ``transpose`` (the paper): ``v = k tau`` with the joint mobility ``k``
   [rad/s per N m]; ``dls``: ``v = (J^T G J + lambda^2 I)^-1 tau`` with the grasp frame's Jacobian
-  (see :meth:`StepRule.direction`). Both are descent directions of ``U``.
+  (see :meth:`StepRule.direction`), ``lambda`` growing near a singularity when
+  ``singularity_threshold`` is set. Both are descent directions of ``U``.
 - caps: the whole vector is scaled down (direction kept) when a joint would exceed its speed
   cap, or the grasp frame would move faster than it could brake to its target
   (:class:`~aapf_service.method.StepParams` ``approach_*``); repulsion that dominates the
@@ -51,6 +52,7 @@ class StepRule:
         )
         """The metric's task weights ``diag(I / c_v, I / c_w)``."""
         self._damping = params.dls_damping**2 * np.eye(6)
+        self._sqrt_weights = np.sqrt(self._weights)
 
     def joint_cap(self, velocity: FloatArray) -> FloatArray:
         """``velocity`` scaled down as a whole (direction kept) to the joint speed cap."""
@@ -152,7 +154,23 @@ class StepRule:
             jacobian = jacobian[:3]
             weights = self._weights[:3]
         metric = jacobian.T @ (weights[:, None] * jacobian) + self._damping
+        extra = self.singularity_damping(jacobian, goal.orientation_control)
+        if extra > 0.0:
+            metric = metric + extra * np.eye(len(metric))
         return np.asarray(np.linalg.solve(metric, torques), dtype=np.float64)
+
+    def singularity_damping(self, jacobian: FloatArray, orientation: bool) -> float:
+        """The damping added to ``lambda^2`` near a singularity of the grasp frame's task
+        (``jacobian``: its rows in use; ``orientation``: with the angular rows), 0 away from
+        one or with ``singularity_threshold`` 0 (see :class:`StepParams`)."""
+        s = self.params
+        if s.singularity_threshold <= 0.0:
+            return 0.0
+        scale = self._sqrt_weights if orientation else self._sqrt_weights[:3]
+        sigma = float(np.linalg.svd(scale[:, None] * jacobian, compute_uv=False)[-1])
+        if sigma >= s.singularity_threshold:
+            return 0.0
+        return s.singularity_damping**2 * (1.0 - (sigma / s.singularity_threshold) ** 2)
 
     def take(
         self,

@@ -13,6 +13,7 @@ import pytest
 
 from aapf_service.approach import Approach
 from aapf_service.errors import ConfigError
+from aapf_service.field_terms import joint_limit_repulsion
 from aapf_service.inverse_kinematics import solve_grasp_pose
 from aapf_service.method import PROJECT_METHOD, FieldParams, Goal, MethodParams, StepParams
 from aapf_service.obstacles import Obstacle, ObstacleArrays
@@ -331,3 +332,100 @@ def test_the_step_rule_alone_stays_put_where_no_step_descends(dense_robot):
     q_next, fraction = rule.take(config, evaluation, goal, short_only)
     assert 0.0 < fraction <= 0.25
     assert float(np.max(np.abs(q_next - config.q))) <= reach
+
+
+def limit_samples(rng, robot, count):
+    """Configurations with two joints inside the joint-limit repulsion's influence: the elbow
+    near one of its limits (+-pi) and another joint near one of its own (+-2 pi)."""
+    samples = []
+    lower, upper = robot.lower_limits, robot.upper_limits
+    for _ in range(count):
+        q = np.array(SCENE.start) + rng.normal(0.0, 0.2, 6)
+        for joint in (2, int(rng.choice([0, 3, 4, 5]))):
+            gap = rng.uniform(0.03, 0.28)
+            q[joint] = lower[joint] + gap if rng.random() < 0.5 else upper[joint] - gap
+        samples.append(q)
+    return samples
+
+
+def test_joint_limit_repulsion_is_minus_the_gradient_and_pushes_away_from_the_limits(
+    dense_robot, rng
+):
+    fields = FieldParams(joint_limit_gain=0.005, joint_limit_distance=0.3)
+    planner = make_planner(dense_robot, fields=fields)
+    plain = make_planner(dense_robot)
+    lower, upper = dense_robot.lower_limits, dense_robot.upper_limits
+    h = 1e-6
+    for q in limit_samples(rng, dense_robot, 10):
+        evaluation = planner.evaluate(dense_robot.configuration(q))
+        without = plain.evaluate(dense_robot.configuration(q))
+        limit_torque = evaluation.repulsive_torque - without.repulsive_torque
+        near_lower = q - lower < 0.3
+        near_upper = upper - q < 0.3
+        assert np.all(limit_torque[near_lower] > 0.0) and np.all(limit_torque[near_upper] < 0.0)
+        assert np.all(limit_torque[~(near_lower | near_upper)] == 0.0)
+        assert evaluation.repulsive_potential > without.repulsive_potential
+        assert planner.potential(q) == evaluation.potential  # the line search's, to the bit
+        gradient = np.zeros(6)
+        for i in range(6):
+            step = np.zeros(6)
+            step[i] = h
+            gradient[i] = (planner.potential(q + step) - planner.potential(q - step)) / (2 * h)
+        np.testing.assert_allclose(evaluation.torque, -gradient, rtol=1e-4, atol=1e-6)
+
+
+def test_joint_limit_repulsion_vanishes_continuously_at_its_influence():
+    lower, upper = np.full(6, -1.0), np.full(6, 1.0)
+    for gap in (0.3 + 1e-9, 0.31, 1.0):
+        potential, torque = joint_limit_repulsion(
+            np.full(6, 1.0 - gap), lower, upper, 0.01, 0.3, 1e-3
+        )
+        assert potential == 0.0 and not np.any(torque)
+    potential, torque = joint_limit_repulsion(
+        np.full(6, 1.0 - 0.3 + 1e-6), lower, upper, 0.01, 0.3, 1e-3
+    )
+    assert 0.0 < potential < 1e-10 and np.all(np.abs(torque) < 1e-5)
+
+
+def test_singularity_damping_slows_the_arm_only_near_a_singularity_and_still_descends(
+    dense_robot, rng
+):
+    """The upright start is a singular pose (the grasp Jacobian loses rank): a torque along
+    the direction the grasp frame cannot move in (the weighted Jacobian's last right singular
+    vector) moves the arm 1 / (sigma^2 + lambda^2) per N m; the variable damping makes that
+    far smaller there. Where the smallest singular value is above the threshold nothing
+    changes, and the direction always descends the potential."""
+    damped_params = StepParams(singularity_threshold=0.2, singularity_damping=0.5)
+    damped = make_planner(dense_robot, step=damped_params)
+    plain = make_planner(dense_robot)
+    upright = dense_robot.configuration(np.array(SCENE.start))
+    assert damped.rule.singularity_damping(upright.grasp_jacobian, True) > 0.2
+    weights = np.sqrt(
+        np.repeat(
+            [1 / StepParams().linear_velocity_gain, 1 / StepParams().angular_velocity_gain], 3
+        )
+    )
+    _, sigmas, vt = np.linalg.svd(weights[:, None] * upright.grasp_jacobian)
+    assert sigmas[-1] < 0.05
+    torque = vt[-1]  # 1 N m along the singular direction
+    slow = damped.rule.direction(upright, torque, damped.goal)
+    fast = plain.rule.direction(upright, torque, plain.goal)
+    assert np.linalg.norm(fast) > 50.0  # 1 / (sigma^2 + 0.1^2)
+    assert np.linalg.norm(slow) < 0.1 * np.linalg.norm(fast)
+    evaluation = plain.evaluate(upright)
+    assert (
+        float(evaluation.torque @ damped.rule.direction(upright, evaluation.torque, damped.goal))
+        > 0.0
+    )
+    regular = 0
+    for q in near_obstacles(rng, dense_robot, plain, 20):
+        config = dense_robot.configuration(q)
+        evaluation = plain.evaluate(config)
+        direction = damped.rule.direction(config, evaluation.torque, damped.goal)
+        assert float(evaluation.torque @ direction) > 0.0
+        if damped.rule.singularity_damping(config.grasp_jacobian, True) == 0.0:
+            regular += 1
+            np.testing.assert_array_equal(
+                direction, plain.rule.direction(config, evaluation.torque, plain.goal)
+            )
+    assert regular >= 5

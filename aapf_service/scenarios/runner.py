@@ -77,10 +77,20 @@ Task = tuple[str, int, str]
 """(family, seed, method)"""
 DONE_STATES = (PlannerState.CONVERGED, PlannerState.STALLED, PlannerState.FAULT)
 
+JOINT_LIMIT_GAIN = 0.005
+"""``fields.joint_limit_gain`` of the ``project_joint_limits`` method [N m rad]: a joint 0.1 rad
+from its limit feels 3.3 N m, comparable to the torque of the grasp point's full 5 N attraction."""
+SINGULARITY_THRESHOLD = 0.2
+"""``step.singularity_threshold`` of the ``project_singularity_damping`` method."""
+
 METHODS: dict[str, str] = {
     "project": "the project's method: whole-arm AAPF, orientation control, pre-grasp, clearance "
     "layer and stop shield, local-minimum escape",
     "project_no_escape": "the project's method without the local-minimum escape",
+    "project_joint_limits": "the project's method with the joint-limit repulsion "
+    f"(fields.joint_limit_gain {JOINT_LIMIT_GAIN} N m rad within 0.3 rad of a limit)",
+    "project_singularity_damping": "the project's method with the variable DLS damping near "
+    f"singularities (step.singularity_threshold {SINGULARITY_THRESHOLD}, damping 0.5)",
     "aapf_orientation": "the paper's AAPF with orientation control (grasp point only, J^T F, "
     "marked obstacles adaptive), on the project's clearance layer and shield",
     "apf": "classic APF with orientation control, on the project's clearance layer and shield",
@@ -95,6 +105,10 @@ def method_config(method: str, base: ServiceConfig | None = None) -> ServiceConf
         return base
     if method == "project_no_escape":
         return replace(base, escape=replace(base.escape, enabled=False))
+    if method == "project_joint_limits":
+        return replace(base, fields=replace(base.fields, joint_limit_gain=JOINT_LIMIT_GAIN))
+    if method == "project_singularity_damping":
+        return replace(base, step=replace(base.step, singularity_threshold=SINGULARITY_THRESHOLD))
     if method == "aapf_orientation":
         return replace(base, method=MethodParams(), escape=EscapeParams(enabled=False))
     if method == "apf":

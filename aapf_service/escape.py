@@ -154,9 +154,12 @@ class PathFollower:
         self.path = _densified(np.asarray(path, dtype=np.float64), params.lookahead / 4.0)
         """The path with points at most a quarter of the lookahead apart (per joint)."""
         self._index = 0
-        self._progress: deque[tuple[float, float, bool]] = deque()
-        """(time [s], length left [rad], held) over the last ``UNHELD_STUCK_FACTOR *
-        stuck_time``."""
+        self._progress: deque[tuple[float, float]] = deque()
+        """(time [s], length left [rad]) over the last ``stuck_time``."""
+        self._long: deque[tuple[float, float]] = deque()
+        """The same over the last ``UNHELD_STUCK_FACTOR * stuck_time``."""
+        self._held_at = -math.inf
+        """When the clearance layer last held the arm [s]."""
         lengths = np.max(np.abs(np.diff(self.path, axis=0)), axis=1)
         self._remaining = np.concatenate((np.cumsum(lengths[::-1])[::-1], [0.0]))
         """Path length [rad, largest joint change per segment] from each point to the end."""
@@ -189,23 +192,25 @@ class PathFollower:
         left = float(self._remaining[self._index]) + float(
             np.max(np.abs(self.path[self._index] - position))
         )
-        self._progress.append((now, left, held))
         window = self.params.stuck_time
-        while now - self._progress[0][0] > UNHELD_STUCK_FACTOR * window:
-            self._progress.popleft()
+        if held:
+            self._held_at = now
+        for history, span in ((self._progress, window), (self._long, UNHELD_STUCK_FACTOR * window)):
+            history.append((now, left))
+            while now - history[0][0] > span:
+                history.popleft()
         if self.done(position):
             return False
-        oldest_time, oldest_left, _ = self._progress[0]
-        if now - oldest_time >= 0.95 * UNHELD_STUCK_FACTOR * window and (
-            oldest_left - left < 0.25 * min(self.params.lookahead, oldest_left)
-        ):
-            return True
-        recent = [entry for entry in self._progress if now - entry[0] <= window]
-        recent_time, recent_left, _ = recent[0]
-        return (
-            now - recent_time >= 0.95 * window
-            and recent_left - left < 0.25 * min(self.params.lookahead, recent_left)
-            and any(entry[2] for entry in recent)
+
+        def no_progress(history: deque[tuple[float, float]], span: float) -> bool:
+            oldest_time, oldest_left = history[0]
+            return now - oldest_time >= 0.95 * span and (
+                oldest_left - left < 0.25 * min(self.params.lookahead, oldest_left)
+            )
+
+        held_recently = now - self._held_at <= window
+        return (held_recently and no_progress(self._progress, window)) or no_progress(
+            self._long, UNHELD_STUCK_FACTOR * window
         )
 
     def velocity(self, position: FloatArray) -> FloatArray:

@@ -195,6 +195,23 @@ class AnalyticIk:
                         found.append(q)
         return np.array(found).reshape(-1, 6)
 
+    def branch(self, q: npt.ArrayLike) -> tuple[bool, bool, bool]:
+        """Which of the (up to eight) inverse kinematics branches a configuration ``q`` [rad]
+        lies on: the shoulder's side (the wrist's centre in front of joint 1's axis along the
+        arm's plane, or behind it: the two choices of joint 1), the elbow's bend (joint 3's
+        sign) and the wrist's flip (the sign of joint 5's sine). Nearby poses on one branch
+        are joined by a short joint motion; poses on two branches only through a
+        singularity."""
+        q = np.asarray(q, dtype=np.float64)
+        flange = self.chain.flange(q)
+        wrist = flange[:3, 3] - self.chain.d6 * flange[:3, 2]
+        front = wrist[0] * math.cos(q[0]) + wrist[1] * math.sin(q[0]) > 0.0
+        return front, _wrap(float(q[2])) >= 0.0, math.sin(q[4]) >= 0.0
+
+    def same_branch(self, q: npt.ArrayLike, reference: npt.ArrayLike) -> bool:
+        """Whether ``q`` and ``reference`` [rad] are on the same branch (:meth:`branch`)."""
+        return self.branch(q) == self.branch(reference)
+
     def nearest_turns(self, solutions: FloatArray, seed: npt.ArrayLike) -> FloatArray:
         """Each solution with each joint on the turn nearest ``seed`` [rad] inside the joint
         limits (the UR's joints turn two full turns), sorted by distance from the seed; a

@@ -229,11 +229,22 @@ class ConfigurationSearch:
         return None, f"of {len(candidates)} exact IK solutions {len(candidates)} collide"
 
     def _pregrasp(self, request: GoalSolveRequest, goal: FloatArray) -> FloatArray | None:
-        """The pre-grasp configuration nearest the goal's (its branch), if clear."""
+        """The pre-grasp configuration on the goal configuration's branch, if there is one and
+        it is clear (``None`` otherwise: the escape's path then ends at the goal configuration
+        itself). The approach from the pre-grasp to the goal is a short motion, which only a
+        configuration on the same branch allows: the closed form's least :meth:`sweep` was
+        taken before, and where the goal's branch could not reach the pre-grasp pose
+        (open_box-007: the tool down into a box, 20 cm back up out of that branch's reach) it
+        was a branch with three wrist joints half a turn off, which the second approach then
+        had to turn through the box."""
         assert request.pregrasp is not None
         candidates = self._candidates(request.pregrasp, request.rotation, goal)
         if candidates is not None:
-            q = candidates[0]
+            assert self.exact is not None
+            branch = [c for c in candidates if self.exact.same_branch(c, goal)]
+            if not branch:
+                return None
+            q = min(branch, key=lambda c: float(np.max(np.abs(c - goal))))
         else:
             solution = solve_grasp_pose(self.robot, request.pregrasp, request.rotation, goal)
             if not solution.reached(1e-6, 1e-6):

@@ -143,3 +143,28 @@ def test_a_model_that_is_not_the_chain_is_a_model_error(dense_robot):
     ur10 = replace(UR5, a2=-0.612, a3=-0.5723, d1=0.1273, d4=0.163941, d5=0.1157, d6=0.0922)
     with pytest.raises(ModelError, match="does not follow the UR chain"):
         AnalyticIk(dense_robot, ur10)
+
+
+def test_each_of_a_poses_solutions_is_on_a_branch_of_its_own_and_a_small_move_keeps_it(ik, rng):
+    """Away from the singularities (wrist 2 near 0 or pi, the elbow stretched, the wrist's
+    centre near joint 1's axis) the (up to eight) solutions of one pose are on as many
+    branches, each on its own; a configuration moved by a few hundredths of a radian stays on
+    its branch, and its pose's solutions include exactly one on that branch, the nearest."""
+    robot = ik.robot
+    checked = 0
+    for q in rng.uniform(-math.pi, math.pi, (200, 6)):
+        flange = ik.chain.flange(q)
+        wrist = flange[:3, 3] - ik.chain.d6 * flange[:3, 2]
+        front = wrist[0] * math.cos(q[0]) + wrist[1] * math.sin(q[0])
+        if abs(math.sin(q[4])) < 0.1 or abs(math.sin(q[2])) < 0.1 or abs(front) < 0.05:
+            continue  # wrist, elbow or shoulder near a singularity: branches meet there
+        checked += 1
+        solutions = ik.solutions(*pose(robot, q))
+        for i, a in enumerate(solutions):
+            assert ik.same_branch(a, a)
+            assert not any(ik.same_branch(a, b) for b in solutions[i + 1 :])
+        moved = q + rng.uniform(-0.03, 0.03, 6)
+        assert ik.same_branch(moved, q)
+        on_branch = [s for s in ik.solutions(*pose(robot, moved)) if ik.same_branch(s, q)]
+        assert len(on_branch) == 1 and wrapped_distance(on_branch[0], moved) < 1e-6
+    assert checked > 100

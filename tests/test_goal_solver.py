@@ -691,3 +691,54 @@ def test_an_arm_held_by_an_obstacle_waits_for_its_first_whole_arm_configuration(
     # it moved on from where it was held
     at_release = next(o.command.position for t, o in bench.outputs if t >= released)
     assert np.max(np.abs(bench.q - np.array(at_release))) > 0.01
+
+
+def test_the_pregrasp_configuration_is_on_the_goal_configurations_branch_or_there_is_none(
+    dense_robot, rng
+):
+    """The approach from the pre-grasp to the goal is a short motion, which only the goal's
+    own IK branch allows. For random goal configurations and pre-grasps 5 to 25 cm back along
+    the tool, the pre-grasp configuration is on the goal's branch, reaches the pre-grasp pose,
+    and is the solution nearest the goal; where that branch cannot reach the pre-grasp pose
+    there is none, though other branches can (found on a generated scene, open_box-007: the
+    tool down into a box, 20 cm back up; the least-sweep branch taken before had three wrist
+    joints half a turn off the goal's)."""
+    search = ConfigurationSearch(dense_robot, ArmClearance(dense_robot, ServiceConfig().clearance))
+    ik = search.exact
+    assert ik is not None
+    empty = ObstacleArrays.pack((), 1e-4)
+    solved = 0
+    for _ in range(60):
+        goal = np.array(START) + rng.uniform(-0.8, 0.8, 6)
+        at = dense_robot.configuration(goal, jacobians=False)
+        pregrasp = at.grasp_position - rng.uniform(0.05, 0.25) * at.grasp_rotation[:, 2]
+        request = GoalSolveRequest(
+            1, at.grasp_position, at.grasp_rotation, goal, empty, pregrasp=pregrasp
+        )
+        q = search._pregrasp(request, goal)
+        branch = [
+            s
+            for s in ik.nearest_turns(ik.solutions(pregrasp, at.grasp_rotation), goal)
+            if ik.same_branch(s, goal)
+        ]
+        if q is None:
+            assert not branch or not search._clear(branch[0], empty)
+            continue
+        solved += 1
+        assert ik.same_branch(q, goal)
+        reached = dense_robot.configuration(q, jacobians=False)
+        np.testing.assert_allclose(reached.grasp_position, pregrasp, atol=1e-6)
+        assert float(np.max(np.abs(q - goal))) == min(
+            float(np.max(np.abs(s - goal))) for s in branch
+        )
+    assert solved >= 20
+    # open_box-007's goal configuration, the pre-grasp 20 cm back: other branches only
+    goal = np.array([-0.073, -1.12, 0.747, -4.375, 1.575, -0.277])
+    at = dense_robot.configuration(goal, jacobians=False)
+    pregrasp = at.grasp_position - 0.2 * at.grasp_rotation[:, 2]
+    others = ik.solutions(pregrasp, at.grasp_rotation)
+    assert len(others) > 0 and not any(ik.same_branch(s, goal) for s in others)
+    request = GoalSolveRequest(
+        1, at.grasp_position, at.grasp_rotation, goal, empty, pregrasp=pregrasp
+    )
+    assert search._pregrasp(request, goal) is None

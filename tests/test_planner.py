@@ -53,6 +53,16 @@ def near_obstacles(rng, robot, planner, count):
     return found
 
 
+def potential_gradient(planner, q, h):
+    """The total potential's gradient at ``q`` by central differences of step ``h`` [rad]."""
+    gradient = np.zeros(len(q))
+    for i in range(len(q)):
+        step = np.zeros(len(q))
+        step[i] = h
+        gradient[i] = (planner.potential(q + step) - planner.potential(q - step)) / (2 * h)
+    return gradient
+
+
 @pytest.mark.parametrize(
     "method",
     [
@@ -72,12 +82,9 @@ def test_torque_is_minus_gradient_of_total_potential(method, dense_robot, rng):
         if evaluation.min_clearance < 0.005:
             continue  # below the distance floor the force is clamped on purpose
         checked_inside += evaluation.repulsive_potential > 0
-        gradient = np.zeros(6)
-        for i in range(6):
-            step = np.zeros(6)
-            step[i] = h
-            gradient[i] = (planner.potential(q + step) - planner.potential(q - step)) / (2 * h)
-        np.testing.assert_allclose(evaluation.torque, -gradient, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            evaluation.torque, -potential_gradient(planner, q, h), rtol=1e-4, atol=1e-6
+        )
     assert checked_inside >= 3, "the sample must exercise the repulsive fields"
 
 
@@ -366,12 +373,9 @@ def test_joint_limit_repulsion_is_minus_the_gradient_and_pushes_away_from_the_li
         assert np.all(limit_torque[~(near_lower | near_upper)] == 0.0)
         assert evaluation.repulsive_potential > without.repulsive_potential
         assert planner.potential(q) == evaluation.potential  # the line search's, to the bit
-        gradient = np.zeros(6)
-        for i in range(6):
-            step = np.zeros(6)
-            step[i] = h
-            gradient[i] = (planner.potential(q + step) - planner.potential(q - step)) / (2 * h)
-        np.testing.assert_allclose(evaluation.torque, -gradient, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            evaluation.torque, -potential_gradient(planner, q, h), rtol=1e-4, atol=1e-6
+        )
 
 
 def test_joint_limit_repulsion_vanishes_continuously_at_its_influence():

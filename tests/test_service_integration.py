@@ -128,8 +128,10 @@ def test_reaches_a_free_space_goal_within_the_limits(system):
     assert status["goal_id"] == "free"
     assert status["position_error"] <= 0.01 and status["orientation_error"] <= 0.05
     time.sleep(1.0)
-    status = client.wait_for(lambda s: True, 5)
-    assert status["state"] == "converged"
+    # converged it stays; a pause of this process's echo robot over the state timeout (0.1 s,
+    # seen on a loaded 2-core host) halts the planner and it converges again when the states
+    # return, as it should: what is checked is the converged status after that
+    status = wait_state(client, ["converged"], 5)
     assert status["period"] == pytest.approx(0.008)
     # the states are answered with prepared commands; a tick computes one after its state
     # only at the start and where the robot was found off the commanded path

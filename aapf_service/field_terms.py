@@ -102,6 +102,8 @@ class FieldTerms:
         )
         self._aapf_mask_all = np.ones(len(robot.control_points), dtype=np.bool_)
         self._goal_points: FloatArray | None = None
+        self._no_torque = np.zeros(robot.model.nv)
+        self._no_torque.setflags(write=False)  # shared: the joint-limit term, when off
         self._aapf_mask_grasp = np.zeros(len(robot.control_points), dtype=np.bool_)
         self._aapf_mask_grasp[self._grasp_index] = True
         self.set_obstacles(self.obstacles)
@@ -309,7 +311,7 @@ class FieldTerms:
         gain is 0)."""
         f = self.fields
         if f.joint_limit_gain <= 0.0:
-            return 0.0, np.zeros(len(q))
+            return 0.0, self._no_torque
         return joint_limit_repulsion(
             q,
             self.robot.lower_limits,

@@ -287,6 +287,61 @@ def within_reach_mask(
     return out
 
 
+JERK_PROFILE_COLUMNS = 48
+"""One joint's row of a Ruckig profile for :func:`jerk_profile_positions`: its seven phases'
+durations [s] (columns 0-6); the position, velocity and acceleration at each phase's start and
+at the end (7-14, 15-22, 23-30); each phase's jerk (31-37); the brake pre-trajectory's duration
+(38; 0: none), its first phase's duration (39) and its two phases' start positions, velocities,
+accelerations and jerks (40-41, 42-43, 44-45, 46-47)."""
+
+
+@njit("f8[:, ::1](f8[::1], f8[:, ::1], f8)", cache=True, nogil=True)
+def jerk_profile_positions(times: FloatArray, rows: FloatArray, duration: float) -> FloatArray:
+    """Each joint's position [rad] at ``times`` (K,) [s] of a one-section Ruckig trajectory
+    given as one row a joint (``rows`` (D, :data:`JERK_PROFILE_COLUMNS`)), computed as
+    ``Trajectory.at_time`` computes it (the same operations in the same order, so the same
+    numbers): shape (K, D). From the trajectory's end (``duration`` [s]) on, the state is
+    integrated at constant acceleration."""
+    count, joints = times.shape[0], rows.shape[0]
+    out = np.empty((count, joints))
+    ends = np.empty(7)
+    for d in range(joints):
+        total = 0.0
+        for i in range(7):
+            total += rows[d, i]
+            ends[i] = total
+        brake, brake_first = rows[d, 38], rows[d, 39]
+        for k in range(count):
+            t = times[k]
+            if t >= duration:
+                t -= brake + ends[6]
+                p0, v0, a0 = rows[d, 14], rows[d, 22], rows[d, 30]
+                out[k, d] = p0 + t * (v0 + t * (a0 / 2))  # jerk 0
+                continue
+            if brake > 0.0 and t < brake:
+                i = 0 if t < brake_first else 1
+                if i > 0:
+                    t -= brake_first
+                p0, v0, a0, j0 = rows[d, 40 + i], rows[d, 42 + i], rows[d, 44 + i], rows[d, 46 + i]
+            else:
+                if brake > 0.0:
+                    t -= brake
+                j0 = 0.0
+                if t >= ends[6]:
+                    t -= ends[6]
+                    i = 7
+                else:
+                    i = 0
+                    while ends[i] <= t:  # the first phase ending after t (upper_bound)
+                        i += 1
+                    if i > 0:
+                        t -= ends[i - 1]
+                    j0 = rows[d, 31 + i]
+                p0, v0, a0 = rows[d, 7 + i], rows[d, 15 + i], rows[d, 23 + i]
+            out[k, d] = p0 + t * (v0 + t * (a0 / 2 + t * j0 / 6))
+    return out
+
+
 @njit("f8[::1](f8[:, :, :], f8[:, :])", cache=True, nogil=True)
 def largest_displacements(positions: FloatArray, start: FloatArray) -> FloatArray:
     """Each point's largest distance from ``start`` (N, 3) over ``positions`` (K, N, 3) [m]."""

@@ -24,7 +24,7 @@ from ruckig import (
     Trajectory,
 )
 
-from aapf_service import JOINT_NAMES
+from aapf_service import JOINT_NAMES, kernels
 from aapf_service.errors import ConfigError, PlannerError
 
 FloatArray = npt.NDArray[np.float64]
@@ -137,10 +137,49 @@ def sample_every(
     trajectory: Trajectory, start: float, period: float
 ) -> tuple[FloatArray, FloatArray]:
     """Times ``start + k period`` [s] until ``trajectory`` ends, then its end, and the
-    positions there [rad] (one row a time): where a robot following it is at each tick."""
+    positions there [rad] (one row a time): where a robot following it is at each tick.
+
+    Evaluated from Ruckig's phases in one compiled pass
+    (:func:`~aapf_service.kernels.jerk_profile_positions`, the same numbers as
+    :func:`positions_at`): the shield samples a candidate's stop every tick, 300 ticks at
+    500 Hz, which through ``at_time`` took 0.13-0.35 ms, a fifth of the tick."""
     times = np.append(np.arange(start, trajectory.duration, period), trajectory.duration)
-    positions = np.array([trajectory.at_time(float(t))[0] for t in times], dtype=np.float64)
-    return times, positions
+    profile = jerk_profile(trajectory)
+    if profile is None:
+        return times, positions_at(trajectory, times)
+    return times, kernels.jerk_profile_positions(times, profile, trajectory.duration)
+
+
+def positions_at(trajectory: Trajectory, times: FloatArray) -> FloatArray:
+    """The positions [rad] of ``trajectory`` at ``times`` [s] through Ruckig's ``at_time``,
+    one call a time (the reference :func:`sample_every`'s kernel is tested against)."""
+    return np.array([trajectory.at_time(float(t))[0] for t in times], dtype=np.float64)
+
+
+NO_BRAKE = (0.0,) * 10
+"""A joint's brake columns when it has no brake pre-trajectory."""
+
+
+def jerk_profile(trajectory: Trajectory) -> FloatArray | None:
+    """The rows :func:`~aapf_service.kernels.jerk_profile_positions` evaluates ``trajectory``
+    from (one a joint, :data:`~aapf_service.kernels.JERK_PROFILE_COLUMNS`), read from its
+    profiles in one pass (some 10 us). None for a trajectory of several sections or with an
+    acceleration post-trajectory, which ``at_time`` evaluates instead (a stop has neither)."""
+    sections = trajectory.profiles
+    if len(sections) != 1:
+        return None
+    rows = []
+    for profile in sections[0]:
+        if profile.accel.duration != 0.0:
+            return None
+        brake = profile.brake
+        row = profile.t + profile.p + profile.v + profile.a + profile.j
+        if brake.duration > 0.0:
+            row += [brake.duration, brake.t[0], *brake.p, *brake.v, *brake.a, *brake.j]
+        else:
+            row += NO_BRAKE
+        rows.append(row)
+    return np.array(rows, dtype=np.float64)
 
 
 class MotionSmoother:

@@ -163,6 +163,44 @@ def test_compiled_piece_screen_equals_its_numpy_twin(rng, dense_robot):
     assert np.all(sides > 10), sides  # close pairs and far pairs both met, often
 
 
+def test_a_stops_ticks_from_its_phases_are_ruckigs_own_numbers(rng):
+    """The compiled evaluation of a stop's ticks equals ``Trajectory.at_time`` bit for bit, on
+    seeded stops from rest, from steady motion and from states beyond the limits (Ruckig then
+    brakes first: both brake phases, the phases after, the end and past it), at the planner's
+    500 and 125 Hz from the stop's start and from later on."""
+    from aapf_service.smoothing import (
+        MotionLimits,
+        SmoothedState,
+        StopPlanner,
+        jerk_profile,
+        positions_at,
+        sample_every,
+    )
+
+    planner = StopPlanner(MotionLimits())
+    braked = phases_met = 0
+    for _ in range(300):
+        moving = rng.integers(0, 2, 6)
+        state = SmoothedState(
+            rng.uniform(-3.0, 3.0, 6),
+            rng.uniform(-1.5, 1.5, 6) * moving,  # up to 1.5 times the velocity limit
+            rng.uniform(-4.0, 4.0, 6) * rng.integers(0, 2, 6),  # and twice the acceleration
+        )
+        stop = planner.plan(state)
+        rows = jerk_profile(stop)
+        assert rows is not None and rows.shape == (6, kernels.JERK_PROFILE_COLUMNS)
+        braked += bool(np.any(rows[:, 38] > 0.0))
+        phases_met += int(np.count_nonzero(rows[:, :7] > 0.0))
+        for start, period in ((0.0, 0.002), (0.0123, 0.008)):
+            times, positions = sample_every(stop, start, period)
+            np.testing.assert_array_equal(positions, positions_at(stop, times))
+        after = np.array([stop.duration + 0.5])
+        np.testing.assert_array_equal(
+            kernels.jerk_profile_positions(after, rows, stop.duration), positions_at(stop, after)
+        )
+    assert braked > 50 and phases_met > 300 * 6  # brakes met, and more than one phase a joint
+
+
 def test_kernels_are_compiled_at_import_and_refuse_other_types():
     """No tick waits for a compiler: one signature each, compiled when imported; another dtype
     is refused rather than compiled."""
@@ -181,6 +219,7 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         kernels.chain_kinematics,
         kernels.floor_lowest,
         kernels.pair_gaps,
+        kernels.jerk_profile_positions,
     ):
         assert len(kernel.signatures) == 1, kernel
     with pytest.raises(TypeError):

@@ -136,25 +136,26 @@ class NearbyObstacles:
 
     def _screen(self, entry: SourceObstacles, positions: FloatArray, radii: FloatArray) -> IntArray:
         """Indices of the source's obstacles within ``skin`` + their influence of a sphere."""
-        return within_reach(entry, positions, radii, self.params.skin + entry.arrays.influences)
+        return within_reach(entry, positions, radii, self.params.skin, entry.arrays.influences)
 
 
 def within_reach(
-    entry: SourceObstacles, positions: FloatArray, radii: FloatArray, reach: FloatArray | float
+    entry: SourceObstacles,
+    positions: FloatArray,
+    radii: FloatArray,
+    reach: float,
+    reach_each: FloatArray | None = None,
 ) -> IntArray:
-    """Indices of the source's obstacles whose surface is within ``reach`` [m] (one value, or
-    one per obstacle) of the surface of a sphere at ``positions`` (N, 3) with ``radii`` (N,),
-    and every obstacle with a velocity. Exact, in one compiled pass over the set
-    (:func:`aapf_service.kernels.within_reach_mask`: the spheres' bounding box rules out most
-    of a cloud at once; 10,000 spheres against 42 in 0.028 ms on session 25's machine, where
-    computing every gap took 0.74 ms, and a rebuild with SciPy's k-d tree took 76 ms at the
-    near skin and 0.5 s at the shield's wider one for 100,000)."""
+    """Indices of the source's obstacles whose surface is within ``reach`` [m] (plus
+    ``reach_each`` (M,) [m], one value per obstacle, when given) of the surface of a sphere at
+    ``positions`` (N, 3) with ``radii`` (N,), and every obstacle with a velocity. Exact, in
+    one compiled pass over the set (:func:`aapf_service.kernels.within_reach_indices`: the
+    spheres' bounding box rules out most of a cloud at once; 10,000 spheres against 42 in
+    0.028 ms on session 25's machine, where computing every gap took 0.74 ms, and a rebuild
+    with SciPy's k-d tree took 76 ms at the near skin and 0.5 s at the shield's wider one for
+    100,000)."""
     arrays = entry.arrays
-    if len(arrays) == 0:
-        return np.zeros(0, dtype=np.int64)
-    reaches = np.empty(len(arrays))
-    reaches[:] = reach
-    inside = kernels.within_reach_mask(arrays.centers, arrays.radii, reaches, positions, radii)
-    if arrays.velocities.any():
-        inside |= np.any(arrays.velocities != 0.0, axis=1)
-    return np.flatnonzero(inside).astype(np.int64, copy=False)
+    each = np.zeros(len(arrays)) if reach_each is None else reach_each
+    return kernels.within_reach_indices(
+        arrays.centers, arrays.radii, each, float(reach), arrays.velocities, positions, radii
+    )

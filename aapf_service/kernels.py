@@ -241,23 +241,25 @@ def nearest_gaps(
     return out
 
 
-@njit("b1[::1](f8[:, :], f8[:], f8[::1], f8[:, :], f8[:])", cache=True, nogil=True)
-def within_reach_mask(
+@njit("i8[::1](f8[:, :], f8[:], f8[::1], f8, f8[:, :], f8[:, :], f8[:])", cache=True, nogil=True)
+def within_reach_indices(
     centers: FloatArray,
     radii: FloatArray,
-    reach: FloatArray,
+    reach_each: FloatArray,
+    reach: float,
+    velocities: FloatArray,
     points: FloatArray,
     point_radii: FloatArray,
-) -> npt.NDArray[np.bool_]:
-    """Whether each obstacle's surface is within ``reach`` (M,) [m] of any sphere's: the test
-    ``nearest_gaps(...) <= reach`` without computing every gap. An obstacle outside the
-    spheres' bounding box grown by its reach and radius is out at once (most of a camera's
-    cloud); the others compare squared centre distances and stop at the first sphere in
-    reach."""
+) -> IntArray:
+    """Indices, in order, of the obstacles whose surface is within ``reach + reach_each[m]``
+    [m] of any sphere's (the test ``nearest_gaps(...) <= reach + reach_each`` without computing
+    every gap), and of every obstacle with a velocity (M, 3) [m/s] other than zero. An
+    obstacle outside the spheres' bounding box grown by its reach and radius is out at once
+    (most of a camera's cloud); the others compare squared centre distances and stop at the
+    first sphere in reach."""
     obstacles, count = centers.shape[0], points.shape[0]
-    out = np.zeros(obstacles, dtype=np.bool_)
-    if count == 0:
-        return out
+    out = np.empty(obstacles, dtype=np.int64)
+    kept = 0
     low = np.full(3, np.inf)
     high = np.full(3, -np.inf)
     for n in range(count):
@@ -265,7 +267,11 @@ def within_reach_mask(
             low[d] = min(low[d], points[n, d] - point_radii[n])
             high[d] = max(high[d], points[n, d] + point_radii[n])
     for m in range(obstacles):
-        grow = reach[m] + radii[m]
+        if velocities[m, 0] != 0.0 or velocities[m, 1] != 0.0 or velocities[m, 2] != 0.0:
+            out[kept] = m
+            kept += 1
+            continue
+        grow = reach + reach_each[m] + radii[m]
         x, y, z = centers[m, 0], centers[m, 1], centers[m, 2]
         if (
             x < low[0] - grow
@@ -282,9 +288,10 @@ def within_reach_mask(
                 continue
             dx, dy, dz = x - points[n, 0], y - points[n, 1], z - points[n, 2]
             if dx * dx + dy * dy + dz * dz <= limit * limit:
-                out[m] = True
+                out[kept] = m
+                kept += 1
                 break
-    return out
+    return out[:kept]
 
 
 JERK_PROFILE_COLUMNS = 48

@@ -148,9 +148,9 @@ def test_obstacles_within_reach_are_exactly_those_that_close(dense_robot):
             gaps = surface_distance_matrix(
                 positions, dense_robot.radii, arrays.centers, arrays.radii
             ).min(axis=0)
-            for reach in (0.3, rng.uniform(0.0, 0.6, len(arrays))):
-                kept = within_reach(source, positions, dense_robot.radii, reach)
-                expected = np.flatnonzero(gaps <= np.broadcast_to(reach, gaps.shape))
+            for reach, each in ((0.3, None), (0.1, rng.uniform(0.0, 0.6, len(arrays)))):
+                kept = within_reach(source, positions, dense_robot.radii, reach, each)
+                expected = np.flatnonzero(gaps <= reach + (0.0 if each is None else each))
                 np.testing.assert_array_equal(kept, expected)
                 kept_some += int(kept.size > 0)
                 left_some += int(kept.size < len(arrays))

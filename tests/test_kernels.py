@@ -40,19 +40,28 @@ def test_nearest_gaps_are_the_column_minima_of_the_distance_matrix(rng):
     assert kernels.nearest_gaps(centers[:0], radii[:0], points, point_radii).shape == (0,)
 
 
-def test_the_reach_mask_is_the_gaps_within_reach(rng):
-    """Whether an obstacle is within its reach of a sphere, with the bounding-box shortcut:
-    the same as its gap compared with the reach, for obstacles inside and outside the box,
-    reaches of zero and far, and no spheres at all."""
+def test_the_obstacles_within_reach_are_those_whose_gap_is_within_it_and_the_moving_ones(rng):
+    """Which obstacles are within their reach of a sphere, with the bounding-box shortcut: the
+    same as each gap compared with the reach, for obstacles inside and outside the box,
+    reaches of zero and far, one reach for all and one each; an obstacle with a velocity is
+    always in; with no spheres only the moving ones are."""
     points, centers = rng.uniform(-0.3, 0.3, (9, 3)), rng.uniform(-1.5, 1.5, (3000, 3))
     point_radii, radii = rng.uniform(0, 0.1, 9), rng.uniform(0, 0.05, 3000)
+    still = np.zeros((3000, 3))
     gaps = kernels.nearest_gaps(centers, radii, points, point_radii)
-    for reach in (np.zeros(3000), np.full(3000, 0.3), rng.uniform(0.0, 1.0, 3000)):
-        mask = kernels.within_reach_mask(centers, radii, reach, points, point_radii)
-        np.testing.assert_array_equal(mask, gaps <= reach)
-        assert 0 < mask.sum() < 3000
-    none = kernels.within_reach_mask(centers, radii, np.ones(3000), points[:0], point_radii[:0])
-    assert not none.any()
+    zeros = np.zeros(3000)
+    for reach, each in ((0.0, zeros), (0.3, zeros), (0.1, rng.uniform(0.0, 1.0, 3000))):
+        kept = kernels.within_reach_indices(centers, radii, each, reach, still, points, point_radii)
+        np.testing.assert_array_equal(kept, np.flatnonzero(gaps <= reach + each))
+        assert 0 < kept.size < 3000
+    moving = still.copy()
+    moving[[5, 2999], 1] = 0.1
+    kept = kernels.within_reach_indices(centers, radii, zeros, 0.0, moving, points, point_radii)
+    np.testing.assert_array_equal(kept, np.union1d(np.flatnonzero(gaps <= 0.0), [5, 2999]))
+    none = kernels.within_reach_indices(
+        centers, radii, zeros, 1.0, moving, points[:0], point_radii[:0]
+    )
+    np.testing.assert_array_equal(none, [5, 2999])
 
 
 def test_nearest_centers_are_numpys_argmin_and_its_distance(rng):
@@ -214,7 +223,7 @@ def test_kernels_are_compiled_at_import_and_refuse_other_types():
         kernels.motion_bounds,
         kernels.nearest_centers,
         kernels.piece_screen,
-        kernels.within_reach_mask,
+        kernels.within_reach_indices,
         kernels.sphere_damper_rows,
         kernels.chain_kinematics,
         kernels.floor_lowest,

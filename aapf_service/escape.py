@@ -76,6 +76,13 @@ class EscapeParams:
             retraces (waiting at the stall) or goes straight (at the retrace's end).
         plan_from_stall: Ask for the path from where the arm stalled first, and retrace only
             if none is found; False: retrace first and plan from the retrace's end.
+        gain_boosts: A cheaper escape tried first: a stall multiplies the attraction's gains
+            (the grasp point's and the orientation's) by ``gain_boost_factor`` and the
+            approach goes on with a new stall window, up to this many times a goal, before
+            the path escape above (the adaptive gains the paper leaves for future work; the
+            clearance layer and the shield keep every distance whatever the gains). 0 (the
+            default): off; measured in docs/scenarios.md.
+        gain_boost_factor: The gains' factor at each boost (> 1).
     """
 
     enabled: bool = True
@@ -90,6 +97,8 @@ class EscapeParams:
     max_recorded: int = 4096
     path_wait: float = 10.0
     plan_from_stall: bool = True
+    gain_boosts: int = 0
+    gain_boost_factor: float = 2.0
 
     def __post_init__(self) -> None:
         for name, unit in (
@@ -108,6 +117,10 @@ class EscapeParams:
                 raise ConfigError(f"escape.{name}", value, f"a finite value > 0 {unit}")
         if not (isinstance(self.max_recorded, int) and self.max_recorded >= 2):
             raise ConfigError("escape.max_recorded", self.max_recorded, "an integer >= 2")
+        if not (isinstance(self.gain_boosts, int) and self.gain_boosts >= 0):
+            raise ConfigError("escape.gain_boosts", self.gain_boosts, "an integer >= 0")
+        if not (math.isfinite(self.gain_boost_factor) and self.gain_boost_factor > 1.0):
+            raise ConfigError("escape.gain_boost_factor", self.gain_boost_factor, "a factor > 1")
 
 
 class PathRecorder:

@@ -361,6 +361,8 @@ class PlannerLoop:
         """The stop sent with each recent command: its origin and how far into it the command
         lies [s] (``JointCommand.stop``)."""
         self._escape = Escape(config.escape)
+        self._gain_boosts = 0
+        """How often this goal's attraction was boosted (``escape.gain_boosts``)."""
         """This goal's escape from a local minimum (it records the first approach's path)."""
         self._stop_origin: tuple[SmoothedState, float] | None = None
         """This tick's verified stop, when the shield chose the command: its origin state and
@@ -430,6 +432,7 @@ class PlannerLoop:
         self._planner_obstacles_version = -1
         self._progress.clear()
         self._escape.reset()
+        self._gain_boosts = 0
         self._ik_time = now
         self._ik_interval = IK_RETRY_INTERVAL
         note = _join(accepted.note, self._ask_goal_configuration(first=True))
@@ -852,6 +855,8 @@ class PlannerLoop:
             if self._holding_for_configuration(now):
                 self._set_state(PlannerState.MOVING, f"{reason}: {HELD_FOR_CONFIGURATION}")
                 return self._stop(), evaluation
+            if self._boost_attraction(reason):
+                return self._track(result.velocity, result), evaluation
             if self._start_escape(reason, step.config.q, result.clearance):
                 return self._stop(), evaluation
             if self._escape.phase:
@@ -864,6 +869,26 @@ class PlannerLoop:
         return self._track(result.velocity, result), evaluation
 
     # -- the escape from a local minimum (escape.py) -----------------------------------------
+    def _boost_attraction(self, reason: str) -> bool:
+        """A stall: the attraction's gains multiplied once more (``escape.gain_boosts``), if
+        this goal may still; the approach goes on and the stall window starts again."""
+        params, planner = self.config.escape, self.planner
+        if planner is None or self._gain_boosts >= params.gain_boosts:
+            return False
+        self._gain_boosts += 1
+        scale = params.gain_boost_factor**self._gain_boosts
+        base = self.config.fields
+        planner.set_fields(
+            replace(
+                planner.fields,
+                attractive_gain=base.attractive_gain * scale,
+                orientation_gain=base.orientation_gain * scale,
+            )
+        )
+        self._progress.clear()
+        self._escape_step(f"local minimum, {reason}: the attraction's gains times {scale:g}")
+        return True
+
     def _start_escape(self, reason: str, position: FloatArray, clearance: PairClearance) -> bool:
         """A stall at ``position`` (``clearance``: its pairs, as the layer measured them this
         tick): the final path, or retrace and take the joint path, if this goal may still

@@ -92,6 +92,11 @@ class FieldPlanner:
         return self.terms.obstacles
 
     # -- inputs -------------------------------------------------------------------------------
+    def set_fields(self, fields: FieldParams) -> None:
+        """Replace the gains and distances, keeping the goal, its phase and the obstacles."""
+        self.fields = fields
+        self.terms.fields = fields
+
     def set_obstacles(self, obstacles: ObstacleArrays) -> None:
         """Replace the obstacle set (packed once, used every tick)."""
         self.terms.set_obstacles(obstacles)

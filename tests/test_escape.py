@@ -3,6 +3,8 @@ fields alone stall on (the side window), reached in process without a clearance 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -203,6 +205,10 @@ def test_escape_parameters_are_checked():
         EscapeParams(path_speed=0.0)
     with pytest.raises(ConfigError, match=r"escape\.max_recorded"):
         EscapeParams(max_recorded=1)
+    with pytest.raises(ConfigError, match=r"escape\.gain_boosts"):
+        EscapeParams(gain_boosts=-1)
+    with pytest.raises(ConfigError, match=r"escape\.gain_boost_factor"):
+        EscapeParams(gain_boost_factor=1.0)
 
 
 def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense_robot):
@@ -244,6 +250,57 @@ def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense
         # GJK between the convex pieces converges to some 1e-5 m: what the shield measured
         # and what this check measures again can differ by that much.
         assert measured.min_near >= p.near_safety_distance - 5e-5
+
+
+def test_a_stall_boosts_the_attraction_as_often_as_allowed_each_with_a_new_window(dense_robot):
+    """The side window's stall with the gain boosts as the only escape (two allowed): each
+    stall doubles the attraction's gains (grasp point and orientation, from the configured
+    ones) and the approach goes on, the next stall called at least a stall window later; after
+    the last boost a stall ends the goal, or the goal is reached. Every commanded position
+    stays clear whatever the gains."""
+    base = ServiceConfig()
+    config = replace(base, escape=replace(base.escape, enabled=False, gain_boosts=2))
+    scene = load_scene("side_window")
+    loop = PlannerLoop(config, dense_robot)
+    spheres = tuple(
+        Sphere(o.id, o.center, o.radius, o.influence, o.gain, o.adaptive) for o in scene.obstacles
+    )
+    loop.on_obstacles("scene", ObstacleSet(0.0, 1e9, spheres), 0.0)
+    q, t = np.array(scene.scene.start), 0.0
+    boosts: list[tuple[float, float, float]] = []
+    commanded, output = [], None
+    for k in range(round(60.0 / PERIOD)):
+        inputs = TickInputs(JointState(t, k + 1, tuple(q), (0.0,) * 6))
+        if k == 5:
+            inputs = TickInputs(inputs.joint_state, goals=(goal_of("side_window", dense_robot),))
+        output = loop.tick(inputs, t)
+        if output.command is not None:
+            q = np.array(output.command.position)
+            commanded.append(q)
+        if "gains times" in output.status.message and (
+            not boosts or boosts[-1][0] != loop.planner.fields.attractive_gain
+        ):
+            fields = loop.planner.fields
+            boosts.append((fields.attractive_gain, fields.orientation_gain, t))
+        t += PERIOD
+        if output.state in ("converged", "stalled", "fault"):
+            break
+    assert output is not None and output.state in ("converged", "stalled"), output.message
+    f = base.fields
+    assert [b[:2] for b in boosts] == [
+        (2 * f.attractive_gain, 2 * f.orientation_gain),
+        (4 * f.attractive_gain, 4 * f.orientation_gain),
+    ], output.message
+    window = 0.95 * config.loop.stall_window  # (the loop's own tolerance on its window)
+    assert boosts[1][2] - boosts[0][2] >= window
+    if output.state == "stalled":
+        assert t - boosts[1][2] >= window
+    arm, p = loop.clearance.pairs, config.clearance
+    for position in commanded[::4]:
+        measured = arm.measure(
+            dense_robot.configuration(position, jacobians=False), loop.obstacles.arrays
+        )
+        assert measured.min_obstacle >= p.safety_distance - 1e-5
 
 
 def _segment_clear_by_measuring(loop, start, end, first) -> bool:

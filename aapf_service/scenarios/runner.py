@@ -82,6 +82,9 @@ JOINT_LIMIT_GAIN = 0.005
 from its limit feels 3.3 N m, comparable to the torque of the grasp point's full 5 N attraction."""
 SINGULARITY_THRESHOLD = 0.2
 """``step.singularity_threshold`` of the ``project_singularity_damping`` method."""
+GAIN_BOOSTS = 3
+"""``escape.gain_boosts`` of the ``project_gain_boosts`` and ``gain_boosts`` methods (the
+attraction at most 8 times its gains, ``escape.gain_boost_factor`` 2)."""
 
 METHODS: dict[str, str] = {
     "project": "the project's method: whole-arm AAPF, orientation control, pre-grasp, clearance "
@@ -91,6 +94,9 @@ METHODS: dict[str, str] = {
     f"(fields.joint_limit_gain {JOINT_LIMIT_GAIN} N m rad within 0.3 rad of a limit)",
     "project_singularity_damping": "the project's method with the variable DLS damping near "
     f"singularities (step.singularity_threshold {SINGULARITY_THRESHOLD}, damping 0.5)",
+    "project_gain_boosts": "the project's method, a stall first boosting the attraction's gains "
+    f"(escape.gain_boosts {GAIN_BOOSTS}), then the path escape",
+    "gain_boosts": "the project's method with the gain boosts as its only escape (no path escape)",
     "aapf_orientation": "the paper's AAPF with orientation control (grasp point only, J^T F, "
     "marked obstacles adaptive), on the project's clearance layer and shield",
     "apf": "classic APF with orientation control, on the project's clearance layer and shield",
@@ -109,6 +115,10 @@ def method_config(method: str, base: ServiceConfig | None = None) -> ServiceConf
         return replace(base, fields=replace(base.fields, joint_limit_gain=JOINT_LIMIT_GAIN))
     if method == "project_singularity_damping":
         return replace(base, step=replace(base.step, singularity_threshold=SINGULARITY_THRESHOLD))
+    if method == "project_gain_boosts":
+        return replace(base, escape=replace(base.escape, gain_boosts=GAIN_BOOSTS))
+    if method == "gain_boosts":
+        return replace(base, escape=replace(base.escape, enabled=False, gain_boosts=GAIN_BOOSTS))
     if method == "aapf_orientation":
         return replace(base, method=MethodParams(), escape=EscapeParams(enabled=False))
     if method == "apf":

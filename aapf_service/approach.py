@@ -38,6 +38,12 @@ class Approach:
         )
         self.phase = "pregrasp" if use_pregrasp else "grasp"
 
+    def skip_pregrasp(self) -> None:
+        """Attract the grasp point to the goal from now on: the arm was brought to the goal's
+        configuration another way (an escape's joint path), and the pre-grasp behind it is
+        where the tool would have come from, not where it is to go."""
+        self.phase = "grasp"
+
     def pregrasp_position(self) -> FloatArray | None:
         """Pre-grasp point: the goal moved back along the goal's tool axis [m], or ``None``."""
         goal = self.goal

@@ -902,6 +902,7 @@ class PlannerLoop:
             and self._segment_clear(position, configuration, clearance)
             and self._escape.begin_final(position, configuration)
         ):
+            planner.skip_pregrasp()  # the path ends at the goal: the fields settle it there
             self._progress.clear()
             self._escape_step(
                 f"held close to the goal, {reason}: a joint-space path to the goal "
@@ -1041,6 +1042,18 @@ class PlannerLoop:
         )
         planner = FieldPlanner(self.robot, fields, self.goal.method, self.config.step)
         planner.set_goal(self.goal.goal)
+        goal_configuration = self.goal.goal.configuration
+        approach = self._escape.approach
+        if (
+            approach is not None
+            and goal_configuration is not None
+            and np.array_equal(approach, goal_configuration)
+        ):
+            # The joint path led to the goal configuration itself (no pre-grasp configuration
+            # on the goal's branch, or none clear): the arm is at the goal already, and a new
+            # approach through the pre-grasp would pull it 20 cm back (gnron-001 at 1 mm: from
+            # 9 mm off the goal to a stall at a kinematic limit 16.7 cm away).
+            planner.skip_pregrasp()
         planner.set_obstacles(self.near_obstacles)
         self.planner = planner
         self._progress.clear()

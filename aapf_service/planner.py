@@ -106,6 +106,10 @@ class FieldPlanner:
         self.terms.set_goal(goal)
         self.approach.set_goal(goal)
 
+    def skip_pregrasp(self) -> None:
+        """The goal attracts the grasp point from now on (see ``Approach.skip_pregrasp``)."""
+        self.approach.skip_pregrasp()
+
     def set_goal_configuration(self, configuration: FloatArray | None) -> None:
         """Replace the goal's configuration (whole-arm AAPF), keeping the approach phase."""
         goal = self.goal

@@ -303,6 +303,41 @@ def test_a_stall_boosts_the_attraction_as_often_as_allowed_each_with_a_new_windo
         assert measured.min_obstacle >= p.safety_distance - 1e-5
 
 
+def test_a_joint_path_to_the_goal_configuration_is_followed_by_the_goal_not_the_pregrasp():
+    """gnron-001 at the issue's 1 mm / 0.01 rad: the first approach stalls 21 cm short, the
+    escape's joint path leads to the goal configuration itself (no pre-grasp configuration on
+    the goal's branch), and the second approach must attract the grasp point to the goal: it
+    used to start in the pre-grasp phase again and pulled the arm from 9 mm off the goal back
+    towards the pre-grasp, to a stall at a kinematic limit 16.7 cm away."""
+    from aapf_service.kinematics import RobotModel
+    from aapf_service.scenarios.families import ScenarioBuilder
+    from aapf_service.scenarios.runner import PlannerDriver, Tolerance, method_config, run
+
+    robot = RobotModel()
+    scenario = ScenarioBuilder(robot).build("gnron", 1)
+    phases: set[tuple[str, str]] = set()
+
+    class Recording(PlannerDriver):
+        def start(self, scenario, obstacles):  # type: ignore[no-untyped-def]
+            super().start(scenario, obstacles)
+            tick = self.loop.tick
+
+            def recorded(inputs, now):  # type: ignore[no-untyped-def]
+                output = tick(inputs, now)
+                if self.loop.planner is not None:
+                    phases.add((output.status.escape, self.loop.planner.phase))
+                return output
+
+            self.loop.tick = recorded  # type: ignore[method-assign]
+
+    driver = Recording(method_config("project"), robot)
+    result = run(scenario, "project", driver, robot, 0.008, Tolerance(1e-3, 0.01))
+    reapproach = {phase for escape, phase in phases if escape == "reapproach"}
+    assert reapproach == {"grasp"}, phases
+    assert result.success, result.reason
+    assert result.position_error_m <= 1e-3 and result.orientation_error_rad <= 0.01
+
+
 def _segment_clear_by_measuring(loop, start, end, first) -> bool:
     """The final path's segment check as it was written first: a full measurement at every
     point (the reference for the batched check)."""

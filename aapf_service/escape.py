@@ -18,7 +18,8 @@ slower, a moving ball avoided less well). So it is the escape, not the default:
    the arm arrives on the goal's branch: along the path the sampling planner found
    (:mod:`aapf_service.joint_paths`, asked for when the escape began and planned off the tick
    while the arm retraces; the arm holds at the retrace's end for up to ``path_wait`` if it is
-   not there yet), or, where it found none, straight.
+   not there yet, and asks once more from where it is if it is not at the path's start),
+   or, where it found none, straight.
 3. **Approach again** with the fields plus the joint attraction (``configuration_gain``)
    toward the goal configuration.
 4. **Final path.** Should an approach (the first or the second) stall within ``final_reach``
@@ -292,6 +293,8 @@ class Escape:
         self._planning = False
         self._from_stall = False
         self._waiting_since: float | None = None
+        self._asked_again = False
+        """A path was asked for again from where a held-back retrace ended."""
         self.path_note = ""
         """How the joint path was chosen (planned, or straight and why)."""
 
@@ -303,7 +306,7 @@ class Escape:
         self._approach = None
         self._final_taken, self._final_from = False, ""
         self.path_start, self._retrace, self._planned = None, None, None
-        self._wanted = self._planning = self._from_stall = False
+        self._wanted = self._planning = self._from_stall = self._asked_again = False
         self._waiting_since, self.path_note = None, ""
 
     @property
@@ -336,7 +339,7 @@ class Escape:
         self.note = reason
         self._approach = np.asarray(approach, dtype=np.float64)
         self._retrace = self.recorder.backwards(position)
-        self._planned, self.path_note = None, ""
+        self._planned, self.path_note, self._asked_again = None, "", False
         if planning and self.params.plan_from_stall:
             self._from_stall = True
             self.path_start = np.array(position, dtype=np.float64)
@@ -410,14 +413,30 @@ class Escape:
 
     def _start_joint_path(self, position: FloatArray) -> None:
         """Follow the planned path from ``position`` (the retrace's end), else the straight
-        segment; :attr:`path_note` says which and why."""
+        segment; :attr:`path_note` says which and why.
+
+        The arm may not be where the path was planned from: a retrace the clearance layer held
+        back, or an arm that moved on while it waited at its stall (the end-to-end
+        clutter-001: more than 0.1 rad; what moved it was not traced). The straight segment from there to the goal's branch
+        crosses the clutter the path went round (there: held again 0.5 m from the goal, then
+        stalled). So a path is asked for once more, from where the arm is, and the arm holds
+        for it (up to ``path_wait``); only without one does it go straight."""
         assert self._approach is not None
         planned = self._planned
-        if planned is not None and (
-            float(np.max(np.abs(planned[0] - position))) <= self.PATH_START_TOLERANCE
-        ):
+        off = math.inf if planned is None else float(np.max(np.abs(planned[0] - position)))
+        if planned is not None and off > self.PATH_START_TOLERANCE and not self._asked_again:
+            self._asked_again, self._planned = True, None
+            self.path_start = np.array(position, dtype=np.float64)
+            self._wanted = True
+            self.path_note = (
+                f"the retrace ended {off:.2f} rad from the planned path's start: planning "
+                "again from there"
+            )
+            return  # still awaiting a path
+        if planned is not None and off <= self.PATH_START_TOLERANCE:
             path = np.vstack((position[None], planned[1:]))
-            self.path_note = f"the planned path ({len(planned)} waypoints)"
+            again = ", planned again from the retrace's end" if self._asked_again else ""
+            self.path_note = f"the planned path ({len(planned)} waypoints{again})"
         else:
             why = self.path_note or "no path planned"
             if planned is not None:

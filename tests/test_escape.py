@@ -467,24 +467,15 @@ def test_without_a_planned_path_the_joint_path_is_the_straight_segment(rng, answ
     assert np.max(np.abs(positions[-1] - approach)) <= params.arrival_tolerance + 1e-9
 
 
-def test_a_planned_path_that_starts_elsewhere_is_not_followed(rng):
-    escape, walk = recorded(RETRACE_FIRST, rng, 100)
-    approach = walk[0] + 0.3
-    assert escape.begin("a stall", walk[-1], approach, planning=True)
-    elsewhere = np.array([walk[0] + 0.5, approach])
-    run_escape(escape, walk[-1].copy(), (elsewhere, ""))
-    assert escape.path_note == (
-        "the straight segment (the retrace ended away from the planned path's start)"
-    )
-
-
 def offer_when_asked(escape: Escape, answers: list, q: np.ndarray, t_limit: float = 60.0):
     """Tick the escape from ``q``, answering each path it asks for with the next of
-    ``answers`` (path, note) one tick later; returns the positions, phases and starts asked."""
+    ``answers`` (path, note), or what a callable answer makes of the start asked, one tick
+    later; returns the positions, phases and starts asked."""
     t, positions, phases, asked, pending = 0.0, [q.copy()], [], [], False
     while escape.following and t < t_limit:
         if pending:
-            escape.offer_path(*answers.pop(0))
+            answer = answers.pop(0)
+            escape.offer_path(*(answer(asked[-1]) if callable(answer) else answer))
             pending = False
         if escape.path_wanted:
             asked.append(escape.path_start.copy())
@@ -497,6 +488,44 @@ def offer_when_asked(escape: Escape, answers: list, q: np.ndarray, t_limit: floa
         positions.append(q.copy())
         phases.append(escape.phase)
     return np.array(positions), phases, asked
+
+
+@pytest.mark.parametrize("second", ["found", "none found"])
+def test_a_retrace_ending_away_from_the_planned_paths_start_asks_again_from_there(rng, second):
+    """The planned path starts elsewhere than the retrace ended (in a cell, the clearance
+    layer held the retrace back, or moved the arm while it waited): the arm holds there and a
+    path is asked for from there; it is followed if found, else the straight segment, and the
+    note says why."""
+    escape, walk = recorded(RETRACE_FIRST, rng, 100)
+    approach = walk[0] + 0.3
+    assert escape.begin("a stall", walk[-1], approach, planning=True)
+    elsewhere = np.array([walk[0] + 0.5, approach])
+    detour = walk[0] + np.array([0.0, 0.4, 0.0, 0.0, 0.0, 0.0])
+
+    def from_there(start: np.ndarray) -> tuple:
+        if second == "found":
+            return np.array([start, detour, approach]), ""
+        return None, "no path found in 20000 checks"
+
+    positions, phases, asked = offer_when_asked(
+        escape, [(elsewhere, ""), from_there], walk[-1].copy()
+    )
+    assert len(asked) == 2
+    np.testing.assert_array_equal(asked[0], walk[0])
+    retrace_end = positions[1:][np.array(phases) == "await_path"]
+    assert len(retrace_end) >= 2 and np.ptp(retrace_end, axis=0).max() < 1e-12  # held
+    np.testing.assert_array_equal(asked[1], retrace_end[0])
+    assert escape.phase == "reapproach"
+    assert np.max(np.abs(positions[-1] - approach)) <= RETRACE_FIRST.arrival_tolerance + 1e-9
+    went_by_detour = np.min(np.max(np.abs(positions - detour), axis=1)) < RETRACE_FIRST.lookahead
+    if second == "found":
+        assert escape.path_note == (
+            "the planned path (3 waypoints, planned again from the retrace's end)"
+        )
+        assert went_by_detour
+    else:
+        assert escape.path_note == "the straight segment (no path found in 20000 checks)"
+        assert not went_by_detour
 
 
 def test_planning_from_the_stall_skips_the_retrace_when_a_path_is_found(rng):

@@ -417,10 +417,11 @@ class Escape:
 
         The arm may not be where the path was planned from: a retrace the clearance layer held
         back, or an arm that moved on while it waited at its stall (the end-to-end
-        clutter-001: more than 0.1 rad; what moved it was not traced). The straight segment from there to the goal's branch
-        crosses the clutter the path went round (there: held again 0.5 m from the goal, then
-        stalled). So a path is asked for once more, from where the arm is, and the arm holds
-        for it (up to ``path_wait``); only without one does it go straight."""
+        clutter-001: more than 0.1 rad; what moved it was not traced). The straight segment
+        from there to the goal's branch crosses the clutter the path went round (there: held
+        again 0.5 m from the goal, then stalled). So a path is asked for once more, from where
+        the arm is, and the arm holds for it (up to ``path_wait``); only without one does it
+        go straight."""
         assert self._approach is not None
         planned = self._planned
         off = math.inf if planned is None else float(np.max(np.abs(planned[0] - position)))

@@ -47,6 +47,7 @@ from aapf_service.session import (
     zenoh_options_from_args,
 )
 from robot_bridge.bridge import BridgeLoop
+from robot_bridge.command_rules import speed_limits
 from robot_bridge.status import StatusPublisher
 from robot_bridge.supervisor import BridgeSupervisor, Received, SupervisorParams
 from robot_bridge.ur_rtde import ServoParams, URControl, URReceiver
@@ -67,6 +68,8 @@ class BridgeConfig:
         rate: The controller's rate [Hz]: 125 (CB3, the UR5) or 500 (e-series).
         dry_run: Publish joint states only, never command motion.
         command_timeout: A command that arrived longer ago than this is stale: stop [s].
+        max_velocity: Joint speed limit of the command stream [rad/s]: a command stepping
+            further than this allows is a jump (stop); at least the planner's.
         servo: servoJ's parameters and the controller's watchdog.
         pacing: How the cycle keeps the rate: ``"deadline"``, the project's absolute
             deadlines (``aapf_service.rate.Rate``, as the planner); ``"rtde"``, ur_rtde's
@@ -82,6 +85,7 @@ class BridgeConfig:
     rate: float = 125.0
     dry_run: bool = True
     command_timeout: float = 0.1
+    max_velocity: tuple[float, ...] = (1.0,) * 6
     servo: ServoParams = field(default_factory=ServoParams)
     pacing: str = "deadline"
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
@@ -153,6 +157,7 @@ def main(config: BridgeConfig) -> int:
                 upper,
                 period=1.0 / config.rate,
                 command_timeout=config.command_timeout,
+                max_velocity=config.max_velocity,
                 dry_run=config.dry_run,
             )
         )
@@ -287,6 +292,15 @@ def cli(argv: list[str] | None = None) -> int:
         help="a command older than this is stale: stop [s]",
     )
     parser.add_argument(
+        "--max-velocity",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        metavar="V",
+        help="joint speed limit of the command stream, one value or six [rad/s]: a command "
+        "stepping faster is a jump (stop); at least the planner's limits.max_velocity",
+    )
+    parser.add_argument(
         "--pacing",
         choices=PACINGS,
         default=BridgeConfig.pacing,
@@ -303,6 +317,7 @@ def cli(argv: list[str] | None = None) -> int:
             rate=args.rate,
             dry_run=args.dry_run,
             command_timeout=args.command_timeout,
+            max_velocity=speed_limits(args.max_velocity),
             pacing=args.pacing,
             servo=ServoParams(
                 lookahead_time=args.lookahead_time,

@@ -9,7 +9,9 @@ checked path; a command that comes again takes over. Without such a stop, or whe
 not where the stop says (it did not track), the node stops the arm from its measured state
 with its own limits once no command came for ``command_timeout``. Then it holds. A
 simulator whose process was paused steps the time it missed by these same rules, period by
-period. It declares ``{ns}/alive/robot``.
+period. It declares ``{ns}/alive/robot``. A command the UR bridge would refuse (a joint
+outside its limits, a step faster than the speed limit: :mod:`robot_bridge.command_rules`) is
+not followed here either, so a planner the real robot would stop fails its tests on the sim.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from aapf_service.smoothing import (
     MotionSmoother,
 )
 from robot_bridge.backend import RobotBackend
-from robot_bridge.command_rules import limits_problem
+from robot_bridge.command_rules import FollowedCommand, JumpRule, limits_problem
 from robot_bridge.command_stop import PlannedStop
 from robot_bridge.status import StatusPublisher
 
@@ -74,6 +76,10 @@ class NodeParams:
             commands.
         rest_speed: Below this joint speed (every joint) a stopped arm is at rest: its status
             goes from ``stopping`` to ``ready`` [rad/s].
+        max_velocity: Joint speed limit a command stream may ask for [rad/s]: a command that
+            steps further from the previous one than this allows is not followed (the UR
+            bridge's rule, :class:`robot_bridge.command_rules.JumpRule`).
+        jump_margin: Slack on that limit for clock jitter between commands (a factor >= 1).
     """
 
     rate: float = 125.0
@@ -84,6 +90,8 @@ class NodeParams:
     resume_tolerance: float = 0.01
     max_catch_up: float = 0.25
     rest_speed: float = 0.005
+    max_velocity: tuple[float, ...] = (1.0,) * 6
+    jump_margin: float = 1.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 1.0 <= self.rate <= 1000.0):
@@ -102,6 +110,12 @@ class NodeParams:
             raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
         if not (math.isfinite(self.rest_speed) and self.rest_speed > 0.0):
             raise ConfigError("robot.rest_speed", self.rest_speed, "> 0 rad/s")
+        if len(self.max_velocity) != 6 or not all(
+            math.isfinite(v) and v > 0.0 for v in self.max_velocity
+        ):
+            raise ConfigError("robot.max_velocity", self.max_velocity, "6 values > 0 rad/s")
+        if not (math.isfinite(self.jump_margin) and self.jump_margin >= 1.0):
+            raise ConfigError("robot.jump_margin", self.jump_margin, "a factor >= 1")
 
 
 class RobotNode:
@@ -133,6 +147,9 @@ class RobotNode:
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
         self._lower = np.asarray(lower, dtype=np.float64)
         self._upper = np.asarray(upper, dtype=np.float64)
+        self._jumps = JumpRule(params.max_velocity, params.jump_margin, 1.0 / params.rate)
+        self._previous: FollowedCommand | None = None
+        """The newest command followed since the last silence (``None``: none)."""
         self.reason = "waiting for a command"
         """Why the node is in its mode, in words (its ``{ns}/robot_status``)."""
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -178,6 +195,10 @@ class RobotNode:
             return
         if not self._near_enough(target, position):
             return
+        problem = self._jumps.problem(command, target, self._previous, position)
+        if not self._accepts("jump", not problem, "not following a command: %s", problem):
+            return
+        self._previous = FollowedCommand(command.seq, target, command.stamp)
         self._last_command = (now, target, np.array(command.velocity))
         self._command_stop = PlannedStop(command.stop) if command.stop is not None else None
         self._new_command = True
@@ -339,6 +360,7 @@ class RobotNode:
         ):
             if not fresh and not self._told_stale:
                 self._told_stale, self._stale_seq = True, self.seq
+                self._previous = None
                 self.reason = "no fresh joint command: following the planner's stop to rest"
                 log.warning(self.reason)
         elif self.mode == "following" and fresh and self._command_stop is None:
@@ -350,6 +372,7 @@ class RobotNode:
                 self._stopper.reset(position, velocity)
                 if self.mode != "waiting":
                     self._told_stale, self._stale_seq = True, self.seq
+                    self._previous = None
                     self.reason = "no fresh joint command: stopping smoothly and holding"
                     log.warning(self.reason)
                 self.mode = "own_stop"

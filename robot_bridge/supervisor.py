@@ -39,7 +39,7 @@ import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import JointCommand, RobotSideState, RobotStatus
-from robot_bridge.command_rules import jump_problem, limits_problem
+from robot_bridge.command_rules import FollowedCommand, JumpRule, limits_problem
 from robot_bridge.command_stop import PlannedStop
 from robot_bridge.ur_rtde import ControllerState
 
@@ -149,10 +149,10 @@ class BridgeSupervisor:
         self.refused = 0
         self._lower = np.array(params.lower_limits)
         self._upper = np.array(params.upper_limits)
-        self._max_velocity = np.array(params.max_velocity)
+        self._jumps = JumpRule(params.max_velocity, params.jump_margin, params.period)
         self._last_seq = -1
-        self._last_target: FloatArray | None = None
-        self._last_target_stamp = 0.0
+        self._previous: FollowedCommand | None = None
+        """The newest command servoed to since servoing began (``None``: none yet)."""
         self._modes = ("", "")
         self._refused_seq = -1
         self._now = 0.0
@@ -298,24 +298,11 @@ class BridgeSupervisor:
     def _jump_problem(
         self, command: JointCommand, target: FloatArray, reading: ControllerState
     ) -> str:
-        """Why ``command`` (to ``target`` [rad]) steps too far: from the previous command, or,
-        when the planner resynchronised with the measured robot before it
-        (``JointCommand.resync``: it does not continue the previous command), from the
-        measured position, by more than one planner period at the speed limit allows."""
-        if self._last_target is None or command.seq == self._last_seq:
+        """Why ``command`` (to ``target`` [rad]) steps too far (the robot sides' one rule:
+        :class:`robot_bridge.command_rules.JumpRule`)."""
+        if self._previous is None:
             return ""
-        if command.resync:
-            period = command.period if command.period is not None else self.params.period
-            return jump_problem(
-                target - reading.position,
-                max(period, self.params.period),
-                self._max_velocity,
-                self.params.jump_margin,
-            )
-        elapsed = max(command.stamp - self._last_target_stamp, self.params.period)
-        return jump_problem(
-            target - self._last_target, elapsed, self._max_velocity, self.params.jump_margin
-        )
+        return self._jumps.problem(command, target, self._previous, reading.position)
 
     def _tracking_problem(self, target: FloatArray, reading: ControllerState) -> str:
         gap = self._gap(target, reading)
@@ -341,7 +328,7 @@ class BridgeSupervisor:
         """Servo on ``command`` (to ``target``, or to ``along`` its stop when it is late)."""
         if command.seq != self._last_seq:
             self._last_seq = command.seq
-            self._last_target, self._last_target_stamp = target, command.stamp
+            self._previous = FollowedCommand(command.seq, target, command.stamp)
         return self._decide(Action.SERVO, target if along is None else along)
 
     def _stop_for(self, reason: str) -> SupervisorDecision:
@@ -355,7 +342,7 @@ class BridgeSupervisor:
 
     def _enter(self, state: RobotSideState, reason: str) -> None:
         if state != self.state:
-            self._last_target = None
+            self._previous = None
             self._following = None
         self.state, self.reason = state, reason
 

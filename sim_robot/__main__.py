@@ -25,6 +25,7 @@ from aapf_service.session import (
     client_options,
     zenoh_options_from_args,
 )
+from robot_bridge.command_rules import speed_limits
 from robot_bridge.node import NodeParams, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
 from sim_robot.throw import ThrownBall, ThrowParams
@@ -123,6 +124,15 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--start", type=float, nargs=6, metavar="Q", help="start joints [rad]")
     parser.add_argument("--rate", type=float, default=125.0, help="robot rate [Hz]: 125 or 500")
     parser.add_argument("--command-timeout", type=float, default=0.1, help="[s]")
+    parser.add_argument(
+        "--max-velocity",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        metavar="V",
+        help="joint speed limit of the command stream, one value or six [rad/s]: a command "
+        "stepping faster is not followed, as the UR bridge does; at least the planner's",
+    )
     parser.add_argument("--time-step", type=float, default=0.001, help="physics step [s]")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
     parser.add_argument(
@@ -150,7 +160,11 @@ def cli(argv: list[str] | None = None) -> int:
     try:
         config = SimConfig(
             zenoh=zenoh_options_from_args(args),
-            node=NodeParams(rate=args.rate, command_timeout=args.command_timeout),
+            node=NodeParams(
+                rate=args.rate,
+                command_timeout=args.command_timeout,
+                max_velocity=speed_limits(args.max_velocity),
+            ),
             sim=SimParams(
                 time_step=args.time_step,
                 gui=args.gui,

@@ -527,6 +527,48 @@ def test_a_command_far_from_the_arm_is_not_followed():
         session.close()
 
 
+def test_a_command_that_jumps_further_than_the_speed_limit_allows_is_not_followed():
+    """The UR bridge's jump rule, in the sim too (``command_rules.JumpRule``): a command that
+    steps further from the previous one than the speed limit allows over the time between
+    their stamps is refused (counted, said in the status's reason), though it lies within the
+    node's other tolerances; the next one that continues the stream is followed."""
+    keys = Keys("jump_test")
+    session = ZenohOptions(listen=(endpoint(free_port()),), ns=keys.ns).open()
+    try:
+        statuses = session.declare_subscriber(keys.robot_status, zenoh.handlers.FifoChannel(10000))
+        commands = session.declare_publisher(keys.joint_command)
+        backend = RecordingBackend()
+        node, clock = node_on_robot_time(backend, session, keys, start=1.0)
+
+        def send(offset: float, stamp: float, seq: int) -> np.ndarray:
+            target = START + np.array([0.0, offset, 0.0, 0.0, 0.0, 0.0])
+            command = JointCommand(stamp, seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6)
+            before = node.refused + len(backend.commands)
+            commands.put(encode_joint_command(command))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
+                time.sleep(0.002)
+                node.cycle()
+                clock[0] += 0.008
+            return target
+
+        def followed(target: np.ndarray) -> bool:
+            return bool(np.allclose(backend.commands[-1][0], target))
+
+        near = send(0.004, 1.0, 1)
+        assert followed(near) and node.refused == 0
+        # 0.041 rad in 8 ms: five times the 1 rad/s limit, but within 0.05 rad of the arm
+        jump = send(0.045, 1.008, 2)
+        assert node.refused == 1 and not followed(jump)
+        assert "jumps joint 1" in node.reason, node.reason
+        time.sleep(0.2)
+        assert any("jumps joint 1" in s.reason for s in statuses_of(statuses))
+        on = send(0.012, 1.016, 3)  # 8 mm in 16 ms since the last one followed
+        assert followed(on) and node.refused == 1 and node.mode == "following"
+    finally:
+        session.close()
+
+
 def statuses_of(subscriber) -> list[RobotStatus]:
     out = []
     while (sample := subscriber.try_recv()) is not None:

@@ -515,6 +515,21 @@ def test_the_bridge_command_line_refuses_servo_parameters_out_of_range(capsys):
     assert "lookahead-time" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("values", "refused"), [(["1.0", "2.0"], "max-velocity"), (["-1.0"], "max-velocity")]
+)
+def test_the_bridge_and_sim_command_lines_refuse_a_bad_speed_limit(capsys, values, refused):
+    """``--max-velocity``: one value or six, each > 0 [rad/s], on both robot sides."""
+    from robot_bridge.__main__ import cli as bridge_cli
+    from sim_robot.__main__ import cli as sim_cli
+
+    for cli, argv in ((bridge_cli, ["--robot-ip", "127.0.0.1"]), (sim_cli, [])):
+        with pytest.raises(SystemExit) as exited:
+            cli([*argv, "--max-velocity", *values])
+        assert exited.value.code == 2
+        assert refused in capsys.readouterr().err
+
+
 def test_with_the_connection_down_nothing_is_sent_to_the_controller():
     """A dropped connection: error, no joint state, and no servo, stop or kick (each would
     block on ur_rtde's own reconnection attempts; the controller's watchdog stops the arm)."""

@@ -35,9 +35,11 @@ from aapf_service.orientation import angle_between, rotation_from_quaternion
 from aapf_service.protocol import (
     GoalRequest,
     Keys,
+    RobotStatus,
     SimContacts,
     decode_joint_state,
     decode_obstacles,
+    decode_robot_status,
     decode_sim_contacts,
     decode_status,
 )
@@ -59,6 +61,7 @@ class Observer:
     obstacles: list[tuple[float, list]] = field(default_factory=list)
     contacts: list[SimContacts] = field(default_factory=list)
     statuses: list[dict] = field(default_factory=list)
+    robot_statuses: list[RobotStatus] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def subscribe(self, session: zenoh.Session, keys: Keys) -> list:
@@ -84,11 +87,17 @@ class Observer:
             with self.lock:
                 self.statuses.append(status)
 
+        def on_robot_status(sample):
+            status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
+            with self.lock:
+                self.robot_statuses.append(status)
+
         return [
             session.declare_subscriber(keys.status, on_status),
             session.declare_subscriber(keys.joint_states, on_state),
             session.declare_subscriber(keys.obstacles_all, on_obstacles),
             session.declare_subscriber(keys.sim_contacts, on_contacts),
+            session.declare_subscriber(keys.robot_status, on_robot_status),
         ]
 
 
@@ -201,6 +210,19 @@ def test_printer_goal_is_reached_without_contact_within_the_limits(cell):
     assert np.all(peaks <= robot.velocity_limits)
     assert np.all(peaks <= 1.10 * np.array(MotionLimits().max_velocity)), peaks
     assert peaks.max() > 0.3  # it really moved
+    assert_robot_followed_every_command(cell)
+
+
+def assert_robot_followed_every_command(cell: Cell) -> None:
+    """The sim refused none of the planner's commands: each was inside the joint limits,
+    continued the previous one within the speed limit (the UR bridge's jump rule) and started
+    near the arm, as the real robot's bridge requires."""
+    time.sleep(0.3)  # the robot's status comes at 10 Hz
+    with cell.observer.lock:
+        robot = list(cell.observer.robot_statuses)
+    assert robot and robot[-1].state in ("servoing", "ready"), robot[-1:]
+    refusing = [s for s in robot if s.refused]
+    assert not refusing, refusing[0]
 
 
 # A ball of 5 cm radius crossing the arm's path at up to 0.39 m/s (1 m back and forth in 8 s),
@@ -343,6 +365,7 @@ def test_a_slot_in_a_shelf_is_reached_without_contact(cell):
     assert settled["state"] == "converged", settled
     assert settled["position_error"] < 1e-3, settled
     judge_on_meshes(cell, "shelf_slot")
+    assert_robot_followed_every_command(cell)
 
 
 BODIES = {"base", "shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3", "tool"}

@@ -47,7 +47,7 @@ from aapf_service.session import (
     zenoh_options_from_args,
 )
 from robot_bridge.bridge import BridgeLoop
-from robot_bridge.command_rules import speed_limits
+from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
 from robot_bridge.status import StatusPublisher
 from robot_bridge.supervisor import BridgeSupervisor, Received, SupervisorParams
 from robot_bridge.ur_rtde import ServoParams, URControl, URReceiver
@@ -291,15 +291,7 @@ def cli(argv: list[str] | None = None) -> int:
         default=BridgeConfig.command_timeout,
         help="a command older than this is stale: stop [s]",
     )
-    parser.add_argument(
-        "--max-velocity",
-        type=float,
-        nargs="+",
-        default=[1.0],
-        metavar="V",
-        help="joint speed limit of the command stream, one value or six [rad/s]: a command "
-        "stepping faster is a jump (stop); at least the planner's limits.max_velocity",
-    )
+    add_speed_limit_argument(parser, "is a jump (servoStop)")
     parser.add_argument(
         "--pacing",
         choices=PACINGS,

@@ -8,8 +8,10 @@ words, or ``""`` when it may.
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -93,6 +95,10 @@ class JumpRule:
         if not (math.isfinite(self.robot_period) and self.robot_period > 0.0):
             raise ConfigError("period", self.robot_period, "> 0 s")
 
+    @cached_property
+    def _limit(self) -> FloatArray:
+        return np.asarray(self.max_velocity, dtype=np.float64)
+
     def problem(
         self,
         command: JointCommand,
@@ -104,7 +110,7 @@ class JumpRule:
         command followed, ``None``: none since servoing began), or, marked ``resync``, from
         the ``measured`` positions [rad] (``""``: it does not). The previous command itself
         (the same ``seq`` again) never jumps."""
-        limit = np.asarray(self.max_velocity, dtype=np.float64)
+        limit = self._limit
         if previous is not None and command.seq == previous.seq:
             return ""
         if command.resync:
@@ -115,6 +121,20 @@ class JumpRule:
             return ""
         elapsed = max(command.stamp - previous.stamp, self.robot_period)
         return jump_problem(target - previous.target, elapsed, limit, self.margin)
+
+
+def add_speed_limit_argument(parser: argparse.ArgumentParser, faster: str) -> None:
+    """``--max-velocity`` on a robot side's command line (read it with :func:`speed_limits`);
+    ``faster``: what that side does with a command stepping faster."""
+    parser.add_argument(
+        "--max-velocity",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        metavar="V",
+        help="joint speed limit of the command stream, one value or six [rad/s]: a command "
+        f"stepping faster {faster}; at least the planner's limits.max_velocity",
+    )
 
 
 def speed_limits(values: list[float] | tuple[float, ...]) -> tuple[float, ...]:

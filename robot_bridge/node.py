@@ -110,12 +110,7 @@ class NodeParams:
             raise ConfigError("robot.max_catch_up", self.max_catch_up, "> 0 s")
         if not (math.isfinite(self.rest_speed) and self.rest_speed > 0.0):
             raise ConfigError("robot.rest_speed", self.rest_speed, "> 0 rad/s")
-        if len(self.max_velocity) != 6 or not all(
-            math.isfinite(v) and v > 0.0 for v in self.max_velocity
-        ):
-            raise ConfigError("robot.max_velocity", self.max_velocity, "6 values > 0 rad/s")
-        if not (math.isfinite(self.jump_margin) and self.jump_margin >= 1.0):
-            raise ConfigError("robot.jump_margin", self.jump_margin, "a factor >= 1")
+        JumpRule(self.max_velocity, self.jump_margin, 1.0 / self.rate)  # checks them
 
 
 class RobotNode:
@@ -149,7 +144,7 @@ class RobotNode:
         self._upper = np.asarray(upper, dtype=np.float64)
         self._jumps = JumpRule(params.max_velocity, params.jump_margin, 1.0 / params.rate)
         self._previous: FollowedCommand | None = None
-        """The newest command followed since the last silence (``None``: none)."""
+        """The newest command followed (a jump is judged from it until a silence)."""
         self.reason = "waiting for a command"
         """Why the node is in its mode, in words (its ``{ns}/robot_status``)."""
         self._last_command: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -195,7 +190,8 @@ class RobotNode:
             return
         if not self._near_enough(target, position):
             return
-        problem = self._jumps.problem(command, target, self._previous, position)
+        previous = None if self._told_stale else self._previous  # nothing to continue
+        problem = self._jumps.problem(command, target, previous, position)
         if not self._accepts("jump", not problem, "not following a command: %s", problem):
             return
         self._previous = FollowedCommand(command.seq, target, command.stamp)
@@ -360,7 +356,6 @@ class RobotNode:
         ):
             if not fresh and not self._told_stale:
                 self._told_stale, self._stale_seq = True, self.seq
-                self._previous = None
                 self.reason = "no fresh joint command: following the planner's stop to rest"
                 log.warning(self.reason)
         elif self.mode == "following" and fresh and self._command_stop is None:
@@ -372,7 +367,6 @@ class RobotNode:
                 self._stopper.reset(position, velocity)
                 if self.mode != "waiting":
                     self._told_stale, self._stale_seq = True, self.seq
-                    self._previous = None
                     self.reason = "no fresh joint command: stopping smoothly and holding"
                     log.warning(self.reason)
                 self.mode = "own_stop"

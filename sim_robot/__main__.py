@@ -25,7 +25,7 @@ from aapf_service.session import (
     client_options,
     zenoh_options_from_args,
 )
-from robot_bridge.command_rules import speed_limits
+from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
 from robot_bridge.node import NodeParams, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
 from sim_robot.throw import ThrownBall, ThrowParams
@@ -124,15 +124,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--start", type=float, nargs=6, metavar="Q", help="start joints [rad]")
     parser.add_argument("--rate", type=float, default=125.0, help="robot rate [Hz]: 125 or 500")
     parser.add_argument("--command-timeout", type=float, default=0.1, help="[s]")
-    parser.add_argument(
-        "--max-velocity",
-        type=float,
-        nargs="+",
-        default=[1.0],
-        metavar="V",
-        help="joint speed limit of the command stream, one value or six [rad/s]: a command "
-        "stepping faster is not followed, as the UR bridge does; at least the planner's",
-    )
+    add_speed_limit_argument(parser, "is not followed, as the UR bridge does")
     parser.add_argument("--time-step", type=float, default=0.001, help="physics step [s]")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
     parser.add_argument(

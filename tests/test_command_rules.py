@@ -8,6 +8,7 @@ import pytest
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import JointCommand
 from robot_bridge.command_rules import FollowedCommand, JumpRule, speed_limits
+from robot_bridge.node import NodeParams
 
 START = np.array([0.0, -1.5707, 0.0, -1.5707, 1.5707, 0.0])
 SPEED = np.array([1.0, 1.0, 1.5, 2.0, 2.0, 3.0])
@@ -85,6 +86,10 @@ def test_rule_parameters_and_speed_limits_out_of_range_are_config_errors():
         JumpRule(margin=0.9)
     with pytest.raises(ConfigError, match="period"):
         JumpRule(robot_period=0.0)
+    with pytest.raises(ConfigError, match="max_velocity"):  # the sim's node checks them so
+        NodeParams(max_velocity=(1.0,) * 5)
+    with pytest.raises(ConfigError, match="jump_margin"):
+        NodeParams(jump_margin=0.5)
     assert speed_limits([2.0]) == (2.0,) * 6
     assert speed_limits([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]) == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
     with pytest.raises(ConfigError, match="max-velocity"):

@@ -485,10 +485,15 @@ def test_after_a_silence_commands_from_before_it_are_not_jumped_to():
         session.close()
 
 
-def send_until_handled(node, clock, commands, backend, target: np.ndarray) -> None:
-    """Publish a command to ``target`` [rad] from the node's newest state and cycle the node
-    on robot time until it followed or refused it (at most 2 s)."""
-    command = JointCommand(clock[0], node.seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6)
+def send_until_handled(
+    node, clock, commands, backend, target: np.ndarray, stamp=None, seq=None
+) -> None:
+    """Publish a command to ``target`` [rad] from the node's newest state (stamped ``stamp``,
+    numbered ``seq``; by default the robot's time and newest state) and cycle the node on robot
+    time until it followed or refused it (at most 2 s)."""
+    stamp = clock[0] if stamp is None else stamp
+    seq = node.seq if seq is None else seq
+    command = JointCommand(stamp, seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6)
     before = node.refused + len(backend.commands)
     commands.put(encode_joint_command(command))
     deadline = time.monotonic() + 2.0
@@ -542,14 +547,7 @@ def test_a_command_that_jumps_further_than_the_speed_limit_allows_is_not_followe
 
         def send(offset: float, stamp: float, seq: int) -> np.ndarray:
             target = START + np.array([0.0, offset, 0.0, 0.0, 0.0, 0.0])
-            command = JointCommand(stamp, seq, node.seq, tuple(target), (0.0,) * 6, (0.0,) * 6)
-            before = node.refused + len(backend.commands)
-            commands.put(encode_joint_command(command))
-            deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline and node.refused + len(backend.commands) == before:
-                time.sleep(0.002)
-                node.cycle()
-                clock[0] += 0.008
+            send_until_handled(node, clock, commands, backend, target, stamp, seq)
             return target
 
         def followed(target: np.ndarray) -> bool:

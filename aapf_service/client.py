@@ -30,7 +30,13 @@ class PlannerClient:
         self.session = session
         self.keys = keys
         self._status = session.declare_subscriber(keys.status, zenoh.handlers.RingChannel(1))
-        self._goal = session.declare_publisher(keys.goal)
+        # Goals and cancels are rare and must arrive: never dropped where a link is congested
+        # (Zenoh's default for a put is to drop), and ahead of the streams.
+        self._goal = session.declare_publisher(
+            keys.goal,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+        )
         self.last_status: dict[str, Any] | None = None
 
     def send_goal(self, goal: GoalRequest) -> None:

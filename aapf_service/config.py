@@ -41,8 +41,10 @@ class LoopParams:
         resync_threshold: Re-seed the smoother from the measured state when the measured
             position is further than this on some joint [rad] from every position commanded
             over the last ``RESYNC_WINDOW`` (a robot that follows the path late is following).
-        stall_window: No progress over this long while not converged: ``stalled`` [s].
-        stall_position_progress: Progress means the grasp point got this much closer [m] ...
+        stall_window: No progress over this long while not converged: ``stalled`` [s] (the
+            window starts again when the target moves on from the pre-grasp to the goal).
+        stall_position_progress: Progress means the grasp point got this much closer to its
+            target [m] ...
         stall_orientation_progress: ... or its orientation error shrank this much [rad] ...
         stall_configuration_progress: ... or, while the joint attraction pulls the arm to the
             goal configuration (the escape's second approach), the joint-space distance to it

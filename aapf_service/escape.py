@@ -429,9 +429,10 @@ class Escape:
             self._asked_again, self._planned = True, None
             self.path_start = np.array(position, dtype=np.float64)
             self._wanted = True
+            joint = int(np.argmax(np.abs(planned[0] - position)))
             self.path_note = (
-                f"the retrace ended {off:.2f} rad from the planned path's start: planning "
-                "again from there"
+                f"the arm is {off:.2f} rad (joint {joint + 1}) from the planned path's start: "
+                "planning again from there"
             )
             return  # still awaiting a path
         if planned is not None and off <= self.PATH_START_TOLERANCE:

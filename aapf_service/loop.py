@@ -347,6 +347,8 @@ class PlannerLoop:
         """The commanded state was set from the measured robot since the last command
         (``JointCommand.resync``)."""
         self._progress: deque[tuple[float, float, float, float]] = deque()
+        self._progress_phase = ""
+        """The approach phase the stall window's samples were taken in."""
         self._stalled_obstacles_version = -1
         self._planner_obstacles_version = -1
         self._goal_checked_at = -math.inf
@@ -811,6 +813,13 @@ class PlannerLoop:
                 )
         planning = self.smoother.state().position if loop.plan_from == "command" else measured
         step = planner.step(planning)
+        if step.phase != self._progress_phase:
+            # The target moved (the pre-grasp reached, the goal attracts now): distances to the
+            # pre-grasp say nothing about the way to the goal, so the stall window starts again
+            # (compared across the switch, an approach still closing in at a few cm/s was
+            # taken for a stall 3 s after it, and the escape cost 20 s: shelf_slot-001).
+            self._progress.clear()
+            self._progress_phase = step.phase
         evaluation = step.evaluation
         velocity = step.velocity
         if self._escape.following:
@@ -931,6 +940,8 @@ class PlannerLoop:
         if not self._escape.path_wanted:
             return
         assert self._escape.path_start is not None
+        if self._escape.path_note:  # asked again: say why
+            log.info("escape path asked for again: %s", self._escape.path_note)
         self._path_ticket += 1
         self.goal_solver.submit_path(
             PathRequest(self._path_ticket, self._escape.path_start, approach, self.obstacles.arrays)

@@ -637,3 +637,22 @@ def test_descending_the_joint_attraction_is_progress_though_the_grasp_point_rece
         stalled.append(loop._is_stalled(t, evaluation, q))
     assert not any(stalled[: int(0.9 * window / period)])  # the window is not full yet
     assert any(stalled) == stalls
+
+
+def test_the_stall_window_starts_again_when_the_pregrasp_is_reached(dense_robot):
+    """Reaching the pre-grasp moves the attracting target 20 cm on, to the goal: the grasp
+    point's distance to its target jumps up. Compared across that switch, an approach still
+    closing in on the goal looked like no progress one stall window later, and a shelf-slot
+    goal took a 20 s escape 5 cm from the goal while it was approaching at 5 cm/s. With a
+    short stall window (0.5 s: far less than the 20 cm from the pre-grasp take), the free-space
+    approach reports no local minimum and converges."""
+    config = ServiceConfig(loop=LoopParams(stall_window=0.5))
+    bench = Bench(dense_robot, config)
+    bench.run(0.1)
+    bench.loop.on_goal(FREE_GOAL, bench.t)
+    output = bench.run(20.0, until=lambda o: o.state == "converged")
+    phases = {o.status.phase for _, o in bench.outputs}
+    assert {"pregrasp", "grasp"} <= phases  # the switch happened on the way
+    messages = [o.message for _, o in bench.outputs]
+    assert not [m for m in messages if "local minimum" in m], output.message
+    assert output.state == "converged", output.message

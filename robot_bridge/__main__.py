@@ -1,13 +1,14 @@
 """``python -m robot_bridge`` / ``aapf-bridge``: a real UR5 on the wire contract, through ur_rtde.
 
-Every cycle of the controller (125 Hz CB3, 500 Hz e-series) the bridge publishes the measured
-joint states (``actual_q``, ``actual_qd``) on ``{ns}/joint_states``, with the
-``{ns}/alive/robot`` token, and its state on ``{ns}/robot_status``
-(:mod:`robot_bridge.supervisor`); it takes the newest ``{ns}/joint_command`` (a latest-value
-channel, decoded in the cycle; a malformed one is counted, logged and ignored) and servos the
-arm to it with servoJ when the supervisor says so, or stops it with servoStop (a stale stream,
-a jump, a joint outside its limits, the arm not following). The controller's watchdog stops the
-arm if the bridge stops kicking it (:class:`robot_bridge.ur_rtde.URControl`).
+Every cycle of the controller (125 Hz CB3, 500 Hz e-series: asked of its dashboard server
+unless ``--rate`` says) the bridge publishes the measured joint states (``actual_q``,
+``actual_qd``) on ``{ns}/joint_states``, with the ``{ns}/alive/robot`` token, and its state on
+``{ns}/robot_status`` (:mod:`robot_bridge.supervisor`); it takes the newest
+``{ns}/joint_command`` (a latest-value channel, decoded in the cycle; a malformed one is
+counted, logged and ignored) and servos the arm to it with servoJ when the supervisor says so,
+or stops it with servoStop (a stale stream, a jump, a joint outside its limits, the arm not
+following). The controller's watchdog stops the arm if the bridge stops kicking it
+(:class:`robot_bridge.ur_rtde.URControl`).
 
 When the connection to the controller drops, the bridge says so (``error``, no connection),
 publishes no joint states, and tries to connect again every ``RECONNECT_PERIOD``; the arm
@@ -50,7 +51,13 @@ from robot_bridge.bridge import BridgeLoop
 from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
 from robot_bridge.status import StatusPublisher
 from robot_bridge.supervisor import BridgeSupervisor, Received, SupervisorParams
-from robot_bridge.ur_rtde import ServoParams, URControl, URReceiver
+from robot_bridge.ur_rtde import (
+    CONTROLLER_RATES,
+    ServoParams,
+    URControl,
+    URReceiver,
+    detect_rate,
+)
 
 log = logging.getLogger("robot_bridge")
 RECONNECT_PERIOD = 1.0
@@ -65,7 +72,9 @@ class BridgeConfig:
 
     Attributes:
         robot: The controller's address (its RTDE interface listens on port 30004).
-        rate: The controller's rate [Hz]: 125 (CB3, the UR5) or 500 (e-series).
+        rate: The controller's rate [Hz]: 125 (CB3, the UR5) or 500 (e-series); ``None``
+            (the default): asked of the controller (its software version, from the
+            dashboard server: :func:`robot_bridge.ur_rtde.detect_rate`).
         dry_run: Publish joint states only, never command motion.
         command_timeout: A command that arrived longer ago than this is stale: stop [s].
         max_velocity: Joint speed limit of the command stream [rad/s]: a command stepping
@@ -82,7 +91,7 @@ class BridgeConfig:
     """
 
     robot: str
-    rate: float = 125.0
+    rate: float | None = None
     dry_run: bool = True
     command_timeout: float = 0.1
     max_velocity: tuple[float, ...] = (1.0,) * 6
@@ -95,7 +104,7 @@ class BridgeConfig:
             raise ConfigError("robot-ip", self.robot, "the controller's address")
         if self.pacing not in PACINGS:
             raise ConfigError("pacing", self.pacing, " or ".join(PACINGS))
-        if self.rate not in (125.0, 500.0):
+        if self.rate is not None and self.rate not in (125.0, 500.0):
             raise ConfigError("rate", self.rate, "125 (CB3) or 500 (e-series) Hz")
         if not (math.isfinite(self.command_timeout) and 0.0 < self.command_timeout <= 1.0):
             raise ConfigError("command-timeout", self.command_timeout, "in (0, 1] s")
@@ -149,18 +158,22 @@ def main(config: BridgeConfig) -> int:
     try:
         states = session.declare_publisher(keys.joint_states, express=True)
         statuses = session.declare_publisher(keys.robot_status)
-        rate = Rate(1.0 / config.rate)
         lower, upper = urdf_joint_limits()
-        supervisor = BridgeSupervisor(
-            SupervisorParams(
-                lower,
-                upper,
-                period=1.0 / config.rate,
-                command_timeout=config.command_timeout,
-                max_velocity=config.max_velocity,
-                dry_run=config.dry_run,
+
+        def supervisor_at(hz: float) -> BridgeSupervisor:
+            return BridgeSupervisor(
+                SupervisorParams(
+                    lower,
+                    upper,
+                    period=1.0 / hz,
+                    command_timeout=config.command_timeout,
+                    max_velocity=config.max_velocity,
+                    dry_run=config.dry_run,
+                )
             )
-        )
+
+        # (the controller's rate is not known before it says: the CB3's, until it does)
+        supervisor = supervisor_at(config.rate or CONTROLLER_RATES[3])
         publish = StatusPublisher(statuses).publish
 
         # Say so on the wire while connecting, and why if it fails, before exiting.
@@ -170,9 +183,14 @@ def main(config: BridgeConfig) -> int:
         single_blas_thread()
         freeze_startup_heap()
         try:
-            robot = URReceiver(config.robot, config.rate)
+            hz = config.rate
+            if hz is None:
+                hz, version = detect_rate(config.robot)
+                log.info("controller %s runs PolyScope %s: %.0f Hz", config.robot, version, hz)
+                supervisor = supervisor_at(hz)
+            robot = URReceiver(config.robot, hz)
             if not config.dry_run:
-                control = URControl(config.robot, config.rate, config.servo)
+                control = URControl(config.robot, hz, config.servo)
         except RobotError as error:
             publish(supervisor.fail(str(error), time.monotonic()).status)
             return 1
@@ -182,7 +200,7 @@ def main(config: BridgeConfig) -> int:
             log.info(
                 "bridge to %s at %.0f Hz (dry run: joint states only, no motion) on namespace %s",
                 config.robot,
-                config.rate,
+                hz,
                 keys.ns,
             )
         else:
@@ -191,21 +209,23 @@ def main(config: BridgeConfig) -> int:
                 "bridge to %s at %.0f Hz on namespace %s: servoJ lookahead %.3f s, gain %.0f, "
                 "controller watchdog %.0f Hz, command timeout %.3f s",
                 config.robot,
-                config.rate,
+                hz,
                 keys.ns,
                 servo.lookahead_time,
                 servo.gain,
                 servo.watchdog_frequency,
                 config.command_timeout,
             )
-        pacer: Rate | RtdePacer = rate
+        deadlines = Rate(1.0 / hz)
+        pacer: Rate | RtdePacer = deadlines
         if config.pacing == "rtde":
             if control is None:
                 log.info("dry run: paced by deadlines (ur_rtde's waitPeriod needs control)")
             else:
                 pacer = RtdePacer(control)
         log.info(
-            "paced by %s", "ur_rtde's initPeriod/waitPeriod" if pacer is not rate else "deadlines"
+            "paced by %s",
+            "ur_rtde's initPeriod/waitPeriod" if pacer is not deadlines else "deadlines",
         )
         loop = BridgeLoop(supervisor, robot, control)
         modes = ("", "")
@@ -259,7 +279,13 @@ def main(config: BridgeConfig) -> int:
 def cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="aapf-bridge", description="a UR5 through ur_rtde")
     parser.add_argument("--robot-ip", required=True, help="the controller's address")
-    parser.add_argument("--rate", type=float, default=125.0, help="125 (CB3) or 500 [Hz]")
+    parser.add_argument(
+        "--rate",
+        choices=("auto", "125", "500"),
+        default="auto",
+        help="the controller's rate [Hz]: 125 (CB3), 500 (e-series), or auto (the default: "
+        "asked of the controller's dashboard server)",
+    )
     parser.add_argument(
         "--dry-run", action="store_true", help="publish joint states only, never move"
     )
@@ -306,7 +332,7 @@ def cli(argv: list[str] | None = None) -> int:
     try:
         config = BridgeConfig(
             robot=args.robot_ip,
-            rate=args.rate,
+            rate=None if args.rate == "auto" else float(args.rate),
             dry_run=args.dry_run,
             command_timeout=args.command_timeout,
             max_velocity=speed_limits(args.max_velocity),

@@ -9,6 +9,7 @@ few variables the bridge needs (``VARIABLES``) at the controller's rate; the con
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,6 +54,55 @@ SAFETY_MODES = {
     13: "system three-position enabling stop",
 }
 """The controller's safety mode (RTDE ``safety_mode``), in words."""
+
+
+CONTROLLER_RATES = {3: 125.0, 5: 500.0}
+"""The controller's RTDE rate [Hz] by PolyScope's major version: 3 (CB3, the UR5 CB-series)
+and 5 or later (e-series and later)."""
+
+
+def rate_of_version(version: str) -> float:
+    """The controller's rate [Hz] from its software version (the dashboard's
+    ``PolyscopeVersion`` answer, ``URSoftware 5.11.1.108318 (Dec 06 2021)``, of which ur_rtde
+    returns ``5.11.1.108318``); raises ``ConfigError`` on anything else."""
+    found = re.search(r"(\d+)\.(\d+)", version)
+    major = int(found.group(1)) if found else -1
+    if major == 3:
+        return CONTROLLER_RATES[3]
+    if major >= 5:
+        return CONTROLLER_RATES[5]
+    raise ConfigError(
+        "controller version", version, "PolyScope 3.x (CB3) or 5.x and later (e-series)"
+    )
+
+
+def detect_rate(address: str, timeout: float = 2.0) -> tuple[float, str]:
+    """The controller's rate [Hz] and its software version, asked of its dashboard server
+    (port 29999) through ur_rtde's dashboard client; raises ``RobotError`` when it does not
+    answer within about ``timeout`` [s] or gives a version this bridge does not know."""
+    try:
+        import dashboard_client
+    except ImportError as error:
+        raise RobotError(address, "ur_rtde is not installed: pip install 'aapf[ur]'") from error
+    client = dashboard_client.DashboardClient(address)
+    try:
+        client.connect(int(1000 * timeout))
+        version = str(client.polyscopeVersion())
+    except RuntimeError as error:
+        raise RobotError(
+            address,
+            f"no dashboard server on port 29999 to tell the controller's rate ({error}); "
+            "give it with --rate 125 (CB3) or --rate 500 (e-series)",
+        ) from error
+    finally:
+        try:
+            client.disconnect()
+        except RuntimeError as error:
+            log.debug("closing the dashboard connection: %s", error)
+    try:
+        return rate_of_version(version), version
+    except ConfigError as error:
+        raise RobotError(address, f"{error}; give the rate with --rate 125 or 500") from error
 
 
 @dataclass(frozen=True, eq=False)
@@ -235,9 +285,11 @@ class URControl:
     def reconnect(self) -> bool:
         """Try once to connect again after the connection dropped: a new control interface,
         as at the start (ur_rtde's own ``reconnect`` failed against our emulator's
-        dashboard, "PolyScopeVersion::parse failed", where a new connection succeeds), which
-        uploads the control script; the watchdog set again. The arm moves only when the
-        supervisor servos from ``ready``."""
+        dashboard, "PolyScopeVersion::parse failed": the emulator understood only the
+        spelling "PolyScopeVersion" until session 32, not UR's "PolyscopeVersion", which
+        ur_rtde sends; its automatic reconnect loops and crashes whatever the dashboard
+        says, issue 10), which uploads the control script; the watchdog set again. The arm
+        moves only when the supervisor servos from ``ready``."""
         self._servoing = False
         try:
             self._interface.disconnect()

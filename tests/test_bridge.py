@@ -86,11 +86,27 @@ def emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes
         yield host, log, process
 
 
-@pytest.mark.parametrize("rate", [125.0, 500.0], ids=["cb3-125hz", "e-series-500hz"])
+@pytest.mark.parametrize(
+    ("major", "rate", "given"),
+    [(3, 125.0, True), (5, 500.0, True), (3, 125.0, False), (5, 500.0, False)],
+    ids=["cb3-125hz", "e-series-500hz", "cb3-asked", "e-series-asked"],
+)
 def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_moves(
-    emulator, tmp_path, rate
+    tmp_path, major, rate, given
 ):
-    host, emulator_log, _ = emulator
+    """At the rate given, or, without ``--rate``, at the rate of the controller's software
+    version (PolyScope 3: 125 Hz, 5: 500 Hz, asked of its dashboard server)."""
+    host = next_host()
+    emulator_log = tmp_path / "emulator.log"
+    with running(
+        [str(ROOT / "tests" / "ur_emulator.py"), "--host", host, "--major", str(major)],
+        emulator_log,
+    ):
+        wait_for_line(emulator_log, "listening")
+        _dry_run_at(host, emulator_log, tmp_path, rate, given)
+
+
+def _dry_run_at(host: str, emulator_log: Path, tmp_path: Path, rate: float, given: bool) -> None:
     port = free_port()
     keys = Keys("bridge_dry")
     with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
@@ -103,7 +119,8 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
                 received.append((time.monotonic(), state))
 
         session.declare_subscriber(keys.joint_states, on_state)
-        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run", "--rate", f"{rate:g}"]
+        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run"]
+        args += ["--rate", f"{rate:g}"] if given else []
         args += ["--connect", endpoint(port), "--ns", keys.ns]
         bridge_log = tmp_path / "bridge.log"
         with running(args, bridge_log) as bridge:
@@ -122,6 +139,9 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
         assert any(reply.ok is not None for reply in alive)
     text = bridge_log.read_text()
     assert "robot mode running, safety mode normal" in text
+    if not given:
+        major = 3 if rate == 125.0 else 5  # the emulator's
+        assert f"controller {host} runs PolyScope {major}." in text and f": {rate:.0f} Hz" in text
     # never any motion: no input recipe (ur_rtde's control interface sets one up first)
     assert "input recipe" not in emulator_log.read_text()
 
@@ -390,9 +410,17 @@ def test_a_first_command_away_from_the_arm_is_never_servoed(emulator, tmp_path):
     assert "servoJ started" not in emulator_log.read_text()
 
 
-def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp_path):
+@pytest.mark.parametrize(
+    ("rate", "reason"),
+    [("125", "no RTDE connection"), ("auto", "no dashboard server on port 29999")],
+    ids=["rate-given", "rate-asked"],
+)
+def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
+    tmp_path, rate, reason
+):
     """Within seconds: exit 1, the reason in the log, and on ``{ns}/robot_status`` first
-    ``connecting``, then ``error`` with the same reason."""
+    ``connecting``, then ``error`` with the same reason (with the rate to be asked of the
+    controller, the question is what fails first)."""
     host = next_host()  # nothing listens there
     log = tmp_path / "bridge.log"
     port = free_port()
@@ -407,7 +435,7 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp
                 heard.append(status)
 
         session.declare_subscriber(keys.robot_status, on_status)
-        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run"]
+        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run", "--rate", rate]
         args += ["--connect", endpoint(port), "--ns", keys.ns]
         started = time.monotonic()
         with running(args, log) as bridge:
@@ -420,11 +448,11 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(tmp
                     break
             time.sleep(0.05)
     assert elapsed < 15.0
-    assert f"robot {host}: no RTDE connection" in log.read_text()
+    assert f"robot {host}: {reason}" in log.read_text()
     with lock:
         states = [(s.state, s.reason) for s in heard]  # type: ignore[attr-defined]
     assert [state for state, _ in states] == ["connecting", "error"], states
-    assert f"robot {host}: no RTDE connection" in states[1][1]
+    assert f"robot {host}: {reason}" in states[1][1]
 
 
 def test_a_controller_that_goes_away_and_comes_back_is_reconnected_without_motion(
@@ -593,6 +621,19 @@ def test_paced_by_ur_rtdes_wait_period_the_bridge_keeps_an_e_series_rate(emulato
             assert bridge.poll() is None, bridge_log.read_text()
     assert_published_at(window, 500.0, 2.0)
     assert "paced by ur_rtde's initPeriod/waitPeriod" in bridge_log.read_text()
+
+
+def test_the_controllers_rate_is_read_from_its_software_version():
+    from aapf_service.errors import ConfigError
+    from robot_bridge.ur_rtde import rate_of_version
+
+    assert rate_of_version("URSoftware 3.15.7.106331 (Dec 06 2021)") == 125.0
+    assert rate_of_version("URSoftware 5.11.1.108318 (Dec 06 2021)") == 500.0
+    assert rate_of_version("5.11.1.108318") == 500.0
+    assert rate_of_version("URSoftware 10.7.0 (PolyScope X)") == 500.0
+    for answer in ("URSoftware 1.8.2", "could not understand: 'PolyscopeVersion'", ""):
+        with pytest.raises(ConfigError, match="controller version"):
+            rate_of_version(answer)
 
 
 def test_a_pacing_the_bridge_does_not_have_is_a_clear_error():

@@ -394,7 +394,8 @@ def serve_dashboard(connection: socket.socket, controller: Controller) -> None:
             query = line.strip()
             with controller.lock:
                 running = controller.program_running
-            if query == "PolyScopeVersion":
+            # UR documents "PolyscopeVersion" (ur_rtde's dashboard client sends that spelling)
+            if query.lower() == "polyscopeversion":
                 answer = f"URSoftware {version} (Dec 06 2021)"
             elif query == "running":
                 answer = f"Program running: {'true' if running else 'false'}"

@@ -424,12 +424,13 @@ class Escape:
         go straight."""
         assert self._approach is not None
         planned = self._planned
-        off = math.inf if planned is None else float(np.max(np.abs(planned[0] - position)))
-        if planned is not None and off > self.PATH_START_TOLERANCE and not self._asked_again:
+        gaps = None if planned is None else np.abs(planned[0] - position)
+        off = math.inf if gaps is None else float(np.max(gaps))
+        if gaps is not None and off > self.PATH_START_TOLERANCE and not self._asked_again:
             self._asked_again, self._planned = True, None
             self.path_start = np.array(position, dtype=np.float64)
             self._wanted = True
-            joint = int(np.argmax(np.abs(planned[0] - position)))
+            joint = int(np.argmax(gaps))
             self.path_note = (
                 f"the arm is {off:.2f} rad (joint {joint + 1}) from the planned path's start: "
                 "planning again from there"

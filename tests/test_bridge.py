@@ -623,19 +623,6 @@ def test_paced_by_ur_rtdes_wait_period_the_bridge_keeps_an_e_series_rate(emulato
     assert "paced by ur_rtde's initPeriod/waitPeriod" in bridge_log.read_text()
 
 
-def test_the_controllers_rate_is_read_from_its_software_version():
-    from aapf_service.errors import ConfigError
-    from robot_bridge.ur_rtde import rate_of_version
-
-    assert rate_of_version("URSoftware 3.15.7.106331 (Dec 06 2021)") == 125.0
-    assert rate_of_version("URSoftware 5.11.1.108318 (Dec 06 2021)") == 500.0
-    assert rate_of_version("5.11.1.108318") == 500.0
-    assert rate_of_version("URSoftware 10.7.0 (PolyScope X)") == 500.0
-    for answer in ("URSoftware 1.8.2", "could not understand: 'PolyscopeVersion'", ""):
-        with pytest.raises(ConfigError, match="controller version"):
-            rate_of_version(answer)
-
-
 def test_a_pacing_the_bridge_does_not_have_is_a_clear_error():
     from aapf_service.errors import ConfigError
     from robot_bridge.__main__ import BridgeConfig

@@ -670,3 +670,16 @@ def test_a_receive_connection_lost_with_the_control_still_up_sends_nothing_eithe
         output.status.reason
     )
     assert loop_controller.calls == []
+
+
+def test_the_controllers_rate_is_read_from_its_software_version():
+    from aapf_service.errors import ConfigError
+    from robot_bridge.ur_rtde import rate_of_version
+
+    assert rate_of_version("URSoftware 3.15.7.106331 (Dec 06 2021)") == 125.0
+    assert rate_of_version("URSoftware 5.11.1.108318 (Dec 06 2021)") == 500.0
+    assert rate_of_version("5.11.1.108318") == 500.0
+    assert rate_of_version("URSoftware 10.7.0 (PolyScope X)") == 500.0
+    for answer in ("URSoftware 1.8.2", "could not understand: 'PolyscopeVersion'", ""):
+        with pytest.raises(ConfigError, match="controller version"):
+            rate_of_version(answer)

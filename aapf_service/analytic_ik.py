@@ -133,7 +133,7 @@ class AnalyticIk:
                 )
 
     def _grasp_pose(self, q: FloatArray) -> FloatArray:
-        config = self.robot.configuration(q, jacobians=False)
+        config = self.robot.configuration(q)
         pose = np.eye(4)
         pose[:3, :3] = config.grasp_rotation
         pose[:3, 3] = config.grasp_position

@@ -288,8 +288,9 @@ class ArmClearance:
         self.self_pairs: IntArray = (
             robot.self_pairs if params.self_collision else np.zeros((0, 2), dtype=np.int64)
         )
-        self._first = np.ascontiguousarray(self.self_pairs[:, 0], dtype=np.int64)
-        self._second = np.ascontiguousarray(self.self_pairs[:, 1], dtype=np.int64)
+        self.self_pair_first = np.ascontiguousarray(self.self_pairs[:, 0], dtype=np.int64)
+        self.self_pair_second = np.ascontiguousarray(self.self_pairs[:, 1], dtype=np.int64)
+        """The self pairs' first and second spheres, each contiguous (for the kernels)."""
         self._damper_params = np.array(
             (
                 params.influence_distance,
@@ -312,12 +313,15 @@ class ArmClearance:
             else None
         )
         """The floor pairs (``None``: no floor, or the paper's layout, which has no meshes)."""
+        self._floor_memo: tuple[Configuration, FloorDistances] | None = None
 
     def self_distances(self, positions: FloatArray) -> FloatArray:
         """Surface distances of the self-collision pairs, shape (P,) [m] (compiled:
         :func:`kernels.pair_gaps`; :meth:`self_distances_reference` is its NumPy twin)."""
         centres = self.robot.sphere_centers(positions)
-        return kernels.pair_gaps(centres, centres, self._first, self._second, self.all_radii)
+        return kernels.pair_gaps(
+            centres, centres, self.self_pair_first, self.self_pair_second, self.all_radii
+        )
 
     def self_distances_reference(self, positions: FloatArray) -> FloatArray:
         """:meth:`self_distances` in NumPy."""
@@ -339,11 +343,7 @@ class ArmClearance:
         within the self influence distance and bounded beyond (``near=False``: not at all;
         ``floor=False``: no floor pairs)."""
         near_distances = self.near_distances(config.joint_placements) if near else None
-        heights = (
-            self.floor.distances(config.joint_placements)
-            if floor and self.floor is not None
-            else None
-        )
+        heights = self._floor_heights(config) if floor and self.floor is not None else None
         return PairDistances(
             config.obstacle_distances(obstacles),
             self.self_distances(config.point_positions),
@@ -352,6 +352,15 @@ class ArmClearance:
             heights.distance if heights is not None else np.zeros(0),
             heights,
         )
+
+    def _floor_heights(self, config: Configuration) -> FloorDistances:
+        """The floor pairs' distances at ``config``, remembered for the last configuration
+        asked: the shield measures the candidate's, and the next tick's clearance layer the
+        same configuration's (the floor and the arm's meshes never change)."""
+        assert self.floor is not None
+        if self._floor_memo is None or self._floor_memo[0] is not config:
+            self._floor_memo = (config, self.floor.distances(config.joint_placements))
+        return self._floor_memo[1]
 
     def near_distances(
         self, joint_placements: FloatArray, cutoff: float | None = None
@@ -481,7 +490,6 @@ class ArmClearance:
         if detail is not None and self.near is not None:
             close = np.flatnonzero(detail.measured & (detail.distance < p.near_influence_distance))
             if close.size:
-                assert config.joint_jacobian is not None
                 rows.append(-self.near.rows(detail, close, config.joint_jacobian))
                 bounds.append(
                     self._allowed(
@@ -492,7 +500,6 @@ class ArmClearance:
         if floor is not None and self.floor is not None:
             close = np.flatnonzero(floor.distance < p.floor_influence_distance)
             if close.size:
-                assert config.joint_jacobian is not None
                 rows.append(-self.floor.rows(floor, close, config.joint_jacobian))
                 bounds.append(
                     self._allowed(
@@ -516,7 +523,6 @@ class ArmClearance:
         influence at their predicted distance, ``A v <= b`` (compiled:
         :func:`kernels.sphere_damper_rows`; :meth:`sphere_rows_reference` is its NumPy twin)."""
         jacobians = config.point_jacobians
-        assert jacobians is not None
         return kernels.sphere_damper_rows(
             np.ascontiguousarray(config.point_positions),
             np.ascontiguousarray(jacobians),
@@ -525,8 +531,8 @@ class ArmClearance:
             np.ascontiguousarray(obstacles.centers).reshape(-1, 3),
             np.ascontiguousarray(obstacles.velocities).reshape(-1, 3),
             self.robot.sphere_centers(config.point_positions),
-            self._first,
-            self._second,
+            self.self_pair_first,
+            self.self_pair_second,
             np.ascontiguousarray(distances.self),
             self._damper_params,
         )
@@ -541,7 +547,6 @@ class ArmClearance:
         """:meth:`sphere_rows` in NumPy."""
         p = self.params
         jacobians = config.point_jacobians
-        assert jacobians is not None
         positions = config.point_positions
         rows: list[FloatArray] = [np.zeros((0, jacobians.shape[2]))]
         bounds: list[FloatArray] = [np.zeros(0)]

@@ -122,7 +122,7 @@ class FieldTerms:
         self.goal = goal
         self._goal_points = None
         if goal is not None and goal.configuration is not None and self.method.whole_arm:
-            at_goal = self.robot.configuration(goal.configuration, jacobians=False)
+            at_goal = self.robot.configuration(goal.configuration)
             self._goal_points = at_goal.point_positions
         count = len(self.robot.control_points)
         self._point_adaptive = np.zeros(count, dtype=np.bool_)
@@ -133,7 +133,7 @@ class FieldTerms:
 
     def evaluate(self, config: Configuration, target: FloatArray) -> FieldEvaluation:
         """All fields at ``config`` with the grasp point attracted to ``target`` [m] (the goal
-        or the pre-grasp); torques only when ``config`` has Jacobians."""
+        or the pre-grasp), with the joint torques."""
         goal = self.goal
         if goal is None:
             raise PlannerError("fields", "no goal: set one before evaluating the fields")
@@ -163,15 +163,13 @@ class FieldTerms:
                 terms.offset, f.configuration_gain, f.configuration_distance
             )
 
-        torque = attractive_torque = orientation_torque = repulsive_torque = None
-        if config.grasp_jacobian is not None and config.point_jacobians is not None:
-            jacobian = config.grasp_jacobian
-            attractive_torque = jacobian[:3].T @ attractive_force + configuration_torque
-            orientation_torque = jacobian[3:].T @ orientation_force
-            repulsive_torque = (
-                np.einsum("nij,ni->j", config.point_jacobians, repulsive_forces) + limit_torque
-            )
-            torque = attractive_torque + orientation_torque + repulsive_torque
+        jacobian = config.grasp_jacobian
+        attractive_torque = jacobian[:3].T @ attractive_force + configuration_torque
+        orientation_torque = jacobian[3:].T @ orientation_force
+        repulsive_torque = (
+            np.einsum("nij,ni->j", config.point_jacobians, repulsive_forces) + limit_torque
+        )
+        torque = attractive_torque + orientation_torque + repulsive_torque
 
         return FieldEvaluation(
             potential=_total(terms, repulsive_potential),
@@ -302,7 +300,7 @@ class FieldTerms:
     def potential(self, q: FloatArray, target: FloatArray) -> float:
         """Total potential at ``q`` [J] (forward kinematics only, no Jacobians, no forces): the
         same sum as :meth:`evaluate`'s ``potential``, to the bit."""
-        config = self.robot.configuration(q, jacobians=False)
+        config = self.robot.configuration(q)
         repulsive = self._repulsion(config)[1] + self._joint_limits(config.q)[0]
         return _total(self._attraction(config, target), repulsive)
 

@@ -193,7 +193,7 @@ class ConfigurationSearch:
         return float(np.max(self.robot.lever_bounds @ np.abs(q - seed)))
 
     def _clear(self, q: FloatArray, obstacles: ObstacleArrays) -> bool:
-        at = self.robot.configuration(q, jacobians=False)
+        at = self.robot.configuration(q)
         return self.pairs.clear(self.pairs.measure(at, obstacles))
 
     def _candidates(

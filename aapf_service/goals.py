@@ -57,7 +57,7 @@ def sampled_reach(robot: RobotModel, samples: int = 2048, seed: int = 0) -> Reac
     )
     grasp_radius = float(np.max(np.linalg.norm(grasp[:, :3, 3] - centre, axis=1)))
     wrist_radius = float(np.max(np.linalg.norm(wrist_positions - centre, axis=1)))
-    config = robot.configuration(np.zeros(6), jacobians=False)
+    config = robot.configuration(np.zeros(6))
     wrist_position = config.frame_position(wrist)
     offset = float((config.grasp_position - wrist_position) @ config.grasp_rotation[:, 2])
     return Reach(centre, grasp_radius, wrist_radius, offset)

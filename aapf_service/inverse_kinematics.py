@@ -68,7 +68,6 @@ def solve_grasp_pose(
     position = np.asarray(position, dtype=np.float64)
     for _ in range(iterations):
         config = robot.configuration(q)
-        assert config.grasp_jacobian is not None
         linear = position - config.grasp_position
         if rotation is None:
             error = linear
@@ -83,7 +82,7 @@ def solve_grasp_pose(
     # Revolute joints repeat every 2 pi: take each joint's turn nearest the seed (DLS may
     # have wound it by whole turns), then judge the joint limits.
     q = nearest_turn(q, q_seed)
-    config = robot.configuration(q, jacobians=False)
+    config = robot.configuration(q)
     angle = 0.0
     if rotation is not None:
         angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, rotation)))

@@ -137,7 +137,7 @@ class JointPathPlanner:
         dampers hold the arm that follows it.)"""
         if np.any(q < self.lower) or np.any(q > self.upper):
             return -math.inf
-        distances = self.pairs.measure(self.robot.configuration(q, jacobians=False), obstacles)
+        distances = self.pairs.measure(self.robot.configuration(q), obstacles)
         if not self.pairs.clear(distances):
             return -math.inf
         p = self.pairs.params

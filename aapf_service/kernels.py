@@ -365,6 +365,62 @@ def largest_displacements(positions: FloatArray, start: FloatArray) -> FloatArra
     return out
 
 
+@njit("f8[::1](f8[:, ::1])", cache=True, nogil=True)
+def excursions(samples: FloatArray) -> FloatArray:
+    """Each joint's largest distance from its first sample over ``samples`` (K, 6) [rad]."""
+    count, joints = samples.shape
+    out = np.zeros(joints)
+    for k in range(1, count):
+        for j in range(joints):
+            distance = abs(samples[k, j] - samples[0, j])
+            if distance > out[j]:
+                out[j] = distance
+    return out
+
+
+@njit(
+    "Tuple((i8[::1], i8[::1]))(f8[::1], f8[:, ::1], f8[::1], i8[::1], i8[::1])",
+    cache=True,
+    nogil=True,
+)
+def doubtful_pairs(
+    reach: FloatArray,
+    obstacle_slack: FloatArray,
+    self_slack: FloatArray,
+    first: IntArray,
+    second: IntArray,
+) -> tuple[IntArray, IntArray]:
+    """The pairs whose margin a motion could close: obstacle pairs ``(n, m)`` with
+    ``obstacle_slack[n, m] < reach[n]``, as flat indices ``n * M + m`` in increasing order,
+    and self pairs ``q`` with ``self_slack[q] < reach[first[q]] + reach[second[q]]`` [m]
+    (``reach``: how far each sphere can move, control spheres first)."""
+    rows, columns = obstacle_slack.shape
+    count = 0
+    for n in range(rows):
+        for m in range(columns):
+            if obstacle_slack[n, m] - reach[n] < 0.0:
+                count += 1
+    obstacle = np.empty(count, dtype=np.int64)
+    count = 0
+    for n in range(rows):
+        for m in range(columns):
+            if obstacle_slack[n, m] - reach[n] < 0.0:
+                obstacle[count] = n * columns + m
+                count += 1
+    pairs = self_slack.shape[0]
+    count = 0
+    for q in range(pairs):
+        if self_slack[q] - reach[first[q]] - reach[second[q]] < 0.0:
+            count += 1
+    own = np.empty(count, dtype=np.int64)
+    count = 0
+    for q in range(pairs):
+        if self_slack[q] - reach[first[q]] - reach[second[q]] < 0.0:
+            own[count] = q
+            count += 1
+    return obstacle, own
+
+
 @njit(
     "f8(f8[:, :, :], i8[::1], f8[:, :, :], i8[::1], f8[::1], f8[::1], f8[::1])",
     cache=True,

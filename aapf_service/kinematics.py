@@ -432,14 +432,14 @@ class RobotModel:
         rng = np.random.default_rng(0)
         touching = np.zeros(len(candidates))
         for q in rng.uniform(self.lower_limits, self.upper_limits, (SELF_COLLISION_SAMPLES, 6)):
-            centres = self.sphere_centers(self.configuration(q, jacobians=False).point_positions)
+            centres = self.sphere_centers(self.configuration(q).point_positions)
             gaps = (
                 np.linalg.norm(centres[candidates[:, 0]] - centres[candidates[:, 1]], axis=1)
                 - radii[candidates[:, 0]]
                 - radii[candidates[:, 1]]
             )
             touching += gaps <= 0.0
-        centres = self.sphere_centers(self.configuration(HOME, jacobians=False).point_positions)
+        centres = self.sphere_centers(self.configuration(HOME).point_positions)
         home_gaps = (
             np.linalg.norm(centres[candidates[:, 0]] - centres[candidates[:, 1]], axis=1)
             - radii[candidates[:, 0]]
@@ -469,17 +469,17 @@ class RobotModel:
             raise ModelError(GRASP_FRAME, "no control point on the grasp frame's body")
         return min(attached)[1]
 
-    def configuration(self, q: npt.ArrayLike, jacobians: bool = True) -> Configuration:
-        """Forward kinematics (and Jacobians when asked) at joint positions ``q`` [rad].
+    def configuration(self, q: npt.ArrayLike) -> Configuration:
+        """Forward kinematics and Jacobians at joint positions ``q`` [rad].
 
         The last few are remembered: one tick asks for the commanded configuration from
         several places (the obstacle selection, the fields, the shield), and a configuration
         never changes once computed."""
         key = np.asarray(q, dtype=np.float64).tobytes()
         for known in self._recent:
-            if known.key == key and (known.point_jacobians is not None or not jacobians):
+            if known.key == key:
                 return known
-        config = Configuration(self, q, jacobians)
+        config = Configuration(self, q)
         config.key = key
         self._recent.appendleft(config)
         return config
@@ -496,15 +496,14 @@ class Configuration:
         q: Joint positions [rad].
         point_positions: Control point centres in the world frame, shape (N, 3) [m].
         point_jacobians: Linear Jacobians of the control point centres, shape (N, 3, 6)
-            [m/rad]; ``None`` when built without Jacobians.
+            [m/rad].
         grasp_position: Grasp point in the world frame [m].
         grasp_rotation: Rotation of the grasp frame in the world frame.
         joint_placements: Every joint's placement in the world, shape (njoints, 4, 4).
         joint_jacobian: Pinocchio's ``data.J`` at ``q`` (world frame: the velocity of the point
-            at the world origin, then the angular velocity, per joint), shape (6, 6); ``None``
-            when built without Jacobians.
+            at the world origin, then the angular velocity, per joint), shape (6, 6).
         grasp_jacobian: 6x6 Jacobian of the grasp frame (linear rows first, then angular),
-            ``LOCAL_WORLD_ALIGNED``; ``None`` when built without Jacobians.
+            ``LOCAL_WORLD_ALIGNED``.
     """
 
     __slots__ = (
@@ -521,26 +520,24 @@ class Configuration:
         "robot",
     )
 
-    def __init__(self, robot: RobotModel, q: npt.ArrayLike, jacobians: bool = True) -> None:
+    def __init__(self, robot: RobotModel, q: npt.ArrayLike) -> None:
         q_array = np.array(q, dtype=np.float64).reshape(-1)
         if q_array.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q_array)):
             raise ConfigError("q", q, f"{len(JOINT_NAMES)} finite joint positions [rad]")
         self.robot = robot
         self.key = b""
         self.q: FloatArray = q_array
-        self.point_jacobians: FloatArray | None = None
-        self.grasp_jacobian: FloatArray | None = None
-        self.joint_jacobian: FloatArray | None = None
         self._distances: tuple[ObstacleArrays, FloatArray] | None = None
         # One compiled pass (equal to Pinocchio's to round-off: pinocchio_kinematics, tested);
-        # the Jacobians cost little more than the placements in it.
+        # the Jacobians cost little more than the placements in it, so they are always kept:
+        # one configuration then serves every caller of a tick (the shield asks for the
+        # candidate's placements, the next tick's fields for its Jacobians: one pass, not two).
         placements, positions, point_jacobians, joint_jacobian, grasp, grasp_jacobian = (
             robot.kinematics(q_array)
         )
-        if jacobians:
-            self.point_jacobians = point_jacobians
-            self.joint_jacobian = joint_jacobian
-            self.grasp_jacobian = grasp_jacobian
+        self.point_jacobians: FloatArray = point_jacobians
+        self.joint_jacobian: FloatArray = joint_jacobian
+        self.grasp_jacobian: FloatArray = grasp_jacobian
         self.joint_placements: FloatArray = placements
         self.point_positions: FloatArray = positions
         self.grasp_position: FloatArray = grasp[:3, 3].copy()

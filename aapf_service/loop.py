@@ -256,6 +256,11 @@ class FirstSolveWait:
         return now - self._since < self.limit
 
 
+def _floats(values: FloatArray) -> tuple[float, ...]:
+    """A joint array as a tuple of Python floats (the wire's layout)."""
+    return tuple(values.tolist())
+
+
 class PlannerLoop:
     """The planner's state machine and motion pipeline (fields, then Ruckig)."""
 
@@ -389,7 +394,7 @@ class PlannerLoop:
     def _select_obstacles(self) -> None:
         """The obstacles near the commanded configuration, for this tick."""
         position = self.smoother.state().position
-        config = self.robot.configuration(position, jacobians=False)
+        config = self.robot.configuration(position)
         self.near_obstacles, self._omitted_clearance = self.obstacles.near(
             config.point_positions, self.robot.radii
         )
@@ -591,7 +596,7 @@ class PlannerLoop:
         current = accepted.goal.configuration
         if current is not None:
             pairs = self.clearance.pairs
-            at_goal = self.robot.configuration(current, jacobians=False)
+            at_goal = self.robot.configuration(current)
             safety = self.config.clearance.safety_distance
             near = self.obstacles.covering(
                 at_goal.point_positions, self.robot.radii, safety, place="goal configuration"
@@ -997,7 +1002,7 @@ class PlannerLoop:
         violation, _ = self.shield.path_violation(samples, obstacles, allowance, first_found=True)
         if violation > 0.0:
             return False
-        return pairs.clear(pairs.measure(self.robot.configuration(end, jacobians=False), obstacles))
+        return pairs.clear(pairs.measure(self.robot.configuration(end), obstacles))
 
     def _escape_step(self, message: str) -> None:
         """The escape moved on: say so on the status and in the log (the state stays)."""
@@ -1012,7 +1017,7 @@ class PlannerLoop:
         if goal.pregrasp_configuration is None:
             return goal.configuration
         pairs = self.clearance.pairs
-        at_pregrasp = self.robot.configuration(goal.pregrasp_configuration, jacobians=False)
+        at_pregrasp = self.robot.configuration(goal.pregrasp_configuration)
         if not pairs.clear(pairs.measure(at_pregrasp, self.obstacles.arrays)):
             return goal.configuration
         return goal.pregrasp_configuration
@@ -1083,6 +1088,8 @@ class PlannerLoop:
 
     # -- helpers ----------------------------------------------------------------------------------
     def _command(self, state: SmoothedState | None, now: float) -> JointCommand | None:
+        """The command for ``state`` (``None``: none this tick), with the stop that goes with
+        it (from the shield's verified stop's origin when it intervened)."""
         if state is None:
             return None
         self._command_seq += 1
@@ -1093,9 +1100,9 @@ class PlannerLoop:
         self._recent_stops.append((origin, elapsed))
         limits = self.config.limits
         stop = CommandStop(
-            position=tuple(float(v) for v in origin.position),
-            velocity=tuple(float(v) for v in origin.velocity),
-            acceleration=tuple(float(v) for v in origin.acceleration),
+            position=_floats(origin.position),
+            velocity=_floats(origin.velocity),
+            acceleration=_floats(origin.acceleration),
             elapsed=elapsed,
             max_velocity=limits.max_velocity,
             max_acceleration=limits.max_acceleration,
@@ -1105,9 +1112,9 @@ class PlannerLoop:
             stamp=now,
             seq=self._command_seq,
             state_seq=self.joint_state.seq if self.joint_state is not None else -1,
-            position=tuple(float(v) for v in state.position),
-            velocity=tuple(float(v) for v in state.velocity),
-            acceleration=tuple(float(v) for v in state.acceleration),
+            position=_floats(state.position),
+            velocity=_floats(state.velocity),
+            acceleration=_floats(state.acceleration),
             stop=stop,
             period=self.config.loop.period,
             resync=resync,
@@ -1302,7 +1309,7 @@ class PlannerLoop:
         where it is not."""
         if self.config.loop.plan_from == "measured":
             return 0.0
-        config = self.robot.configuration(measured, jacobians=False)
+        config = self.robot.configuration(measured)
         factor = float(np.linalg.norm(config.grasp_position - goal.position))
         factor /= goal.position_tolerance
         if goal.rotation is not None:
@@ -1363,7 +1370,6 @@ class PlannerLoop:
             )
         elif repulsion < 0.1 * attraction:
             jacobian = config.grasp_jacobian
-            assert jacobian is not None
             smallest = float(np.linalg.svd(jacobian, compute_uv=False)[-1])
             reason = (
                 f"attraction {attraction:.2f} N unbalanced by obstacles: the arm is at a "

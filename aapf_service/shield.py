@@ -57,6 +57,21 @@ TOLERANCE = 1e-6
 """Violations below this [m] are round-off."""
 
 
+def doubtful_pairs_reference(
+    reach: FloatArray,
+    obstacle_slack: FloatArray,
+    self_slack: FloatArray,
+    first: IntArray,
+    second: IntArray,
+) -> tuple[IntArray, IntArray]:
+    """:func:`kernels.doubtful_pairs` in NumPy: the obstacle pairs (flattened) and the self
+    pairs whose margin [m] spheres moving up to ``reach`` [m] could close."""
+    n = obstacle_slack.shape[0]
+    obstacle_pairs = np.flatnonzero((obstacle_slack - reach[:n, None]).ravel() < 0.0)
+    self_pairs = np.flatnonzero(self_slack - reach[first] - reach[second] < 0.0)
+    return obstacle_pairs.astype(np.int64), self_pairs.astype(np.int64)
+
+
 @dataclass(frozen=True, eq=False)
 class NearReference:
     """Where the near body pairs were last measured.
@@ -191,9 +206,10 @@ class StopShield:
         p = arm.params
         # The samples' spread is the excursion (for a stop, Ruckig's position_extrema can
         # include 0 rad on some joints, which is safe but far too loose).
+        samples = np.ascontiguousarray(samples, dtype=np.float64)
         first = samples[0]
-        excursion = np.max(np.abs(samples - first[None]), axis=0)
-        at_start = self.robot.configuration(first, jacobians=False)
+        excursion = kernels.excursions(samples)
+        at_start = self.robot.configuration(first)
         start_positions = at_start.point_positions
         start_distances = arm.distances(at_start, obstacles, near=False, floor=near)
         if near and near_reference is None and arm.near is not None:
@@ -203,14 +219,12 @@ class StopShield:
         # Margin left to each pair once both spheres moved as far as they can [m].
         obstacle_slack = start_distances.obstacles - p.safety_distance + allowance.obstacles
         self_slack = start_distances.self - p.self_safety_distance + allowance.self
-        a, b = arm.self_pairs[:, 0], arm.self_pairs[:, 1]
+        a, b = arm.self_pair_first, arm.self_pair_second
 
         def doubtful(reach: FloatArray) -> tuple[IntArray, IntArray]:
-            """Pairs whose spheres could close their margin (obstacle pairs flattened)."""
-            n = len(arm.radii)
-            obstacle_pairs = np.flatnonzero((obstacle_slack - reach[:n, None]).ravel() < 0.0)
-            self_pairs = np.flatnonzero(self_slack - reach[a] - reach[b] < 0.0)
-            return obstacle_pairs, self_pairs
+            """Pairs whose spheres could close their margin (obstacle pairs flattened; compiled:
+            :func:`doubtful_pairs_reference` is its NumPy twin)."""
+            return kernels.doubtful_pairs(reach, obstacle_slack, self_slack, a, b)
 
         obstacle_pairs, self_pairs = doubtful(self.robot.lever_bounds @ excursion)
         # The floor, like the arm's own geometry, does not change: a stop verified before
@@ -432,7 +446,7 @@ class StopShield:
             k: v for k, v in self._sampled_kinematics.items() if v[0] is self._verified
         }
         candidate_stop = self.stop_trajectory(candidate)
-        config = self.robot.configuration(current.position, jacobians=False)
+        config = self.robot.configuration(current.position)
         if math.isfinite(omitted_clearance):
             stops = [candidate_stop] + ([self._verified] if self._verified is not None else [])
             safety = self.clearance.params.safety_distance

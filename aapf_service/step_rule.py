@@ -66,10 +66,7 @@ class StepRule:
         """Largest factor <= 1 keeping the grasp frame's speed under ``velocity`` within the
         approach caps (see :class:`StepParams`)."""
         s = self.params
-        jacobian = config.grasp_jacobian
-        if jacobian is None:
-            return 1.0
-        twist = jacobian @ velocity
+        twist = config.grasp_jacobian @ velocity
         # Position and orientation errors are combined with a length of L metres per radian,
         # so that a grasp frame still turning at its target may still move, and vice versa.
         angle = evaluation.orientation_error if goal.orientation_control else 0.0
@@ -147,7 +144,6 @@ class StepRule:
         # to the whole torque, the matrix is symmetric positive definite, so v is a descent
         # direction of U whatever the repulsive terms are.
         jacobian = config.grasp_jacobian
-        assert jacobian is not None
         if goal.orientation_control:
             weights = self._weights
         else:

@@ -24,7 +24,7 @@ def ik(dense_robot) -> AnalyticIk:
 
 
 def pose(robot, q):
-    config = robot.configuration(np.asarray(q, dtype=np.float64), jacobians=False)
+    config = robot.configuration(np.asarray(q, dtype=np.float64))
     return config.grasp_position.copy(), config.grasp_rotation.copy()
 
 

@@ -549,7 +549,7 @@ def test_a_protective_stop_mid_motion_is_an_error_and_the_goal_completes_after_i
     text = emulator_log.read_text()
     assert "protective stop: control script stopped" in text
     assert text.count("control script received") == 2  # uploaded again after the stop
-    grasp = RobotModel().configuration(tuple(measured), jacobians=False).grasp_position
+    grasp = RobotModel().configuration(tuple(measured)).grasp_position
     assert np.linalg.norm(grasp - np.array(GOAL.position)) < 0.015, grasp
 
 
@@ -594,7 +594,7 @@ def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulat
                 states = [s.state for s in heard.statuses]
     assert "servoing" in states and "error" not in states, states
     # the controller's own measurement puts the grasp point at the goal
-    grasp = RobotModel().configuration(tuple(measured), jacobians=False).grasp_position
+    grasp = RobotModel().configuration(tuple(measured)).grasp_position
     assert np.linalg.norm(grasp - np.array(GOAL.position)) < 0.015, grasp
     assert "servoJ started" in emulator_log.read_text()
     assert "paced by deadlines" in bridge_log.read_text()

@@ -134,7 +134,7 @@ def test_self_collision_pairs_follow_their_rule(dense_robot):
     for a, b in robot.self_pairs:
         assert chain_distance(bodies[a], bodies[b]) >= SELF_COLLISION_CHAIN_DISTANCE
     # clear at home, where they were chosen
-    centres = robot.sphere_centers(robot.configuration(HOME, jacobians=False).point_positions)
+    centres = robot.sphere_centers(robot.configuration(HOME).point_positions)
     radii = robot.sphere_radii
     a, b = robot.self_pairs[:, 0], robot.self_pairs[:, 1]
     gaps = np.linalg.norm(centres[a] - centres[b], axis=1) - radii[a] - radii[b]

@@ -161,7 +161,7 @@ def test_measure_equals_its_coal_reference_also_where_pieces_overlap(dense_robot
     rng = np.random.default_rng(23)
     overlaps = apart = 0
     for q in rng.uniform(-np.pi, np.pi, (120, 6)):
-        placements = dense_robot.configuration(q, jacobians=False).joint_placements
+        placements = dense_robot.configuration(q).joint_placements
         for cutoff in (0.012, 0.05):
             fast = near.measure(placements, cutoff)
             reference = near.measure_reference(placements, cutoff)

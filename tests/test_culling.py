@@ -32,7 +32,7 @@ def test_left_out_obstacles_are_beyond_the_bound_while_the_arm_moves(dense_robot
         q[1] = rng.uniform(-2.5, -0.6)  # mostly above the floor
         for _ in range(4):
             q = q + rng.normal(0.0, 0.01, 6)
-            positions = dense_robot.configuration(q, jacobians=False).point_positions
+            positions = dense_robot.configuration(q).point_positions
             near, omitted = cull.select(sources, positions, dense_robot.radii)
             kept = set(near.ids)
             kept_some += len(kept) > 0
@@ -53,7 +53,7 @@ def test_left_out_obstacles_are_beyond_the_bound_while_the_arm_moves(dense_robot
 def test_the_same_selection_is_returned_until_something_changes(dense_robot):
     cull = NearbyObstacles()
     sources = {"camera": cloud_source(2000, 0)}
-    positions = dense_robot.configuration(np.zeros(6), jacobians=False).point_positions
+    positions = dense_robot.configuration(np.zeros(6)).point_positions
     first, _ = cull.select(sources, positions, dense_robot.radii)
     again, _ = cull.select(sources, positions + 0.001, dense_robot.radii)
     assert again is first
@@ -69,7 +69,7 @@ def test_moving_spheres_are_always_kept(dense_robot):
     still = Sphere("rock", (5.0, -5.0, 5.0), 0.05, 0.05)
     message = ObstacleSet(0.0, 1.0, (far, still))
     sources = {"camera": SourceObstacles(pack_set("camera", message, 1e-4), 1)}
-    positions = dense_robot.configuration(np.zeros(6), jacobians=False).point_positions
+    positions = dense_robot.configuration(np.zeros(6)).point_positions
     near, omitted = NearbyObstacles().select(sources, positions, dense_robot.radii)
     assert near.ids == ("camera/ball",)
     assert omitted == pytest.approx(CullParams().skin)
@@ -101,15 +101,13 @@ def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(
     candidate = SmoothedState(q + velocity * 0.008, velocity, np.zeros(6))
     stop = shield.stop_trajectory(candidate)
     ahead = np.array(stop.at_time(stop.duration)[0])
-    tip = dense_robot.configuration(ahead, jacobians=False).grasp_position
+    tip = dense_robot.configuration(ahead).grasp_position
     blocker = ObstacleArrays.pack((Obstacle("wall", tuple(tip), 0.05, 0.02),), 1e-4)
     asked: list[float] = []
 
     def within(positions: np.ndarray, reach: float) -> ObstacleArrays:
         """The blocker if it is within ``reach`` of the spheres at ``positions``."""
-        np.testing.assert_allclose(
-            positions, dense_robot.configuration(q, jacobians=False).point_positions
-        )
+        np.testing.assert_allclose(positions, dense_robot.configuration(q).point_positions)
         asked.append(reach)
         gap = surface_distance_matrix(
             positions, dense_robot.radii, blocker.centers, blocker.radii
@@ -124,7 +122,7 @@ def test_the_shield_checks_every_obstacle_when_a_stop_could_leave_the_selection(
     # pairs taken against the wider set: the same decision
     shield.reset()
     arm = shield.clearance
-    given = arm.distances(dense_robot.configuration(q, jacobians=False), empty)
+    given = arm.distances(dense_robot.configuration(q), empty)
     again = shield.choose(current, candidate, empty, given, 1, 0.02, within)
     assert again.intervened and len(asked) == 2
     np.testing.assert_array_equal(again.state.position, decision.state.position)
@@ -140,9 +138,7 @@ def test_obstacles_within_reach_are_exactly_those_that_close(dense_robot):
     rng = np.random.default_rng(5)
     kept_some = left_some = 0
     for trial in range(6):
-        positions = dense_robot.configuration(
-            rng.uniform(-np.pi, np.pi, 6), jacobians=False
-        ).point_positions
+        positions = dense_robot.configuration(rng.uniform(-np.pi, np.pi, 6)).point_positions
         for source in (cloud_source(3000, trial), cloud_source(40, 50 + trial)):
             arrays = source.arrays
             gaps = surface_distance_matrix(
@@ -164,7 +160,7 @@ def test_the_store_gives_the_shield_every_obstacle_within_reach_of_every_source(
     store.update("camera", ObstacleSet(0.0, 1.0, surface_cloud(3000, 1)), 0.0)
     store.update("table", ObstacleSet(0.0, 1.0, surface_cloud(30, 2)), 0.0)
     q = np.array([0.0, -1.2, 1.0, -1.4, -1.57, 0.0])
-    positions = dense_robot.configuration(q, jacobians=False).point_positions
+    positions = dense_robot.configuration(q).point_positions
     merged = store.arrays
     gaps = surface_distance_matrix(positions, dense_robot.radii, merged.centers, merged.radii).min(
         axis=0
@@ -173,7 +169,7 @@ def test_the_store_gives_the_shield_every_obstacle_within_reach_of_every_source(
         needed = {i for i, gap in zip(merged.ids, gaps, strict=True) if gap <= reach}
         given = store.within(positions, dense_robot.radii, reach)
         assert needed <= set(given.ids) and len(needed) > 0 and len(given) < len(merged)
-    moved = dense_robot.configuration(q + 0.01, jacobians=False).point_positions
+    moved = dense_robot.configuration(q + 0.01).point_positions
     assert store.within(moved, dense_robot.radii, 0.4) is given
     assert store.within(positions, dense_robot.radii, 0.7) is merged
 
@@ -204,11 +200,11 @@ def test_the_shields_reach_is_how_far_its_stops_carry_a_sphere(dense_robot):
         current = SmoothedState(q, velocity, np.zeros(6))
         candidate = SmoothedState(q + velocity * 0.008, velocity, np.zeros(6))
         stops = [shield.stop_trajectory(candidate), shield.stop_trajectory(current)]
-        start = dense_robot.configuration(q, jacobians=False).point_positions
+        start = dense_robot.configuration(q).point_positions
         moved = 0.0
         for stop in stops:
             for position in sample_every(stop, 0.0, 0.008)[1]:
-                at = dense_robot.configuration(position, jacobians=False).point_positions
+                at = dense_robot.configuration(position).point_positions
                 moved = max(moved, float(np.max(np.linalg.norm(at - start, axis=1))))
         exact = shield._reach(q, start, stops, enough=0.0)
         bound = shield._reach(q, start, stops, enough=np.inf)

@@ -194,7 +194,7 @@ def test_two_robots_reach_their_goals_at_once_through_one_router_without_crossta
         time.sleep(1.0)
         position, angle = grasp_errors(robot, a.last_joint_state, printer_goal)
         assert position < 0.012 and angle < 0.06, (position, angle)
-        config = robot.configuration(b.last_joint_state, jacobians=False)
+        config = robot.configuration(b.last_joint_state)
         assert GOAL.rpy is not None
         position = float(np.linalg.norm(config.grasp_position - np.array(GOAL.position)))
         angle = angle_between(config.grasp_rotation, rotation_from_rpy(GOAL.rpy))

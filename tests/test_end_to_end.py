@@ -158,7 +158,7 @@ def wait_state(client, states, timeout=TIMEOUT, goal_id=None):
 
 
 def grasp_errors(robot: RobotModel, q: np.ndarray, goal: GoalRequest) -> tuple[float, float]:
-    config = robot.configuration(q, jacobians=False)
+    config = robot.configuration(q)
     position = float(np.linalg.norm(config.grasp_position - np.array(goal.position)))
     assert goal.quaternion is not None
     angle = angle_between(config.grasp_rotation, rotation_from_quaternion(goal.quaternion))

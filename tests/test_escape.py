@@ -244,7 +244,7 @@ def test_the_side_window_stalls_the_fields_and_the_escape_reaches_it_clear(dense
     arm, p = loop.clearance.pairs, config.clearance
     obstacles = loop.obstacles.arrays
     for position in commanded[::4]:
-        measured = arm.measure(dense_robot.configuration(position, jacobians=False), obstacles)
+        measured = arm.measure(dense_robot.configuration(position), obstacles)
         assert measured.min_obstacle >= p.safety_distance - 1e-5
         assert measured.min_self >= p.self_safety_distance - 1e-5
         # GJK between the convex pieces converges to some 1e-5 m: what the shield measured
@@ -297,9 +297,7 @@ def test_a_stall_boosts_the_attraction_as_often_as_allowed_each_with_a_new_windo
         assert t - boosts[1][2] >= window
     arm, p = loop.clearance.pairs, config.clearance
     for position in commanded[::4]:
-        measured = arm.measure(
-            dense_robot.configuration(position, jacobians=False), loop.obstacles.arrays
-        )
+        measured = arm.measure(dense_robot.configuration(position), loop.obstacles.arrays)
         assert measured.min_obstacle >= p.safety_distance - 1e-5
 
 
@@ -347,7 +345,7 @@ def _segment_clear_by_measuring(loop, start, end, first) -> bool:
     count = max(1, int(np.ceil(float(np.max(np.abs(end - start))) / SEGMENT_CHECK_STEP)))
     at = first
     for fraction in np.linspace(0.0, 1.0, count + 1)[1:]:
-        config = loop.robot.configuration(start + fraction * (end - start), jacobians=False)
+        config = loop.robot.configuration(start + fraction * (end - start))
         at = pairs.measure(config, obstacles)
         if (
             at.min_obstacle < min(p.safety_distance, first.min_obstacle)
@@ -381,7 +379,7 @@ def test_the_final_paths_segment_check_decides_as_measuring_every_point(dense_ro
     for k in range(24):
         start = goal + rng.uniform(-0.35, 0.35, 6)
         if k % 4 == 3:  # a ball 2 mm inside the safety distance of the tool at the start
-            tool = dense_robot.configuration(start, jacobians=False).point_positions[-1]
+            tool = dense_robot.configuration(start).point_positions[-1]
             radius = dense_robot.radii[-1]
             ball = Sphere(
                 "ball",
@@ -392,9 +390,7 @@ def test_the_final_paths_segment_check_decides_as_measuring_every_point(dense_ro
             loop.on_obstacles("ball", ObstacleSet(0.0, 1e9, (ball,)), 0.0)
         else:
             loop.on_obstacles("ball", ObstacleSet(0.0, 1e9, ()), 0.0)
-        first = pairs.measure(
-            dense_robot.configuration(start, jacobians=False), loop.obstacles.arrays
-        )
+        first = pairs.measure(dense_robot.configuration(start), loop.obstacles.arrays)
         inside += first.min_obstacle < p.safety_distance
         expected = _segment_clear_by_measuring(loop, start, goal, first)
         assert loop._segment_clear(start, goal, first) == expected, k

@@ -52,7 +52,7 @@ def test_project_method_goes_through_the_window_to_the_goal(probe):
 def test_wall_crossing_is_detected_outside_the_window_only(probe):
     panel = SCENE.panel
     assert panel is not None
-    rotation = probe.robot.configuration(SCENE.start, jacobians=False).grasp_rotation
+    rotation = probe.robot.configuration(SCENE.start).grasp_rotation
     through_window = solve_grasp_pose(
         probe.robot, np.array(SCENE.goal_position), rotation, SCENE.start
     )

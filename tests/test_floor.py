@@ -94,7 +94,7 @@ def test_the_compiled_heights_are_their_numpy_twins(dense_robot, floor, rng):
 def test_a_raised_floor_lowers_every_height_by_as_much(dense_robot, floor, rng):
     raised = FloorModel(dense_robot, 0.3)
     for q in random_configurations(dense_robot, rng, 10):
-        placements = dense_robot.configuration(q, jacobians=False).joint_placements
+        placements = dense_robot.configuration(q).joint_placements
         np.testing.assert_allclose(
             raised.distances(placements).distance, floor.distances(placements).distance - 0.3
         )
@@ -112,7 +112,7 @@ def test_rows_are_the_derivatives_of_the_heights(dense_robot, floor, rng):
         for column in range(6):
             moved = q.copy()
             moved[column] += step
-            after = dense_robot.configuration(moved, jacobians=False)
+            after = dense_robot.configuration(moved)
             changed = floor.distances(after.joint_placements)
             same = np.linalg.norm(changed.point - heights.point, axis=1) < 1e-5
             difference = (changed.distance - heights.distance) / step
@@ -128,8 +128,8 @@ def test_levers_bound_how_far_a_height_changes(dense_robot, floor, rng):
     for _ in range(200):
         q = random_configurations(dense_robot, rng, 1)[0]
         dq = rng.normal(0.0, 0.3, 6)
-        a = floor.distances(dense_robot.configuration(q, jacobians=False).joint_placements)
-        b = floor.distances(dense_robot.configuration(q + dq, jacobians=False).joint_placements)
+        a = floor.distances(dense_robot.configuration(q).joint_placements)
+        b = floor.distances(dense_robot.configuration(q + dq).joint_placements)
         assert np.all(np.abs(b.distance - a.distance) <= floor.levers @ np.abs(dq) + 1e-12)
 
 
@@ -137,7 +137,7 @@ def test_the_start_pose_is_clear_of_the_floor(dense_robot):
     bench = Bench(dense_robot)
     bench.run(0.05)
     clearance = bench.loop.clearance.pairs.measure(
-        dense_robot.configuration(np.array(START), jacobians=False), bench.loop.obstacles.arrays
+        dense_robot.configuration(np.array(START)), bench.loop.obstacles.arrays
     )
     assert clearance.min_floor > ServiceConfig().clearance.floor_safety_distance
     assert clearance.closest_floor == "upper_arm"  # its hub, 2.8 cm above the mounting face
@@ -194,7 +194,7 @@ def test_the_scenario_judge_measures_the_floor_as_the_planner_does(dense_robot, 
     under = 0
     for q in random_configurations(dense_robot, rng, 40):
         height, body = judge.floor_clearance(q)
-        heights = floor.distances(dense_robot.configuration(q, jacobians=False).joint_placements)
+        heights = floor.distances(dense_robot.configuration(q).joint_placements)
         k = int(np.argmin(heights.distance))
         assert height == pytest.approx(heights.distance[k], abs=2e-4)
         assert body == floor.bodies[k] or abs(np.sort(heights.distance)[1] - height) < 2e-4

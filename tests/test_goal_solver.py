@@ -64,7 +64,7 @@ def blocked_request(robot, ticket=1):
     )
     assert free.configuration is not None
     names = [p.name for p in robot.control_points]
-    upper_arm = robot.configuration(free.configuration, jacobians=False).point_positions[
+    upper_arm = robot.configuration(free.configuration).point_positions[
         names.index("upper_arm_12")  # the elbow's end: 24 cm from the other IK branch's arm
     ]
     ball = ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(upper_arm), 0.03, 0.05),))
@@ -128,7 +128,7 @@ def test_the_worker_plans_escape_paths_beside_goal_configurations(dense_robot, w
     pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
     assert len(planned.path) > 2
     for q in dense_points(planned.path):
-        assert pairs.clear(pairs.measure(dense_robot.configuration(q, False), obstacles))
+        assert pairs.clear(pairs.measure(dense_robot.configuration(q), obstacles))
     assert worker.poll() is None and worker.poll_path() is None and not worker.busy
 
 
@@ -378,7 +378,7 @@ def test_the_pregrasp_configuration_is_solved_with_the_goals_and_checked_when_us
     assert goal.configuration is not None and goal.pregrasp_configuration is not None
     pregrasp = bench.loop.planner.pregrasp_position()
     np.testing.assert_allclose(pregrasp, goal.position - 0.2 * goal.rotation[:, 2])
-    at = dense_robot.configuration(goal.pregrasp_configuration, jacobians=False)
+    at = dense_robot.configuration(goal.pregrasp_configuration)
     np.testing.assert_allclose(at.grasp_position, pregrasp, atol=1e-6)
     np.testing.assert_allclose(at.grasp_rotation, goal.rotation, atol=1e-6)
     pairs = ArmClearance(dense_robot, ServiceConfig().clearance)
@@ -390,7 +390,7 @@ def test_the_pregrasp_configuration_is_solved_with_the_goals_and_checked_when_us
     wrist = at.point_positions[names.index("wrist_2_0")]
     ball = ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(wrist), 0.03, 0.05),))
     obstacles = pack_set("test", ball, ServiceConfig().fields.repulsive_gain)
-    at_goal = dense_robot.configuration(goal.configuration, jacobians=False)
+    at_goal = dense_robot.configuration(goal.configuration)
     assert pairs.clear(pairs.measure(at_goal, obstacles))  # 20 cm below it
     assert not pairs.clear(pairs.measure(at, obstacles))
     request = GoalSolveRequest(
@@ -422,7 +422,7 @@ def test_the_seeds_other_ik_branches_reach_the_same_pose_elsewhere(dense_robot):
     for _ in range(3):
         q = np.array([rng.uniform(-2, 2), -1.2, 1.4, -1.8, -1.5, rng.uniform(-2, 2)])
         q += rng.normal(0.0, 0.1, 6)
-        pose = dense_robot.configuration(q, jacobians=False)
+        pose = dense_robot.configuration(q)
         seeds = branch_seeds(q)
         assert len(seeds) == 7 and all(np.all(np.abs(s) <= np.pi) for s in seeds)
         wrapped = (q + np.pi) % (2 * np.pi) - np.pi
@@ -470,7 +470,7 @@ def test_by_seeds_a_goal_whose_near_solutions_all_collide_gets_one_from_another_
     assert narrow.configuration is None and narrow.note == "of 5 IK solutions 5 collide"
     result = search.solve(request)
     assert result.configuration is not None and result.note == ""
-    at = dense_robot.configuration(result.configuration, jacobians=False)
+    at = dense_robot.configuration(result.configuration)
     np.testing.assert_allclose(at.grasp_position, request.position, atol=1e-6)
     assert pairs.clear(pairs.measure(at, request.obstacles))
 
@@ -491,7 +491,7 @@ def test_the_exact_search_answers_the_clear_branch_that_sweeps_the_arm_least(den
     for request in (reach_around_request(dense_robot), blocked_request(dense_robot)[0]):
         result = exact.solve(request)
         assert result.configuration is not None and result.note == ""
-        at = dense_robot.configuration(result.configuration, jacobians=False)
+        at = dense_robot.configuration(result.configuration)
         np.testing.assert_allclose(at.grasp_position, request.position, atol=1e-6)
         np.testing.assert_allclose(at.grasp_rotation, request.rotation, atol=1e-6)
         assert pairs.clear(pairs.measure(at, request.obstacles))
@@ -500,7 +500,7 @@ def test_the_exact_search_answers_the_clear_branch_that_sweeps_the_arm_least(den
         sweep = exact.sweep(result.configuration, request.seed)
         for q in branches:
             if exact.sweep(q, request.seed) < sweep - 1e-9:  # one that sweeps less collides
-                near = dense_robot.configuration(q, jacobians=False)
+                near = dense_robot.configuration(q)
                 assert not pairs.clear(pairs.measure(near, request.obstacles))
         by_seeds = seeded.solve(request)
         assert by_seeds.configuration is not None
@@ -515,10 +515,10 @@ def test_the_sweep_bounds_how_far_the_straight_motion_moves_every_sphere(dense_r
     for _ in range(20):
         seed = rng.uniform(-np.pi, np.pi, 6)
         q = seed + rng.uniform(-1.5, 1.5, 6)
-        start = dense_robot.configuration(seed, jacobians=False).point_positions
+        start = dense_robot.configuration(seed).point_positions
         moved = 0.0
         for s in np.linspace(0.0, 1.0, 41):
-            at = dense_robot.configuration(seed + s * (q - seed), jacobians=False)
+            at = dense_robot.configuration(seed + s * (q - seed))
             moved = max(moved, float(np.max(np.linalg.norm(at.point_positions - start, axis=1))))
         assert moved <= search.sweep(q, seed) + 1e-9
     seed, turn = np.zeros(6), np.zeros(6)
@@ -710,7 +710,7 @@ def test_the_pregrasp_configuration_is_on_the_goal_configurations_branch_or_ther
     solved = 0
     for _ in range(60):
         goal = np.array(START) + rng.uniform(-0.8, 0.8, 6)
-        at = dense_robot.configuration(goal, jacobians=False)
+        at = dense_robot.configuration(goal)
         pregrasp = at.grasp_position - rng.uniform(0.05, 0.25) * at.grasp_rotation[:, 2]
         request = GoalSolveRequest(
             1, at.grasp_position, at.grasp_rotation, goal, empty, pregrasp=pregrasp
@@ -726,7 +726,7 @@ def test_the_pregrasp_configuration_is_on_the_goal_configurations_branch_or_ther
             continue
         solved += 1
         assert ik.same_branch(q, goal)
-        reached = dense_robot.configuration(q, jacobians=False)
+        reached = dense_robot.configuration(q)
         np.testing.assert_allclose(reached.grasp_position, pregrasp, atol=1e-6)
         assert float(np.max(np.abs(q - goal))) == min(
             float(np.max(np.abs(s - goal))) for s in branch
@@ -734,7 +734,7 @@ def test_the_pregrasp_configuration_is_on_the_goal_configurations_branch_or_ther
     assert solved >= 20
     # open_box-007's goal configuration, the pre-grasp 20 cm back: other branches only
     goal = np.array([-0.073, -1.12, 0.747, -4.375, 1.575, -0.277])
-    at = dense_robot.configuration(goal, jacobians=False)
+    at = dense_robot.configuration(goal)
     pregrasp = at.grasp_position - 0.2 * at.grasp_rotation[:, 2]
     others = ik.solutions(pregrasp, at.grasp_rotation)
     assert len(others) > 0 and not any(ik.same_branch(s, goal) for s in others)

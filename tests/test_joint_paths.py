@@ -31,7 +31,7 @@ def planner(dense_robot):
 def ball_on_the_way(robot, start, end, radius=0.06) -> ObstacleArrays:
     """A ball where the tool is halfway along the straight joint motion from ``start`` to
     ``end``."""
-    middle = robot.configuration(0.5 * (start + end), jacobians=False).grasp_position
+    middle = robot.configuration(0.5 * (start + end)).grasp_position
     ball = ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(middle), radius, 0.05),))
     return pack_set("test", ball, ServiceConfig().fields.repulsive_gain)
 
@@ -54,7 +54,7 @@ def test_a_path_goes_around_what_the_straight_motion_hits_and_every_point_is_cle
     pairs = planner.pairs
     straight = dense_points(np.array([start, end]))
     hit = [
-        not pairs.clear(pairs.measure(dense_robot.configuration(q, False), obstacles))
+        not pairs.clear(pairs.measure(dense_robot.configuration(q), obstacles))
         for q in straight
     ]
     assert (
@@ -68,7 +68,7 @@ def test_a_path_goes_around_what_the_straight_motion_hits_and_every_point_is_cle
     np.testing.assert_array_equal(path[-1], end)
     for q in dense_points(path):
         assert np.all(q >= planner.lower) and np.all(q <= planner.upper)
-        assert pairs.clear(pairs.measure(dense_robot.configuration(q, False), obstacles)), q
+        assert pairs.clear(pairs.measure(dense_robot.configuration(q), obstacles)), q
 
 
 def test_the_straight_segment_is_the_path_where_it_is_clear(dense_robot, planner):
@@ -81,7 +81,7 @@ def test_the_straight_segment_is_the_path_where_it_is_clear(dense_robot, planner
 def test_ends_that_collide_or_a_spent_budget_are_said(dense_robot, planner):
     start = np.array(START)
     end = start + TURN
-    at_end = dense_robot.configuration(end, jacobians=False).grasp_position
+    at_end = dense_robot.configuration(end).grasp_position
     on_end = pack_set(
         "test",
         ObstacleSet(0.0, 60.0, (Sphere("ball", tuple(at_end), 0.05, 0.05),)),
@@ -121,12 +121,12 @@ def test_the_floor_counts_in_a_configurations_clearance_as_the_obstacles_do(dens
     low = None
     while low is None:
         q = np.array(START) + rng.uniform(-1.5, 1.5, 6)
-        measured = pairs.measure(dense_robot.configuration(q, False), nothing)
+        measured = pairs.measure(dense_robot.configuration(q), nothing)
         if pairs.clear(measured) and measured.min_floor - p.floor_safety_distance < 0.01:
             low = q
     floor_slack = measured.min_floor - p.floor_safety_distance
     assert planner.clearance(low, nothing) == pytest.approx(floor_slack)
     assert planner.clearance(low, nothing) < PathParams().margin  # inside the path's margin
     on_it = ball_on_the_way(dense_robot, low, low, radius=0.03)  # at the grasp point
-    assert not pairs.clear(pairs.measure(dense_robot.configuration(low, False), on_it))
+    assert not pairs.clear(pairs.measure(dense_robot.configuration(low), on_it))
     assert planner.clearance(low, on_it) == -np.inf

@@ -7,6 +7,7 @@ import pytest
 
 from aapf_service import kernels
 from aapf_service.fields import surface_distance_matrix, surface_distance_matrix_reference
+from aapf_service.shield import doubtful_pairs_reference
 
 
 def test_surface_distances_equal_the_numpy_matrix_and_the_plain_formula(rng):
@@ -79,6 +80,37 @@ def test_largest_displacements_are_the_largest_distances_from_the_start(rng):
     start = rng.normal(0.0, 0.2, (8, 3))
     expected = np.linalg.norm(positions - start[None], axis=2).max(axis=0)
     np.testing.assert_allclose(kernels.largest_displacements(positions, start), expected)
+
+
+def test_excursions_are_the_largest_joint_distances_from_the_first_sample(rng):
+    for count in (1, 2, 40):
+        samples = rng.normal(0.0, 1.0, (count, 6))
+        expected = np.max(np.abs(samples - samples[0][None]), axis=0)
+        np.testing.assert_array_equal(kernels.excursions(samples), expected)
+
+
+@pytest.mark.parametrize("obstacles", [0, 1, 37])
+def test_doubtful_pairs_are_their_numpy_twins(rng, obstacles):
+    """Every split of the pairs is reached: none in doubt, some, all (and no obstacles)."""
+    spheres, base, pairs = 9, 3, 25
+    first = rng.integers(0, spheres, pairs)
+    second = rng.integers(0, spheres + base, pairs)
+    splits: dict[str, set[str]] = {"obstacle": set(), "self": set()}
+    for scale in (0.0, 0.05, 0.2, 10.0):
+        reach = np.concatenate((rng.uniform(0.5 * scale, scale, spheres), np.zeros(base)))
+        lowest = 0.0 if scale == 0.0 else -0.01  # no reach, no margin closed: none in doubt
+        obstacle_slack = rng.uniform(lowest, 0.3, (spheres, obstacles))
+        self_slack = rng.uniform(lowest, 0.3, pairs)
+        got = kernels.doubtful_pairs(reach, obstacle_slack, self_slack, first, second)
+        expected = doubtful_pairs_reference(reach, obstacle_slack, self_slack, first, second)
+        for kind, g, e, total in zip(
+            splits, got, expected, (spheres * obstacles, pairs), strict=True
+        ):
+            assert g.dtype == np.int64
+            np.testing.assert_array_equal(g, e)
+            splits[kind].add("none" if g.size == 0 else "all" if g.size == total else "some")
+    assert splits["self"] == {"none", "some", "all"}
+    assert splits["obstacle"] == ({"none"} if obstacles == 0 else {"none", "some", "all"})
 
 
 def test_deepest_incursion_against_moving_and_standing_spheres(rng):
@@ -244,7 +276,7 @@ def test_self_pair_gaps_are_their_numpy_twins(dense_robot, rng):
     arm = ArmClearance(dense_robot, ServiceConfig().clearance)
     signs = set()
     for q in rng.uniform(-np.pi, np.pi, (20, 6)):
-        positions = dense_robot.configuration(q, jacobians=False).point_positions
+        positions = dense_robot.configuration(q).point_positions
         compiled = arm.self_distances(positions)
         np.testing.assert_allclose(compiled, arm.self_distances_reference(positions), atol=1e-14)
         signs |= set(np.sign(compiled).tolist())

@@ -37,8 +37,8 @@ def test_point_jacobians_match_finite_differences(layout, rng, dense_robot, pape
         for i in range(6):
             step = np.zeros(6)
             step[i] = h
-            plus = robot.configuration(q + step, jacobians=False).point_positions
-            minus = robot.configuration(q - step, jacobians=False).point_positions
+            plus = robot.configuration(q + step).point_positions
+            minus = robot.configuration(q - step).point_positions
             numerical[:, :, i] = (plus - minus) / (2 * h)
         np.testing.assert_allclose(config.point_jacobians, numerical, atol=1e-7)
 
@@ -50,8 +50,8 @@ def test_grasp_jacobian_matches_finite_differences(rng, dense_robot):
         for i in range(6):
             step = np.zeros(6)
             step[i] = h
-            plus = dense_robot.configuration(q + step, jacobians=False)
-            minus = dense_robot.configuration(q - step, jacobians=False)
+            plus = dense_robot.configuration(q + step)
+            minus = dense_robot.configuration(q - step)
             linear = (plus.grasp_position - minus.grasp_position) / (2 * h)
             angular = pin.log3(plus.grasp_rotation @ minus.grasp_rotation.T) / (2 * h)
             np.testing.assert_allclose(config.grasp_jacobian[:3, i], linear, atol=1e-7)
@@ -128,7 +128,7 @@ def test_batched_forward_kinematics_equals_pinocchio(rng, dense_robot):
         np.testing.assert_allclose(reference[k], joints, atol=1e-12)
         frames = np.array([data.oMf[p.frame_id].translation for p in dense_robot.control_points])
         np.testing.assert_allclose(points[k], frames, atol=1e-12)
-        plain = Configuration(dense_robot, q, jacobians=False)
+        plain = Configuration(dense_robot, q)
         np.testing.assert_allclose(plain.joint_placements, joints, atol=1e-12)
         np.testing.assert_allclose(plain.point_positions, frames, atol=1e-12)
         grasp = data.oMf[dense_robot.grasp_frame_id]
@@ -145,8 +145,8 @@ def test_lever_bounds_bound_every_sphere_displacement(rng, dense_robot):
     for _ in range(50):
         q = rng.uniform(-np.pi, np.pi, 6)
         dq = rng.normal(0.0, 0.3, 6)
-        before = robot.sphere_centers(robot.configuration(q, jacobians=False).point_positions)
-        after = robot.sphere_centers(robot.configuration(q + dq, jacobians=False).point_positions)
+        before = robot.sphere_centers(robot.configuration(q).point_positions)
+        after = robot.sphere_centers(robot.configuration(q + dq).point_positions)
         moved = np.linalg.norm(after - before, axis=1)
         assert np.all(moved <= robot.lever_bounds @ np.abs(dq) + 1e-12)
     # and the bound is not vacuous: the tool's spheres move with every joint
@@ -155,7 +155,7 @@ def test_lever_bounds_bound_every_sphere_displacement(rng, dense_robot):
 
 def test_points_on_the_grasp_body_know_their_offset(rng, dense_robot):
     for q in random_configurations(rng, 3):
-        config = dense_robot.configuration(q, jacobians=False)
+        config = dense_robot.configuration(q)
         for point, position in zip(dense_robot.control_points, config.point_positions, strict=True):
             if point.offset_in_grasp is None:
                 continue

@@ -362,7 +362,7 @@ def test_converged_is_said_of_the_measured_arm_not_only_of_the_commanded_state(d
     output = bench.run(8.0)
     assert "converged" not in bench.states()
     assert output.state == "moving" and output.status.message == WAITING_FOR_ARM
-    measured = dense_robot.configuration(tuple(bench.q + lag), jacobians=False).grasp_position
+    measured = dense_robot.configuration(tuple(bench.q + lag)).grasp_position
     assert np.linalg.norm(measured - np.array(FREE_GOAL.position)) > 0.01  # really off
     assert output.status.evaluation.position_error < 0.01  # the commanded state is there
     bench.offset = np.zeros(6)
@@ -380,7 +380,7 @@ def test_an_arm_that_settles_outside_the_tolerance_is_no_longer_said_converged(d
     bench.loop.on_goal(FREE_GOAL, bench.t)
     assert bench.run(8.0, until=lambda o: o.state == "converged").state == "converged"
     lag = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
-    measured = dense_robot.configuration(tuple(bench.q + lag), jacobians=False).grasp_position
+    measured = dense_robot.configuration(tuple(bench.q + lag)).grasp_position
     off = float(np.linalg.norm(measured - np.array(FREE_GOAL.position)))
     tolerance = ServiceConfig().loop.position_tolerance
     assert tolerance < off < 2 * tolerance, off  # between one and two tolerances
@@ -587,7 +587,7 @@ def test_a_goal_configuration_that_cannot_be_found_again_is_retried_less_and_les
     bench.run(0.05)
     goal = bench.loop.goal
     assert goal is not None and goal.goal.configuration is not None
-    elbow = dense_robot.configuration(goal.goal.configuration, jacobians=False).point_positions[8]
+    elbow = dense_robot.configuration(goal.goal.configuration).point_positions[8]
     solves: list[float] = []
     solver = bench.loop.goal_solver
 

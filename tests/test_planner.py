@@ -29,14 +29,14 @@ def make_planner(robot, method=PROJECT, obstacles=SCENE.obstacles, fields=None, 
     fields = fields if fields is not None else FieldParams()
     planner = FieldPlanner(robot, fields, method, step if step is not None else StepParams())
     planner.set_obstacles(ObstacleArrays.pack(obstacles, fields.repulsive_gain))
-    rotation = robot.configuration(SCENE.start, jacobians=False).grasp_rotation
+    rotation = robot.configuration(SCENE.start).grasp_rotation
     planner.set_goal(Goal(np.array(SCENE.goal_position), rotation))
     return planner
 
 
 def goal_configuration(robot) -> np.ndarray:
     """The start's IK branch at the paper's goal pose."""
-    rotation = robot.configuration(SCENE.start, jacobians=False).grasp_rotation
+    rotation = robot.configuration(SCENE.start).grasp_rotation
     solution = solve_grasp_pose(robot, np.array(SCENE.goal_position), rotation, SCENE.start)
     assert solution.reached(1e-10, 1e-10)
     assert np.all(np.abs(solution.q) < np.pi)
@@ -118,7 +118,7 @@ def test_the_compiled_repulsion_equals_its_numpy_twin(method, whole_arm, dense_r
     terms = planner.terms
     reached = {"inside": 0, "adaptive": 0, "floor": 0}
     for q in near_obstacles(rng, dense_robot, planner, 40):
-        config = dense_robot.configuration(q, jacobians=False)
+        config = dense_robot.configuration(q)
         forces, potential, clearance, closest = terms._repulsion(config)
         expected = terms.repulsion_reference(config)
         np.testing.assert_allclose(forces, expected[0], rtol=1e-12, atol=1e-9)
@@ -146,8 +146,8 @@ def test_orientation_torque_is_minus_gradient_of_orientation_potential(dense_rob
         for i in range(6):
             step = np.zeros(6)
             step[i] = h
-            plus = planner.evaluate(dense_robot.configuration(q + step, jacobians=False))
-            minus = planner.evaluate(dense_robot.configuration(q - step, jacobians=False))
+            plus = planner.evaluate(dense_robot.configuration(q + step))
+            minus = planner.evaluate(dense_robot.configuration(q - step))
             gradient[i] = (plus.orientation_potential - minus.orientation_potential) / (2 * h)
         np.testing.assert_allclose(evaluation.orientation_torque, -gradient, rtol=1e-5, atol=1e-7)
 

@@ -31,7 +31,7 @@ def insides(arm, robot, q: np.ndarray, obstacles) -> dict[str, float]:
     the near pairs are measured on their meshes where their bounding spheres are within their
     safety distance, and elsewhere count with that bound (a lower bound, itself outside)."""
     p = arm.params
-    config = robot.configuration(q, jacobians=False)
+    config = robot.configuration(q)
     obstacle = config.obstacle_distances(obstacles)
     inside = {
         "obstacle": p.safety_distance - (float(obstacle.min()) if obstacle.size else np.inf),
@@ -68,7 +68,7 @@ def spheres_on_the_way(
 
     robot = loop.robot
     arm = loop.clearance.pairs
-    at_start = robot.configuration(np.array(START), jacobians=False)
+    at_start = robot.configuration(np.array(START))
     start = at_start.grasp_position
     rotation = rotation_from_rpy(TOOL_DOWN)
     spheres: list[Sphere] = []
@@ -179,7 +179,7 @@ def test_a_sphere_closing_on_an_obstacle_is_damped_by_its_predicted_distance(see
         normal = -ahead
         row = -normal @ config.point_jacobians[k]
         step = 1e-6
-        moved = dense_robot.configuration(q + step * velocity, jacobians=False)
+        moved = dense_robot.configuration(q + step * velocity)
         later = arm.distances(moved, obstacles, near=False).obstacles[k, 0]
         assert row @ velocity == pytest.approx((distance - later) / step, rel=1e-4, abs=1e-6)
         predicted = distance - params.arm_prediction_horizon * row @ velocity
@@ -285,7 +285,7 @@ def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):
     bench.loop.on_goal(GoalRequest("g", (0.4, 0.2, 0.3), rpy=TOOL_DOWN), bench.t)
     bench.run(0.5)
     # A sphere appears on the forearm.
-    config = dense_robot.configuration(bench.q, jacobians=False)
+    config = dense_robot.configuration(bench.q)
     forearm = next(k for k, p in enumerate(dense_robot.control_points) if p.body == "forearm")
     center = config.point_positions[forearm] + np.array([0.0, 0.0, 0.03])
     bench.loop.on_obstacles(
@@ -296,7 +296,7 @@ def test_an_arm_with_an_obstacle_on_it_moves_out(dense_robot):
     assert before < 0.0
     bench.run(3.0)
     after = arm.measure(
-        dense_robot.configuration(bench.q, jacobians=False), bench.loop.obstacles.arrays
+        dense_robot.configuration(bench.q), bench.loop.obstacles.arrays
     ).min_obstacle
     assert after > before + 0.02, (before, after)
 
@@ -308,7 +308,7 @@ def drive_a_ball_at_the_arm(bench: Bench, seed: int) -> float:
     docs/safety.md). Returns the smallest clearance over every commanded position."""
     robot = bench.loop.robot
     rng = np.random.default_rng(seed)
-    config = robot.configuration(bench.q, jacobians=False)
+    config = robot.configuration(bench.q)
     body = ("forearm", "wrist_1", "wrist_2", "wrist_3", "tool")[seed % 5]
     rows = [k for k, p in enumerate(robot.control_points) if p.body == body]
     target = config.point_positions[rng.choice(rows)]
@@ -325,7 +325,7 @@ def drive_a_ball_at_the_arm(bench: Bench, seed: int) -> float:
         ball = replace(ball, velocity=tuple(velocity))
         bench.loop.on_obstacles("ball", ObstacleSet(bench.t, 1.0, (ball,)), bench.t)
         bench.run(bench.period)
-        at = robot.configuration(bench.q, jacobians=False)
+        at = robot.configuration(bench.q)
         worst = min(worst, arm.measure(at, bench.loop.obstacles.arrays).min_obstacle)
     return worst
 

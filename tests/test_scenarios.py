@@ -44,7 +44,7 @@ def test_every_family_builds_a_reachable_collision_free_goal(
 ) -> None:
     scenario = builder.build(family, 0)
     assert scenario.goal.quaternion is not None
-    at_goal = robot.configuration(scenario.goal_configuration, jacobians=False)
+    at_goal = robot.configuration(scenario.goal_configuration)
     assert np.linalg.norm(at_goal.grasp_position - np.array(scenario.goal.position)) < 1e-5
     goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
     assert np.linalg.norm(orientation_error(at_goal.grasp_rotation, goal_rotation)) < 1e-5
@@ -57,8 +57,8 @@ def test_every_family_builds_a_reachable_collision_free_goal(
     # ... and on the planner's own collision model.
     arm = ArmClearance(robot, ClearanceParams())
     obstacles = pack_set("scene", ObstacleSet(0.0, math.inf, scenario.spheres), 1e-4)
-    assert arm.clear(arm.measure(robot.configuration(q, jacobians=False), obstacles))
-    assert arm.clear(arm.measure(robot.configuration(scenario.start, jacobians=False), obstacles))
+    assert arm.clear(arm.measure(robot.configuration(q), obstacles))
+    assert arm.clear(arm.measure(robot.configuration(scenario.start), obstacles))
     # Every body the judge checks is also given to the planners as spheres (or moves).
     assert scenario.spheres or scenario.moving
 
@@ -131,7 +131,7 @@ def test_a_run_to_the_goal_configuration_succeeds_and_a_run_through_a_body_is_a_
     assert good.min_self_clearance_m > 0.0 and math.isinf(good.min_scene_clearance_m)
     assert good.peak_jerk_rad_s3 > 0.0 and good.time_to_goal_s <= good.duration_s
     # Through the ball: a scenario whose only body sits on the goal configuration's tool.
-    at_goal = robot.configuration(scenario.goal_configuration, jacobians=False)
+    at_goal = robot.configuration(scenario.goal_configuration)
     blocked = Scenario(
         "probe",
         0,
@@ -161,10 +161,10 @@ class StopsShort(StraightLine):
     def __init__(self, robot: RobotModel, scenario: Scenario) -> None:
         goal = np.array(scenario.goal_configuration)
         start = np.array(scenario.start)
-        grasp = robot.configuration(goal, jacobians=False).grasp_position
+        grasp = robot.configuration(goal).grasp_position
         # the last bit of the straight joint line, scaled to 3 mm of grasp-point motion
         near = goal + (start - goal) * 1e-3
-        moved = np.linalg.norm(robot.configuration(near, jacobians=False).grasp_position - grasp)
+        moved = np.linalg.norm(robot.configuration(near).grasp_position - grasp)
         super().__init__(tuple(goal + (start - goal) * 1e-3 * 0.003 / moved))
 
 
@@ -242,7 +242,7 @@ def test_neo_sees_the_same_robot(neo: NeoController, robot: RobotModel) -> None:
     for _ in range(20):
         q = rng.uniform(robot.lower_limits, robot.upper_limits)
         pose = neo.grasp_pose(q)
-        config = robot.configuration(q, jacobians=False)
+        config = robot.configuration(q)
         assert np.allclose(pose[:3, 3], config.grasp_position, atol=1e-9)
         assert np.allclose(pose[:3, :3], config.grasp_rotation, atol=1e-9)
 
@@ -251,7 +251,7 @@ def test_neo_moves_towards_the_goal_and_keeps_its_collision_dampers(
     neo: NeoController, robot: RobotModel
 ) -> None:
     q = np.array((0.3, -1.2, 1.4, -1.7, -1.5, 0.2))
-    start = robot.configuration(q, jacobians=False)
+    start = robot.configuration(q)
     goal_position = start.grasp_position + np.array((0.1, -0.05, -0.1))
     # A ball of 5 cm beside the arm, 2 to 3 cm from the nearest control sphere.
     positions, radii = start.point_positions, robot.radii
@@ -271,7 +271,7 @@ def test_neo_moves_towards_the_goal_and_keeps_its_collision_dampers(
     error = np.linalg.norm(goal_position - start.grasp_position)
     for _ in range(100):
         q = q + neo.step(q, goal_position, start.grasp_rotation, obstacles) * 0.008
-    after = robot.configuration(q, jacobians=False)
+    after = robot.configuration(q)
     assert np.linalg.norm(goal_position - after.grasp_position) < 0.8 * error
     assert neo.failed_solves == 0
 
@@ -285,7 +285,7 @@ def test_neo_keeps_the_floor_as_the_project_does(robot: RobotModel, floor: bool)
     neo = NeoController(robot, NeoParams(floor=floor))
     heights = FloorModel(robot, 0.0)
     q = np.array((0.3, -1.2, 1.4, -1.7, -1.5, 0.2))
-    start = robot.configuration(q, jacobians=False)
+    start = robot.configuration(q)
     goal_position = np.array((start.grasp_position[0], start.grasp_position[1], -0.1))
     lowest = math.inf
     for _ in range(600):
@@ -294,7 +294,7 @@ def test_neo_keeps_the_floor_as_the_project_does(robot: RobotModel, floor: bool)
             + neo.step(q, goal_position, start.grasp_rotation, ObstacleArrays.pack((), 1e-4))
             * 0.008
         )
-        config = robot.configuration(q, jacobians=False)
+        config = robot.configuration(q)
         lowest = min(lowest, float(heights.distances(config.joint_placements).distance.min()))
     if floor:
         assert neo.params.safety_distance - 1e-3 <= lowest < neo.params.safety_distance + 0.01

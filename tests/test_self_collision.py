@@ -50,7 +50,7 @@ def test_piece_distances_bound_the_mesh_distances_from_below(dense_robot, judge)
     rng = np.random.default_rng(7)
     gaps, contacts = [], 0
     for q in rng.uniform(-np.pi, np.pi, (150, 6)):
-        config = dense_robot.configuration(q, jacobians=False)
+        config = dense_robot.configuration(q)
         measured = near.measure(config.joint_placements, cutoff=0.05)
         meshes = mesh_pair_distances(judge, q)
         for k, pair in enumerate(near.body_pairs):
@@ -87,8 +87,8 @@ def test_rows_are_the_derivatives_of_the_distances(dense_robot, overlapping):
         rows = near.rows(measured, pairs, config.joint_jacobian)
         direction = rng.normal(size=6)
         h = 1e-6
-        ahead = dense_robot.configuration(q + h * direction, jacobians=False)
-        behind = dense_robot.configuration(q - h * direction, jacobians=False)
+        ahead = dense_robot.configuration(q + h * direction)
+        behind = dense_robot.configuration(q - h * direction)
         d_ahead = near.measure(ahead.joint_placements, cutoff=0.05).distance[pairs]
         d_behind = near.measure(behind.joint_placements, cutoff=0.05).distance[pairs]
         numeric = (d_ahead - d_behind) / (2 * h)
@@ -102,8 +102,8 @@ def test_levers_bound_how_fast_a_pair_distance_changes(dense_robot):
     rng = np.random.default_rng(5)
     for q in rng.uniform(-np.pi, np.pi, (40, 6)):
         dq = rng.normal(0.0, 0.05, 6)
-        before = dense_robot.configuration(q, jacobians=False)
-        after = dense_robot.configuration(q + dq, jacobians=False)
+        before = dense_robot.configuration(q)
+        after = dense_robot.configuration(q + dq)
         d0 = near.measure(before.joint_placements, cutoff=np.inf).distance
         d1 = near.measure(after.joint_placements, cutoff=np.inf).distance
         assert np.all(np.abs(d1 - d0) <= near.levers @ np.abs(dq) + 1e-6)

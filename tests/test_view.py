@@ -45,7 +45,7 @@ def test_every_mesh_lies_on_its_bodys_collision_spheres_at_random_configurations
     checked = 0
     for _ in range(5):
         q = rng.uniform(robot.lower_limits, robot.upper_limits)
-        config = robot.configuration(q, jacobians=False)
+        config = robot.configuration(q)
         for name, body in body_of_mesh.items():
             if name not in meshes:
                 continue
@@ -64,7 +64,7 @@ def test_every_mesh_lies_on_its_bodys_collision_spheres_at_random_configurations
 
 def test_the_tool_mesh_reaches_from_the_flange_to_the_grasp_point(robot):
     tool = next(mesh for mesh in arm_meshes(robot) if mesh.name == "tool")
-    config = robot.configuration(np.array([0.3, -1.2, 1.1, -1.4, -1.2, 0.4]), jacobians=False)
+    config = robot.configuration(np.array([0.3, -1.2, 1.1, -1.4, -1.2, 0.4]))
     placement = tool.placement(config)
     world = tool.vertices @ placement[:3, :3].T + placement[:3, 3]
     axis = placement[:3, 2]
@@ -202,7 +202,7 @@ def test_the_view_shows_the_live_cell_and_its_goal_controls_drive_the_arm(live_c
             "status, joint state and obstacles",
         )
         assert view.panel.state.value == snapshot.status["state"]
-        config = robot.configuration(snapshot.joint_state.position, jacobians=False)
+        config = robot.configuration(snapshot.joint_state.position)
         for mesh, handle in zip(view.scene._meshes, view.scene._mesh_handles, strict=True):
             placement = mesh.placement(config)
             assert np.allclose(handle.position, placement[:3, 3], atol=1e-6), mesh.name
@@ -229,7 +229,7 @@ def test_the_view_shows_the_live_cell_and_its_goal_controls_drive_the_arm(live_c
         assert view.panel.state.value == "converged"
         assert done.goal is not None and done.goal.id == sent.id
         assert view.scene._goal.visible
-        final = robot.configuration(done.joint_state.position, jacobians=False).grasp_position
+        final = robot.configuration(done.joint_state.position).grasp_position
         assert np.linalg.norm(final - np.array(target.position)) < 0.02
         assert np.linalg.norm(start - np.array(target.position)) > 0.1  # it did move there
         assert len(view.scene.trail) > 20

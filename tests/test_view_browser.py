@@ -195,7 +195,7 @@ def test_the_view_in_a_browser_renders_the_cell_and_sends_a_scene_goal_the_arm_f
         assert drawn > 0.02 and colours > 30, (drawn, colours)
         assert obstacles > 0.002, obstacles  # the printer's spheres, in their source's colour
         with lock:
-            start = robot.configuration(grasp[-1], jacobians=False).grasp_position
+            start = robot.configuration(grasp[-1]).grasp_position
 
         # pick the printer's goal from the page's list, as a user clicks it
         picker = driver.execute_script(
@@ -229,7 +229,7 @@ def test_the_view_in_a_browser_renders_the_cell_and_sends_a_scene_goal_the_arm_f
         )
         assert done is not None, client.last_status
         with lock:
-            final = robot.configuration(grasp[-1], jacobians=False).grasp_position
+            final = robot.configuration(grasp[-1]).grasp_position
         assert np.linalg.norm(final - np.array(printer.position)) < 0.02
         assert np.linalg.norm(start - np.array(printer.position)) > 0.1  # it moved there
         wait_page(

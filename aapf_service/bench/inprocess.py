@@ -71,7 +71,7 @@ class EchoBench:
         """``count`` ticks of approaches to the printer goal and back to the start pose, each
         held for 25 ticks once it ended: per tick its duration [s] and, on the tick a goal is
         left, how it ended (else ``""``)."""
-        home = robot.configuration(tuple(self.q), jacobians=False).grasp_position
+        home = robot.configuration(tuple(self.q)).grasp_position
         goals = [
             goal_of("printer", robot),
             GoalRequest("home", (float(home[0]), float(home[1]), float(home[2]))),

@@ -141,7 +141,7 @@ def goal_of(scene_name: str, robot: RobotModel) -> GoalRequest:
     if scene.goal_quaternion is not None:
         rotation = rotation_from_quaternion(scene.goal_quaternion)
     else:
-        rotation = robot.configuration(scene.start, jacobians=False).grasp_rotation
+        rotation = robot.configuration(scene.start).grasp_rotation
     x, y, z, w = (float(v) for v in quaternion_from_rotation(rotation))
     return GoalRequest(scene.name, scene.goal_position, quaternion=(x, y, z, w))
 

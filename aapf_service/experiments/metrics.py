@@ -51,11 +51,11 @@ class ArmProbe:
 
     def positions(self, q: FloatArray) -> FloatArray:
         """Control point centres at ``q`` [m], shape (N, 3)."""
-        return self.robot.configuration(q, jacobians=False).point_positions
+        return self.robot.configuration(q).point_positions
 
     def chain(self, q: FloatArray) -> FloatArray:
         """The chain's frame origins at ``q`` [m], shape (7, 3) (:data:`CHAIN_FRAMES`)."""
-        config = self.robot.configuration(q, jacobians=False)
+        config = self.robot.configuration(q)
         return np.array([config.frame_position(f) for f in self._frames])
 
     def clearance(self, positions: FloatArray, obstacles: ObstacleArrays) -> float:

@@ -203,7 +203,7 @@ def goal_for(scene: Scene, robot: RobotModel, orientation_control: bool) -> Goal
     if scene.goal_quaternion is not None:
         rotation = rotation_from_quaternion(scene.goal_quaternion)
     else:
-        rotation = robot.configuration(scene.start, jacobians=False).grasp_rotation
+        rotation = robot.configuration(scene.start).grasp_rotation
     return Goal(np.array(scene.goal_position), rotation, orientation_control)
 
 

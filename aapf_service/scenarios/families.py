@@ -219,7 +219,7 @@ def _shipped(
     if scene.scene.goal_quaternion is not None:
         rotation = rotation_from_quaternion(scene.scene.goal_quaternion)
     else:
-        rotation = robot.configuration(scene.scene.start, jacobians=False).grasp_rotation
+        rotation = robot.configuration(scene.scene.start).grasp_rotation
     return scene.bodies, spheres, goal, rotation
 
 
@@ -394,7 +394,7 @@ def reach_around(rng: np.random.Generator, robot: RobotModel) -> Draft:
     """The reach-around local minimum (RLMP, which the paper names after Byrne et al.): a ball
     (8 to 14 cm) or a board in the way, on the straight line from the start's grasp point to the
     goal; the arm has to go around it."""
-    start = np.array(robot.configuration(HOME, jacobians=False).grasp_position)
+    start = np.array(robot.configuration(HOME).grasp_position)
     reach, azimuth = rng.uniform(0.45, 0.7), rng.uniform(-2.5, 2.5)
     goal = np.array((reach * math.cos(azimuth), reach * math.sin(azimuth), rng.uniform(0.1, 0.4)))
     between = start + rng.uniform(0.45, 0.65) * (goal - start)
@@ -419,7 +419,7 @@ def reach_around(rng: np.random.Generator, robot: RobotModel) -> Draft:
 def moving_ball(rng: np.random.Generator, robot: RobotModel) -> Draft:
     """A free-space goal in front of the robot and a ball of 5 to 8 cm crossing the grasp
     point's straight path at 0.2 to 0.6 m/s, timed to pass its middle 1 to 3 s after the start."""
-    start = np.array(robot.configuration(HOME, jacobians=False).grasp_position)
+    start = np.array(robot.configuration(HOME).grasp_position)
     reach, azimuth = rng.uniform(0.45, 0.7), rng.uniform(-1.2, 1.2)
     goal = np.array((reach * math.cos(azimuth), reach * math.sin(azimuth), rng.uniform(0.2, 0.5)))
     middle = 0.5 * (start + goal)
@@ -501,7 +501,7 @@ class ScenarioBuilder:
             ObstacleSet(0.0, math.inf, draft.spheres + moving_spheres(draft.moving, 0.0)),
             1e-4,
         )
-        at_start = arm.measure(self.robot.configuration(draft.start, jacobians=False), obstacles)
+        at_start = arm.measure(self.robot.configuration(draft.start), obstacles)
         if at_start.min_obstacle < safety + MODEL_START_MARGIN or not arm.clear(at_start):
             return None
         pose = arm.goal_pose_clearance(
@@ -521,7 +521,7 @@ class ScenarioBuilder:
             at_goal = judge.distances(solution.q)
             if at_goal.scene < GOAL_CLEARANCE or at_goal.self <= 0.005:
                 continue
-            model = arm.measure(self.robot.configuration(solution.q, jacobians=False), obstacles)
+            model = arm.measure(self.robot.configuration(solution.q), obstacles)
             p = arm.params
             if (
                 model.min_obstacle >= p.safety_distance + MODEL_MARGIN

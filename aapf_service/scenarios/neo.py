@@ -186,11 +186,9 @@ class NeoController:
         when nothing is near."""
         p = self.params
         config = self.robot.configuration(q)
-        assert config.point_jacobians is not None
         rows: list[FloatArray] = []
         distances: list[float] = []
         if self._floor is not None:
-            assert config.joint_jacobian is not None
             floor = self._floor.distances(config.joint_placements)
             close = np.flatnonzero(floor.distance < p.influence_distance)
             # the height's rate, negated: the approach toward the floor, as n . J qd

@@ -216,7 +216,7 @@ class NeoDriver:
         )
         qd = self.neo.step(q, self.goal_position, self.goal_rotation, arrays)
         command = self.robot.clip_to_limits(q + qd * self.period)
-        config = self.robot.configuration(command, jacobians=False)
+        config = self.robot.configuration(command)
         position = config.grasp_position
         angle = float(np.linalg.norm(orientation_error(config.grasp_rotation, self.goal_rotation)))
         if self.tolerance.met(float(np.linalg.norm(self.goal_position - position)), angle):
@@ -293,14 +293,14 @@ def run(
     goal_rotation = rotation_from_quaternion(scenario.goal.quaternion)
     q = np.array(scenario.start, dtype=np.float64)
     driver.start(scenario, moving_spheres(scenario.moving, 0.0))
-    commanded, times, grasp = [q], [0.0], [robot.configuration(q, jacobians=False).grasp_position]
+    commanded, times, grasp = [q], [0.0], [robot.configuration(q).grasp_position]
     reason, reached_at = "", math.nan
     t = 0.0
     while t < TIME_LIMIT:
         command, ended = driver.tick(q, t, moving_spheres(scenario.moving, t))
         t += period
         q = np.asarray(command, dtype=np.float64)
-        config = robot.configuration(q, jacobians=False)
+        config = robot.configuration(q)
         commanded.append(q)
         times.append(t)
         grasp.append(config.grasp_position)
@@ -314,7 +314,7 @@ def run(
             break
     else:
         reason = f"time limit ({TIME_LIMIT:.0f} s)"
-    final = robot.configuration(q, jacobians=False)
+    final = robot.configuration(q)
     position_error = float(np.linalg.norm(goal_position - final.grasp_position))
     orientation = float(np.linalg.norm(orientation_error(final.grasp_rotation, goal_rotation)))
     judge = MeshJudge(scenario.bodies + moving_bodies(scenario.moving, 0.0))

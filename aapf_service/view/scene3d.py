@@ -165,7 +165,7 @@ class CellScene:
             self._drawn_position is None or state.position != self._drawn_position
         )
         if state is not None and (moved or obstacles_changed or self._spheres_toggled):
-            config = self.robot.configuration(state.position, jacobians=False)
+            config = self.robot.configuration(state.position)
             self.configuration = config
             self._draw_arm(config, live)
             self._draw_trail(config.grasp_position)

@@ -56,6 +56,7 @@ from robot_bridge.ur_rtde import (
     ServoParams,
     URControl,
     URReceiver,
+    check_rate,
     detect_rate,
 )
 
@@ -74,7 +75,9 @@ class BridgeConfig:
         robot: The controller's address (its RTDE interface listens on port 30004).
         rate: The controller's rate [Hz]: 125 (CB3, the UR5) or 500 (e-series); ``None``
             (the default): asked of the controller (its software version, from the
-            dashboard server: :func:`robot_bridge.ur_rtde.detect_rate`).
+            dashboard server: :func:`robot_bridge.ur_rtde.detect_rate`). A rate given is
+            checked the same way where the dashboard answers: one faster than the
+            controller's is an error (:func:`robot_bridge.ur_rtde.check_rate`).
         dry_run: Publish joint states only, never command motion.
         command_timeout: A command that arrived longer ago than this is stale: stop [s].
         max_velocity: Joint speed limit of the command stream [rad/s]: a command stepping
@@ -188,6 +191,8 @@ def main(config: BridgeConfig) -> int:
                 hz, version = detect_rate(config.robot)
                 log.info("controller %s runs PolyScope %s: %.0f Hz", config.robot, version, hz)
                 supervisor = supervisor_at(hz)
+            else:
+                log.info("%s; the bridge at the given %.0f Hz", check_rate(config.robot, hz), hz)
             robot = URReceiver(config.robot, hz)
             if not config.dry_run:
                 control = URControl(config.robot, hz, config.servo)

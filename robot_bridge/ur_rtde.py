@@ -76,10 +76,10 @@ def rate_of_version(version: str) -> float:
     )
 
 
-def detect_rate(address: str, timeout: float = 2.0) -> tuple[float, str]:
-    """The controller's rate [Hz] and its software version, asked of its dashboard server
-    (port 29999) through ur_rtde's dashboard client; raises ``RobotError`` when it does not
-    answer within about ``timeout`` [s] or gives a version this bridge does not know."""
+def _ask_version(address: str, timeout: float) -> str:
+    """The controller's software version, asked of its dashboard server (port 29999) through
+    ur_rtde's dashboard client; raises ``RobotError`` when it does not answer within about
+    ``timeout`` [s]."""
     try:
         import dashboard_client
     except ImportError as error:
@@ -87,22 +87,48 @@ def detect_rate(address: str, timeout: float = 2.0) -> tuple[float, str]:
     client = dashboard_client.DashboardClient(address)
     try:
         client.connect(int(1000 * timeout))
-        version = str(client.polyscopeVersion())
+        return str(client.polyscopeVersion())
     except RuntimeError as error:
-        raise RobotError(
-            address,
-            f"no dashboard server on port 29999 to tell the controller's rate ({error}); "
-            "give it with --rate 125 (CB3) or --rate 500 (e-series)",
-        ) from error
+        raise RobotError(address, f"no dashboard server on port 29999 ({error})") from error
     finally:
         try:
             client.disconnect()
         except RuntimeError as error:
             log.debug("closing the dashboard connection: %s", error)
+
+
+def detect_rate(address: str, timeout: float = 2.0) -> tuple[float, str]:
+    """The controller's rate [Hz] and its software version (its dashboard server asked);
+    raises ``RobotError`` when it does not answer within about ``timeout`` [s] or gives a
+    version this bridge does not know."""
+    hint = "give the controller's rate with --rate 125 (CB3) or --rate 500 (e-series)"
+    try:
+        version = _ask_version(address, timeout)
+    except RobotError as error:
+        raise RobotError(address, f"{error.detail} to tell the rate; {hint}") from error
     try:
         return rate_of_version(version), version
     except ConfigError as error:
-        raise RobotError(address, f"{error}; give the rate with --rate 125 or 500") from error
+        raise RobotError(address, f"{error}; {hint}") from error
+
+
+def check_rate(address: str, rate: float, timeout: float = 2.0) -> str:
+    """Whether a controller can run the bridge at the ``rate`` [Hz] it was given: its RTDE
+    interface serves no faster than its own cycle (a CB3's 125 Hz), so a rate above that
+    raises ``RobotError``; a rate below it is allowed (servoJ interpolates over the longer
+    period). Returns what was found, in words; a controller whose dashboard server does not
+    answer (or whose version is not known) cannot be checked: said so, not an error."""
+    try:
+        controller_rate, version = detect_rate(address, timeout)
+    except RobotError as error:
+        return f"--rate {rate:g} not checked against the controller: {error.detail}"
+    if rate > controller_rate:
+        raise RobotError(
+            address,
+            f"--rate {rate:g} is faster than the controller, which runs PolyScope {version} "
+            f"at {controller_rate:.0f} Hz: give --rate {controller_rate:.0f} (or none)",
+        )
+    return f"controller {address} runs PolyScope {version} at {controller_rate:.0f} Hz"
 
 
 @dataclass(frozen=True, eq=False)

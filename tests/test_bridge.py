@@ -88,14 +88,21 @@ def emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes
 
 @pytest.mark.parametrize(
     ("major", "rate", "given"),
-    [(3, 125.0, True), (5, 500.0, True), (3, 125.0, False), (5, 500.0, False)],
-    ids=["cb3-125hz", "e-series-500hz", "cb3-asked", "e-series-asked"],
+    [
+        (3, 125.0, True),
+        (5, 500.0, True),
+        (5, 125.0, True),
+        (3, 125.0, False),
+        (5, 500.0, False),
+    ],
+    ids=["cb3-125hz", "e-series-500hz", "e-series-125hz", "cb3-asked", "e-series-asked"],
 )
 def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_moves(
     tmp_path, major, rate, given
 ):
-    """At the rate given, or, without ``--rate``, at the rate of the controller's software
-    version (PolyScope 3: 125 Hz, 5: 500 Hz, asked of its dashboard server)."""
+    """At the rate given (checked against the controller's: an e-series may run slower than
+    its 500 Hz), or, without ``--rate``, at the rate of the controller's software version
+    (PolyScope 3: 125 Hz, 5: 500 Hz, asked of its dashboard server)."""
     host = next_host()
     emulator_log = tmp_path / "emulator.log"
     with running(
@@ -103,10 +110,12 @@ def test_a_dry_run_publishes_the_controllers_joint_states_at_its_rate_and_never_
         emulator_log,
     ):
         wait_for_line(emulator_log, "listening")
-        _dry_run_at(host, emulator_log, tmp_path, rate, given)
+        _dry_run_at(host, emulator_log, tmp_path, major, rate, given)
 
 
-def _dry_run_at(host: str, emulator_log: Path, tmp_path: Path, rate: float, given: bool) -> None:
+def _dry_run_at(
+    host: str, emulator_log: Path, tmp_path: Path, major: int, rate: float, given: bool
+) -> None:
     port = free_port()
     keys = Keys("bridge_dry")
     with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
@@ -139,9 +148,12 @@ def _dry_run_at(host: str, emulator_log: Path, tmp_path: Path, rate: float, give
         assert any(reply.ok is not None for reply in alive)
     text = bridge_log.read_text()
     assert "robot mode running, safety mode normal" in text
-    if not given:
-        major = 3 if rate == 125.0 else 5  # the emulator's
-        assert f"controller {host} runs PolyScope {major}." in text and f": {rate:.0f} Hz" in text
+    assert f"controller {host} runs PolyScope {major}." in text
+    if given:
+        controller = 125 if major == 3 else 500
+        assert f"at {controller} Hz; the bridge at the given {rate:.0f} Hz" in text, text
+    else:
+        assert f": {rate:.0f} Hz" in text
     # never any motion: no input recipe (ur_rtde's control interface sets one up first)
     assert "input recipe" not in emulator_log.read_text()
 
@@ -453,6 +465,49 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
         states = [(s.state, s.reason) for s in heard]  # type: ignore[attr-defined]
     assert [state for state, _ in states] == ["connecting", "error"], states
     assert f"robot {host}: {reason}" in states[1][1]
+
+
+def test_a_rate_faster_than_the_controllers_is_a_clear_error_and_a_nonzero_exit(tmp_path):
+    """``--rate 500`` for a CB3 (PolyScope 3, 125 Hz): exit 1 within seconds, naming both
+    rates, ``error`` on ``{ns}/robot_status``, and no RTDE session was ever set up."""
+    host = next_host()
+    emulator_log = tmp_path / "emulator.log"
+    with running(
+        [str(ROOT / "tests" / "ur_emulator.py"), "--host", host, "--major", "3"], emulator_log
+    ):
+        wait_for_line(emulator_log, "listening")
+        port = free_port()
+        keys = Keys("bridge_rate")
+        with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+            heard: list[RobotStatus] = []
+            lock = threading.Lock()
+
+            def on_status(sample: zenoh.Sample) -> None:
+                status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
+                with lock:
+                    heard.append(status)
+
+            session.declare_subscriber(keys.robot_status, on_status)
+            args = ["-m", "robot_bridge", "--robot-ip", host, "--rate", "500"]
+            args += ["--connect", endpoint(port), "--ns", keys.ns]
+            log = tmp_path / "bridge.log"
+            started = time.monotonic()
+            with running(args, log) as bridge:
+                assert bridge.wait(timeout=30) == 1, log.read_text()
+            elapsed = time.monotonic() - started
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:
+                with lock:
+                    if any(s.state == "error" for s in heard):
+                        break
+                time.sleep(0.05)
+    assert elapsed < 15.0
+    reason = "--rate 500 is faster than the controller, which runs PolyScope 3."
+    assert reason in log.read_text() and "at 125 Hz: give --rate 125" in log.read_text()
+    with lock:
+        errors = [s.reason for s in heard if s.state == "error"]
+    assert errors and reason in errors[0], [(s.state, s.reason) for s in heard]
+    assert "RTDE client connected" not in emulator_log.read_text()  # no RTDE session
 
 
 def test_a_controller_that_goes_away_and_comes_back_is_reconnected_without_motion(

@@ -365,14 +365,14 @@ def largest_displacements(positions: FloatArray, start: FloatArray) -> FloatArra
     return out
 
 
-@njit("f8[::1](f8[:, ::1])", cache=True, nogil=True)
-def excursions(samples: FloatArray) -> FloatArray:
-    """Each joint's largest distance from its first sample over ``samples`` (K, 6) [rad]."""
+@njit("f8[::1](f8[:, ::1], f8[::1])", cache=True, nogil=True)
+def excursions(samples: FloatArray, origin: FloatArray) -> FloatArray:
+    """Each joint's largest distance from ``origin`` (6,) over ``samples`` (K, 6) [rad]."""
     count, joints = samples.shape
     out = np.zeros(joints)
-    for k in range(1, count):
+    for k in range(count):
         for j in range(joints):
-            distance = abs(samples[k, j] - samples[0, j])
+            distance = abs(samples[k, j] - origin[j])
             if distance > out[j]:
                 out[j] = distance
     return out

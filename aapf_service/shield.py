@@ -208,7 +208,7 @@ class StopShield:
         # include 0 rad on some joints, which is safe but far too loose).
         samples = np.ascontiguousarray(samples, dtype=np.float64)
         first = samples[0]
-        excursion = kernels.excursions(samples)
+        excursion = kernels.excursions(samples, first)
         at_start = self.robot.configuration(first)
         start_positions = at_start.point_positions
         start_distances = arm.distances(at_start, obstacles, near=False, floor=near)
@@ -379,9 +379,9 @@ class StopShield:
         the printer approach among 10,000 spheres, past the near list's skin, so a quarter of
         the ticks checked their stops against the shield's wide list (5,400 spheres)."""
         excursion = np.zeros(N_JOINTS)
+        origin = np.ascontiguousarray(position, dtype=np.float64)
         for stop in stops:
-            samples = self._sample(stop, 0.0)
-            excursion = np.maximum(excursion, np.max(np.abs(samples - position[None]), axis=0))
+            excursion = np.maximum(excursion, kernels.excursions(self._sample(stop, 0.0), origin))
         n = len(self.clearance.radii)
         bound = float(np.max(self.robot.lever_bounds[:n] @ excursion))
         if bound < enough:

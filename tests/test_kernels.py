@@ -82,11 +82,12 @@ def test_largest_displacements_are_the_largest_distances_from_the_start(rng):
     np.testing.assert_allclose(kernels.largest_displacements(positions, start), expected)
 
 
-def test_excursions_are_the_largest_joint_distances_from_the_first_sample(rng):
+def test_excursions_are_the_largest_joint_distances_from_the_origin(rng):
     for count in (1, 2, 40):
         samples = rng.normal(0.0, 1.0, (count, 6))
-        expected = np.max(np.abs(samples - samples[0][None]), axis=0)
-        np.testing.assert_array_equal(kernels.excursions(samples), expected)
+        for origin in (samples[0], rng.normal(0.0, 1.0, 6)):
+            expected = np.max(np.abs(samples - origin[None]), axis=0)
+            np.testing.assert_array_equal(kernels.excursions(samples, origin), expected)
 
 
 @pytest.mark.parametrize("obstacles", [0, 1, 37])

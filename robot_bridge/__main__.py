@@ -28,16 +28,12 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import zenoh
-
 from aapf_service.blas import single_blas_thread
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
 from aapf_service.protocol import (
-    ProtocolError,
-    decode_joint_command,
     encode_joint_state,
 )
 from aapf_service.rate import Rate
@@ -49,8 +45,9 @@ from aapf_service.session import (
 )
 from robot_bridge.bridge import BridgeLoop
 from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
+from robot_bridge.inbox import CommandInbox
 from robot_bridge.status import StatusPublisher
-from robot_bridge.supervisor import BridgeSupervisor, Received, SupervisorParams
+from robot_bridge.supervisor import BridgeSupervisor, SupervisorParams
 from robot_bridge.ur_rtde import (
     CONTROLLER_RATES,
     ServoParams,
@@ -111,28 +108,6 @@ class BridgeConfig:
             raise ConfigError("rate", self.rate, "125 (CB3) or 500 (e-series) Hz")
         if not (math.isfinite(self.command_timeout) and 0.0 < self.command_timeout <= 1.0):
             raise ConfigError("command-timeout", self.command_timeout, "in (0, 1] s")
-
-
-class CommandInbox:
-    """The newest joint command off the wire (a latest-value channel), decoded once per cycle;
-    a malformed one is counted and logged, and the last good one stays."""
-
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self._subscriber = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-        self.received: Received | None = None
-        self.rejected = 0
-
-    def take(self, now: float) -> Received | None:
-        sample = self._subscriber.try_recv()
-        if sample is not None:
-            try:
-                command = decode_joint_command(str(sample.key_expr), sample.payload.to_bytes())
-            except ProtocolError as error:
-                self.rejected += 1
-                log.warning("rejected: %s", error)
-            else:
-                self.received = Received(command, now)
-        return self.received
 
 
 class RtdePacer:

@@ -31,7 +31,8 @@ import numpy.typing as npt
 
 from aapf_service.errors import ConfigError
 from aapf_service.protocol import JointState, RobotSideState, RobotStatus
-from robot_bridge.supervisor import Action, BridgeSupervisor, Received
+from robot_bridge.inbox import Received
+from robot_bridge.supervisor import Action, BridgeSupervisor
 from robot_bridge.ur_rtde import ControllerState
 
 FloatArray = npt.NDArray[np.float64]

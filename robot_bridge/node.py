@@ -12,6 +12,11 @@ simulator whose process was paused steps the time it missed by these same rules,
 period. It declares ``{ns}/alive/robot``. A command the UR bridge would refuse (a joint
 outside its limits, a step faster than the speed limit: :mod:`robot_bridge.command_rules`) is
 not followed here either, so a planner the real robot would stop fails its tests on the sim.
+
+``RobotNode.cycle(received, now) -> NodeOutput`` is one-way, as the bridge's
+``BridgeLoop.cycle``: it gets the newest command already decoded
+(:class:`robot_bridge.inbox.CommandInbox`, the same inbox the bridge takes its commands from)
+and returns the joint state and the status to publish; :class:`NodeRunner` does the wire.
 """
 
 from __future__ import annotations
@@ -30,10 +35,8 @@ from aapf_service.protocol import (
     JointCommand,
     JointState,
     Keys,
-    ProtocolError,
     RobotSideState,
     RobotStatus,
-    decode_joint_command,
     encode_joint_state,
 )
 from aapf_service.smoothing import (
@@ -43,6 +46,7 @@ from aapf_service.smoothing import (
 from robot_bridge.backend import RobotBackend
 from robot_bridge.command_rules import FollowedCommand, JumpRule, limits_problem
 from robot_bridge.command_stop import PlannedStop
+from robot_bridge.inbox import CommandInbox, Received
 from robot_bridge.status import StatusPublisher
 
 log = logging.getLogger("robot_bridge")
@@ -113,32 +117,29 @@ class NodeParams:
         JumpRule(self.max_velocity, self.jump_margin, 1.0 / self.rate)  # checks them
 
 
+@dataclass(frozen=True, eq=False)
+class NodeOutput:
+    """What one cycle produced: the measured joint state and the node's status to publish."""
+
+    joint_state: JointState
+    status: RobotStatus
+
+
 class RobotNode:
-    """Runs a :class:`RobotBackend` on the wire contract, one :meth:`cycle` a robot period
-    (its process keeps the rate: ``sim_robot``'s main loop)."""
+    """Runs a :class:`RobotBackend` by the robot side's rules, one :meth:`cycle` a robot
+    period (:class:`NodeRunner` keeps it on the wire)."""
 
     def __init__(
         self,
         backend: RobotBackend,
-        session: zenoh.Session,
-        keys: Keys,
         params: NodeParams,
         lower: np.ndarray,
         upper: np.ndarray,
-        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.backend = backend
-        self.keys = keys
         self.params = params
-        self._clock = clock
-        self._commands = session.declare_subscriber(
-            keys.joint_command, zenoh.handlers.RingChannel(1)
-        )
-        self._states = session.declare_publisher(keys.joint_states, express=True)
-        self._status = StatusPublisher(
-            session.declare_publisher(keys.robot_status), log_changes=False
-        )
-        self._token = session.liveliness().declare_token(keys.alive_robot)
+        self._taken: Received | None = None
+        """The newest command :meth:`cycle` was given (a new one is taken once)."""
         self._stopper = MotionSmoother(params.stop_limits, 1.0 / params.rate, lower, upper)
         self._lower = np.asarray(lower, dtype=np.float64)
         self._upper = np.asarray(upper, dtype=np.float64)
@@ -164,22 +165,16 @@ class RobotNode:
         """Commands not followed on resuming (computed before the silence, far from the arm)."""
         self._offset: float | None = None
         self._due = 0.0
-        self.rejected = 0
         self.seq = 0
         self._start: float | None = None
         self._robot_time = 0.0
 
-    def _take_command(self, now: float, position: np.ndarray) -> None:
+    def _take_command(self, received: Received | None, now: float, position: np.ndarray) -> None:
         self._new_command = False
-        sample = self._commands.try_recv()
-        if sample is None:
+        if received is None or received is self._taken:
             return
-        try:
-            command = decode_joint_command(str(sample.key_expr), sample.payload.to_bytes())
-        except ProtocolError as error:
-            self.rejected += 1
-            log.warning("rejected: %s", error)
-            return
+        self._taken = received
+        command = received.command
         target = np.array(command.position)
         problem = limits_problem(target, self._lower, self._upper)
         if not self._accepts("limits", not problem, "not following a command: %s", problem):
@@ -278,21 +273,23 @@ class RobotNode:
         self.mode = "command_stop"
         return True
 
-    def cycle(self) -> None:
-        """One control cycle: let the time the process missed pass, publish the state, apply
-        the newest command or stop, let one period pass."""
-        now = self._clock()
+    def cycle(self, received: Received | None, now: float) -> NodeOutput:
+        """One control cycle at ``now`` [s] with the newest command received so far: let the
+        time the process missed pass, measure, apply the newest command or stop. The joint
+        state returned is the one measured before the command; then :meth:`advance`."""
         if self._start is None:
             self._start = now
         self._catch_up(now)
         position, velocity = self.backend.read()
         self.seq += 1
-        self._states.put(
-            encode_joint_state(JointState(now, self.seq, tuple(position), tuple(velocity)))
-        )
-        self._take_command(now, position)
+        state = JointState(now, self.seq, tuple(position.tolist()), tuple(velocity.tolist()))
+        self._take_command(received, now, position)
         self._steer(now, position, velocity)
-        self._status.publish(self.status(now, velocity))
+        return NodeOutput(state, self.status(now, velocity))
+
+    def advance(self) -> None:
+        """Let the cycle's period pass on the backend (a simulator steps it; separate from
+        :meth:`cycle` so that its state is published before the physics steps)."""
         self._robot_time += 1.0 / self.params.rate
         self.backend.advance(1.0 / self.params.rate)
 
@@ -372,3 +369,43 @@ class RobotNode:
                 self.mode = "own_stop"
             state = self._stopper.stop()
             self.backend.command(state.position, state.velocity, period)
+
+
+class NodeRunner:
+    """A :class:`RobotNode` on the wire contract: each :meth:`cycle` takes the newest command
+    off ``{ns}/joint_command`` (:class:`CommandInbox`), runs the node's cycle at ``clock()``
+    and publishes its joint state (before anything else: the planner waits for it) and its
+    status; the ``{ns}/alive/robot`` token is declared while it lives. ``clock``: the robot's
+    time [s] (tests run it on a clock of their own)."""
+
+    def __init__(
+        self,
+        node: RobotNode,
+        session: zenoh.Session,
+        keys: Keys,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.node = node
+        self.keys = keys
+        self._clock = clock
+        self.inbox = CommandInbox(session, keys.joint_command)
+        self._states = session.declare_publisher(keys.joint_states, express=True)
+        self._status = StatusPublisher(
+            session.declare_publisher(keys.robot_status), log_changes=False
+        )
+        self._token = session.liveliness().declare_token(keys.alive_robot)
+
+    def cycle(self) -> NodeOutput:
+        """One cycle of the node, on the wire, then its period on the backend."""
+        now = self._clock()
+        output = self.node.cycle(self.inbox.take(now), now)
+        self._states.put(encode_joint_state(output.joint_state))
+        self._status.publish(output.status)
+        self.node.advance()
+        return output
+
+    def close(self) -> None:
+        """Leave the wire (the token first: the planner sees the robot go)."""
+        self._token.undeclare()
+        self.inbox.close()
+        self._states.undeclare()

@@ -41,6 +41,7 @@ from aapf_service.errors import ConfigError
 from aapf_service.protocol import JointCommand, RobotSideState, RobotStatus
 from robot_bridge.command_rules import FollowedCommand, JumpRule, limits_problem
 from robot_bridge.command_stop import PlannedStop
+from robot_bridge.inbox import Received
 from robot_bridge.ur_rtde import ControllerState
 
 FloatArray = npt.NDArray[np.float64]
@@ -114,14 +115,6 @@ class SupervisorParams:
             raise ConfigError("bridge.max_velocity", self.max_velocity, "values > 0 rad/s")
         if not all(lo < hi for lo, hi in zip(self.lower_limits, self.upper_limits, strict=True)):
             raise ConfigError("bridge.lower_limits", self.lower_limits, "below upper_limits")
-
-
-@dataclass(frozen=True, eq=False)
-class Received:
-    """The newest joint command and when it arrived [s, bridge clock]."""
-
-    command: JointCommand
-    arrived: float
 
 
 @dataclass(frozen=True, eq=False)

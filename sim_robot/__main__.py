@@ -26,7 +26,7 @@ from aapf_service.session import (
     zenoh_options_from_args,
 )
 from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
-from robot_bridge.node import NodeParams, RobotNode
+from robot_bridge.node import NodeParams, NodeRunner, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
 from sim_robot.throw import ThrownBall, ThrowParams
 
@@ -69,7 +69,9 @@ def main(config: SimConfig) -> int:
     session = client_options(config.zenoh).open()
     keys = config.zenoh.keys
     try:
-        node = RobotNode(backend, session, keys, config.node, np.array(lower), np.array(upper))
+        node = NodeRunner(
+            RobotNode(backend, config.node, np.array(lower), np.array(upper)), session, keys
+        )
         contacts_publisher = session.declare_publisher(keys.sim_contacts)
         ball = ThrownBall(backend, config.throw) if config.throw is not None else None
         bodies_publisher = session.declare_publisher(keys.sim_bodies) if ball else None

@@ -28,7 +28,8 @@ from aapf_service.smoothing import (
     StopPlanner,
     state_at,
 )
-from robot_bridge.node import NodeParams, RobotNode
+from robot_bridge.inbox import Received
+from robot_bridge.node import NodeParams, NodeRunner, RobotNode
 from sim_robot.pybullet_backend import PyBulletUR5, SimParams
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
@@ -125,22 +126,44 @@ def test_the_arm_through_the_floor_is_a_contact_and_the_base_on_it_is_not():
         raised.close()
 
 
+class WiredNode(NodeRunner):
+    """A node on the wire (``NodeRunner``), with what the tests read of the node and its
+    inbox."""
+
+    @property
+    def mode(self) -> str:
+        return self.node.mode
+
+    @property
+    def reason(self) -> str:
+        return self.node.reason
+
+    @property
+    def refused(self) -> int:
+        return self.node.refused
+
+    @property
+    def seq(self) -> int:
+        return self.node.seq
+
+    @property
+    def rejected(self) -> int:
+        return self.inbox.rejected
+
+
 def node_on_robot_time(
     backend, session, keys, params: NodeParams | None = None, start: float = 0.0
-) -> tuple[RobotNode, list[float]]:
+) -> tuple[WiredNode, list[float]]:
     """A node on ``backend`` whose clock is ``clock[0]``: robot time the test advances, not
     the wall clock."""
     clock = [start]
     node = RobotNode(
         backend,
-        session,
-        keys,
         params if params is not None else NodeParams(),
         -np.full(6, 6.28),
         np.full(6, 6.28),
-        clock=lambda: clock[0],
     )
-    return node, clock
+    return WiredNode(node, session, keys, clock=lambda: clock[0]), clock
 
 
 def test_node_applies_fresh_commands_and_stops_smoothly_on_stale_ones(sim):
@@ -257,7 +280,7 @@ def command_with_stop(
     )
 
 
-def drive_then_go_silent(sim, ns: str, last: int, make) -> tuple[list[np.ndarray], RobotNode]:
+def drive_then_go_silent(sim, ns: str, last: int, make) -> tuple[list[np.ndarray], WiredNode]:
     """Send ``make(seq, smoother_state, clock)`` commands for ``last`` cycles while the elbow
     speeds up, then nothing; the arm's positions on every cycle after the last command."""
     keys = Keys(ns)
@@ -401,6 +424,33 @@ class RecordingBackend:
 
     def close(self) -> None:
         pass
+
+
+def test_the_node_cycle_is_one_way_and_takes_a_command_once():
+    """No wire: the cycle gets the newest command already decoded and returns the joint state
+    (measured before the command) and the status; the same command handed in again is the
+    one already taken (not followed twice), a new one is followed."""
+    backend = RecordingBackend()
+    node = RobotNode(backend, NodeParams(), -np.full(6, 6.28), np.full(6, 6.28))
+    output = node.cycle(None, 1.0)  # no command yet: held where it is
+    assert output.joint_state.seq == 1 and output.joint_state.position == tuple(START)
+    assert output.status.state == "ready" and np.allclose(backend.commands[-1][0], START)
+    node.advance()
+    target = START + np.array([0.0, 0.004, 0.0, 0.0, 0.0, 0.0])
+    command = JointCommand(1.008, 1, 1, tuple(target), (0.0,) * 6, (0.0,) * 6)
+    received = Received(command, 1.008)
+    output = node.cycle(received, 1.008)
+    assert output.joint_state.seq == 2 and output.status.state == "servoing"
+    assert np.allclose(backend.commands[-1][0], target)
+    sent = len(backend.commands)
+    node.advance()
+    node.cycle(received, 1.016)  # the same one again: on its way, nothing new sent
+    assert len(backend.commands) == sent and node.mode == "following"
+    node.advance()
+    again = START + np.array([0.0, 0.008, 0.0, 0.0, 0.0, 0.0])
+    newer = JointCommand(1.016, 2, 2, tuple(again), (0.0,) * 6, (0.0,) * 6)
+    node.cycle(Received(newer, 1.024), 1.024)
+    assert len(backend.commands) == sent + 1 and np.allclose(backend.commands[-1][0], again)
 
 
 @pytest.mark.parametrize(("period", "due_in"), [(0.002, 0.002), (None, 0.008)])

@@ -24,7 +24,8 @@ from aapf_service.protocol import (
 )
 from robot_bridge.bridge import BridgeLoop
 from robot_bridge.command_stop import PlannedStop
-from robot_bridge.supervisor import Action, BridgeSupervisor, Received, SupervisorParams
+from robot_bridge.inbox import Received
+from robot_bridge.supervisor import Action, BridgeSupervisor, SupervisorParams
 from robot_bridge.ur_rtde import ControllerState, ServoParams
 
 PERIOD = 0.008

@@ -77,13 +77,32 @@ def assert_published_at(
     assert len(seqs) >= 0.99 * (seqs[-1] - seqs[0] + 1), (len(seqs), seqs[0], seqs[-1])
 
 
-@pytest.fixture()
-def emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes]]]:
+@contextmanager
+def controller_emulator(
+    tmp_path: Path, major: int = 3
+) -> Iterator[tuple[str, Path, subprocess.Popen[bytes]]]:
+    """The emulator on a loopback address of its own, as a controller of PolyScope ``major``
+    (3: a CB3 at 125 Hz; 5: an e-series at 500 Hz)."""
     host = next_host()
     log = tmp_path / "emulator.log"
-    with running([str(ROOT / "tests" / "ur_emulator.py"), "--host", host], log) as process:
+    args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host, "--major", str(major)]
+    with running(args, log) as process:
         wait_for_line(log, "listening")
         yield host, log, process
+
+
+@pytest.fixture()
+def emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes]]]:
+    """A CB3's controller."""
+    with controller_emulator(tmp_path) as running_emulator:
+        yield running_emulator
+
+
+@pytest.fixture()
+def e_series_emulator(tmp_path: Path) -> Iterator[tuple[str, Path, subprocess.Popen[bytes]]]:
+    """An e-series' controller (500 Hz)."""
+    with controller_emulator(tmp_path, major=5) as running_emulator:
+        yield running_emulator
 
 
 @pytest.mark.parametrize(
@@ -609,7 +628,7 @@ def test_a_protective_stop_mid_motion_is_an_error_and_the_goal_completes_after_i
 
 
 @pytest.mark.parametrize("rate", [125.0, 500.0], ids=["cb3-125hz", "e-series-500hz"])
-def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulator, tmp_path, rate):
+def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(tmp_path, rate):
     """The whole real-robot chain on one machine: the planner process, the bridge (servoJ
     through ur_rtde) and the controller emulator, at a CB3's 125 Hz and an e-series' 500 Hz
     (planner and bridge at the controller's rate). A free-space goal converges on the arm's
@@ -620,7 +639,16 @@ def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulat
     the emulated controller and this test stall each other for 0.1 s at times (session 21:
     2-3 runs in 10 of this test alone ended in the watchdog or the command timeout, with the
     goal solver idle-scheduled and the start-up heaps frozen). What the timeouts do is tested
-    on their own (the stale stream, the killed bridge); this tests the chain at the rate."""
+    on their own (the stale stream, the killed bridge); this tests the chain at the rate.
+    (Until session 33 the 500 Hz run had a CB3's emulator, stepping every 8 ms: the bridge now
+    refuses a rate faster than its controller's.)"""
+    with controller_emulator(tmp_path, major=3 if rate == 125.0 else 5) as emulator:
+        _drive_to_the_goal(emulator, tmp_path, rate)
+
+
+def _drive_to_the_goal(
+    emulator: tuple[str, Path, subprocess.Popen[bytes]], tmp_path: Path, rate: float
+) -> None:
     host, emulator_log, _ = emulator
     port = free_port()
     keys = Keys("ur5")
@@ -655,11 +683,13 @@ def test_the_planner_drives_the_emulated_ur5_through_the_bridge_to_a_goal(emulat
     assert "paced by deadlines" in bridge_log.read_text()
 
 
-def test_paced_by_ur_rtdes_wait_period_the_bridge_keeps_an_e_series_rate(emulator, tmp_path):
+def test_paced_by_ur_rtdes_wait_period_the_bridge_keeps_an_e_series_rate(
+    e_series_emulator, tmp_path
+):
     """``--pacing rtde``: the cycle runs on ur_rtde's initPeriod/waitPeriod of the control
     interface, and the joint states still come at the controller's 500 Hz, one a cycle
     (:func:`assert_published_at`). (Not the default: docs/robot-bridge.md.)"""
-    host, _, _ = emulator
+    host, _, _ = e_series_emulator
     port = free_port()
     keys = Keys("bridge_pacing")
     with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:

@@ -54,8 +54,7 @@ def test_a_path_goes_around_what_the_straight_motion_hits_and_every_point_is_cle
     pairs = planner.pairs
     straight = dense_points(np.array([start, end]))
     hit = [
-        not pairs.clear(pairs.measure(dense_robot.configuration(q), obstacles))
-        for q in straight
+        not pairs.clear(pairs.measure(dense_robot.configuration(q), obstacles)) for q in straight
     ]
     assert (
         any(hit) and not hit[0] and not hit[-1]

@@ -8,7 +8,8 @@ the recipe's frequency; the input recipe setup (``I``) and the client's data pac
 that write input registers.
 
 It also plays the controller's side of ur_rtde's control interface (checked against ur_rtde
-1.6.5): the dashboard server (port 29999: version, ``running``, ``stop``), the script port
+1.6.5): the dashboard server (port 29999: version, ``running``, ``stop``, remote control, an
+e-series' serial number), the script port
 (30003 and 30002: the uploaded control script "runs" once it has arrived) and the part of that
 script that reads its command from ``input_int_register_0`` and its arguments from the input
 double registers, answering on ``output_int_register_0`` (1: ready for a command, 2: done with
@@ -401,6 +402,10 @@ def serve_dashboard(connection: socket.socket, controller: Controller) -> None:
                 answer = f"Program running: {'true' if running else 'false'}"
             elif query == "is in remote control":
                 answer = "true"
+            elif query == "get serial number" and controller.major > 3:
+                # PolyScope 5.6+ answers digits only (ur_rtde 1.6's control interface asks an
+                # e-series for it, and refuses one whose answer is not a number)
+                answer = "20215500001"
             elif query == "stop":
                 controller.stop_script("dashboard stop")
                 answer = "Stopped"

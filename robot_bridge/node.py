@@ -373,9 +373,10 @@ class RobotNode:
 
 class NodeRunner:
     """A :class:`RobotNode` on the wire contract: each :meth:`cycle` takes the newest command
-    off ``{ns}/joint_command`` (:class:`CommandInbox`), runs the node's cycle at ``clock()``
-    and publishes its joint state (before anything else: the planner waits for it) and its
-    status; the ``{ns}/alive/robot`` token is declared while it lives. ``clock``: the robot's
+    off ``{ns}/joint_command`` (:class:`CommandInbox`), runs the node's cycle at ``clock()``,
+    publishes its joint state and its status, and only then steps the backend's period (the
+    planner waits for the state, not for the physics); the ``{ns}/alive/robot`` token is
+    declared while it lives. ``clock``: the robot's
     time [s] (tests run it on a clock of their own)."""
 
     def __init__(

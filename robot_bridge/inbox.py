@@ -48,6 +48,3 @@ class CommandInbox:
             else:
                 self.received = Received(command, now)
         return self.received
-
-    def close(self) -> None:
-        self._subscriber.undeclare()

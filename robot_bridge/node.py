@@ -169,12 +169,14 @@ class RobotNode:
         self._start: float | None = None
         self._robot_time = 0.0
 
-    def _take_command(self, received: Received | None, now: float, position: np.ndarray) -> None:
+    def _take_command(self, received: Received | None, position: np.ndarray) -> None:
+        """Take ``received`` if it is new (the arm measured at ``position`` [rad]): follow it
+        from its arrival by the node's rules, or refuse it."""
         self._new_command = False
         if received is None or received is self._taken:
             return
         self._taken = received
-        command = received.command
+        command, arrived = received.command, received.arrived
         target = np.array(command.position)
         problem = limits_problem(target, self._lower, self._upper)
         if not self._accepts("limits", not problem, "not following a command: %s", problem):
@@ -190,7 +192,7 @@ class RobotNode:
         if not self._accepts("jump", not problem, "not following a command: %s", problem):
             return
         self._previous = FollowedCommand(command.seq, target, command.stamp)
-        self._last_command = (now, target, np.array(command.velocity))
+        self._last_command = (arrived, target, np.array(command.velocity))
         self._command_stop = PlannedStop(command.stop) if command.stop is not None else None
         self._new_command = True
         # A command is due one period after the planner's tick that made it (its stamp, on the
@@ -198,7 +200,7 @@ class RobotNode:
         # The offset between the clocks is the smallest arrival delay seen, allowed to creep up
         # slowly (clock drift) and reset when it jumps (a new planner).
         period = command.period if command.period is not None else self.params.command_period
-        delay = now - command.stamp
+        delay = arrived - command.stamp
         if self._offset is None or abs(delay - self._offset) > 10 * period:
             self._offset = delay
         else:
@@ -283,7 +285,7 @@ class RobotNode:
         position, velocity = self.backend.read()
         self.seq += 1
         state = JointState(now, self.seq, tuple(position.tolist()), tuple(velocity.tolist()))
-        self._take_command(received, now, position)
+        self._take_command(received, position)
         self._steer(now, position, velocity)
         return NodeOutput(state, self.status(now, velocity))
 
@@ -387,7 +389,6 @@ class NodeRunner:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.node = node
-        self.keys = keys
         self._clock = clock
         self.inbox = CommandInbox(session, keys.joint_command)
         self._states = session.declare_publisher(keys.joint_states, express=True)
@@ -404,9 +405,3 @@ class NodeRunner:
         self._status.publish(output.status)
         self.node.advance()
         return output
-
-    def close(self) -> None:
-        """Leave the wire (the token first: the planner sees the robot go)."""
-        self._token.undeclare()
-        self.inbox.close()
-        self._states.undeclare()

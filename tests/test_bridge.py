@@ -10,7 +10,7 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
@@ -441,6 +441,39 @@ def test_a_first_command_away_from_the_arm_is_never_servoed(emulator, tmp_path):
     assert "servoJ started" not in emulator_log.read_text()
 
 
+def a_bridge_that_exits(
+    args: list[str], ns: str, log: Path, enough: Callable[[list[RobotStatus]], bool]
+) -> tuple[float, list[RobotStatus]]:
+    """Run ``python -m robot_bridge args...`` on a Zenoh session of the test's own, which must
+    exit 1 (within 30 s); its seconds to exit, and the statuses heard on
+    ``{ns}/robot_status`` once ``enough`` of them (or 5 s after the exit)."""
+    port = free_port()
+    keys = Keys(ns)
+    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
+        heard: list[RobotStatus] = []
+        lock = threading.Lock()
+
+        def on_status(sample: zenoh.Sample) -> None:
+            status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
+            with lock:
+                heard.append(status)
+
+        session.declare_subscriber(keys.robot_status, on_status)
+        started = time.monotonic()
+        command = ["-m", "robot_bridge", *args, "--connect", endpoint(port), "--ns", keys.ns]
+        with running(command, log) as bridge:
+            assert bridge.wait(timeout=30) == 1, log.read_text()
+        elapsed = time.monotonic() - started
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            with lock:
+                if enough(heard):
+                    break
+            time.sleep(0.05)
+        with lock:
+            return elapsed, list(heard)
+
+
 @pytest.mark.parametrize(
     ("rate", "reason"),
     [("125", "no RTDE connection"), ("auto", "no dashboard server on port 29999")],
@@ -454,34 +487,11 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
     controller, the question is what fails first)."""
     host = next_host()  # nothing listens there
     log = tmp_path / "bridge.log"
-    port = free_port()
-    keys = Keys("bridge_none")
-    with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
-        heard: list[object] = []
-        lock = threading.Lock()
-
-        def on_status(sample: zenoh.Sample) -> None:
-            status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
-            with lock:
-                heard.append(status)
-
-        session.declare_subscriber(keys.robot_status, on_status)
-        args = ["-m", "robot_bridge", "--robot-ip", host, "--dry-run", "--rate", rate]
-        args += ["--connect", endpoint(port), "--ns", keys.ns]
-        started = time.monotonic()
-        with running(args, log) as bridge:
-            assert bridge.wait(timeout=30) == 1
-        elapsed = time.monotonic() - started
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            with lock:
-                if len(heard) >= 2:
-                    break
-            time.sleep(0.05)
+    args = ["--robot-ip", host, "--dry-run", "--rate", rate]
+    elapsed, heard = a_bridge_that_exits(args, "bridge_none", log, lambda h: len(h) >= 2)
     assert elapsed < 15.0
     assert f"robot {host}: {reason}" in log.read_text()
-    with lock:
-        states = [(s.state, s.reason) for s in heard]  # type: ignore[attr-defined]
+    states = [(s.state, s.reason) for s in heard]
     assert [state for state, _ in states] == ["connecting", "error"], states
     assert f"robot {host}: {reason}" in states[1][1]
 
@@ -489,42 +499,18 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
 def test_a_rate_faster_than_the_controllers_is_a_clear_error_and_a_nonzero_exit(tmp_path):
     """``--rate 500`` for a CB3 (PolyScope 3, 125 Hz): exit 1 within seconds, naming both
     rates, ``error`` on ``{ns}/robot_status``, and no RTDE session was ever set up."""
-    host = next_host()
-    emulator_log = tmp_path / "emulator.log"
-    with running(
-        [str(ROOT / "tests" / "ur_emulator.py"), "--host", host, "--major", "3"], emulator_log
-    ):
-        wait_for_line(emulator_log, "listening")
-        port = free_port()
-        keys = Keys("bridge_rate")
-        with ZenohOptions(listen=(endpoint(port),), ns=keys.ns).open() as session:
-            heard: list[RobotStatus] = []
-            lock = threading.Lock()
-
-            def on_status(sample: zenoh.Sample) -> None:
-                status = decode_robot_status(str(sample.key_expr), sample.payload.to_bytes())
-                with lock:
-                    heard.append(status)
-
-            session.declare_subscriber(keys.robot_status, on_status)
-            args = ["-m", "robot_bridge", "--robot-ip", host, "--rate", "500"]
-            args += ["--connect", endpoint(port), "--ns", keys.ns]
-            log = tmp_path / "bridge.log"
-            started = time.monotonic()
-            with running(args, log) as bridge:
-                assert bridge.wait(timeout=30) == 1, log.read_text()
-            elapsed = time.monotonic() - started
-            deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline:
-                with lock:
-                    if any(s.state == "error" for s in heard):
-                        break
-                time.sleep(0.05)
+    log = tmp_path / "bridge.log"
+    with controller_emulator(tmp_path, major=3) as (host, emulator_log, _):
+        elapsed, heard = a_bridge_that_exits(
+            ["--robot-ip", host, "--rate", "500"],
+            "bridge_rate",
+            log,
+            lambda h: any(s.state == "error" for s in h),
+        )
     assert elapsed < 15.0
     reason = "--rate 500 is faster than the controller, which runs PolyScope 3."
     assert reason in log.read_text() and "at 125 Hz: give --rate 125" in log.read_text()
-    with lock:
-        errors = [s.reason for s in heard if s.state == "error"]
+    errors = [s.reason for s in heard if s.state == "error"]
     assert errors and reason in errors[0], [(s.state, s.reason) for s in heard]
     assert "RTDE client connected" not in emulator_log.read_text()  # no RTDE session
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,7 +33,13 @@ from aapf_service.blas import single_blas_thread
 from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
-from aapf_service.processes import add_log_argument, configure_logging, exit_status, stop_on_signals
+from aapf_service.processes import (
+    StopFlag,
+    add_log_argument,
+    configure_logging,
+    exit_status,
+    stop_on_signals,
+)
 from aapf_service.protocol import (
     encode_joint_state,
 )
@@ -45,7 +52,9 @@ from aapf_service.session import (
 )
 from robot_bridge.bridge import BridgeLoop
 from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
+from robot_bridge.hang import CLOSE_TIMEOUT, CYCLE_TIMEOUT, HangGuard
 from robot_bridge.inbox import CommandInbox
+from robot_bridge.keeper import EXIT_HUNG, KEPT_FLAG, RESTARTED_FLAG, die_with_keeper, keep
 from robot_bridge.status import StatusPublisher
 from robot_bridge.supervisor import BridgeSupervisor, SupervisorParams
 from robot_bridge.ur_rtde import (
@@ -127,8 +136,22 @@ class RtdePacer:
             self.control.wait_period(self._started)
 
 
-def main(config: BridgeConfig) -> int:
+def _wait(stop: StopFlag, seconds: float) -> bool:
+    """Sleep ``seconds`` [s] or until ``stop`` is set; returns whether it is."""
+    end = time.monotonic() + seconds
+    while not stop.is_set() and time.monotonic() < end:
+        time.sleep(0.05)
+    return stop.is_set()
+
+
+def main(config: BridgeConfig, restarted: str = "") -> int:
+    """The bridge, until a stop signal. ``restarted``: why the keeper started it again (a
+    crash, :mod:`robot_bridge.keeper`); then a controller that does not answer at the start
+    is tried again every ``RECONNECT_PERIOD``, as after a connection lost, not an exit."""
     stop = stop_on_signals()
+    connecting_again = False
+    if restarted:
+        log.warning("bridge started again by its keeper after %s", restarted)
     keys = config.zenoh.keys
     session = client_options(config.zenoh).open()
     robot: URReceiver | None = None
@@ -160,20 +183,44 @@ def main(config: BridgeConfig) -> int:
         # watchdog, which the connection sets
         single_blas_thread()
         freeze_startup_heap()
-        try:
-            hz = config.rate
-            if hz is None:
-                hz, version = detect_rate(config.robot)
-                log.info("controller %s runs PolyScope %s: %.0f Hz", config.robot, version, hz)
-                supervisor = supervisor_at(hz)
-            else:
-                log.info("%s; the bridge at the given %.0f Hz", check_rate(config.robot, hz), hz)
-            robot = URReceiver(config.robot, hz)
-            if not config.dry_run:
-                control = URControl(config.robot, hz, config.servo)
-        except RobotError as error:
-            publish(supervisor.fail(str(error), time.monotonic()).status)
-            return 1
+        while True:
+            try:
+                hz = config.rate
+                if hz is None:
+                    hz, version = detect_rate(config.robot)
+                    found = f"controller {config.robot} runs PolyScope {version}: {hz:.0f} Hz"
+                    supervisor = supervisor_at(hz)
+                else:
+                    found = f"{check_rate(config.robot, hz)}; the bridge at the given {hz:.0f} Hz"
+                robot = URReceiver(config.robot, hz)
+                if not config.dry_run:
+                    control = URControl(config.robot, hz, config.servo)
+                log.info("%s", found)  # once connected (not at every attempt after a restart)
+                break
+            except RobotError as error:
+                if robot is not None:
+                    robot.close()
+                    robot = None
+                if not restarted:
+                    publish(supervisor.fail(str(error), time.monotonic()).status)
+                    return 1
+                # started again after a crash: the controller may be away for a while
+                reason = (
+                    f"no connection to the controller since the bridge's restart after {restarted}"
+                )
+                publish(supervisor.fail(f"{reason}: {error.detail}", time.monotonic()).status)
+                if not connecting_again:
+                    connecting_again = True
+                    log.error(
+                        "lost the RTDE connection to %s (%s): reconnecting every %.0f s",
+                        config.robot,
+                        reason,
+                        RECONNECT_PERIOD,
+                    )
+                if _wait(stop, RECONNECT_PERIOD):
+                    return 0
+        if connecting_again:
+            log.info("reconnected to %s", config.robot)
         inbox = CommandInbox(session, keys.joint_command) if control is not None else None
         token = session.liveliness().declare_token(keys.alive_robot)
         if control is None:
@@ -208,12 +255,16 @@ def main(config: BridgeConfig) -> int:
             "ur_rtde's initPeriod/waitPeriod" if pacer is not deadlines else "deadlines",
         )
         loop = BridgeLoop(supervisor, robot, control)
+        # a cycle stuck inside ur_rtde ends the bridge, for its keeper to start a new one
+        guard = HangGuard("the bridge's cycle", CYCLE_TIMEOUT, EXIT_HUNG)
         modes = ("", "")
         lost, next_attempt = False, -math.inf
         while not stop.is_set():
             now = pacer.tick_started()
             received = inbox.take(now) if inbox is not None else None
+            guard.enter()
             output = loop.cycle(received, now)
+            guard.leave()
             publish(output.status)
             if not loop.connected:
                 if not lost:
@@ -244,8 +295,12 @@ def main(config: BridgeConfig) -> int:
                 log.info("robot mode %s, safety mode %s", *modes)
             states.put(encode_joint_state(output.joint_state))
             pacer.sleep()
+        guard.close()
         token.undeclare()
     finally:
+        # ur_rtde's stopScript waits minutes on a controller that went away: bounded
+        closing = HangGuard("closing the controller's connections", CLOSE_TIMEOUT, 0)
+        closing.enter()
         try:
             if control is not None:
                 control.close()
@@ -253,6 +308,7 @@ def main(config: BridgeConfig) -> int:
             session.close()
             if robot is not None:
                 robot.close()
+            closing.leave()
     return 0
 
 
@@ -307,6 +363,10 @@ def cli(argv: list[str] | None = None) -> int:
     )
     add_log_argument(parser)
     add_zenoh_arguments(parser)
+    # the keeper's arguments to the bridge it runs (robot_bridge.keeper)
+    parser.add_argument(KEPT_FLAG, type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument(RESTARTED_FLAG, default="", help=argparse.SUPPRESS)
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     configure_logging(args)
     try:
@@ -327,7 +387,11 @@ def cli(argv: list[str] | None = None) -> int:
         )
     except AapfError as error:
         parser.error(str(error))
-    return exit_status("aapf-bridge", lambda: main(config))
+    if not args.kept:  # the keeper: the bridge in a child process, started again on a crash
+        command = [sys.executable, "-m", "robot_bridge", *argv, KEPT_FLAG, str(os.getpid())]
+        return keep(command, stop_on_signals())
+    die_with_keeper(args.kept)
+    return exit_status("aapf-bridge", lambda: main(config, args.restarted_after))
 
 
 if __name__ == "__main__":

@@ -330,9 +330,12 @@ class URControl:
         return True
 
     def close(self) -> None:
-        """Stop servoing and the control script, and disconnect."""
+        """Stop servoing and the control script, and disconnect. With the connection down
+        nothing is sent (ur_rtde would try to reconnect inside each call, and stopScript waits
+        minutes for a controller that went away)."""
         try:
-            self.stop()
-            self._interface.stopScript()
+            if self.connected:
+                self.stop()
+                self._interface.stopScript()
         finally:
             self._interface.disconnect()

@@ -34,6 +34,7 @@ from aapf_service.protocol import (
 )
 from aapf_service.session import ZenohOptions
 from robot_bridge.command_stop import PlannedStop
+from robot_bridge.hang import CLOSE_TIMEOUT
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
 
@@ -555,6 +556,80 @@ def test_a_controller_that_goes_away_and_comes_back_is_reconnected_without_motio
     assert f"reconnected to {host}" in log
     assert "control script running" in text and "watchdog set" in text
     assert "servoJ started" in text
+    assert moved[0] - START[0] > 0.01 and abs(moved[0] - last.position[0]) < 0.05
+
+
+def test_a_bridge_stopped_while_its_controller_is_away_exits_within_seconds(emulator, tmp_path):
+    """Stopping a bridge whose controller died (Ctrl-C at the cell) ends it within seconds,
+    with status 0: nothing is sent over the lost connection (ur_rtde's stopScript would wait
+    minutes for a controller that is gone), and the closing is bounded."""
+    host, _, controller = emulator
+    with servo_cell(host, tmp_path, "bridge_gone") as (_, _, heard, bridge, bridge_log):
+        os.killpg(controller.pid, signal.SIGKILL)
+        heard.wait_for("error", timeout=30.0, reason="no connection")
+        asked = time.monotonic()
+        os.killpg(bridge.pid, signal.SIGINT)
+        assert bridge.wait(timeout=30.0) == 0, bridge_log.read_text()
+        took = time.monotonic() - asked
+    assert took < CLOSE_TIMEOUT + 3.0, (took, bridge_log.read_text())
+
+
+def bridge_child(keeper: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
+    """The pid of the bridge its keeper runs (the keeper's one child)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:  # a process that ended meanwhile
+                continue
+            if int(fields[1]) == keeper.pid:
+                return int(stat.parent.name)
+        time.sleep(0.05)
+    raise AssertionError(f"the keeper {keeper.pid} runs no bridge")
+
+
+def test_a_bridge_that_crashes_is_started_again_by_its_keeper_and_reconnects_without_motion(
+    emulator, tmp_path
+):
+    """ur_rtde can kill the bridge's process (SIGSEGV, when the controller's connection drops
+    during a call): ``aapf-bridge`` is a keeper that starts the bridge again. A crash with the
+    controller there: ``connecting``, then ``ready`` with the arm not moved. A crash as the
+    controller dies: the new bridge says ``error`` (no connection since its restart) and
+    keeps trying, instead of exiting as at a first start; the controller back, ``ready``
+    without motion, and a fresh stream is servoed."""
+    host, emulator_log, controller = emulator
+    with servo_cell(host, tmp_path, "bridge_kept") as (session, keys, heard, bridge, bridge_log):
+        start = heard.position
+        first = bridge_child(bridge)
+        os.kill(first, signal.SIGSEGV)
+        heard.wait_for("connecting", timeout=30.0)
+        heard.wait_for("ready", timeout=30.0)
+        second = bridge_child(bridge)
+        assert second != first
+        assert "servoJ started" not in emulator_log.read_text()
+        assert np.allclose(heard.position, start, atol=1e-9)
+        # the controller dies and takes the bridge with it
+        os.killpg(controller.pid, signal.SIGKILL)
+        os.kill(second, signal.SIGSEGV)
+        away = heard.wait_for("error", timeout=30.0, reason="since the bridge's restart")
+        assert "signal 11 (SIGSEGV)" in away.reason
+        time.sleep(1.5)  # it keeps trying, and keeps running
+        assert bridge.poll() is None, bridge_log.read_text()
+        again_log = tmp_path / "emulator-again.log"
+        again_args = [str(ROOT / "tests" / "ur_emulator.py"), "--host", host]
+        with running(again_args, again_log):
+            heard.wait_for("ready", timeout=30.0)
+            assert "servoJ started" not in again_log.read_text()  # nothing moved
+            last = stream(session, keys, heard.position, 0.6)
+            heard.wait_for("servoing", timeout=5.0)
+            moved = heard.position
+            text = again_log.read_text()
+        assert bridge.poll() is None, bridge_log.read_text()
+    log = bridge_log.read_text()
+    assert log.count("died of signal 11 (SIGSEGV)") == 2, log
+    assert f"reconnected to {host}" in log
+    assert "control script running" in text and "watchdog set" in text
     assert moved[0] - START[0] > 0.01 and abs(moved[0] - last.position[0]) < 0.05
 
 

@@ -1,0 +1,171 @@
+"""The bridge's keeper starts the bridge again when it crashes (ur_rtde can kill its process when
+the controller's connection drops mid-call) and never when it exits with a status; the cycle
+guard ends a bridge whose cycle is stuck inside a call."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from aapf_service.processes import StopFlag
+from robot_bridge.hang import HangGuard
+from robot_bridge.keeper import EXIT_HUNG, RESTARTED_FLAG, death_of, keep
+
+pytestmark = pytest.mark.integration
+
+# A stand-in for the bridge: appends its arguments to a file, then does what the first
+# argument says on its first start ("segv", "hung", "status3", "wait") and exits 0 when
+# started again.
+CHILD = r"""
+import os, signal, sys, time
+record, first = sys.argv[1], sys.argv[2]
+with open(record, "a") as out:
+    out.write(repr(sys.argv[3:]) + "\n")
+if "--restarted-after" in sys.argv and first != "always":
+    sys.exit(0)
+if first in ("segv", "always"):
+    os.kill(os.getpid(), signal.SIGSEGV)
+if first == "hung":
+    os._exit(70)
+if first == "status3":
+    sys.exit(3)
+if first == "wait":
+    signal.signal(signal.SIGINT, lambda *_: sys.exit(0))
+    while True:
+        time.sleep(0.01)
+"""
+
+
+def child(tmp_path: Path, first: str) -> tuple[list[str], Path]:
+    record = tmp_path / "starts.txt"
+    return [sys.executable, "-c", CHILD, str(record), first, "--x", "1"], record
+
+
+def starts(record: Path) -> list[str]:
+    return record.read_text().splitlines()
+
+
+def test_a_bridge_that_dies_of_a_signal_is_started_again_and_told_why(tmp_path):
+    command, record = child(tmp_path, "segv")
+    assert keep(command, StopFlag(), delay=0.05) == 0
+    first, again = starts(record)
+    assert first == repr(["--x", "1"])
+    assert again == repr(["--x", "1", RESTARTED_FLAG, "signal 11 (SIGSEGV)"])
+
+
+def test_a_bridge_whose_cycle_hung_is_started_again(tmp_path):
+    command, record = child(tmp_path, "hung")
+    assert keep(command, StopFlag(), delay=0.05) == 0
+    assert starts(record)[1].endswith(repr("a cycle stuck inside ur_rtde") + "]")
+
+
+def test_a_bridge_that_exits_with_a_status_is_not_started_again(tmp_path):
+    command, record = child(tmp_path, "status3")
+    assert keep(command, StopFlag(), delay=0.05) == 3
+    assert len(starts(record)) == 1
+
+
+def test_a_bridge_that_keeps_crashing_is_given_up_on(tmp_path):
+    command, record = child(tmp_path, "always")
+    assert keep(command, StopFlag(), delay=0.01, max_crashes=2, window=60.0) == 1
+    assert len(starts(record)) == 3  # the first start and two restarts; the third crash ends it
+
+
+def test_a_stop_is_passed_to_the_bridge_and_the_keeper_exits_with_its_status(tmp_path):
+    command, record = child(tmp_path, "wait")
+    stop = StopFlag()
+    children: list[subprocess.Popen[bytes]] = []
+
+    def started(process: subprocess.Popen[bytes]) -> None:
+        children.append(process)
+        stop.set()  # as if SIGTERM reached the keeper while the bridge runs
+
+    try:
+        assert keep(command, stop, delay=0.05, started=started) == 0
+    finally:
+        for process in children:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    assert len(starts(record)) == 1
+    assert children[0].returncode == 0  # it stopped on the SIGINT the keeper passed on
+
+
+def test_deaths_are_said_in_words():
+    assert death_of(-signal.SIGSEGV) == "signal 11 (SIGSEGV)"
+    assert death_of(-signal.SIGKILL) == "signal 9 (SIGKILL)"
+    assert death_of(EXIT_HUNG) == "a cycle stuck inside ur_rtde"
+    assert death_of(0) == death_of(1) == ""
+
+
+def test_the_guard_tells_of_a_stuck_cycle_once_and_not_of_cycles_in_time():
+    stuck: list[float] = []
+    guard = HangGuard("a cycle", 0.2, EXIT_HUNG, on_stuck=stuck.append, interval=0.01)
+    try:
+        for _ in range(20):  # cycles of 10 ms
+            guard.enter()
+            time.sleep(0.01)
+            guard.leave()
+        assert stuck == []
+        guard.enter()
+        time.sleep(0.6)
+        assert len(stuck) == 1 and 0.2 < stuck[0] < 0.6, stuck
+        guard.leave()
+    finally:
+        guard.close()
+
+
+# A keeper of a stand-in bridge that follows it (die_with_keeper) and writes its pid.
+KEEPER = r"""
+import sys
+from aapf_service.processes import StopFlag
+from robot_bridge.keeper import keep
+pid_file = sys.argv[1]
+bridge = (
+    "import os, sys, time; from robot_bridge.keeper import die_with_keeper; "
+    "die_with_keeper(os.getppid()); open(sys.argv[1], 'w').write(str(os.getpid())); "
+    "time.sleep(60)"
+)
+keep([sys.executable, "-c", bridge, pid_file], StopFlag())
+"""
+
+
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, killed and not yet reaped, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_a_keeper_killed_takes_its_bridge_with_it(tmp_path):
+    pid_file = tmp_path / "bridge.pid"
+    keeper = subprocess.Popen([sys.executable, "-c", KEEPER, str(pid_file)])
+    bridge = 0
+    try:
+        deadline = time.monotonic() + 20.0
+        while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        bridge = int(pid_file.read_text())
+        assert alive(bridge)
+        keeper.kill()
+        keeper.wait(timeout=10)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and alive(bridge):
+            time.sleep(0.02)
+        assert not alive(bridge)
+    finally:
+        if keeper.poll() is None:
+            keeper.kill()
+            keeper.wait()
+        if bridge and alive(bridge):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(bridge, signal.SIGKILL)

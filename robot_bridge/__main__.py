@@ -27,6 +27,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from aapf_service.blas import single_blas_thread
@@ -40,9 +41,7 @@ from aapf_service.processes import (
     exit_status,
     stop_on_signals,
 )
-from aapf_service.protocol import (
-    encode_joint_state,
-)
+from aapf_service.protocol import encode_joint_state
 from aapf_service.rate import Rate
 from aapf_service.session import (
     ZenohOptions,
@@ -52,9 +51,9 @@ from aapf_service.session import (
 )
 from robot_bridge.bridge import BridgeLoop
 from robot_bridge.command_rules import add_speed_limit_argument, speed_limits
-from robot_bridge.hang import CLOSE_TIMEOUT, CYCLE_TIMEOUT, HangGuard
+from robot_bridge.hang import CLOSE_TIMEOUT, CONNECT_TIMEOUT, CYCLE_TIMEOUT, Deadline
 from robot_bridge.inbox import CommandInbox
-from robot_bridge.keeper import EXIT_HUNG, KEPT_FLAG, RESTARTED_FLAG, die_with_keeper, keep
+from robot_bridge.keeper import KEPT_FLAG, RESTARTED_FLAG, die_with_keeper, keep
 from robot_bridge.status import StatusPublisher
 from robot_bridge.supervisor import BridgeSupervisor, SupervisorParams
 from robot_bridge.ur_rtde import (
@@ -64,9 +63,13 @@ from robot_bridge.ur_rtde import (
     URReceiver,
     check_rate,
     detect_rate,
+    probe,
 )
 
 log = logging.getLogger("robot_bridge")
+PROBE_TIMEOUT = 5.0
+"""Longest the bridge waits for the controller's RTDE server to answer its first request, before
+each connection attempt [s] (:func:`robot_bridge.ur_rtde.probe`)."""
 RECONNECT_PERIOD = 1.0
 """After the connection to the controller dropped, try again this often [s]."""
 PACINGS = ("deadline", "rtde")
@@ -96,6 +99,13 @@ class BridgeConfig:
             (``docs/robot-bridge.md``): ``waitPeriod`` waits a period from each cycle's start,
             so the cycles drift (2.014-2.017 ms against 2.000), and under a busy Python
             thread its cycles were longer (p50 7.1 ms, p99 12.3, against 6.0 and 7.0).
+        connect_timeout: Longest a connection attempt to the controller may take [s]: the
+            start (asking its version, the receive interface, the control interface with its
+            script) or a reconnection. ur_rtde's own waits are not all bounded (a TCP connect
+            to an address where nothing answers waits for the kernel's SYN retries, minutes;
+            a controller that accepts a connection and sends nothing, forever): past this the
+            bridge exits, with status 1 at the start (nothing answered, said on
+            ``{ns}/robot_status`` first) and for its keeper to start it again otherwise.
         zenoh: Network options.
     """
 
@@ -106,6 +116,7 @@ class BridgeConfig:
     max_velocity: tuple[float, ...] = (1.0,) * 6
     servo: ServoParams = field(default_factory=ServoParams)
     pacing: str = "deadline"
+    connect_timeout: float = CONNECT_TIMEOUT
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def __post_init__(self) -> None:
@@ -117,6 +128,8 @@ class BridgeConfig:
             raise ConfigError("rate", self.rate, "125 (CB3) or 500 (e-series) Hz")
         if not (math.isfinite(self.command_timeout) and 0.0 < self.command_timeout <= 1.0):
             raise ConfigError("command-timeout", self.command_timeout, "in (0, 1] s")
+        if not (math.isfinite(self.connect_timeout) and 2.0 <= self.connect_timeout <= 300.0):
+            raise ConfigError("connect-timeout", self.connect_timeout, "in [2, 300] s")
 
 
 class RtdePacer:
@@ -142,6 +155,21 @@ def _wait(stop: StopFlag, seconds: float) -> bool:
     while not stop.is_set() and time.monotonic() < end:
         time.sleep(0.05)
     return stop.is_set()
+
+
+def _connect_once(
+    config: BridgeConfig,
+    supervisor_at: Callable[[float], BridgeSupervisor],
+    supervisor: BridgeSupervisor,
+) -> tuple[float, str, BridgeSupervisor]:
+    """The controller's rate [Hz] (asked of it, or the given one checked against it), what was
+    found in words, and the supervisor at that rate."""
+    if config.rate is None:
+        hz, version = detect_rate(config.robot)
+        found = f"controller {config.robot} runs PolyScope {version}: {hz:.0f} Hz"
+        return hz, found, supervisor_at(hz)
+    hz = config.rate
+    return hz, f"{check_rate(config.robot, hz)}; the bridge at the given {hz:.0f} Hz", supervisor
 
 
 def main(config: BridgeConfig, restarted: str = "") -> int:
@@ -183,18 +211,18 @@ def main(config: BridgeConfig, restarted: str = "") -> int:
         # watchdog, which the connection sets
         single_blas_thread()
         freeze_startup_heap()
+        # ur_rtde's waits for a controller that does not answer are not all bounded: asked
+        # with a socket of our own first, and every attempt under a deadline
+        connecting = Deadline(config.connect_timeout)
         while True:
             try:
-                hz = config.rate
-                if hz is None:
-                    hz, version = detect_rate(config.robot)
-                    found = f"controller {config.robot} runs PolyScope {version}: {hz:.0f} Hz"
-                    supervisor = supervisor_at(hz)
-                else:
-                    found = f"{check_rate(config.robot, hz)}; the bridge at the given {hz:.0f} Hz"
-                robot = URReceiver(config.robot, hz)
-                if not config.dry_run:
-                    control = URControl(config.robot, hz, config.servo)
+                with connecting:  # the dashboard: its client's own timeouts, and the deadline
+                    hz, found, supervisor = _connect_once(config, supervisor_at, supervisor)
+                probe(config.robot, min(PROBE_TIMEOUT, config.connect_timeout))
+                with connecting:
+                    robot = URReceiver(config.robot, hz)
+                    if not config.dry_run:
+                        control = URControl(config.robot, hz, config.servo)
                 log.info("%s", found)  # once connected (not at every attempt after a restart)
                 break
             except RobotError as error:
@@ -256,15 +284,14 @@ def main(config: BridgeConfig, restarted: str = "") -> int:
         )
         loop = BridgeLoop(supervisor, robot, control)
         # a cycle stuck inside ur_rtde ends the bridge, for its keeper to start a new one
-        guard = HangGuard("the bridge's cycle", CYCLE_TIMEOUT, EXIT_HUNG)
+        cycle_deadline = Deadline(CYCLE_TIMEOUT)
         modes = ("", "")
         lost, next_attempt = False, -math.inf
         while not stop.is_set():
             now = pacer.tick_started()
             received = inbox.take(now) if inbox is not None else None
-            guard.enter()
-            output = loop.cycle(received, now)
-            guard.leave()
+            with cycle_deadline:
+                output = loop.cycle(received, now)
             publish(output.status)
             if not loop.connected:
                 if not lost:
@@ -281,9 +308,11 @@ def main(config: BridgeConfig, restarted: str = "") -> int:
                     next_attempt = now + RECONNECT_PERIOD
                     # the control interface first: readings alone would let the supervisor
                     # servo through a control interface that is not there
-                    if (control is None or control.connected or control.reconnect()) and (
-                        robot.connected or robot.reconnect()
-                    ):
+                    with connecting:
+                        back = (control is None or control.connected or control.reconnect()) and (
+                            robot.connected or robot.reconnect()
+                        )
+                    if back:
                         log.info("reconnected to %s", config.robot)
                         lost = False
             if output.joint_state is None:  # no connection, or the reading failed (logged)
@@ -295,20 +324,17 @@ def main(config: BridgeConfig, restarted: str = "") -> int:
                 log.info("robot mode %s, safety mode %s", *modes)
             states.put(encode_joint_state(output.joint_state))
             pacer.sleep()
-        guard.close()
         token.undeclare()
     finally:
         # ur_rtde's stopScript waits minutes on a controller that went away: bounded
-        closing = HangGuard("closing the controller's connections", CLOSE_TIMEOUT, 0)
-        closing.enter()
-        try:
-            if control is not None:
-                control.close()
-        finally:
-            session.close()
-            if robot is not None:
-                robot.close()
-            closing.leave()
+        with Deadline(CLOSE_TIMEOUT):
+            try:
+                if control is not None:
+                    control.close()
+            finally:
+                session.close()
+                if robot is not None:
+                    robot.close()
     return 0
 
 
@@ -353,6 +379,13 @@ def cli(argv: list[str] | None = None) -> int:
         default=BridgeConfig.command_timeout,
         help="a command older than this is stale: stop [s]",
     )
+    parser.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=BridgeConfig.connect_timeout,
+        help="longest a connection attempt to the controller may take: at the start, exit 1 "
+        "past it [s]",
+    )
     add_speed_limit_argument(parser, "is a jump (servoStop)")
     parser.add_argument(
         "--pacing",
@@ -377,6 +410,7 @@ def cli(argv: list[str] | None = None) -> int:
             command_timeout=args.command_timeout,
             max_velocity=speed_limits(args.max_velocity),
             pacing=args.pacing,
+            connect_timeout=args.connect_timeout,
             servo=ServoParams(
                 lookahead_time=args.lookahead_time,
                 gain=args.gain,

@@ -1,97 +1,61 @@
-"""Guards on the bridge's calls into ur_rtde: a call that does not return ends the process.
+"""Deadlines on the bridge's calls into ur_rtde: a call that does not return ends the process.
 
-Some of ur_rtde's calls wait on the controller without a bound the bridge can set: a command
-sent while the connection drops reconnects and sends it again from inside the call (so a
-servoJ stuck there would reach the controller after it came back, to a target from before it
-went away); servoStop and stopScript wait for the controller's acknowledgement for up to
-minutes, also when it is gone and its last data still say the script runs (a bridge stopped
-with Ctrl-C after its controller died sat in stopScript until it was killed, session 34). The
-bridge's thread cannot be freed from such a call, and while it is stuck nothing is published.
+Some of ur_rtde's calls wait on the controller without a bound the bridge can set, and some
+hold Python's interpreter lock while they wait (its interfaces' constructors block in
+``recvmsg`` with it: a thread of ours could not even look). A command sent while the
+connection drops reconnects and sends it again from inside the call (so a servoJ stuck there
+would reach the controller after it came back, to a target from before it went away);
+servoStop and stopScript wait for the controller's acknowledgement for up to minutes, also when
+it is gone and its last data still say the script runs (a bridge stopped with Ctrl-C after its
+controller died sat in stopScript until it was killed, session 34); a controller that accepts
+a connection and sends nothing is waited for forever.
 
-A :class:`HangGuard`'s thread watches the stretch between :meth:`HangGuard.enter` and
-:meth:`HangGuard.leave`: one that lasts longer than its ``timeout`` is logged and ends the
-process at once with the guard's exit status (the stuck thread cannot unwind). The bridge
-guards its cycle (:data:`CYCLE_TIMEOUT`, exit :data:`robot_bridge.keeper.EXIT_HUNG`, for the
-keeper to start a new bridge) and its closing on exit (:data:`CLOSE_TIMEOUT`, exit 0: it was
-asked to stop). The controller's watchdog stops the arm once the process is gone. The
-reconnection attempts between cycles are not guarded: their calls have bounds of their own
-(seconds: a new control interface uploads its script and waits for it to run).
+So the bridge runs each stretch of such calls under a :class:`Deadline`: the kernel's interval
+timer sends SIGALRM when the stretch outlasts it, and SIGALRM's default action ends the process
+whatever its threads hold. The keeper (:mod:`robot_bridge.keeper`) tells that death apart: at
+the first start it is a controller that does not answer (exit 1); later, a stuck call, and a new
+bridge is started. The controller's watchdog stops the arm once the process is gone. The
+deadlines: the cycle (:data:`CYCLE_TIMEOUT`), a connection attempt (``--connect-timeout``,
+15 s by default) and the closing on exit (:data:`CLOSE_TIMEOUT`).
 """
 
 from __future__ import annotations
 
-import logging
-import os
-import threading
-import time
-from collections.abc import Callable
-
-log = logging.getLogger("robot_bridge")
+import signal
+from types import TracebackType
 
 CYCLE_TIMEOUT = 2.0
 """A cycle longer than this is stuck [s] (a cycle takes at most a few milliseconds: a read,
 a servoJ or servoStop, a watchdog kick)."""
+CONNECT_TIMEOUT = 15.0
+"""A connection attempt to the controller longer than this is stuck [s] (the longest seen:
+some 8 s, of which ur_rtde waits up to 5 s for its control script to run)."""
 CLOSE_TIMEOUT = 3.0
 """Closing the controller's connections on exit longer than this is stuck [s]."""
+DEADLINE_SIGNAL = signal.SIGALRM
+"""The signal an outlasted deadline ends the process with."""
 
 
-class HangGuard:
-    """Watches the stretches between :meth:`enter` and :meth:`leave` from a thread of its own.
+class Deadline:
+    """``with Deadline(seconds):`` the block must end within ``seconds`` [s], or the process
+    ends (SIGALRM, its default action). One at a time (a process has one real-time timer)."""
 
-    Args:
-        what: What is watched, in words (for the log).
-        timeout: A stretch longer than this is stuck [s].
-        status: The exit status of a stuck process.
-        on_stuck: What a stuck stretch does, told how long it has lasted [s] (the default
-            logs and exits with ``status`` at once).
-        interval: How often the thread looks [s].
-    """
+    def __init__(self, seconds: float) -> None:
+        if not seconds > 0.0:
+            raise ValueError(f"a deadline > 0 s, not {seconds}")
+        self.seconds = seconds
+        # the default action, whatever was installed: nothing in Python could run to handle it
+        # while a call holds the interpreter lock
+        signal.signal(DEADLINE_SIGNAL, signal.SIG_DFL)
 
-    def __init__(
+    def __enter__(self) -> Deadline:
+        signal.setitimer(signal.ITIMER_REAL, self.seconds)
+        return self
+
+    def __exit__(
         self,
-        what: str,
-        timeout: float,
-        status: int,
-        on_stuck: Callable[[float], None] | None = None,
-        interval: float = 0.05,
+        kind: type[BaseException] | None,
+        value: BaseException | None,
+        traceback: TracebackType | None,
     ) -> None:
-        self.what, self.timeout, self.status = what, timeout, status
-        self._on_stuck = on_stuck if on_stuck is not None else self._exit
-        self._interval = interval
-        self._entered: float | None = None
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._watch, name="hang-guard", daemon=True)
-        self._thread.start()
-
-    def enter(self) -> None:
-        """A stretch of calls to the controller starts."""
-        self._entered = time.monotonic()
-
-    def leave(self) -> None:
-        """It is done."""
-        self._entered = None
-
-    def close(self) -> None:
-        self._done.set()
-        self._thread.join()
-
-    def _watch(self) -> None:
-        while not self._done.wait(self._interval):
-            entered = self._entered
-            if entered is None:
-                continue
-            inside = time.monotonic() - entered
-            if inside > self.timeout:
-                self._on_stuck(inside)
-                self._entered = None  # told once per stuck stretch
-
-    def _exit(self, inside: float) -> None:
-        log.critical(
-            "%s has been inside a call to the controller for %.1f s (ur_rtde waits on it "
-            "without a bound): exiting with status %d; the controller's watchdog stops the arm",
-            self.what,
-            inside,
-            self.status,
-        )
-        logging.shutdown()
-        os._exit(self.status)
+        signal.setitimer(signal.ITIMER_REAL, 0.0)

@@ -6,15 +6,17 @@ receive thread both try to reconnect the same interface at once, and the process
 SIGSEGV (seen against the emulator in about one controller death in 15, issue 10;
 ``docs/robot-bridge.md``). Nothing in the bridge's Python can catch that, so ``aapf-bridge``
 is this small parent, which owns no connection at all: it starts the bridge, and when the
-bridge dies of a signal (or exits with :data:`EXIT_HUNG`, its cycle stuck inside ur_rtde) it
-starts it again after :data:`RESTART_DELAY`, telling it why (``--restarted-after``), so the new
-bridge tries to reach the controller every second instead of exiting when it is away. The
-controller's watchdog has stopped the arm by then (its period is 0.1 s by default), and a new
-bridge servos only fresh commands that start where the arm is.
+bridge dies of a signal (SIGALRM included: a call into ur_rtde outlasted its deadline,
+:mod:`robot_bridge.hang`) it starts it again after :data:`RESTART_DELAY`, telling it why
+(``--restarted-after``), so the new bridge tries to reach the controller every second instead
+of exiting when it is away. The controller's watchdog has stopped the arm by then (its period
+is 0.1 s by default), and a new bridge servos only fresh commands that start where the arm is.
 
 A bridge that exits with a status (0 after a stop signal, 1 when the controller cannot be
 reached at the start, 2 for a bad argument) is not started again: the keeper exits with that
-status. Nor is one that crashed :data:`MAX_CRASHES` times within :data:`CRASH_WINDOW`.
+status. Nor is a first bridge whose connection attempt outlasted its deadline (a controller
+that does not answer: exit 1, as for one that refuses), nor one that crashed
+:data:`MAX_CRASHES` times within :data:`CRASH_WINDOW`.
 SIGINT or SIGTERM to the keeper are passed on to the bridge, and the keeper exits once it has;
 a keeper killed (SIGKILL) takes the bridge with it (:func:`die_with_keeper`).
 """
@@ -31,12 +33,10 @@ from collections import deque
 from collections.abc import Callable, Sequence
 
 from aapf_service.processes import STOP_TIMEOUT, Stoppable
+from robot_bridge.hang import DEADLINE_SIGNAL
 
 log = logging.getLogger("robot_bridge.keeper")
 
-EXIT_HUNG = 70
-"""The bridge's exit status when its cycle stayed inside a call to the controller for too
-long (:mod:`robot_bridge.hang`): started again, like a crash."""
 RESTART_DELAY = 1.0
 """How long after a crash the bridge is started again [s]."""
 MAX_CRASHES = 5
@@ -63,14 +63,14 @@ def die_with_keeper(keeper_pid: int) -> None:
 
 def death_of(returncode: int) -> str:
     """Why a child with this return code died, in words (``""``: it exited with a status)."""
+    if returncode == -DEADLINE_SIGNAL:
+        return f"signal {-returncode} (SIGALRM: a call into ur_rtde outlasted its deadline)"
     if returncode < 0:
         try:
             name = signal.Signals(-returncode).name
         except ValueError:
             name = "an unknown signal"
         return f"signal {-returncode} ({name})"
-    if returncode == EXIT_HUNG:
-        return "a cycle stuck inside ur_rtde"
     return ""
 
 
@@ -95,6 +95,13 @@ def keep(
         death = death_of(returncode)
         if stop.is_set() or not death:
             return returncode if returncode >= 0 else 128 - returncode
+        if returncode == -DEADLINE_SIGNAL and not reason:
+            log.error(
+                "the bridge's first connection to the controller outlasted its deadline "
+                "(--connect-timeout): nothing answers at that address, or something accepts "
+                "connections there and sends nothing"
+            )
+            return 1
         now = time.monotonic()
         crashes.append(now)
         while crashes and crashes[0] < now - window:

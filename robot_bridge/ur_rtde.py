@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import logging
 import re
+import socket
+import struct
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,6 +77,41 @@ def rate_of_version(version: str) -> float:
     raise ConfigError(
         "controller version", version, "PolyScope 3.x (CB3) or 5.x and later (e-series)"
     )
+
+
+RTDE_PORT = 30004
+RTDE_PROTOCOL_VERSION = 2
+
+
+def probe(address: str, timeout: float) -> None:
+    """Whether the controller's RTDE server answers, asked with a socket of our own within
+    ``timeout`` [s] (ur_rtde's interfaces wait without a bound, holding Python's interpreter
+    lock: for a TCP connect where nothing answers, the kernel's SYN retries, minutes; for a
+    server that accepts and sends nothing, forever). One protocol-version request, as RTDE
+    clients begin (``V``, version 2), and the connection closed. Raises ``RobotError``
+    saying what did not answer."""
+    deadline = time.monotonic() + timeout
+    try:
+        with socket.create_connection((address, RTDE_PORT), timeout=timeout) as connection:
+            connection.sendall(struct.pack(">HBH", 5, ord("V"), RTDE_PROTOCOL_VERSION))
+            reply = b""
+            while len(reply) < 4:
+                connection.settimeout(max(1e-3, deadline - time.monotonic()))
+                chunk = connection.recv(4 - len(reply))
+                if not chunk:
+                    raise RobotError(address, "the RTDE server on port 30004 closed at once")
+                reply += chunk
+    except TimeoutError as error:
+        raise RobotError(
+            address,
+            f"no answer on port 30004 within {timeout:g} s (nothing answers at that address, "
+            "or something accepts connections there and sends nothing)",
+        ) from error
+    except OSError as error:
+        raise RobotError(address, f"no RTDE connection on port 30004: {error}") from error
+    _size, kind = struct.unpack(">HB", reply[:3])
+    if kind != ord("V"):
+        raise RobotError(address, f"port 30004 answers, but not as RTDE (message type {kind})")
 
 
 def _ask_version(address: str, timeout: float) -> str:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -477,7 +478,7 @@ def a_bridge_that_exits(
 
 @pytest.mark.parametrize(
     ("rate", "reason"),
-    [("125", "no RTDE connection"), ("auto", "no dashboard server on port 29999")],
+    [("125", "no RTDE connection on port 30004"), ("auto", "no dashboard server on port 29999")],
     ids=["rate-given", "rate-asked"],
 )
 def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
@@ -485,7 +486,8 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
 ):
     """Within seconds: exit 1, the reason in the log, and on ``{ns}/robot_status`` first
     ``connecting``, then ``error`` with the same reason (with the rate to be asked of the
-    controller, the question is what fails first)."""
+    controller, its dashboard fails first; with a rate given, the RTDE server, asked with a
+    socket of the bridge's own before ur_rtde's interfaces)."""
     host = next_host()  # nothing listens there
     log = tmp_path / "bridge.log"
     args = ["--robot-ip", host, "--dry-run", "--rate", rate]
@@ -495,6 +497,57 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
     states = [(s.state, s.reason) for s in heard]
     assert [state for state, _ in states] == ["connecting", "error"], states
     assert f"robot {host}: {reason}" in states[1][1]
+
+
+@contextmanager
+def silent_ports(host: str, ports: tuple[int, ...]) -> Iterator[None]:
+    """Something at ``host`` that accepts TCP connections on ``ports`` and never sends a byte."""
+    listeners, held = [], []
+    for port in ports:
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((host, port))
+        listener.listen(8)
+        listener.settimeout(0.1)
+        listeners.append(listener)
+    done = threading.Event()
+
+    def accept() -> None:
+        while not done.is_set():
+            for listener in listeners:
+                try:
+                    held.append(listener.accept()[0])
+                except TimeoutError:
+                    continue
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+        for connection in held + listeners:
+            connection.close()
+
+
+@pytest.mark.parametrize("motion", [False, True], ids=["dry-run", "with-motion"])
+def test_an_address_that_accepts_connections_and_never_answers_is_an_error_within_seconds(
+    tmp_path, motion
+):
+    """Something at the address accepts connections on the controller's ports and sends
+    nothing (ur_rtde's interfaces would wait for its answer forever, holding Python's
+    interpreter lock, so that no thread of the bridge could even look): exit 1 within seconds,
+    ``error`` on ``{ns}/robot_status`` saying nothing answered."""
+    host = next_host()
+    log = tmp_path / "bridge.log"
+    args = ["--robot-ip", host, "--rate", "125", *([] if motion else ["--dry-run"])]
+    with silent_ports(host, (29999, 30002, 30003, 30004)):
+        elapsed, heard = a_bridge_that_exits(args, "bridge_silent", log, lambda h: len(h) >= 2)
+    assert elapsed < 20.0, elapsed
+    states = [(s.state, s.reason) for s in heard]
+    assert [state for state, _ in states] == ["connecting", "error"], states
+    assert "no answer on port 30004 within 5 s" in states[1][1], states
 
 
 def test_a_rate_faster_than_the_controllers_is_a_clear_error_and_a_nonzero_exit(tmp_path):

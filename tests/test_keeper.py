@@ -1,6 +1,6 @@
 """The bridge's keeper starts the bridge again when it crashes (ur_rtde can kill its process when
-the controller's connection drops mid-call) and never when it exits with a status; the cycle
-guard ends a bridge whose cycle is stuck inside a call."""
+the controller's connection drops mid-call) and never when it exits with a status; a deadline
+ends a process whose call does not return, even one that holds the interpreter lock."""
 
 from __future__ import annotations
 
@@ -15,29 +15,35 @@ from pathlib import Path
 import pytest
 
 from aapf_service.processes import StopFlag
-from robot_bridge.hang import HangGuard
-from robot_bridge.keeper import EXIT_HUNG, RESTARTED_FLAG, death_of, keep
+from robot_bridge.hang import DEADLINE_SIGNAL
+from robot_bridge.keeper import RESTARTED_FLAG, death_of, keep
 
 pytestmark = pytest.mark.integration
 
 # A stand-in for the bridge: appends its arguments to a file, then does what the first
-# argument says on its first start ("segv", "hung", "status3", "wait") and exits 0 when
-# started again.
+# argument says on its first start ("segv", "alarm", "status3", "wait") and exits 0 when
+# started again ("always": crashes every time; "alarm-again": a deadline outlasted when started
+# again, then exits 0).
 CHILD = r"""
 import os, signal, sys, time
+signal.signal(signal.SIGINT, lambda *_: sys.exit(0))  # (before it says it started)
 record, first = sys.argv[1], sys.argv[2]
 with open(record, "a") as out:
     out.write(repr(sys.argv[3:]) + "\n")
+starts = open(record).read().count("\n")
+if first == "alarm-again" and starts == 1:
+    os.kill(os.getpid(), signal.SIGSEGV)
+if first == "alarm-again" and starts == 2:
+    os.kill(os.getpid(), signal.SIGALRM)
 if "--restarted-after" in sys.argv and first != "always":
     sys.exit(0)
 if first in ("segv", "always"):
     os.kill(os.getpid(), signal.SIGSEGV)
-if first == "hung":
-    os._exit(70)
+if first == "alarm":
+    os.kill(os.getpid(), signal.SIGALRM)
 if first == "status3":
     sys.exit(3)
 if first == "wait":
-    signal.signal(signal.SIGINT, lambda *_: sys.exit(0))
     while True:
         time.sleep(0.01)
 """
@@ -60,10 +66,20 @@ def test_a_bridge_that_dies_of_a_signal_is_started_again_and_told_why(tmp_path):
     assert again == repr(["--x", "1", RESTARTED_FLAG, "signal 11 (SIGSEGV)"])
 
 
-def test_a_bridge_whose_cycle_hung_is_started_again(tmp_path):
-    command, record = child(tmp_path, "hung")
+def test_a_first_bridge_whose_connection_outlasted_its_deadline_is_not_started_again(tmp_path):
+    """At the first start a deadline outlasted is a controller that does not answer: exit 1,
+    as for one that refuses."""
+    command, record = child(tmp_path, "alarm")
+    assert keep(command, StopFlag(), delay=0.05) == 1
+    assert len(starts(record)) == 1
+
+
+def test_a_later_bridge_whose_call_outlasted_its_deadline_is_started_again(tmp_path):
+    command, record = child(tmp_path, "alarm-again")
     assert keep(command, StopFlag(), delay=0.05) == 0
-    assert starts(record)[1].endswith(repr("a cycle stuck inside ur_rtde") + "]")
+    _, second, third = starts(record)
+    assert second.endswith(repr("signal 11 (SIGSEGV)") + "]")
+    assert "SIGALRM: a call into ur_rtde outlasted its deadline" in third
 
 
 def test_a_bridge_that_exits_with_a_status_is_not_started_again(tmp_path):
@@ -85,6 +101,9 @@ def test_a_stop_is_passed_to_the_bridge_and_the_keeper_exits_with_its_status(tmp
 
     def started(process: subprocess.Popen[bytes]) -> None:
         children.append(process)
+        deadline = time.monotonic() + 20.0
+        while not (record.exists() and record.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.01)  # until it runs, its handler in place
         stop.set()  # as if SIGTERM reached the keeper while the bridge runs
 
     try:
@@ -101,25 +120,36 @@ def test_a_stop_is_passed_to_the_bridge_and_the_keeper_exits_with_its_status(tmp
 def test_deaths_are_said_in_words():
     assert death_of(-signal.SIGSEGV) == "signal 11 (SIGSEGV)"
     assert death_of(-signal.SIGKILL) == "signal 9 (SIGKILL)"
-    assert death_of(EXIT_HUNG) == "a cycle stuck inside ur_rtde"
+    assert "outlasted its deadline" in death_of(-DEADLINE_SIGNAL)
     assert death_of(0) == death_of(1) == ""
 
 
-def test_the_guard_tells_of_a_stuck_cycle_once_and_not_of_cycles_in_time():
-    stuck: list[float] = []
-    guard = HangGuard("a cycle", 0.2, EXIT_HUNG, on_stuck=stuck.append, interval=0.01)
-    try:
-        for _ in range(20):  # cycles of 10 ms
-            guard.enter()
-            time.sleep(0.01)
-            guard.leave()
-        assert stuck == []
-        guard.enter()
-        time.sleep(0.6)
-        assert len(stuck) == 1 and 0.2 < stuck[0] < 0.6, stuck
-        guard.leave()
-    finally:
-        guard.close()
+# A call that holds the interpreter lock for 5 s (ctypes.PyDLL keeps it), under a deadline of
+# 0.3 s: no thread of Python could interrupt it.
+HELD = r"""
+import ctypes, sys
+from robot_bridge.hang import Deadline
+with Deadline(float(sys.argv[1])):
+    ctypes.PyDLL(None).sleep(int(sys.argv[2]))
+print("returned")
+"""
+
+
+def test_a_deadline_ends_a_process_whose_call_holds_the_interpreter_lock():
+    started = time.monotonic()
+    held = subprocess.run([sys.executable, "-c", HELD, "0.3", "5"], capture_output=True, timeout=30)
+    took = time.monotonic() - started
+    assert held.returncode == -DEADLINE_SIGNAL and b"returned" not in held.stdout
+    assert took < 4.0, took  # the 5 s call did not finish
+
+
+def test_a_call_within_its_deadline_returns_and_the_timer_is_cancelled():
+    within = subprocess.run(
+        [sys.executable, "-c", HELD + "import time; time.sleep(1.0)\n", "2.0", "0"],
+        capture_output=True,
+        timeout=30,
+    )
+    assert within.returncode == 0 and b"returned" in within.stdout, within
 
 
 # A keeper of a stand-in bridge that follows it (die_with_keeper) and writes its pid.

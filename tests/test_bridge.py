@@ -443,6 +443,45 @@ def test_a_first_command_away_from_the_arm_is_never_servoed(emulator, tmp_path):
     assert "servoJ started" not in emulator_log.read_text()
 
 
+def test_a_command_that_jumps_mid_motion_is_a_servo_stop_and_never_reached(emulator, tmp_path):
+    """A stream at 0.5 rad/s, then a command 0.5 rad further on (60 times what 1 rad/s
+    allows in a period, more than any gap within the 0.1 s timeout could allow): ``stopping``
+    naming the jump, servoStop on the controller (the arm decelerates, it does not follow the
+    command's stop), at rest short of the jump's target, ``ready``; the jumped commands that
+    keep coming are refused, never servoed to."""
+    host, emulator_log, _ = emulator
+    with servo_cell(host, tmp_path, "bridge_jump") as (session, keys, heard, bridge, bridge_log):
+        last = stream(session, keys, heard.position, 1.0)
+        target = np.array(last.position) + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+        publisher = session.declare_publisher(keys.joint_command)
+        try:
+            for k in range(40):  # 0.32 s of the jumped command, fresh all along
+                jumped = JointCommand(
+                    time.monotonic(),
+                    last.seq + 1 + k,
+                    -1,
+                    tuple(target),
+                    (0.0,) * 6,
+                    (0.0,) * 6,
+                    None,
+                    0.008,
+                )
+                publisher.put(encode_joint_command(jumped))
+                time.sleep(0.008)
+        finally:
+            publisher.undeclare()
+        stopping = heard.wait_for("stopping", timeout=5.0, reason="jumps joint 0")
+        ready = heard.wait_for("ready", timeout=10.0)
+        time.sleep(0.2)
+        rest = heard.position
+        assert bridge.poll() is None, bridge_log.read_text()
+        text = emulator_log.read_text()
+    assert "servoStop" in text
+    assert rest[0] < target[0] - 0.1, (rest[0], target[0])  # decelerated, never got there
+    assert ready.refused >= 1, ready
+    assert "rad/s" in stopping.reason
+
+
 def a_bridge_that_exits(
     args: list[str], ns: str, log: Path, enough: Callable[[list[RobotStatus]], bool]
 ) -> tuple[float, list[RobotStatus]]:

@@ -13,7 +13,12 @@ following). The controller's watchdog stops the arm if the bridge stops kicking 
 When the connection to the controller drops, the bridge says so (``error``, no connection),
 publishes no joint states, and tries to connect again every ``RECONNECT_PERIOD``; the arm
 moves again only on fresh commands that start where it is (the supervisor's ``ready``). At
-start, an address where no controller answers is an error and exit status 1.
+start, an address where no controller answers is an error and exit status 1 (its RTDE server
+asked first with a socket of the bridge's own, :func:`robot_bridge.ur_rtde.probe`).
+
+``aapf-bridge`` runs the bridge as the child of a keeper (:mod:`robot_bridge.keeper`) that
+starts it again when it dies of a signal: ur_rtde can crash it, and every call into ur_rtde
+runs under a deadline that ends the process (:mod:`robot_bridge.hang`).
 
 ``--dry-run`` connects the receive interface only: joint states and status, no control script
 uploaded, joint commands not even subscribed to; nothing can move the arm.

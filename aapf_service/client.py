@@ -72,6 +72,48 @@ class PlannerClient:
     def cancel(self, goal_id: str) -> None:
         self._goal.put(encode_cancel(GoalCancel(goal_id)))
 
+    def deliver_cancel(
+        self, goal_id: str, timeout: float = 10.0, resend_after: float = 1.0
+    ) -> tuple[bool, dict[str, Any]] | None:
+        """Cancel goal ``goal_id`` (``*``: whatever goal is active) once a planner is alive;
+        returns whether it cancelled it and the status that says so (its message), or says
+        why not (its ``last_rejection``: no such goal active). Sent again when no answer came
+        within ``resend_after`` [s] (a cancel lost before the planner's subscriber matched);
+        ``None`` if no planner answered within ``timeout`` [s]."""
+        cancelled = f"goal {goal_id} cancelled"
+        refused = f"cancel of goal {goal_id}:"
+        deadline = time.monotonic() + timeout
+        # The planner's statuses repeat their message: what was already said before this
+        # cancel does not answer it (a goal cancelled before, then this cancel refused). A
+        # client just connected hears its first status after a moment.
+        before = self.wait_for(lambda s: True, timeout)
+        if before is None:
+            return None
+        said_before = cancelled in str(before.get("message", ""))
+        rejected_before = int(before.get("rejected", 0))
+
+        def outcome(status: dict[str, Any]) -> bool | None:
+            """Cancelled, refused, or (``None``) not an answer to this cancel."""
+            if not said_before and cancelled in str(status.get("message", "")):
+                return True
+            rejected = int(status.get("rejected", 0)) > rejected_before
+            if rejected and refused in str(status.get("last_rejection", "")):
+                return False
+            return None
+
+        while time.monotonic() < deadline:
+            if not self.planner_alive(timeout=min(2.0, max(0.1, deadline - time.monotonic()))):
+                time.sleep(0.1)
+                continue
+            self.cancel(goal_id)
+            status = self.wait_for(
+                lambda s: outcome(s) is not None,
+                min(resend_after, max(0.0, deadline - time.monotonic())),
+            )
+            if status is not None:
+                return bool(outcome(status)), status
+        return None
+
     def poll_status(self) -> dict[str, Any] | None:
         """The newest status since the last call, or ``None``."""
         sample = self._status.try_recv()

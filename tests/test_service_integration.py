@@ -27,7 +27,9 @@ from aapf_service.protocol import (
     Sphere,
     encode_obstacles,
 )
+from aapf_service.session import ZenohOptions
 from aapf_service.smoothing import MotionLimits
+from aapf_service.tools.__main__ import cancel
 
 pytestmark = pytest.mark.integration  # processes and Zenoh in real time: run alone
 
@@ -44,6 +46,7 @@ class System:
     client: PlannerClient
     start_robot: Callable[..., EchoRobot]
     log: Path
+    port: int
 
 
 @pytest.fixture()
@@ -65,7 +68,9 @@ def system(tmp_path):
 
         client = PlannerClient(session, keys)
         try:
-            yield System(process, session, keys, client, start_robot, tmp_path / "planner.log")
+            yield System(
+                process, session, keys, client, start_robot, tmp_path / "planner.log", port
+            )
         finally:
             for robot in robots:
                 robot.stop()
@@ -157,6 +162,22 @@ def test_cancel_brings_the_arm_to_a_smooth_stop(system):
     check_command_stream(commands)
     moving = max(np.max(np.abs(c.velocity)) for _, c in commands)
     assert moving > 0.1  # it was really moving before the cancel
+
+
+def test_aapf_cancel_says_whether_the_planner_cancelled_the_goal(system, capsys):
+    """The tool waits for the planner's token, sends the cancel and reports its answer: the
+    goal cancelled (exit 0), or refused with the planner's reason (exit 1)."""
+    client = system.client
+    system.start_robot()
+    wait_state(client, ["idle"])
+    client.send_goal(GOAL)
+    wait_state(client, ["moving"])
+    options = ZenohOptions(connect=(endpoint(system.port),), ns=system.keys.ns)
+    assert cancel(options, GOAL.id) == 0
+    assert f"goal {GOAL.id} cancelled" in capsys.readouterr().out
+    wait_state(client, ["idle"])
+    assert cancel(options, GOAL.id) == 1  # nothing to cancel now
+    assert f"cancel of goal {GOAL.id}: current goal is none" in capsys.readouterr().err
 
 
 HALT_BOUND = 0.25

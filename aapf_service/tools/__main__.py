@@ -10,7 +10,6 @@ import argparse
 import json
 import math
 import sys
-import time
 import uuid
 from dataclasses import dataclass
 
@@ -78,14 +77,23 @@ def send_goal(config: GoalConfig) -> int:
         return 0
 
 
-def cancel(zenoh: ZenohOptions, goal_id: str) -> int:
-    """Cancel a goal (``*``: whatever goal is active)."""
+def cancel(zenoh: ZenohOptions, goal_id: str, timeout: float = 10.0) -> int:
+    """Cancel a goal (``*``: whatever goal is active) and say what the planner answered:
+    exit 0 cancelled, 1 refused (no such goal active), 2 no planner answered."""
     with client_options(zenoh).open() as session:
         client = PlannerClient(session, zenoh.keys)
-        time.sleep(0.3)
-        client.cancel(goal_id)
-        print(f"cancel sent for goal {goal_id}")
-    return 0
+        answer = client.deliver_cancel(goal_id, timeout=timeout)
+        if answer is None:
+            print(
+                f"cancel of goal {goal_id}: no planner answered in {timeout:g} s", file=sys.stderr
+            )
+            return 2
+        cancelled, status = answer
+        if cancelled:
+            print(f"goal {goal_id} cancelled (planner {status['state']})")
+            return 0
+        print(f"refused: {status.get('last_rejection', '')}", file=sys.stderr)
+        return 1
 
 
 def watch(zenoh: ZenohOptions, once: bool, show_config: bool) -> int:

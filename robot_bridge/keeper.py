@@ -1,9 +1,9 @@
 """The bridge's keeper: the bridge runs as a child process, started again when it crashes.
 
-ur_rtde can kill the process it runs in: when the controller's connection drops while the
-bridge's thread is inside a call (a servoJ, a watchdog kick), the call and ur_rtde's own
-receive thread both try to reconnect the same interface at once, and the process dies of
-SIGSEGV (seen against the emulator in about one controller death in 15, issue 10;
+ur_rtde can kill the process it runs in: when the controller's connection drops, its control
+interface reconnects from its own receive thread (and from inside a call of the bridge's that
+was under way: a servoJ, a watchdog kick), and the process dies of SIGSEGV in that
+reconnection (against the emulator, in one controller death in 15 to 40; issue 10,
 ``docs/robot-bridge.md``). Nothing in the bridge's Python can catch that, so ``aapf-bridge``
 is this small parent, which owns no connection at all: it starts the bridge, and when the
 bridge dies of a signal (SIGALRM included: a call into ur_rtde outlasted its deadline,

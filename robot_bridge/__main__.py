@@ -109,8 +109,9 @@ class BridgeConfig:
             script) or a reconnection. ur_rtde's own waits are not all bounded (a TCP connect
             to an address where nothing answers waits for the kernel's SYN retries, minutes;
             a controller that accepts a connection and sends nothing, forever): past this the
-            bridge exits, with status 1 at the start (nothing answered, said on
-            ``{ns}/robot_status`` first) and for its keeper to start it again otherwise.
+            process ends (SIGALRM, :mod:`robot_bridge.hang`) and its keeper starts a new
+            bridge. An address where nothing answers is found before that by the bridge's
+            probe (5 s): exit 1 at the start, said on ``{ns}/robot_status`` first.
         zenoh: Network options.
     """
 
@@ -388,8 +389,8 @@ def cli(argv: list[str] | None = None) -> int:
         "--connect-timeout",
         type=float,
         default=BridgeConfig.connect_timeout,
-        help="longest a connection attempt to the controller may take: at the start, exit 1 "
-        "past it [s]",
+        help="longest a connection attempt to the controller may take; past it the bridge is "
+        "started again by its keeper [s]",
     )
     add_speed_limit_argument(parser, "is a jump (servoStop)")
     parser.add_argument(

@@ -11,12 +11,13 @@ controller died sat in stopScript until it was killed, session 34); a controller
 a connection and sends nothing is waited for forever.
 
 So the bridge runs each stretch of such calls under a :class:`Deadline`: the kernel's interval
-timer sends SIGALRM when the stretch outlasts it, and SIGALRM's default action ends the process
-whatever its threads hold. The keeper (:mod:`robot_bridge.keeper`) tells that death apart: at
-the first start it is a controller that does not answer (exit 1); later, a stuck call, and a new
-bridge is started. The controller's watchdog stops the arm once the process is gone. The
-deadlines: the cycle (:data:`CYCLE_TIMEOUT`), a connection attempt (``--connect-timeout``,
-15 s by default) and the closing on exit (:data:`CLOSE_TIMEOUT`).
+timer sends SIGALRM when the stretch outlasts it, SIGALRM's default action ends the process
+whatever its threads hold, and the keeper (:mod:`robot_bridge.keeper`) starts a new bridge, as
+after a crash. (An address where nothing answers at all is found before, by the bridge's own
+probe of the RTDE server, with a clear error and exit 1 at the start.) The controller's
+watchdog stops the arm once the process is gone. The deadlines: the cycle
+(:data:`CYCLE_TIMEOUT`), a connection attempt (``--connect-timeout``, 15 s by default) and the
+closing on exit (:data:`CLOSE_TIMEOUT`).
 """
 
 from __future__ import annotations

@@ -14,9 +14,8 @@ is 0.1 s by default), and a new bridge servos only fresh commands that start whe
 
 A bridge that exits with a status (0 after a stop signal, 1 when the controller cannot be
 reached at the start, 2 for a bad argument) is not started again: the keeper exits with that
-status. Nor is a first bridge whose connection attempt outlasted its deadline (a controller
-that does not answer: exit 1, as for one that refuses), nor one that crashed
-:data:`MAX_CRASHES` times within :data:`CRASH_WINDOW`.
+status (an address where nothing answers is found by the bridge's probe at the start: exit
+1). Nor is one that crashed more than :data:`MAX_CRASHES` times within :data:`CRASH_WINDOW`.
 SIGINT or SIGTERM to the keeper are passed on to the bridge, and the keeper exits once it has;
 a keeper killed (SIGKILL) takes the bridge with it (:func:`die_with_keeper`).
 """
@@ -95,13 +94,6 @@ def keep(
         death = death_of(returncode)
         if stop.is_set() or not death:
             return returncode if returncode >= 0 else 128 - returncode
-        if returncode == -DEADLINE_SIGNAL and not reason:
-            log.error(
-                "the bridge's first connection to the controller outlasted its deadline "
-                "(--connect-timeout): nothing answers at that address, or something accepts "
-                "connections there and sends nothing"
-            )
-            return 1
         now = time.monotonic()
         crashes.append(now)
         while crashes and crashes[0] < now - window:

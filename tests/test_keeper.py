@@ -66,15 +66,16 @@ def test_a_bridge_that_dies_of_a_signal_is_started_again_and_told_why(tmp_path):
     assert again == repr(["--x", "1", RESTARTED_FLAG, "signal 11 (SIGSEGV)"])
 
 
-def test_a_first_bridge_whose_connection_outlasted_its_deadline_is_not_started_again(tmp_path):
-    """At the first start a deadline outlasted is a controller that does not answer: exit 1,
-    as for one that refuses."""
+def test_a_bridge_whose_call_outlasted_its_deadline_is_started_again(tmp_path):
+    """SIGALRM (a call into ur_rtde past its deadline, robot_bridge.hang): a crash like any
+    other, also for the first bridge (which may have been running for hours)."""
     command, record = child(tmp_path, "alarm")
-    assert keep(command, StopFlag(), delay=0.05) == 1
-    assert len(starts(record)) == 1
+    assert keep(command, StopFlag(), delay=0.05) == 0
+    _, again = starts(record)
+    assert "SIGALRM: a call into ur_rtde outlasted its deadline" in again
 
 
-def test_a_later_bridge_whose_call_outlasted_its_deadline_is_started_again(tmp_path):
+def test_a_restarted_bridge_whose_call_outlasted_its_deadline_is_started_again(tmp_path):
     command, record = child(tmp_path, "alarm-again")
     assert keep(command, StopFlag(), delay=0.05) == 0
     _, second, third = starts(record)

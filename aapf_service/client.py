@@ -55,15 +55,29 @@ class PlannerClient:
         started, or came back through a router) is not lost. The status that shows it, or
         ``None`` after ``timeout`` [s]."""
         marker = f"goal {goal.id} "
-        deadline = time.monotonic() + timeout
+        return self._deliver(
+            lambda: self.send_goal(goal),
+            lambda s: s.get("goal_id") == goal.id or marker in str(s.get("last_rejection")),
+            time.monotonic() + timeout,
+            resend_after,
+        )
+
+    def _deliver(
+        self,
+        send: Callable[[], None],
+        answered: Callable[[dict[str, Any]], bool],
+        deadline: float,
+        resend_after: float,
+    ) -> dict[str, Any] | None:
+        """``send`` once a planner is alive, again every ``resend_after`` [s] until a status
+        ``answered`` it (returned), or ``None`` at ``deadline`` (monotonic clock [s])."""
         while time.monotonic() < deadline:
             if not self.planner_alive(timeout=min(2.0, max(0.1, deadline - time.monotonic()))):
                 time.sleep(0.1)
                 continue
-            self.send_goal(goal)
+            send()
             status = self.wait_for(
-                lambda s: s.get("goal_id") == goal.id or marker in str(s.get("last_rejection")),
-                min(resend_after, max(0.0, deadline - time.monotonic())),
+                answered, min(resend_after, max(0.0, deadline - time.monotonic()))
             )
             if status is not None:
                 return status
@@ -101,18 +115,13 @@ class PlannerClient:
                 return False
             return None
 
-        while time.monotonic() < deadline:
-            if not self.planner_alive(timeout=min(2.0, max(0.1, deadline - time.monotonic()))):
-                time.sleep(0.1)
-                continue
-            self.cancel(goal_id)
-            status = self.wait_for(
-                lambda s: outcome(s) is not None,
-                min(resend_after, max(0.0, deadline - time.monotonic())),
-            )
-            if status is not None:
-                return bool(outcome(status)), status
-        return None
+        status = self._deliver(
+            lambda: self.cancel(goal_id),
+            lambda s: outcome(s) is not None,
+            deadline,
+            resend_after,
+        )
+        return (bool(outcome(status)), status) if status is not None else None
 
     def poll_status(self) -> dict[str, Any] | None:
         """The newest status since the last call, or ``None``."""

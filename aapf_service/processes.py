@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Protocol
@@ -110,6 +111,15 @@ class StopFlag:
 
     def is_set(self) -> bool:
         return self._set
+
+
+def sleep_unless(stop: Stoppable, seconds: float, step: float = 0.05) -> bool:
+    """Sleep ``seconds`` [s], or less once ``stop`` is set (looked at every ``step`` [s]);
+    returns whether it is."""
+    end = time.monotonic() + seconds
+    while not stop.is_set() and time.monotonic() < end:
+        time.sleep(min(step, max(0.0, end - time.monotonic())))
+    return stop.is_set()
 
 
 def stop_on_signals() -> StopFlag:

@@ -40,10 +40,10 @@ from aapf_service.errors import AapfError, ConfigError, RobotError
 from aapf_service.heap import freeze_startup_heap
 from aapf_service.kinematics import urdf_joint_limits
 from aapf_service.processes import (
-    StopFlag,
     add_log_argument,
     configure_logging,
     exit_status,
+    sleep_unless,
     stop_on_signals,
 )
 from aapf_service.protocol import encode_joint_state
@@ -107,7 +107,8 @@ class BridgeConfig:
         connect_timeout: Longest a connection attempt to the controller may take [s]: the
             start (asking its version, the receive interface, the control interface with its
             script) or a reconnection. ur_rtde's own waits are not all bounded (a TCP connect
-            to an address where nothing answers waits for the kernel's SYN retries, minutes;
+            to an address that drops packets waits for the kernel's SYN retries, minutes by
+            its defaults;
             a controller that accepts a connection and sends nothing, forever): past this the
             process ends (SIGALRM, :mod:`robot_bridge.hang`) and its keeper starts a new
             bridge. An address where nothing answers is found before that by the bridge's
@@ -153,14 +154,6 @@ class RtdePacer:
     def sleep(self) -> None:
         if self._started is not None:
             self.control.wait_period(self._started)
-
-
-def _wait(stop: StopFlag, seconds: float) -> bool:
-    """Sleep ``seconds`` [s] or until ``stop`` is set; returns whether it is."""
-    end = time.monotonic() + seconds
-    while not stop.is_set() and time.monotonic() < end:
-        time.sleep(0.05)
-    return stop.is_set()
 
 
 def _connect_once(
@@ -251,7 +244,7 @@ def main(config: BridgeConfig, restarted: str = "") -> int:
                         reason,
                         RECONNECT_PERIOD,
                     )
-                if _wait(stop, RECONNECT_PERIOD):
+                if sleep_unless(stop, RECONNECT_PERIOD):
                     return 0
         if connecting_again:
             log.info("reconnected to %s", config.robot)

@@ -26,11 +26,12 @@ import signal
 from types import TracebackType
 
 CYCLE_TIMEOUT = 2.0
-"""A cycle longer than this is stuck [s] (a cycle takes at most a few milliseconds: a read,
-a servoJ or servoStop, a watchdog kick)."""
+"""A cycle longer than this is stuck [s] (a cycle is a read, a servoJ or servoStop and a
+watchdog kick, each answered within a controller period when the controller is there)."""
 CONNECT_TIMEOUT = 15.0
-"""A connection attempt to the controller longer than this is stuck [s] (the longest seen:
-some 8 s, of which ur_rtde waits up to 5 s for its control script to run)."""
+"""A connection attempt to the controller longer than this is stuck [s] (by ur_rtde's code, an
+attempt that succeeds may wait up to 2 s for the dashboard, 5 s for its control script to run
+and 0.5 s in a disconnect; not measured on a real controller)."""
 CLOSE_TIMEOUT = 3.0
 """Closing the controller's connections on exit longer than this is stuck [s]."""
 DEADLINE_SIGNAL = signal.SIGALRM

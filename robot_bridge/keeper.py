@@ -3,7 +3,7 @@
 ur_rtde can kill the process it runs in: when the controller's connection drops, its control
 interface reconnects from its own receive thread (and from inside a call of the bridge's that
 was under way: a servoJ, a watchdog kick), and the process dies of SIGSEGV in that
-reconnection (against the emulator, in one controller death in 15 to 40; issue 10,
+reconnection (against the emulator, in 1 of 17 controller deaths, then 1 of 40; issue 10,
 ``docs/robot-bridge.md``). Nothing in the bridge's Python can catch that, so ``aapf-bridge``
 is this small parent, which owns no connection at all: it starts the bridge, and when the
 bridge dies of a signal (SIGALRM included: a call into ur_rtde outlasted its deadline,
@@ -31,7 +31,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 
-from aapf_service.processes import STOP_TIMEOUT, Stoppable
+from aapf_service.processes import STOP_TIMEOUT, Stoppable, sleep_unless
 from robot_bridge.hang import DEADLINE_SIGNAL
 
 log = logging.getLogger("robot_bridge.keeper")
@@ -114,11 +114,8 @@ def keep(
             delay,
         )
         reason = death
-        end = time.monotonic() + delay
-        while time.monotonic() < end:
-            if stop.is_set():
-                return 0
-            time.sleep(0.05)
+        if sleep_unless(stop, delay):
+            return 0
 
 
 def _wait(child: subprocess.Popen[bytes], stop: Stoppable) -> int:

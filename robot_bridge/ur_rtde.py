@@ -85,9 +85,10 @@ RTDE_PROTOCOL_VERSION = 2
 
 def probe(address: str, timeout: float) -> None:
     """Whether the controller's RTDE server answers, asked with a socket of our own within
-    ``timeout`` [s] (ur_rtde's interfaces wait without a bound, holding Python's interpreter
-    lock: for a TCP connect where nothing answers, the kernel's SYN retries, minutes; for a
-    server that accepts and sends nothing, forever). One protocol-version request, as RTDE
+    ``timeout`` [s] (ur_rtde's interfaces wait without a bound: for a server that accepts and
+    sends nothing, forever, in ``recvmsg`` holding Python's interpreter lock, as seen; for an
+    address that drops packets, the kernel's SYN retries, minutes by its defaults, not tried
+    here). One protocol-version request, as RTDE
     clients begin (``V``, version 2), and the connection closed. Raises ``RobotError``
     saying what did not answer."""
     deadline = time.monotonic() + timeout

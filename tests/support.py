@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import socket
 import subprocess
 import threading
 import time
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager as ContextManager
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,7 +24,15 @@ from aapf_service.protocol import (
 )
 from aapf_service.session import ZenohOptions
 
-__all__ = ["EchoRobot", "endpoint", "free_port", "open_session", "running"]
+__all__ = [
+    "EchoRobot",
+    "accepting",
+    "endpoint",
+    "free_port",
+    "open_session",
+    "process_alive",
+    "running",
+]
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -38,6 +49,53 @@ def open_session(port: int, ns: str = "ur5") -> zenoh.Session:
 def running(args: list[str], log_path: Path) -> ContextManager[subprocess.Popen[bytes]]:
     """Start ``python -m args...`` from the repository; always stopped on leaving."""
     return child_process(args, log_path, cwd=ROOT)
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, ended and not yet reaped, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@contextmanager
+def accepting(
+    host: str, ports: tuple[int, ...], answer: Callable[[socket.socket], None]
+) -> Iterator[None]:
+    """A server on ``host`` that accepts TCP connections on ``ports`` and calls ``answer``
+    with each (it may send, read, close, or do nothing); every connection is held open until
+    leaving, then closed with the listeners."""
+    listeners, held = [], []
+    for port in ports:
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((host, port))
+        listener.listen(8)
+        listener.settimeout(0.05)
+        listeners.append(listener)
+    done = threading.Event()
+
+    def serve() -> None:
+        while not done.is_set():
+            for listener in listeners:
+                try:
+                    connection = listener.accept()[0]
+                except TimeoutError:
+                    continue
+                held.append(connection)
+                answer(connection)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+        for connection in held + listeners:
+            connection.close()
 
 
 @dataclass

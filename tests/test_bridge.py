@@ -7,7 +7,6 @@ from __future__ import annotations
 import itertools
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ROOT, endpoint, free_port, open_session, running
+from support import ROOT, accepting, endpoint, free_port, open_session, running
 from test_service_integration import GOAL
 
 from aapf_service.client import PlannerClient
@@ -538,38 +537,6 @@ def test_an_address_without_a_controller_is_a_clear_error_and_a_nonzero_exit(
     assert f"robot {host}: {reason}" in states[1][1]
 
 
-@contextmanager
-def silent_ports(host: str, ports: tuple[int, ...]) -> Iterator[None]:
-    """Something at ``host`` that accepts TCP connections on ``ports`` and never sends a byte."""
-    listeners, held = [], []
-    for port in ports:
-        listener = socket.socket()
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        listener.bind((host, port))
-        listener.listen(8)
-        listener.settimeout(0.1)
-        listeners.append(listener)
-    done = threading.Event()
-
-    def accept() -> None:
-        while not done.is_set():
-            for listener in listeners:
-                try:
-                    held.append(listener.accept()[0])
-                except TimeoutError:
-                    continue
-
-    thread = threading.Thread(target=accept, daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        done.set()
-        thread.join()
-        for connection in held + listeners:
-            connection.close()
-
-
 @pytest.mark.parametrize("motion", [False, True], ids=["dry-run", "with-motion"])
 def test_an_address_that_accepts_connections_and_never_answers_is_an_error_within_seconds(
     tmp_path, motion
@@ -581,7 +548,7 @@ def test_an_address_that_accepts_connections_and_never_answers_is_an_error_withi
     host = next_host()
     log = tmp_path / "bridge.log"
     args = ["--robot-ip", host, "--rate", "125", *([] if motion else ["--dry-run"])]
-    with silent_ports(host, (29999, 30002, 30003, 30004)):
+    with accepting(host, (29999, 30002, 30003, 30004), lambda _connection: None):
         elapsed, heard = a_bridge_that_exits(args, "bridge_silent", log, lambda h: len(h) >= 2)
     assert elapsed < 20.0, elapsed
     states = [(s.state, s.reason) for s in heard]

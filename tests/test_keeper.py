@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support import process_alive
 
 from aapf_service.processes import StopFlag
 from robot_bridge.hang import DEADLINE_SIGNAL
@@ -145,8 +146,9 @@ def test_a_deadline_ends_a_process_whose_call_holds_the_interpreter_lock():
 
 
 def test_a_call_within_its_deadline_returns_and_the_timer_is_cancelled():
+    # the process lives on past the deadline (3 s against 2): a timer left running would end it
     within = subprocess.run(
-        [sys.executable, "-c", HELD + "import time; time.sleep(1.0)\n", "2.0", "0"],
+        [sys.executable, "-c", HELD + "import time; time.sleep(3.0)\n", "2.0", "0"],
         capture_output=True,
         timeout=30,
     )
@@ -168,15 +170,6 @@ keep([sys.executable, "-c", bridge, pid_file], StopFlag())
 """
 
 
-def alive(pid: int) -> bool:
-    """Whether process ``pid`` runs (a zombie, killed and not yet reaped, does not)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def test_a_keeper_killed_takes_its_bridge_with_it(tmp_path):
     pid_file = tmp_path / "bridge.pid"
     keeper = subprocess.Popen([sys.executable, "-c", KEEPER, str(pid_file)])
@@ -186,17 +179,17 @@ def test_a_keeper_killed_takes_its_bridge_with_it(tmp_path):
         while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
             time.sleep(0.02)
         bridge = int(pid_file.read_text())
-        assert alive(bridge)
+        assert process_alive(bridge)
         keeper.kill()
         keeper.wait(timeout=10)
         deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and alive(bridge):
+        while time.monotonic() < deadline and process_alive(bridge):
             time.sleep(0.02)
-        assert not alive(bridge)
+        assert not process_alive(bridge)
     finally:
         if keeper.poll() is None:
             keeper.kill()
             keeper.wait()
-        if bridge and alive(bridge):
+        if bridge and process_alive(bridge):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(bridge, signal.SIGKILL)

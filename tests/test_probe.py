@@ -5,50 +5,15 @@ from __future__ import annotations
 
 import socket
 import struct
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 
 import pytest
+from support import accepting
 
 from aapf_service.errors import RobotError
 from robot_bridge.ur_rtde import RTDE_PORT, probe
 
 pytestmark = pytest.mark.integration  # sockets with real timeouts
-
-Answer = Callable[[socket.socket], None]
-
-
-@contextmanager
-def rtde_server(host: str, answer: Answer) -> Iterator[None]:
-    """A server on ``host``'s RTDE port that calls ``answer`` with each connection."""
-    listener = socket.socket()
-    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    listener.bind((host, RTDE_PORT))
-    listener.listen(4)
-    listener.settimeout(0.05)
-    done = threading.Event()
-    held: list[socket.socket] = []
-
-    def serve() -> None:
-        while not done.is_set():
-            try:
-                connection = listener.accept()[0]
-            except TimeoutError:
-                continue
-            held.append(connection)
-            answer(connection)
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        done.set()
-        thread.join()
-        for connection in [*held, listener]:
-            connection.close()
 
 
 def as_rtde(connection: socket.socket) -> None:
@@ -72,7 +37,7 @@ def not_rtde(connection: socket.socket) -> None:
 
 
 def test_an_rtde_server_that_answers_passes():
-    with rtde_server("127.0.0.241", as_rtde):
+    with accepting("127.0.0.241", (RTDE_PORT,), as_rtde):
         probe("127.0.0.241", 2.0)
 
 
@@ -86,7 +51,7 @@ def test_an_rtde_server_that_answers_passes():
     ids=["silent", "closes", "not-rtde"],
 )
 def test_a_server_that_does_not_answer_as_rtde_is_an_error_in_words(answer, said):
-    with rtde_server("127.0.0.242", answer):
+    with accepting("127.0.0.242", (RTDE_PORT,), answer):
         started = time.monotonic()
         with pytest.raises(RobotError, match=said):
             probe("127.0.0.242", 0.3)

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from support import endpoint
+from support import endpoint, process_alive
 
 from aapf_service.errors import ConfigError
 from aapf_service.processes import exit_status
@@ -69,24 +69,15 @@ def test_sigterm_stops_the_children_a_process_started(tmp_path):
         parent.send_signal(signal.SIGTERM)
         assert parent.wait(timeout=20) == 143
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and _alive(child_pid):
+        while time.monotonic() < deadline and process_alive(child_pid):
             time.sleep(0.05)
-        assert not _alive(child_pid)
+        assert not process_alive(child_pid)
     finally:
         if parent.poll() is None:
             parent.kill()
             parent.wait()
-        if child_pid is not None and _alive(child_pid):
+        if child_pid is not None and process_alive(child_pid):
             os.kill(child_pid, signal.SIGKILL)
-
-
-def _alive(pid: int) -> bool:
-    """Whether ``pid`` runs (a zombie counts as ended)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
-    except FileNotFoundError:
-        return False
-    return state != "Z"
 
 
 FIXTURE_TEST = """
@@ -136,10 +127,10 @@ def test_sigterm_to_pytest_tears_down_the_fixtures_processes(tmp_path):
         os.kill(child_pid, 0)
         run.send_signal(signal.SIGTERM)
         run.wait(timeout=30)
-        assert not _alive(child_pid)
+        assert not process_alive(child_pid)
     finally:
         if run.poll() is None:
             run.kill()
             run.wait()
-        if child_pid is not None and _alive(child_pid):
+        if child_pid is not None and process_alive(child_pid):
             os.kill(child_pid, signal.SIGKILL)
